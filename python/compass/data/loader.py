@@ -1,0 +1,244 @@
+"""Batches of multimodal clips as torch tensors, from the native loader ``compass._loader``.
+
+``TorchClipLoader`` replaces a ``torch.utils.data.DataLoader`` and its worker processes: the
+Rust loader decodes, resizes and aligns frames in its own threads with the GIL released, and
+each batch reaches torch without a copy (``torch.from_numpy`` on arrays that own Rust's
+buffers). Use it in the training process itself; there is nothing to fork.
+
+Example:
+    >>> from compass.data import LoaderConfig, TorchClipLoader
+    >>> loader = TorchClipLoader("data/tartanair", LoaderConfig(batch_size=8))  # doctest: +SKIP
+    >>> for batch in loader:  # doctest: +SKIP
+    ...     rgb = batch["rgb"]      # uint8 (B, N, 3, SL, H, W)
+    ...     flow = batch["flow"]    # float32 (B, N, 2, SL, H, W)
+
+Batch layout (per modality): ``[B, N, C, SL, H, W]`` with B clips, N blocks (time steps), C
+channels, SL frames per block. RGB, gray, flow masks and segmentation are uint8 (normalise RGB
+on the torch side with :func:`rgb_to_float`); depth is float32 in metres times
+``depth_scale`` (clamped to ``depth_max`` first when set); flow is float32 in output pixels
+times ``flow_scale``. Metadata: ``traj_index`` [B], ``frames`` [B, N, SL], ``timestamps``
+[B, N, SL], ``poses`` [B, N, SL, 7] (tx ty tz qx qy qz qw; NaN where the trajectory has none),
+``intrinsics`` [B, 4] (fx fy cx cy of the output image), ``flipped`` [B], ``same_moment``
+[B, B] (True where two clips overlap in time in one trajectory; the diagonal is True),
+``trajectories`` (ids), ``epoch``, ``index``, ``skipped``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from compass import _loader
+
+__all__ = ["LoaderConfig", "TorchClipLoader", "open_dataset", "rgb_to_float"]
+
+# ImageNet statistics, as the reference fine-tuning code normalises RGB.
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+@dataclass(frozen=True)
+class LoaderConfig:
+    """Settings of a :class:`TorchClipLoader`; the fields are ``ClipLoader``'s arguments.
+
+    Attributes:
+        modalities: Streams to return (``rgb``, ``depth``, ``flow``, ``flow_mask``, ``seg``,
+            ``rgb_right``, ..., ``gray`` for KITTI).
+        batch_size: Clips per batch (B).
+        num_blocks: Time steps per clip (N).
+        block_len: Frames per time step (SL).
+        frame_stride: Anchor frames between consecutive frames of a clip.
+        start_step: Frames between candidate clip starts; 0 tiles clips without overlap.
+        size: Output (height, width).
+        shuffle: Shuffle clips each epoch (seeded by ``seed`` and the epoch).
+        seed: Seed of shuffling, augmentation and negatives.
+        rank: This process's rank; clips are sharded without overlap.
+        world_size: Number of ranks.
+        drop_last: Drop a last, smaller batch.
+        allow_overlap: Allow clips that overlap in time in one batch (``same_moment`` marks them).
+        hard_negatives: K hard negatives per clip: clips of the same trajectory far away in time.
+        min_gap: Frames that must separate a hard negative from its clip.
+        anchor: Stream whose clock clips follow (None: ``rgb`` if requested, else the first).
+        align: ``nearest``, ``exact`` or ``previous`` (for streams at a lower rate).
+        tolerance: Alignment tolerance in seconds (None: the policy's default).
+        crop_scale: Random crop area range; (1, 1) disables crops.
+        crop_ratio: Random crop aspect-ratio range.
+        hflip: Probability of a horizontal flip per clip (flow u is negated).
+        color_jitter: Brightness, contrast, saturation strengths for RGB.
+        depth_mode: ``nearest`` or ``min`` (nearest surface in the footprint).
+        depth_scale: Multiplier of depth values.
+        depth_max: Clamp of depth values (metres) before scaling; None keeps the sky at 10000.
+        flow_scale: Multiplier of flow vectors (0.05 gives PWC-Net's scale).
+        check_finite: Refuse depth and flow with NaN or inf.
+        num_threads: Worker threads (0: every available core).
+        prefetch: Batches decoded ahead.
+        on_error: ``raise`` or ``skip`` (leave a broken clip out and count it).
+        cache_bytes: Budget of the decoded-frame cache in bytes (0: off).
+    """
+
+    modalities: tuple[str, ...] = ("rgb", "depth", "flow")
+    batch_size: int = 8
+    num_blocks: int = 4
+    block_len: int = 1
+    frame_stride: int = 1
+    start_step: int = 0
+    size: tuple[int, int] = (128, 128)
+    shuffle: bool = True
+    seed: int = 0
+    rank: int = 0
+    world_size: int = 1
+    drop_last: bool = True
+    allow_overlap: bool = False
+    hard_negatives: int = 0
+    min_gap: int = 0
+    anchor: str | None = None
+    align: str = "nearest"
+    tolerance: float | None = None
+    crop_scale: tuple[float, float] = (1.0, 1.0)
+    crop_ratio: tuple[float, float] = (3.0 / 4.0, 4.0 / 3.0)
+    hflip: float = 0.0
+    color_jitter: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    depth_mode: str = "nearest"
+    depth_scale: float = 1.0
+    depth_max: float | None = None
+    flow_scale: float = 1.0
+    check_finite: bool = True
+    num_threads: int = 0
+    prefetch: int = 2
+    on_error: str = "raise"
+    cache_bytes: int = 0
+
+    def kwargs(self) -> dict[str, Any]:
+        """The keyword arguments of ``compass._loader.ClipLoader`` (without ``modalities``)."""
+        out = dataclasses.asdict(self)
+        out.pop("modalities")
+        return out
+
+
+def open_dataset(
+    root: str | os.PathLike[str],
+    *,
+    layout: str | None = None,
+    envs: Sequence[str] | None = None,
+    difficulties: Sequence[str] | None = None,
+    trajectories: Sequence[str] | None = None,
+    modalities: Sequence[str] | None = None,
+    rate: float = 10.0,
+) -> _loader.Dataset:
+    """Indexes a dataset (TartanAir, KITTI odometry or a manifest); see ``compass._loader.Dataset``."""
+    def as_list(values: Sequence[str] | None) -> list[str] | None:
+        return None if values is None else list(values)
+
+    return _loader.Dataset(
+        root,
+        layout=layout,
+        envs=as_list(envs),
+        difficulties=as_list(difficulties),
+        trajectories=as_list(trajectories),
+        modalities=as_list(modalities),
+        rate=rate,
+    )
+
+
+def _to_torch(batch: dict[str, Any], device: torch.device | None, pin: bool) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for name, value in batch.items():
+        if isinstance(value, np.ndarray):
+            tensor = torch.from_numpy(value)  # shares the buffer Rust filled: no copy
+            if pin:
+                tensor = tensor.pin_memory()
+            if device is not None:
+                tensor = tensor.to(device, non_blocking=pin)
+            out[name] = tensor
+        else:
+            out[name] = value
+    return out
+
+
+class TorchClipLoader:
+    """An iterable of batches of torch tensors; one pass is one epoch.
+
+    Args:
+        dataset: A dataset root (indexed with every stream) or an indexed ``Dataset``.
+        config: The loader settings.
+        device: Move tensors there (None keeps them on the CPU, zero-copy).
+        pin_memory: Pin host memory before a CUDA transfer.
+
+    Raises:
+        compass.LoaderError: Subclasses name the file and the reason for bad input.
+    """
+
+    def __init__(
+        self,
+        dataset: str | os.PathLike[str] | _loader.Dataset,
+        config: LoaderConfig | None = None,
+        *,
+        device: str | torch.device | None = None,
+        pin_memory: bool = False,
+    ) -> None:
+        self.config = config or LoaderConfig()
+        self.dataset = dataset if isinstance(dataset, _loader.Dataset) else open_dataset(dataset)
+        self._loader = _loader.ClipLoader(
+            self.dataset, list(self.config.modalities), **self.config.kwargs()
+        )
+        self.device = torch.device(device) if device is not None else None
+        self.pin_memory = pin_memory and torch.cuda.is_available()
+
+    def __len__(self) -> int:
+        return len(self._loader)
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        for batch in self._loader:
+            yield _to_torch(batch, self.device, self.pin_memory)
+
+    @property
+    def epoch(self) -> int:
+        """The epoch of the next batch."""
+        return self._loader.epoch
+
+    @property
+    def num_clips(self) -> int:
+        """Clips per epoch over all ranks."""
+        return self._loader.num_clips
+
+    def state_dict(self) -> dict[str, int]:
+        """The position of the next batch, for a checkpoint."""
+        return self._loader.state_dict()
+
+    def load_state_dict(self, state: dict[str, int]) -> None:
+        """Continues exactly where ``state_dict()`` was taken."""
+        self._loader.load_state_dict(state)
+
+    def set_epoch(self, epoch: int) -> None:
+        """Starts ``epoch`` from its first batch."""
+        self._loader.set_epoch(epoch)
+
+    def stats(self) -> dict[str, Any]:
+        """Counters: batches, clips, skipped clips by reason, cache hits."""
+        return self._loader.stats()
+
+    def close(self) -> None:
+        """Stops the worker thread and drops prefetched batches."""
+        self._loader.close()
+
+
+def rgb_to_float(
+    rgb: torch.Tensor,
+    mean: Sequence[float] = IMAGENET_MEAN,
+    std: Sequence[float] = IMAGENET_STD,
+) -> torch.Tensor:
+    """uint8 RGB ``[..., 3, SL, H, W]`` to normalised float32 (``(x / 255 - mean) / std``).
+
+    Shape:
+        rgb: (B, N, 3, SL, H, W) or any shape whose channel axis is -4.
+    """
+    view = (3, 1, 1, 1)
+    m = torch.tensor(mean, dtype=torch.float32, device=rgb.device).view(view)
+    s = torch.tensor(std, dtype=torch.float32, device=rgb.device).view(view)
+    return (rgb.float() / 255.0 - m) / s

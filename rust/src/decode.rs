@@ -1,0 +1,486 @@
+//! PNG, JPEG and `.npy` bytes to typed pixel buffers; nothing else (no resizing, no colour
+//! conversion beyond what the format needs to yield RGB).
+
+use std::fs;
+use std::io::Cursor;
+use std::path::Path;
+
+use crate::error::{LoaderError, Result};
+
+/// Decoded samples, interleaved height x width x channels.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Pixels {
+    U8(Vec<u8>),
+    U16(Vec<u16>),
+    F32(Vec<f32>),
+}
+
+impl Pixels {
+    pub fn len(&self) -> usize {
+        match self {
+            Pixels::U8(v) => v.len(),
+            Pixels::U16(v) => v.len(),
+            Pixels::F32(v) => v.len(),
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    pub fn dtype_name(&self) -> &'static str {
+        match self {
+            Pixels::U8(_) => "uint8",
+            Pixels::U16(_) => "uint16",
+            Pixels::F32(_) => "float32",
+        }
+    }
+}
+
+/// One decoded image or array: `height x width x channels`, interleaved (HWC).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Frame {
+    pub height: usize,
+    pub width: usize,
+    pub channels: usize,
+    pub pixels: Pixels,
+}
+
+/// Reads and decodes a file, choosing the decoder by its extension (`.png`, `.jpg`/`.jpeg`,
+/// `.npy`).
+///
+/// # Errors
+/// `NotFound`/`Io` when the file cannot be read, `Decode` when its bytes are not valid for the
+/// format, `Content` for a `.npy` of an unsupported dtype or layout.
+pub fn decode_file(path: &Path) -> Result<Frame> {
+    let bytes = fs::read(path).map_err(|e| LoaderError::io(path, e))?;
+    decode_bytes(path, &bytes)
+}
+
+/// Decodes `bytes` that were read from `path` (the path chooses the format and names errors).
+pub fn decode_bytes(path: &Path, bytes: &[u8]) -> Result<Frame> {
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(|e| e.to_ascii_lowercase())
+        .unwrap_or_default();
+    match ext.as_str() {
+        "png" => decode_png(path, bytes),
+        "jpg" | "jpeg" => decode_jpeg(path, bytes),
+        "npy" => decode_npy(path, bytes),
+        other => Err(LoaderError::decode(
+            path,
+            format!("unsupported file extension {other:?} (expected .png, .jpg, .jpeg or .npy)"),
+        )),
+    }
+}
+
+/// The (height, width) of an image or array file, from its header alone.
+///
+/// # Errors
+/// As `decode_file`.
+pub fn probe_size(path: &Path) -> Result<(usize, usize)> {
+    let bytes = fs::read(path).map_err(|e| LoaderError::io(path, e))?;
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(|e| e.to_ascii_lowercase())
+        .unwrap_or_default();
+    match ext.as_str() {
+        "png" => {
+            let reader = png::Decoder::new(Cursor::new(&bytes[..]))
+                .read_info()
+                .map_err(|e| LoaderError::decode(path, format!("PNG header: {e}")))?;
+            let info = reader.info();
+            Ok((info.height as usize, info.width as usize))
+        }
+        "npy" => {
+            let header = parse_npy_header(path, &bytes)?;
+            match header.shape.as_slice() {
+                [h, w] | [h, w, _] => Ok((*h, *w)),
+                other => Err(LoaderError::content(path, format!("expected (H, W[, C]), got {other:?}"))),
+            }
+        }
+        _ => {
+            let f = decode_bytes(path, &bytes)?;
+            Ok((f.height, f.width))
+        }
+    }
+}
+
+/// Decodes a PNG of 1-16 bits, gray, gray+alpha, RGB, RGBA or palette. Palette and sub-byte
+/// images are expanded to 8 bits; 16-bit samples are kept (as `U16`).
+pub fn decode_png(path: &Path, bytes: &[u8]) -> Result<Frame> {
+    let mut decoder = png::Decoder::new(Cursor::new(bytes));
+    decoder.set_transformations(png::Transformations::EXPAND);
+    let mut reader = decoder
+        .read_info()
+        .map_err(|e| LoaderError::decode(path, format!("PNG header: {e}")))?;
+    let size = reader
+        .output_buffer_size()
+        .ok_or_else(|| LoaderError::decode(path, "PNG too large"))?;
+    let mut buf = vec![0u8; size];
+    let info = reader
+        .next_frame(&mut buf)
+        .map_err(|e| LoaderError::decode(path, format!("PNG data: {e}")))?;
+    let channels = info.color_type.samples();
+    let (width, height) = (info.width as usize, info.height as usize);
+    buf.truncate(info.buffer_size());
+    let pixels = match info.bit_depth {
+        png::BitDepth::Sixteen => Pixels::U16(
+            buf.chunks_exact(2)
+                .map(|b| u16::from_be_bytes([b[0], b[1]]))
+                .collect(),
+        ),
+        png::BitDepth::Eight => Pixels::U8(buf),
+        other => {
+            return Err(LoaderError::decode(
+                path,
+                format!("unexpected PNG bit depth {other:?} after expansion"),
+            ))
+        }
+    };
+    check_len(path, &pixels, height, width, channels)?;
+    Ok(Frame {
+        height,
+        width,
+        channels,
+        pixels,
+    })
+}
+
+/// Decodes a baseline or progressive JPEG to 8-bit RGB (gray JPEGs come back with 3 equal
+/// channels).
+pub fn decode_jpeg(path: &Path, bytes: &[u8]) -> Result<Frame> {
+    use zune_core::colorspace::ColorSpace;
+    use zune_core::options::DecoderOptions;
+    let options = DecoderOptions::default().jpeg_set_out_colorspace(ColorSpace::RGB);
+    let mut decoder = zune_jpeg::JpegDecoder::new_with_options(bytes, options);
+    let data = decoder
+        .decode()
+        .map_err(|e| LoaderError::decode(path, format!("JPEG: {e:?}")))?;
+    let (width, height) = decoder
+        .dimensions()
+        .ok_or_else(|| LoaderError::decode(path, "JPEG without dimensions"))?;
+    let pixels = Pixels::U8(data);
+    check_len(path, &pixels, height, width, 3)?;
+    Ok(Frame {
+        height,
+        width,
+        channels: 3,
+        pixels,
+    })
+}
+
+fn check_len(path: &Path, pixels: &Pixels, h: usize, w: usize, c: usize) -> Result<()> {
+    if pixels.len() != h * w * c {
+        return Err(LoaderError::decode(
+            path,
+            format!(
+                "decoded {} samples, expected {h}x{w}x{c}",
+                pixels.len()
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// The dtypes a `.npy` stream may hold.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum NpyDtype {
+    U8,
+    U16,
+    F16,
+    F32,
+}
+
+impl NpyDtype {
+    fn itemsize(self) -> usize {
+        match self {
+            NpyDtype::U8 => 1,
+            NpyDtype::U16 | NpyDtype::F16 => 2,
+            NpyDtype::F32 => 4,
+        }
+    }
+}
+
+/// The parsed header of a `.npy` file.
+#[derive(Debug)]
+struct NpyHeader {
+    dtype: NpyDtype,
+    shape: Vec<usize>,
+    data_offset: usize,
+}
+
+/// Decodes a `.npy` array of shape `(H, W)` or `(H, W, C)`: float32 and float16 become `F32`,
+/// uint8 `U8`, uint16 `U16`. Big-endian, Fortran-ordered, object and other dtypes are refused.
+pub fn decode_npy(path: &Path, bytes: &[u8]) -> Result<Frame> {
+    let header = parse_npy_header(path, bytes)?;
+    let (height, width, channels) = match header.shape.as_slice() {
+        [h, w] => (*h, *w, 1),
+        [h, w, c] => (*h, *w, *c),
+        other => {
+            return Err(LoaderError::content(
+                path,
+                format!("expected a 2-D (H, W) or 3-D (H, W, C) array, got shape {other:?}"),
+            ))
+        }
+    };
+    let count = height * width * channels;
+    let data = &bytes[header.data_offset..];
+    let need = count * header.dtype.itemsize();
+    if data.len() < need {
+        return Err(LoaderError::decode(
+            path,
+            format!(
+                "truncated: {} data bytes for shape {:?}, expected {need}",
+                data.len(),
+                header.shape
+            ),
+        ));
+    }
+    let data = &data[..need];
+    let pixels = match header.dtype {
+        NpyDtype::U8 => Pixels::U8(data.to_vec()),
+        NpyDtype::U16 => Pixels::U16(
+            data.chunks_exact(2)
+                .map(|b| u16::from_le_bytes([b[0], b[1]]))
+                .collect(),
+        ),
+        NpyDtype::F16 => Pixels::F32(
+            data.chunks_exact(2)
+                .map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32())
+                .collect(),
+        ),
+        NpyDtype::F32 => Pixels::F32(
+            data.chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect(),
+        ),
+    };
+    Ok(Frame {
+        height,
+        width,
+        channels,
+        pixels,
+    })
+}
+
+fn parse_npy_header(path: &Path, bytes: &[u8]) -> Result<NpyHeader> {
+    const MAGIC: &[u8] = b"\x93NUMPY";
+    if bytes.len() < 10 || &bytes[..6] != MAGIC {
+        return Err(LoaderError::decode(path, "not a .npy file (bad magic)"));
+    }
+    let major = bytes[6];
+    let (header_len, start) = match major {
+        1 => (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10),
+        2 | 3 => {
+            if bytes.len() < 12 {
+                return Err(LoaderError::decode(path, "truncated .npy header"));
+            }
+            (
+                u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize,
+                12,
+            )
+        }
+        v => {
+            return Err(LoaderError::decode(
+                path,
+                format!("unsupported .npy format version {v}"),
+            ))
+        }
+    };
+    let end = start + header_len;
+    if bytes.len() < end {
+        return Err(LoaderError::decode(path, "truncated .npy header"));
+    }
+    let text = std::str::from_utf8(&bytes[start..end])
+        .map_err(|_| LoaderError::decode(path, ".npy header is not text"))?;
+    let descr = dict_value(text, "descr")
+        .and_then(|v| v.strip_prefix('\'').or_else(|| v.strip_prefix('"')))
+        .and_then(|v| v.split(['\'', '"']).next())
+        .ok_or_else(|| LoaderError::decode(path, format!("no 'descr' in .npy header {text:?}")))?;
+    let dtype = match descr {
+        "|u1" | "<u1" | "u1" => NpyDtype::U8,
+        "<u2" => NpyDtype::U16,
+        "<f2" => NpyDtype::F16,
+        "<f4" => NpyDtype::F32,
+        other => {
+            return Err(LoaderError::content(
+                path,
+                format!(
+                    "unsupported dtype {other:?} (expected little-endian float32, float16, uint8 or uint16)"
+                ),
+            ))
+        }
+    };
+    let fortran = dict_value(text, "fortran_order")
+        .ok_or_else(|| LoaderError::decode(path, "no 'fortran_order' in .npy header"))?;
+    if fortran.starts_with("True") {
+        return Err(LoaderError::content(
+            path,
+            "Fortran-ordered array (expected C order; save with np.ascontiguousarray)",
+        ));
+    }
+    let shape_text = dict_value(text, "shape")
+        .and_then(|v| v.strip_prefix('('))
+        .and_then(|v| v.split(')').next())
+        .ok_or_else(|| LoaderError::decode(path, "no 'shape' in .npy header"))?;
+    let shape = shape_text
+        .split(',')
+        .map(str::trim)
+        .filter(|s| !s.is_empty())
+        .map(|s| s.trim_end_matches('L').parse::<usize>())
+        .collect::<std::result::Result<Vec<_>, _>>()
+        .map_err(|_| LoaderError::decode(path, format!("bad shape ({shape_text}) in .npy header")))?;
+    Ok(NpyHeader {
+        dtype,
+        shape,
+        data_offset: end,
+    })
+}
+
+/// The text after `'key':` in a `.npy` header dict, with leading spaces removed.
+fn dict_value<'a>(text: &'a str, key: &str) -> Option<&'a str> {
+    for quote in ['\'', '"'] {
+        let pattern = format!("{quote}{key}{quote}");
+        if let Some(pos) = text.find(&pattern) {
+            let rest = &text[pos + pattern.len()..];
+            let rest = rest.trim_start().strip_prefix(':')?;
+            return Some(rest.trim_start());
+        }
+    }
+    None
+}
+
+/// Encodes an array as a version-1 `.npy` file: used by tests, benches and the fixtures.
+pub fn encode_npy(shape: &[usize], descr: &str, data: &[u8]) -> Vec<u8> {
+    let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
+    let shape_text = if dims.len() == 1 {
+        format!("({},)", dims[0])
+    } else {
+        format!("({})", dims.join(", "))
+    };
+    let mut header =
+        format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape_text}, }}");
+    // Pad so that the data starts on a 64-byte boundary, as numpy does.
+    while (10 + header.len() + 1) % 64 != 0 {
+        header.push(' ');
+    }
+    header.push('\n');
+    let mut out = Vec::with_capacity(10 + header.len() + data.len());
+    out.extend_from_slice(b"\x93NUMPY\x01\x00");
+    out.extend_from_slice(&(header.len() as u16).to_le_bytes());
+    out.extend_from_slice(header.as_bytes());
+    out.extend_from_slice(data);
+    out
+}
+
+/// Encodes 8-bit gray, RGB or RGBA pixels as PNG: used by tests, benches and the fixtures.
+pub fn encode_png(width: u32, height: u32, channels: usize, data: &[u8]) -> Result<Vec<u8>> {
+    let color = match channels {
+        1 => png::ColorType::Grayscale,
+        2 => png::ColorType::GrayscaleAlpha,
+        3 => png::ColorType::Rgb,
+        4 => png::ColorType::Rgba,
+        c => return Err(LoaderError::config(format!("cannot encode {c} channels as PNG"))),
+    };
+    let mut out = Vec::new();
+    {
+        let mut encoder = png::Encoder::new(&mut out, width, height);
+        encoder.set_color(color);
+        encoder.set_depth(png::BitDepth::Eight);
+        let mut writer = encoder
+            .write_header()
+            .map_err(|e| LoaderError::config(format!("PNG encode: {e}")))?;
+        writer
+            .write_image_data(data)
+            .map_err(|e| LoaderError::config(format!("PNG encode: {e}")))?;
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn f32_bytes(values: &[f32]) -> Vec<u8> {
+        values.iter().flat_map(|v| v.to_le_bytes()).collect()
+    }
+
+    #[test]
+    fn npy_float32_round_trip() {
+        let values: Vec<f32> = (0..12).map(|i| i as f32 * 0.5).collect();
+        let bytes = encode_npy(&[2, 3, 2], "<f4", &f32_bytes(&values));
+        let frame = decode_npy(Path::new("x.npy"), &bytes).unwrap();
+        assert_eq!((frame.height, frame.width, frame.channels), (2, 3, 2));
+        assert_eq!(frame.pixels, Pixels::F32(values));
+    }
+
+    #[test]
+    fn npy_float16_and_uint16() {
+        let h: Vec<u8> = [1.5f32, -2.0]
+            .iter()
+            .flat_map(|v| half::f16::from_f32(*v).to_le_bytes())
+            .collect();
+        let frame = decode_npy(Path::new("h.npy"), &encode_npy(&[1, 2], "<f2", &h)).unwrap();
+        assert_eq!(frame.pixels, Pixels::F32(vec![1.5, -2.0]));
+        let u: Vec<u8> = [7u16, 65535].iter().flat_map(|v| v.to_le_bytes()).collect();
+        let frame = decode_npy(Path::new("u.npy"), &encode_npy(&[2, 1], "<u2", &u)).unwrap();
+        assert_eq!(frame.pixels, Pixels::U16(vec![7, 65535]));
+    }
+
+    #[test]
+    fn npy_refuses_other_dtypes_and_layouts() {
+        let bytes = encode_npy(&[1, 1], "<f8", &[0; 8]);
+        let err = decode_npy(Path::new("d.npy"), &bytes).unwrap_err();
+        assert!(matches!(err, LoaderError::Content { .. }), "{err}");
+        assert!(err.to_string().contains("<f8"));
+        let bytes = encode_npy(&[1, 1], ">f4", &[0; 4]);
+        assert!(decode_npy(Path::new("b.npy"), &bytes).is_err());
+        let mut bytes = encode_npy(&[2, 2], "<f4", &[0; 16]);
+        let at = bytes.windows(5).position(|w| w == b"False").unwrap();
+        bytes[at..at + 5].copy_from_slice(b"True ");
+        assert!(matches!(
+            decode_npy(Path::new("f.npy"), &bytes),
+            Err(LoaderError::Content { .. })
+        ));
+        let bytes = encode_npy(&[4], "<f4", &[0; 16]);
+        assert!(decode_npy(Path::new("s.npy"), &bytes).is_err());
+    }
+
+    #[test]
+    fn npy_truncated_is_a_decode_error() {
+        let bytes = encode_npy(&[4, 4], "<f4", &[0; 40]);
+        let err = decode_npy(Path::new("t.npy"), &bytes).unwrap_err();
+        assert!(matches!(err, LoaderError::Decode { .. }));
+        assert!(err.to_string().contains("truncated"));
+        assert!(decode_npy(Path::new("t.npy"), b"\x93NUMP").is_err());
+    }
+
+    #[test]
+    fn png_round_trip_rgb_and_gray() {
+        let rgb: Vec<u8> = (0..4 * 3 * 3).map(|i| (i * 7) as u8).collect();
+        let bytes = encode_png(4, 3, 3, &rgb).unwrap();
+        let frame = decode_png(Path::new("a.png"), &bytes).unwrap();
+        assert_eq!((frame.height, frame.width, frame.channels), (3, 4, 3));
+        assert_eq!(frame.pixels, Pixels::U8(rgb));
+        let gray = vec![9u8; 6];
+        let frame = decode_png(Path::new("g.png"), &encode_png(3, 2, 1, &gray).unwrap()).unwrap();
+        assert_eq!(frame.channels, 1);
+    }
+
+    #[test]
+    fn png_truncated_is_a_decode_error() {
+        let rgb = vec![1u8; 16 * 16 * 3];
+        let bytes = encode_png(16, 16, 3, &rgb).unwrap();
+        let err = decode_png(Path::new("cut.png"), &bytes[..bytes.len() / 2]).unwrap_err();
+        assert!(matches!(err, LoaderError::Decode { .. }));
+        assert!(err.to_string().contains("cut.png"));
+    }
+
+    #[test]
+    fn unknown_extension_is_refused() {
+        assert!(decode_bytes(Path::new("a.bmp"), b"").is_err());
+    }
+}

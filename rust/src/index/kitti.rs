@@ -1,0 +1,215 @@
+//! KITTI odometry: `ROOT/sequences/XX/image_{0,1,2,3}/NNNNNN.png`, `times.txt`, `calib.txt`,
+//! and `ROOT/poses/XX.txt` (3x4 row-major camera-to-world, camera frame). A `flow/` folder with
+//! TartanAir-style `NNNNNN_MMMMMM_flow.npy` (and `_mask.npy`) files is indexed too: the built-in
+//! odometry set writes one.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::sync::Arc;
+
+use super::text::{read_kitti_poses, read_kitti_projection, read_times};
+use super::{
+    probe_trajectory_size, list_dirs, list_files, nominal_times, numbered, FileList, IndexOptions, Intrinsics, Stream,
+    StreamKind, Trajectory,
+};
+use crate::error::{LoaderError, Result};
+
+/// (stream name, folder, suffix, kind, pairwise)
+const STREAMS: &[(&str, &str, &str, StreamKind, bool)] = &[
+    ("gray", "image_0", ".png", StreamKind::Gray, false),
+    ("gray_right", "image_1", ".png", StreamKind::Gray, false),
+    ("rgb", "image_2", ".png", StreamKind::Image, false),
+    ("rgb_right", "image_3", ".png", StreamKind::Image, false),
+    ("flow", "flow", "_flow.npy", StreamKind::Flow, true),
+    ("flow_mask", "flow", "_mask.npy", StreamKind::Mask, true),
+];
+
+/// Indexes every KITTI sequence below `root` that the filters keep.
+pub fn index(root: &Path, options: &IndexOptions) -> Result<Vec<Trajectory>> {
+    let (sequences, poses_dir) = if root.file_name().is_some_and(|n| n == "sequences") {
+        (root.to_path_buf(), root.parent().unwrap_or(root).join("poses"))
+    } else {
+        (root.join("sequences"), root.join("poses"))
+    };
+    let mut trajectories = Vec::new();
+    for (name, dir) in list_dirs(&sequences)? {
+        if !(options.keeps_env("kitti") && options.keeps_trajectory(&name)) {
+            continue;
+        }
+        trajectories.push(index_sequence(&dir, &name, &poses_dir, options)?);
+    }
+    if trajectories.is_empty() {
+        return Err(LoaderError::layout(
+            &sequences,
+            "no KITTI sequence found (or none passed the filters)",
+        ));
+    }
+    Ok(trajectories)
+}
+
+fn index_sequence(
+    dir: &Path,
+    name: &str,
+    poses_dir: &Path,
+    options: &IndexOptions,
+) -> Result<Trajectory> {
+    let times_path = dir.join("times.txt");
+    let clock: Option<Vec<f64>> = if times_path.is_file() {
+        Some(read_times(&times_path)?)
+    } else {
+        None
+    };
+    let mut streams = BTreeMap::new();
+    let mut listings: BTreeMap<&str, Vec<String>> = BTreeMap::new();
+    for &(stream, folder, suffix, kind, pair) in STREAMS {
+        if !options.keeps_modality(stream) {
+            continue;
+        }
+        if !listings.contains_key(folder) {
+            listings.insert(folder, list_files(&dir.join(folder))?);
+        }
+        let folder_dir = dir.join(folder);
+        let numbers = numbered(&folder_dir, &listings[folder], suffix, pair)?;
+        if numbers.is_empty() {
+            continue;
+        }
+        let at = |n: u32| -> Result<f64> {
+            match &clock {
+                Some(c) => c.get(n as usize).copied().ok_or_else(|| {
+                    LoaderError::layout(
+                        &times_path,
+                        format!("{} timestamps, but {folder} has frame {n:06}", c.len()),
+                    )
+                }),
+                None => Ok(n as f64 / options.rate),
+            }
+        };
+        let times: Arc<[f64]> = match &clock {
+            Some(_) => numbers.iter().map(|&n| at(n)).collect::<Result<Vec<_>>>()?.into(),
+            None => nominal_times(&numbers, options.rate),
+        };
+        let end_times = if pair {
+            Some(
+                numbers
+                    .iter()
+                    .map(|&n| at(n + 1))
+                    .collect::<Result<Vec<_>>>()?
+                    .into(),
+            )
+        } else {
+            None
+        };
+        streams.insert(
+            stream.to_string(),
+            Stream {
+                kind,
+                files: FileList::Numbered {
+                    dir: folder_dir,
+                    width: 6,
+                    suffix: suffix.to_string(),
+                    pair,
+                    numbers,
+                },
+                times,
+                end_times,
+            },
+        );
+    }
+
+    let calib_path = dir.join("calib.txt");
+    let intrinsics = if calib_path.is_file() {
+        let p = match read_kitti_projection(&calib_path, "P2")? {
+            Some(p) => Some(p),
+            None => read_kitti_projection(&calib_path, "P0")?,
+        };
+        p.map(|p| Intrinsics {
+            fx: p[0],
+            cx: p[2],
+            fy: p[5],
+            cy: p[6],
+        })
+    } else {
+        None
+    };
+
+    let pose_path = poses_dir.join(format!("{name}.txt"));
+    let (poses, pose_times) = if pose_path.is_file() {
+        let poses = read_kitti_poses(&pose_path)?;
+        let frames = clock
+            .as_ref()
+            .map(|c| c.len())
+            .or_else(|| streams.values().map(|s| s.files.len()).max())
+            .unwrap_or(0);
+        if poses.len() != frames {
+            return Err(LoaderError::layout(
+                &pose_path,
+                format!("{} poses for {frames} frames", poses.len()),
+            ));
+        }
+        let times: Arc<[f64]> = match &clock {
+            Some(c) => c.clone().into(),
+            None => (0..poses.len()).map(|i| i as f64 / options.rate).collect(),
+        };
+        (poses, times)
+    } else {
+        (Vec::new(), Arc::from(Vec::new()))
+    };
+
+    let size = probe_trajectory_size(&streams)?;
+    Ok(Trajectory {
+        size,
+        id: name.to_string(),
+        env: "kitti".into(),
+        difficulty: String::new(),
+        path: dir.to_path_buf(),
+        streams,
+        pose_times,
+        poses,
+        pose_frame: "camera".into(),
+        intrinsics,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::testutil::{write_f32_npy, write_png};
+    use super::super::{Dataset, IndexOptions, Layout};
+    use std::fs;
+
+    #[test]
+    fn indexes_sequences_times_calib_and_poses() {
+        let dir = tempfile::tempdir().unwrap();
+        let seq = dir.path().join("sequences/09");
+        for i in 0..3 {
+            write_png(&seq.join(format!("image_2/{i:06}.png")), 6, 4, i as u8);
+        }
+        write_f32_npy(&seq.join("flow/000000_000001_flow.npy"), &[4, 6, 2], |_| 0.5);
+        fs::write(seq.join("times.txt"), "0.0\n0.1036\n0.2072\n").unwrap();
+        fs::write(
+            seq.join("calib.txt"),
+            "P0: 700 0 600 0 0 700 180 0 0 0 1 0\nP2: 707 0 601 46 0 707 183 0 0 0 1 0\n",
+        )
+        .unwrap();
+        fs::create_dir_all(dir.path().join("poses")).unwrap();
+        let mut poses = String::new();
+        for i in 0..3 {
+            poses.push_str(&format!("1 0 0 0 0 1 0 0 0 0 1 {}\n", i as f64));
+        }
+        fs::write(dir.path().join("poses/09.txt"), poses).unwrap();
+
+        let ds = Dataset::open(dir.path(), &IndexOptions::default()).unwrap();
+        assert_eq!(ds.layout, Layout::Kitti);
+        let t = &ds.trajectories[0];
+        assert_eq!(t.id, "09");
+        assert_eq!(t.streams["rgb"].times[2], 0.2072);
+        assert_eq!(t.streams["flow"].end_times.as_ref().unwrap()[0], 0.1036);
+        let k = t.intrinsics.unwrap();
+        assert_eq!((k.fx, k.cx, k.cy), (707.0, 601.0, 183.0));
+        assert_eq!(t.poses[2].t, [0.0, 0.0, 2.0]);
+        assert_eq!(t.pose_frame, "camera");
+
+        fs::write(dir.path().join("poses/09.txt"), "1 0 0 0 0 1 0 0 0 0 1 0\n").unwrap();
+        let err = Dataset::open(dir.path(), &IndexOptions::default()).unwrap_err();
+        assert!(err.to_string().contains("09.txt"), "{err}");
+    }
+}

@@ -1,0 +1,470 @@
+//! The dataset index: trajectories, their per-modality streams with timestamps, poses and
+//! intrinsics. One file per on-disk layout; building an index costs directory listings and the
+//! small text files (poses, times, calibration), never a stat or an open per frame.
+
+mod kitti;
+mod manifest;
+mod tartanair;
+mod text;
+
+use std::collections::BTreeMap;
+use std::fs;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use crate::error::{LoaderError, Result};
+use crate::pose::Pose;
+
+/// What a stream's samples are, which decides how they are resized, flipped and returned.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum StreamKind {
+    /// Colour image, returned as uint8 RGB (3 channels).
+    Image,
+    /// Gray image, returned as uint8 (1 channel).
+    Gray,
+    /// Depth in metres (or the file's unit), returned as float32 (1 channel).
+    Depth,
+    /// Optical flow in pixels from this sample's time to its end time, float32 (u, v).
+    Flow,
+    /// A categorical per-pixel mask (flow validity), uint8 (1 channel), resized nearest.
+    Mask,
+    /// Segmentation ids, uint8 (1 channel), resized nearest.
+    Seg,
+}
+
+impl StreamKind {
+    /// Parses the manifest's / Python's name for a kind.
+    pub fn parse(name: &str) -> Option<StreamKind> {
+        Some(match name {
+            "image" | "rgb" => StreamKind::Image,
+            "gray" => StreamKind::Gray,
+            "depth" => StreamKind::Depth,
+            "flow" => StreamKind::Flow,
+            "mask" => StreamKind::Mask,
+            "seg" | "segmentation" => StreamKind::Seg,
+            _ => return None,
+        })
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            StreamKind::Image => "image",
+            StreamKind::Gray => "gray",
+            StreamKind::Depth => "depth",
+            StreamKind::Flow => "flow",
+            StreamKind::Mask => "mask",
+            StreamKind::Seg => "seg",
+        }
+    }
+
+    /// Channels of the returned array.
+    pub fn channels(self) -> usize {
+        match self {
+            StreamKind::Image => 3,
+            StreamKind::Flow => 2,
+            _ => 1,
+        }
+    }
+
+    /// Whether the returned array is float32 (else uint8).
+    pub fn is_float(self) -> bool {
+        matches!(self, StreamKind::Depth | StreamKind::Flow)
+    }
+}
+
+/// Where a stream's files are. Numbered streams store only numbers, so an index of a million
+/// frames stays small.
+#[derive(Debug, Clone)]
+pub enum FileList {
+    /// `dir/{n:0width}{suffix}`, or `dir/{n:0width}_{n+1:0width}{suffix}` when `pair` is set
+    /// (TartanAir's flow files).
+    Numbered {
+        dir: PathBuf,
+        width: usize,
+        suffix: String,
+        pair: bool,
+        numbers: Vec<u32>,
+    },
+    /// Explicit paths (manifests).
+    Explicit(Vec<PathBuf>),
+}
+
+impl FileList {
+    pub fn len(&self) -> usize {
+        match self {
+            FileList::Numbered { numbers, .. } => numbers.len(),
+            FileList::Explicit(paths) => paths.len(),
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The path of sample `i` (`i < len()`).
+    pub fn path(&self, i: usize) -> PathBuf {
+        match self {
+            FileList::Numbered {
+                dir,
+                width,
+                suffix,
+                pair,
+                numbers,
+            } => {
+                let n = numbers[i];
+                if *pair {
+                    dir.join(format!("{n:0w$}_{:0w$}{suffix}", n + 1, w = *width))
+                } else {
+                    dir.join(format!("{n:0w$}{suffix}", w = *width))
+                }
+            }
+            FileList::Explicit(paths) => paths[i].clone(),
+        }
+    }
+}
+
+/// One modality of one trajectory: its files and when each sample was taken.
+#[derive(Debug, Clone)]
+pub struct Stream {
+    pub kind: StreamKind,
+    pub files: FileList,
+    /// Sample times in seconds, strictly increasing.
+    pub times: Arc<[f64]>,
+    /// For interval samples (flow from t to t'), the end time t' of each sample.
+    pub end_times: Option<Arc<[f64]>>,
+}
+
+/// Pinhole intrinsics of the stream images at their stored size.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Intrinsics {
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+}
+
+/// One recorded sequence: streams sharing a clock, poses and intrinsics.
+#[derive(Debug, Clone)]
+pub struct Trajectory {
+    /// Unique id inside the dataset, e.g. `abandonedfactory/Easy/P001` or `09`.
+    pub id: String,
+    pub env: String,
+    pub difficulty: String,
+    /// The folder (or manifest) the trajectory came from; errors name it.
+    pub path: PathBuf,
+    pub streams: BTreeMap<String, Stream>,
+    pub pose_times: Arc<[f64]>,
+    pub poses: Vec<Pose>,
+    /// The frame the poses are expressed in: `ned` (TartanAir) or `camera` (KITTI).
+    pub pose_frame: String,
+    pub intrinsics: Option<Intrinsics>,
+    /// Stored (height, width) of the frames that `intrinsics` describe, read from the header
+    /// of the first frame (one file per trajectory).
+    pub size: Option<(usize, usize)>,
+}
+
+/// The stored size of a trajectory's frames: the header of the first file of its first image
+/// stream (`rgb`, then any image, depth or flow stream).
+pub(crate) fn probe_trajectory_size(streams: &BTreeMap<String, Stream>) -> Result<Option<(usize, usize)>> {
+    let preferred = streams
+        .get("rgb")
+        .or_else(|| streams.values().find(|s| matches!(s.kind, StreamKind::Image | StreamKind::Gray)))
+        .or_else(|| streams.values().next());
+    match preferred {
+        Some(s) if !s.files.is_empty() => Ok(Some(crate::decode::probe_size(&s.files.path(0))?)),
+        _ => Ok(None),
+    }
+}
+
+/// The layouts the index reads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Layout {
+    TartanAir,
+    Kitti,
+    Manifest,
+}
+
+impl Layout {
+    pub fn parse(name: &str) -> Option<Layout> {
+        Some(match name {
+            "tartanair" => Layout::TartanAir,
+            "kitti" => Layout::Kitti,
+            "manifest" => Layout::Manifest,
+            _ => return None,
+        })
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Layout::TartanAir => "tartanair",
+            Layout::Kitti => "kitti",
+            Layout::Manifest => "manifest",
+        }
+    }
+}
+
+/// Which part of a dataset to index. Empty filters keep everything.
+#[derive(Debug, Clone)]
+pub struct IndexOptions {
+    /// `None` detects the layout from the root.
+    pub layout: Option<Layout>,
+    pub envs: Vec<String>,
+    pub difficulties: Vec<String>,
+    pub trajectories: Vec<String>,
+    pub modalities: Vec<String>,
+    /// Nominal frame rate (Hz) for layouts without timestamps (TartanAir).
+    pub rate: f64,
+}
+
+impl Default for IndexOptions {
+    fn default() -> Self {
+        IndexOptions {
+            layout: None,
+            envs: Vec::new(),
+            difficulties: Vec::new(),
+            trajectories: Vec::new(),
+            modalities: Vec::new(),
+            rate: 10.0,
+        }
+    }
+}
+
+impl IndexOptions {
+    fn keeps_env(&self, env: &str) -> bool {
+        self.envs.is_empty() || self.envs.iter().any(|e| e == env)
+    }
+
+    fn keeps_difficulty(&self, difficulty: &str) -> bool {
+        self.difficulties.is_empty()
+            || self
+                .difficulties
+                .iter()
+                .any(|d| d.eq_ignore_ascii_case(difficulty))
+    }
+
+    fn keeps_trajectory(&self, id: &str) -> bool {
+        self.trajectories.is_empty()
+            || self
+                .trajectories
+                .iter()
+                .any(|t| t == id || id.ends_with(&format!("/{t}")))
+    }
+
+    fn keeps_modality(&self, name: &str) -> bool {
+        self.modalities.is_empty() || self.modalities.iter().any(|m| m == name)
+    }
+}
+
+/// An indexed dataset.
+#[derive(Debug, Clone)]
+pub struct Dataset {
+    pub root: PathBuf,
+    pub layout: Layout,
+    pub trajectories: Vec<Trajectory>,
+    /// Seconds spent building the index.
+    pub index_seconds: f64,
+}
+
+impl Dataset {
+    /// Indexes the dataset at `root` (a folder, or a manifest `.json` file).
+    ///
+    /// # Errors
+    /// `NotFound` if `root` does not exist, `Layout` if no layout is recognised or the streams
+    /// of a trajectory disagree, `Parse` for unreadable pose, times or calibration files.
+    pub fn open(root: &Path, options: &IndexOptions) -> Result<Dataset> {
+        let started = Instant::now();
+        if !root.exists() {
+            return Err(LoaderError::NotFound {
+                path: root.to_path_buf(),
+                reason: "dataset root does not exist".into(),
+            });
+        }
+        if !(options.rate.is_finite() && options.rate > 0.0) {
+            return Err(LoaderError::config(format!(
+                "rate must be positive, got {}",
+                options.rate
+            )));
+        }
+        let layout = match options.layout {
+            Some(layout) => layout,
+            None => detect_layout(root)?,
+        };
+        let trajectories = match layout {
+            Layout::TartanAir => tartanair::index(root, options)?,
+            Layout::Kitti => kitti::index(root, options)?,
+            Layout::Manifest => manifest::index(root, options)?,
+        };
+        Ok(Dataset {
+            root: root.to_path_buf(),
+            layout,
+            trajectories,
+            index_seconds: started.elapsed().as_secs_f64(),
+        })
+    }
+
+    /// Total frames over all trajectories (of their longest stream).
+    pub fn num_frames(&self) -> usize {
+        self.trajectories
+            .iter()
+            .map(|t| t.streams.values().map(|s| s.files.len()).max().unwrap_or(0))
+            .sum()
+    }
+}
+
+/// Guesses the layout: a `.json` file is a manifest, a `sequences/` folder is KITTI, anything
+/// with `image_left`, `Easy`/`Hard` or trajectory folders below it is TartanAir.
+pub fn detect_layout(root: &Path) -> Result<Layout> {
+    if root.is_file() {
+        return if root.extension().is_some_and(|e| e == "json") {
+            Ok(Layout::Manifest)
+        } else {
+            Err(LoaderError::layout(
+                root,
+                "a file root must be a manifest (.json)",
+            ))
+        };
+    }
+    if root.join("manifest.json").is_file() {
+        return Ok(Layout::Manifest);
+    }
+    if root.join("sequences").is_dir() || root.file_name().is_some_and(|n| n == "sequences") {
+        return Ok(Layout::Kitti);
+    }
+    if tartanair::looks_like(root) {
+        return Ok(Layout::TartanAir);
+    }
+    Err(LoaderError::layout(
+        root,
+        "no known dataset layout (expected TartanAir ENV/{Easy,Hard}/PXXX folders, KITTI \
+         sequences/, or a manifest .json)",
+    ))
+}
+
+/// Sub-directories of `dir`, sorted by name (one directory listing).
+pub(crate) fn list_dirs(dir: &Path) -> Result<Vec<(String, PathBuf)>> {
+    let mut out = Vec::new();
+    for entry in fs::read_dir(dir).map_err(|e| LoaderError::io(dir, e))? {
+        let entry = entry.map_err(|e| LoaderError::io(dir, e))?;
+        // DirEntry::file_type comes from the listing itself on Linux (d_type): no stat.
+        let is_dir = entry
+            .file_type()
+            .map(|t| t.is_dir() || (t.is_symlink() && entry.path().is_dir()))
+            .unwrap_or(false);
+        if is_dir {
+            if let Some(name) = entry.file_name().to_str() {
+                out.push((name.to_string(), entry.path()));
+            }
+        }
+    }
+    out.sort();
+    Ok(out)
+}
+
+/// File names in `dir` (one directory listing); empty if `dir` does not exist.
+pub(crate) fn list_files(dir: &Path) -> Result<Vec<String>> {
+    let entries = match fs::read_dir(dir) {
+        Ok(entries) => entries,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(LoaderError::io(dir, e)),
+    };
+    let mut out = Vec::new();
+    for entry in entries {
+        let entry = entry.map_err(|e| LoaderError::io(dir, e))?;
+        if let Some(name) = entry.file_name().to_str() {
+            out.push(name.to_string());
+        }
+    }
+    Ok(out)
+}
+
+/// Frame numbers of the files in `names` that look like `{digits}{suffix}` (or
+/// `{digits}_{digits}{suffix}` when `pair`), sorted; a pair must be consecutive numbers.
+pub(crate) fn numbered(dir: &Path, names: &[String], suffix: &str, pair: bool) -> Result<Vec<u32>> {
+    let mut numbers = Vec::new();
+    for name in names {
+        let Some(stem) = name.strip_suffix(suffix) else {
+            continue;
+        };
+        let first = if pair {
+            let Some((a, b)) = stem.split_once('_') else {
+                continue;
+            };
+            let (Ok(a), Ok(b)) = (a.parse::<u32>(), b.parse::<u32>()) else {
+                continue;
+            };
+            if b != a + 1 {
+                return Err(LoaderError::layout(
+                    &dir.join(name),
+                    "flow file does not join consecutive frames",
+                ));
+            }
+            a
+        } else {
+            match stem.parse::<u32>() {
+                Ok(n) if stem.bytes().all(|b| b.is_ascii_digit()) => n,
+                _ => continue,
+            }
+        };
+        numbers.push(first);
+    }
+    numbers.sort_unstable();
+    Ok(numbers)
+}
+
+/// Times `n / rate` for frame numbers `n`.
+pub(crate) fn nominal_times(numbers: &[u32], rate: f64) -> Arc<[f64]> {
+    numbers.iter().map(|&n| n as f64 / rate).collect()
+}
+
+#[cfg(test)]
+pub(crate) mod testutil {
+    //! Small on-disk fixtures for the index tests.
+    use std::fs;
+    use std::path::Path;
+
+    use crate::decode::{encode_npy, encode_png};
+
+    pub fn write_png(path: &Path, w: u32, h: u32, seed: u8) {
+        let data: Vec<u8> = (0..(w * h * 3) as usize)
+            .map(|i| (i as u8).wrapping_mul(31).wrapping_add(seed))
+            .collect();
+        fs::create_dir_all(path.parent().unwrap()).unwrap();
+        fs::write(path, encode_png(w, h, 3, &data).unwrap()).unwrap();
+    }
+
+    pub fn write_f32_npy(path: &Path, shape: &[usize], value: impl Fn(usize) -> f32) {
+        let n: usize = shape.iter().product();
+        let data: Vec<u8> = (0..n).flat_map(|i| value(i).to_le_bytes()).collect();
+        fs::create_dir_all(path.parent().unwrap()).unwrap();
+        fs::write(path, encode_npy(shape, "<f4", &data)).unwrap();
+    }
+
+    pub fn write_u8_npy(path: &Path, shape: &[usize], value: u8) {
+        let n: usize = shape.iter().product();
+        fs::create_dir_all(path.parent().unwrap()).unwrap();
+        fs::write(path, encode_npy(shape, "|u1", &vec![value; n])).unwrap();
+    }
+
+    /// A TartanAir trajectory of `n` frames of `w x h` under `dir`.
+    pub fn write_tartanair_trajectory(dir: &Path, n: usize, w: usize, h: usize) {
+        let mut poses = String::new();
+        for i in 0..n {
+            write_png(&dir.join(format!("image_left/{i:06}_left.png")), w as u32, h as u32, i as u8);
+            write_f32_npy(&dir.join(format!("depth_left/{i:06}_left_depth.npy")), &[h, w], |p| {
+                1.0 + (p % 7) as f32 + i as f32
+            });
+            write_u8_npy(&dir.join(format!("seg_left/{i:06}_left_seg.npy")), &[h, w], i as u8);
+            if i + 1 < n {
+                write_f32_npy(
+                    &dir.join(format!("flow/{i:06}_{:06}_flow.npy", i + 1)),
+                    &[h, w, 2],
+                    |p| if p % 2 == 0 { 1.0 + i as f32 } else { -0.5 },
+                );
+                write_u8_npy(&dir.join(format!("flow/{i:06}_{:06}_mask.npy", i + 1)), &[h, w], 0);
+            }
+            poses.push_str(&format!("{} 0 0 0 0 0 1\n", i as f64 * 0.5));
+        }
+        fs::write(dir.join("pose_left.txt"), poses).unwrap();
+    }
+}

@@ -1,0 +1,208 @@
+//! `compass._loader.Dataset`: an indexed dataset.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use pyo3::prelude::*;
+use pyo3::types::{PyDict, PyList, PyTuple};
+
+use crate::error::LoaderError;
+use crate::index::{Dataset, IndexOptions, Layout};
+
+use super::{run_detached, to_pyerr};
+
+/// Indexes a dataset: TartanAir (`ENV/{Easy,Hard}/PXXX/`), KITTI odometry (`sequences/XX/`) or
+/// a manifest (`.json`). Indexing costs directory listings, not a stat per file.
+///
+/// Args:
+///     root: The dataset folder, one environment or trajectory of it, or a manifest file.
+///     layout: "tartanair", "kitti" or "manifest"; None detects it.
+///     envs: Keep only these environments (None keeps all).
+///     difficulties: Keep only these difficulties ("Easy", "Hard"; case-insensitive).
+///     trajectories: Keep only these trajectory ids (full, e.g. "office/Easy/P000", or the last
+///         part, "P000").
+///     modalities: Index only these streams (None indexes every stream found).
+///     rate: Frame rate (Hz) that turns frame numbers into times where a layout has no clock.
+///
+/// Raises:
+///     MissingFileError: The root does not exist.
+///     LayoutError: No layout is recognised, or streams of a trajectory disagree.
+///     ParseError: A pose, times or calibration file cannot be read.
+#[pyclass(name = "Dataset", module = "compass._loader", frozen)]
+pub struct PyDataset {
+    pub(crate) inner: Arc<Dataset>,
+    args: IndexArgs,
+}
+
+#[derive(Clone)]
+struct IndexArgs {
+    root: PathBuf,
+    layout: Option<String>,
+    envs: Option<Vec<String>>,
+    difficulties: Option<Vec<String>>,
+    trajectories: Option<Vec<String>>,
+    modalities: Option<Vec<String>>,
+    rate: f64,
+}
+
+#[pymethods]
+impl PyDataset {
+    #[new]
+    #[allow(clippy::too_many_arguments)]
+    #[pyo3(signature = (root, layout=None, envs=None, difficulties=None, trajectories=None, modalities=None, rate=10.0))]
+    fn py_new(
+        py: Python<'_>,
+        root: PathBuf,
+        layout: Option<String>,
+        envs: Option<Vec<String>>,
+        difficulties: Option<Vec<String>>,
+        trajectories: Option<Vec<String>>,
+        modalities: Option<Vec<String>>,
+        rate: f64,
+    ) -> PyResult<Self> {
+        let args = IndexArgs {
+            root,
+            layout,
+            envs,
+            difficulties,
+            trajectories,
+            modalities,
+            rate,
+        };
+        let layout = match &args.layout {
+            None => None,
+            Some(name) => Some(Layout::parse(name).ok_or_else(|| {
+                to_pyerr(LoaderError::config(format!(
+                    "unknown layout {name:?} (expected tartanair, kitti or manifest)"
+                )))
+            })?),
+        };
+        let options = IndexOptions {
+            layout,
+            envs: args.envs.clone().unwrap_or_default(),
+            difficulties: args.difficulties.clone().unwrap_or_default(),
+            trajectories: args.trajectories.clone().unwrap_or_default(),
+            modalities: args.modalities.clone().unwrap_or_default(),
+            rate: args.rate,
+        };
+        let root = args.root.clone();
+        let inner = run_detached(py, move || Dataset::open(&root, &options))?;
+        Ok(PyDataset {
+            inner: Arc::new(inner),
+            args,
+        })
+    }
+
+    /// The dataset root as given.
+    #[getter]
+    fn root(&self) -> PathBuf {
+        self.inner.root.clone()
+    }
+
+    /// The layout read: "tartanair", "kitti" or "manifest".
+    #[getter]
+    fn layout(&self) -> &'static str {
+        self.inner.layout.name()
+    }
+
+    /// Seconds the index took to build.
+    #[getter]
+    fn index_seconds(&self) -> f64 {
+        self.inner.index_seconds
+    }
+
+    /// Frames over all trajectories (each counted by its longest stream).
+    #[getter]
+    fn num_frames(&self) -> usize {
+        self.inner.num_frames()
+    }
+
+    fn __len__(&self) -> usize {
+        self.inner.trajectories.len()
+    }
+
+    fn __repr__(&self) -> String {
+        format!(
+            "Dataset(root={:?}, layout={:?}, trajectories={}, frames={})",
+            self.inner.root,
+            self.inner.layout.name(),
+            self.inner.trajectories.len(),
+            self.inner.num_frames()
+        )
+    }
+
+    /// One dict per trajectory: id, env, difficulty, path, streams ({name: {"kind", "count"}}),
+    /// num_poses, pose_frame ("ned" or "camera") and intrinsics (fx, fy, cx, cy) or None.
+    fn trajectories<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyList>> {
+        let list = PyList::empty(py);
+        for t in &self.inner.trajectories {
+            let d = PyDict::new(py);
+            d.set_item("id", &t.id)?;
+            d.set_item("env", &t.env)?;
+            d.set_item("difficulty", &t.difficulty)?;
+            d.set_item("path", &t.path)?;
+            let streams = PyDict::new(py);
+            for (name, s) in &t.streams {
+                let sd = PyDict::new(py);
+                sd.set_item("kind", s.kind.name())?;
+                sd.set_item("count", s.files.len())?;
+                streams.set_item(name, sd)?;
+            }
+            d.set_item("streams", streams)?;
+            d.set_item("num_poses", t.poses.len())?;
+            d.set_item("pose_frame", &t.pose_frame)?;
+            d.set_item("intrinsics", t.intrinsics.map(|k| (k.fx, k.fy, k.cx, k.cy)))?;
+            list.append(d)?;
+        }
+        Ok(list)
+    }
+
+    /// The files of one stream of trajectory number `trajectory`, in sample order.
+    fn stream_files(&self, trajectory: usize, stream: &str) -> PyResult<Vec<PathBuf>> {
+        let t = self.inner.trajectories.get(trajectory).ok_or_else(|| {
+            to_pyerr(LoaderError::config(format!(
+                "trajectory {trajectory} out of range ({} trajectories)",
+                self.inner.trajectories.len()
+            )))
+        })?;
+        let s = t.streams.get(stream).ok_or_else(|| {
+            to_pyerr(LoaderError::config(format!("trajectory {} has no stream {stream:?}", t.id)))
+        })?;
+        Ok((0..s.files.len()).map(|i| s.files.path(i)).collect())
+    }
+
+    /// The timestamps (seconds) of one stream of trajectory number `trajectory`.
+    fn stream_times(&self, trajectory: usize, stream: &str) -> PyResult<Vec<f64>> {
+        let t = self.inner.trajectories.get(trajectory).ok_or_else(|| {
+            to_pyerr(LoaderError::config(format!("trajectory {trajectory} out of range")))
+        })?;
+        let s = t.streams.get(stream).ok_or_else(|| {
+            to_pyerr(LoaderError::config(format!("trajectory {} has no stream {stream:?}", t.id)))
+        })?;
+        Ok(s.times.to_vec())
+    }
+
+    /// The poses of trajectory number `trajectory` as rows `tx ty tz qx qy qz qw`.
+    fn poses(&self, trajectory: usize) -> PyResult<Vec<[f64; 7]>> {
+        let t = self.inner.trajectories.get(trajectory).ok_or_else(|| {
+            to_pyerr(LoaderError::config(format!("trajectory {trajectory} out of range")))
+        })?;
+        Ok(t.poses.iter().map(|p| p.to_array()).collect())
+    }
+
+    fn __reduce__<'py>(slf: &Bound<'py, Self>) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyTuple>)> {
+        let py = slf.py();
+        let a = &slf.get().args;
+        let args = (
+            a.root.clone(),
+            a.layout.clone(),
+            a.envs.clone(),
+            a.difficulties.clone(),
+            a.trajectories.clone(),
+            a.modalities.clone(),
+            a.rate,
+        )
+            .into_pyobject(py)?;
+        Ok((slf.get_type().into_any(), args))
+    }
+}

@@ -1,0 +1,108 @@
+//! The PyO3 bindings: the only module that uses `pyo3`. Arguments are converted into owned Rust
+//! values with the GIL held, the work runs detached (GIL released), and results come back as
+//! numpy arrays that own Rust's buffers.
+
+mod arrays;
+mod dataset;
+mod errors;
+mod loader;
+
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::path::PathBuf;
+
+use pyo3::prelude::*;
+
+use crate::decode::{decode_file as decode_file_core, Pixels};
+use crate::error::{LoaderError, Result};
+use crate::index::StreamKind;
+use crate::transform::{to_base, DepthMode, Planes, TransformConfig};
+
+pub(crate) use errors::to_pyerr;
+
+/// Runs `f` with the GIL released, turning its error (or a panic) into a Python exception.
+pub(crate) fn run_detached<T, F>(py: Python<'_>, f: F) -> PyResult<T>
+where
+    T: Send,
+    F: FnOnce() -> Result<T> + Send,
+{
+    let outcome = py.detach(|| catch_unwind(AssertUnwindSafe(f)));
+    match outcome {
+        Ok(result) => result.map_err(to_pyerr),
+        Err(panic) => {
+            let what = panic
+                .downcast_ref::<String>()
+                .cloned()
+                .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
+                .unwrap_or_else(|| "unknown panic".into());
+            Err(to_pyerr(LoaderError::config(format!("internal error (please report): {what}"))))
+        }
+    }
+}
+
+/// Decodes one PNG, JPEG or .npy file as stored: an array of shape (H, W, C), dtype uint8,
+/// uint16 or float32 (float16 .npy is widened). RGB stays RGB (OpenCV would give BGR).
+///
+/// Raises:
+///     MissingFileError, DecodeError, InvalidDataError: naming the file and the reason.
+#[pyfunction]
+fn decode_file<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyAny>> {
+    let frame = run_detached(py, move || decode_file_core(&path))?;
+    let shape = [frame.height, frame.width, frame.channels];
+    arrays::pixels_to_numpy(py, &shape, frame.pixels)
+}
+
+/// Decodes one file and resizes it as the loader does for a stream of `kind` ("image", "gray",
+/// "depth", "flow", "mask", "seg"), without augmentation.
+///
+/// Returns:
+///     A planar array (C, H, W): uint8 for images, masks and segmentation, float32 for depth
+///     and flow (flow vectors scaled by the size ratio).
+#[pyfunction]
+#[allow(clippy::too_many_arguments)]
+#[pyo3(signature = (path, kind, size, depth_mode="nearest", depth_scale=1.0, depth_max=None, flow_scale=1.0))]
+fn load_frame<'py>(
+    py: Python<'py>,
+    path: PathBuf,
+    kind: &str,
+    size: (usize, usize),
+    depth_mode: &str,
+    depth_scale: f32,
+    depth_max: Option<f32>,
+    flow_scale: f32,
+) -> PyResult<Bound<'py, PyAny>> {
+    let kind = StreamKind::parse(kind)
+        .ok_or_else(|| to_pyerr(LoaderError::config(format!("unknown kind {kind:?}"))))?;
+    let depth_mode = DepthMode::parse(depth_mode)
+        .ok_or_else(|| to_pyerr(LoaderError::config(format!("unknown depth_mode {depth_mode:?}"))))?;
+    let cfg = TransformConfig {
+        size,
+        depth_mode,
+        depth_scale,
+        depth_max,
+        flow_scale,
+        ..Default::default()
+    };
+    cfg.validate().map_err(to_pyerr)?;
+    let planar = run_detached(py, move || {
+        let frame = decode_file_core(&path)?;
+        to_base(&path, &frame, kind, &cfg)
+    })?;
+    let shape = [planar.channels, planar.height, planar.width];
+    let pixels = match planar.data {
+        Planes::U8(v) => Pixels::U8(v),
+        Planes::F32(v) => Pixels::F32(v),
+    };
+    arrays::pixels_to_numpy(py, &shape, pixels)
+}
+
+/// The extension module `compass._loader`.
+#[pymodule]
+#[pyo3(name = "_loader")]
+fn loader_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<dataset::PyDataset>()?;
+    m.add_class::<loader::PyClipLoader>()?;
+    m.add_function(wrap_pyfunction!(decode_file, m)?)?;
+    m.add_function(wrap_pyfunction!(load_frame, m)?)?;
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    Ok(())
+}

@@ -1,0 +1,722 @@
+//! Resize, crop, flip and colour jitter: one geometric transform applied to every modality of a
+//! clip, each resampled the way its values need.
+//!
+//! Two stages, so that a cache can keep the first:
+//! 1. `to_base`: the decoded frame (any size) is resampled to the base size (the output size,
+//!    or larger when random crops are on) and becomes planar (C x H x W).
+//! 2. `augment`: a crop window of the base is resampled to the output size, optionally flipped,
+//!    and RGB is colour-jittered. Without crops and flips this stage is the identity.
+//!
+//! Resampling per kind: images use the area filter when shrinking (as OpenCV's INTER_AREA) and
+//! bilinear when enlarging; depth uses nearest (or `min`, the nearest surface in the footprint,
+//! so the sky at 10 000 m never blends into a foreground edge); flow is area-filtered and its
+//! vectors scaled by the size ratio per axis (u by the width ratio, v by the height ratio) and
+//! u negated by a horizontal flip; masks and segmentation use nearest.
+
+use std::path::Path;
+
+use crate::decode::{Frame, Pixels};
+use crate::error::{LoaderError, Result};
+use crate::index::{Intrinsics, StreamKind};
+use crate::sample::Rng;
+
+/// How depth is resampled.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DepthMode {
+    Nearest,
+    Min,
+}
+
+impl DepthMode {
+    pub fn parse(name: &str) -> Option<DepthMode> {
+        match name {
+            "nearest" => Some(DepthMode::Nearest),
+            "min" => Some(DepthMode::Min),
+            _ => None,
+        }
+    }
+}
+
+/// The transform settings of a loader.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TransformConfig {
+    /// Output (height, width).
+    pub size: (usize, usize),
+    /// Random crop area as a fraction of the frame, (min, max); (1, 1) turns crops off.
+    pub crop_scale: (f64, f64),
+    /// Random crop aspect ratio (width / height relative to the output's), (min, max).
+    pub crop_ratio: (f64, f64),
+    /// Probability of a horizontal flip per clip.
+    pub hflip: f64,
+    /// Colour jitter strengths (brightness, contrast, saturation), each factor drawn from
+    /// `[1 - s, 1 + s]`; RGB only.
+    pub color_jitter: (f64, f64, f64),
+    pub depth_mode: DepthMode,
+    /// Depth is clamped to `depth_max` (if set), then multiplied by `depth_scale`.
+    pub depth_scale: f32,
+    pub depth_max: Option<f32>,
+    /// Flow vectors are multiplied by `flow_scale` after resizing (0.05 gives PWC-Net's scale).
+    pub flow_scale: f32,
+    /// Refuse depth and flow with NaN or inf.
+    pub check_finite: bool,
+}
+
+impl Default for TransformConfig {
+    fn default() -> Self {
+        TransformConfig {
+            size: (128, 128),
+            crop_scale: (1.0, 1.0),
+            crop_ratio: (3.0 / 4.0, 4.0 / 3.0),
+            hflip: 0.0,
+            color_jitter: (0.0, 0.0, 0.0),
+            depth_mode: DepthMode::Nearest,
+            depth_scale: 1.0,
+            depth_max: None,
+            flow_scale: 1.0,
+            check_finite: true,
+        }
+    }
+}
+
+impl TransformConfig {
+    pub fn validate(&self) -> Result<()> {
+        let (h, w) = self.size;
+        if h == 0 || w == 0 {
+            return Err(LoaderError::config("size must be positive"));
+        }
+        let (lo, hi) = self.crop_scale;
+        if !(0.0 < lo && lo <= hi && hi <= 1.0) {
+            return Err(LoaderError::config(format!(
+                "crop_scale must satisfy 0 < min <= max <= 1, got ({lo}, {hi})"
+            )));
+        }
+        let (rlo, rhi) = self.crop_ratio;
+        if !(0.0 < rlo && rlo <= rhi) {
+            return Err(LoaderError::config("crop_ratio must satisfy 0 < min <= max"));
+        }
+        if !(0.0..=1.0).contains(&self.hflip) {
+            return Err(LoaderError::config("hflip is a probability in [0, 1]"));
+        }
+        let (b, c, s) = self.color_jitter;
+        if [b, c, s].iter().any(|v| !(0.0..=1.0).contains(v)) {
+            return Err(LoaderError::config("color_jitter strengths must be in [0, 1]"));
+        }
+        Ok(())
+    }
+
+    fn crops(&self) -> bool {
+        self.crop_scale.0 < 1.0
+    }
+
+    /// The base size of stage 1: the output size, enlarged so that the smallest crop still
+    /// covers the output at full resolution.
+    pub fn base_size(&self) -> (usize, usize) {
+        let (h, w) = self.size;
+        if !self.crops() {
+            return (h, w);
+        }
+        let f = 1.0 / self.crop_scale.0.sqrt();
+        ((h as f64 * f).ceil() as usize, (w as f64 * f).ceil() as usize)
+    }
+}
+
+/// A planar frame (C x H x W).
+#[derive(Debug, Clone, PartialEq)]
+pub enum Planes {
+    U8(Vec<u8>),
+    F32(Vec<f32>),
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlanarFrame {
+    pub channels: usize,
+    pub height: usize,
+    pub width: usize,
+    pub data: Planes,
+}
+
+impl PlanarFrame {
+    /// Bytes held, for the cache's budget.
+    pub fn nbytes(&self) -> usize {
+        match &self.data {
+            Planes::U8(v) => v.len(),
+            Planes::F32(v) => v.len() * 4,
+        }
+    }
+}
+
+/// The random part of a clip's transform, shared by all its frames and modalities.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Augment {
+    /// Crop window in base pixels: (y0, x0, height, width).
+    pub crop: (usize, usize, usize, usize),
+    pub flip: bool,
+    /// (brightness, contrast, saturation) factors; `None` when jitter is off.
+    pub jitter: Option<(f32, f32, f32)>,
+}
+
+/// Draws a clip's augmentation from its RNG stream.
+pub fn draw_augment(rng: &mut Rng, cfg: &TransformConfig) -> Augment {
+    let (bh, bw) = cfg.base_size();
+    let crop = if cfg.crops() {
+        let area = rng.uniform(cfg.crop_scale.0, cfg.crop_scale.1);
+        let (rlo, rhi) = cfg.crop_ratio;
+        let ratio = rng.uniform(rlo.ln(), rhi.ln()).exp();
+        let ch = ((bh as f64 * (area / ratio).sqrt()).round() as usize).clamp(1, bh);
+        let cw = ((bw as f64 * (area * ratio).sqrt()).round() as usize).clamp(1, bw);
+        let y0 = rng.below(bh - ch + 1);
+        let x0 = rng.below(bw - cw + 1);
+        (y0, x0, ch, cw)
+    } else {
+        (0, 0, bh, bw)
+    };
+    let flip = cfg.hflip > 0.0 && rng.unit() < cfg.hflip;
+    let (b, c, s) = cfg.color_jitter;
+    let jitter = (b > 0.0 || c > 0.0 || s > 0.0).then(|| {
+        let mut factor = |strength: f64| rng.uniform(1.0 - strength, 1.0 + strength) as f32;
+        (factor(b), factor(c), factor(s))
+    });
+    Augment { crop, flip, jitter }
+}
+
+/// Intrinsics of the output image, given those of the stored frame of `src` size.
+pub fn output_intrinsics(
+    k: &Intrinsics,
+    src: (usize, usize),
+    aug: &Augment,
+    cfg: &TransformConfig,
+) -> Intrinsics {
+    let (bh, bw) = cfg.base_size();
+    let (y0, x0, ch, cw) = aug.crop;
+    let (oh, ow) = cfg.size;
+    let (sxa, sya) = (bw as f64 / src.1 as f64, bh as f64 / src.0 as f64);
+    let (sxb, syb) = (ow as f64 / cw as f64, oh as f64 / ch as f64);
+    let mut cx = (k.cx * sxa - x0 as f64) * sxb;
+    if aug.flip {
+        cx = ow as f64 - cx;
+    }
+    Intrinsics {
+        fx: k.fx * sxa * sxb,
+        fy: k.fy * sya * syb,
+        cx,
+        cy: (k.cy * sya - y0 as f64) * syb,
+    }
+}
+
+// ------------------------------------------------------------------ filters
+
+/// Separable filter taps: for each output index, `(first source index, weights)`.
+struct Taps {
+    spans: Vec<(usize, usize)>,
+    weights: Vec<f32>,
+}
+
+impl Taps {
+    /// Area (coverage) weights when shrinking, bilinear (half-pixel centres) when enlarging.
+    fn resample(src: usize, dst: usize) -> Taps {
+        if src >= dst {
+            Taps::area(src, dst)
+        } else {
+            Taps::bilinear(src, dst)
+        }
+    }
+
+    fn area(src: usize, dst: usize) -> Taps {
+        let scale = src as f64 / dst as f64;
+        let mut spans = Vec::with_capacity(dst);
+        let mut weights = Vec::new();
+        for d in 0..dst {
+            let (a, b) = (d as f64 * scale, (d + 1) as f64 * scale);
+            let first = a.floor() as usize;
+            let last = (b.ceil() as usize).min(src);
+            let start = weights.len();
+            for s in first..last {
+                let cover = (b.min((s + 1) as f64) - a.max(s as f64)).max(0.0);
+                weights.push((cover / scale) as f32);
+            }
+            spans.push((first, weights.len() - start));
+        }
+        Taps { spans, weights }
+    }
+
+    fn bilinear(src: usize, dst: usize) -> Taps {
+        let scale = src as f64 / dst as f64;
+        let mut spans = Vec::with_capacity(dst);
+        let mut weights = Vec::with_capacity(dst * 2);
+        for d in 0..dst {
+            let x = ((d as f64 + 0.5) * scale - 0.5).max(0.0);
+            let i = (x.floor() as usize).min(src - 1);
+            let f = (x - i as f64) as f32;
+            if i + 1 < src {
+                spans.push((i, 2));
+                weights.extend([1.0 - f, f]);
+            } else {
+                spans.push((i, 1));
+                weights.push(1.0);
+            }
+        }
+        Taps { spans, weights }
+    }
+
+    fn iter(&self) -> impl Iterator<Item = (usize, &[f32])> {
+        let mut offset = 0;
+        self.spans.iter().map(move |&(first, n)| {
+            let w = &self.weights[offset..offset + n];
+            offset += n;
+            (first, w)
+        })
+    }
+}
+
+/// A window of an interleaved source: `channels` values per pixel, rows of `row_width` pixels.
+struct Window<'a, T> {
+    data: &'a [T],
+    row_width: usize,
+    channels: usize,
+    y0: usize,
+    x0: usize,
+    height: usize,
+    width: usize,
+}
+
+/// Resamples the first `take` channels of a window to `dh x dw` planar float planes.
+fn filter<T: Copy + Into<f32>>(src: &Window<T>, take: usize, dh: usize, dw: usize) -> Vec<f32> {
+    let tx = Taps::resample(src.width, dw);
+    let ty = Taps::resample(src.height, dh);
+    // Horizontal pass: (take, source rows, dw).
+    let mut rows = vec![0f32; take * src.height * dw];
+    for y in 0..src.height {
+        let row = &src.data[((src.y0 + y) * src.row_width + src.x0) * src.channels..];
+        for (dx, (first, w)) in tx.iter().enumerate() {
+            for c in 0..take {
+                let mut acc = 0f32;
+                for (j, &wt) in w.iter().enumerate() {
+                    acc += wt * row[(first + j) * src.channels + c].into();
+                }
+                rows[(c * src.height + y) * dw + dx] = acc;
+            }
+        }
+    }
+    // Vertical pass, a weighted sum of whole rows.
+    let mut out = vec![0f32; take * dh * dw];
+    for c in 0..take {
+        for (dy, (first, w)) in ty.iter().enumerate() {
+            let dst = &mut out[(c * dh + dy) * dw..(c * dh + dy + 1) * dw];
+            for (j, &wt) in w.iter().enumerate() {
+                let srow = &rows[(c * src.height + first + j) * dw..][..dw];
+                for (o, &s) in dst.iter_mut().zip(srow) {
+                    *o += wt * s;
+                }
+            }
+        }
+    }
+    out
+}
+
+/// Nearest-neighbour source index for each of `dst` outputs of a `src`-long axis.
+fn nearest_index(src: usize, dst: usize) -> Vec<usize> {
+    let scale = src as f64 / dst as f64;
+    (0..dst)
+        .map(|d| (((d as f64 + 0.5) * scale) as usize).min(src - 1))
+        .collect()
+}
+
+/// Channel 0 of a window, nearest-resampled to `dh x dw`.
+fn nearest<T: Copy>(src: &Window<T>, dh: usize, dw: usize) -> Vec<T> {
+    let xs = nearest_index(src.width, dw);
+    let ys = nearest_index(src.height, dh);
+    let mut out = Vec::with_capacity(dh * dw);
+    for &y in &ys {
+        let row = (src.y0 + y) * src.row_width + src.x0;
+        out.extend(xs.iter().map(|&x| src.data[(row + x) * src.channels]));
+    }
+    out
+}
+
+/// Channel 0 of a window: the minimum over each output pixel's footprint.
+fn footprint_min(src: &Window<f32>, dh: usize, dw: usize) -> Vec<f32> {
+    let span = |d: usize, n: usize, s: usize| {
+        let a = d * s / n;
+        let b = ((d + 1) * s).div_ceil(n).max(a + 1).min(s);
+        a..b
+    };
+    let mut out = Vec::with_capacity(dh * dw);
+    for dy in 0..dh {
+        for dx in 0..dw {
+            let mut m = f32::INFINITY;
+            for y in span(dy, dh, src.height) {
+                let row = (src.y0 + y) * src.row_width + src.x0;
+                for x in span(dx, dw, src.width) {
+                    m = m.min(src.data[(row + x) * src.channels]);
+                }
+            }
+            out.push(m);
+        }
+    }
+    out
+}
+
+fn round_u8(values: &[f32]) -> Vec<u8> {
+    values
+        .iter()
+        .map(|&v| (v + 0.5).clamp(0.0, 255.0) as u8)
+        .collect()
+}
+
+fn whole<T>(data: &[T], height: usize, width: usize, channels: usize) -> Window<'_, T> {
+    Window {
+        data,
+        row_width: width,
+        channels,
+        y0: 0,
+        x0: 0,
+        height,
+        width,
+    }
+}
+
+// ------------------------------------------------------------------ stage 1
+
+/// Stage 1: a decoded frame of stream `kind` to planar at the base size, with the value
+/// conversions of its kind (RGB to 3 channels, depth clamped and scaled, flow vectors scaled).
+///
+/// # Errors
+/// `Content` when the frame's dtype or channels do not suit the kind, or depth/flow hold NaN or
+/// inf while `check_finite` is on.
+pub fn to_base(path: &Path, frame: &Frame, kind: StreamKind, cfg: &TransformConfig) -> Result<PlanarFrame> {
+    let (bh, bw) = cfg.base_size();
+    let (h, w, c) = (frame.height, frame.width, frame.channels);
+    if h == 0 || w == 0 || c == 0 {
+        return Err(LoaderError::content(path, "empty image"));
+    }
+    let wrong = |what: &str| {
+        LoaderError::content(
+            path,
+            format!(
+                "a {} stream needs {what}, got {} with {c} channel(s)",
+                kind.name(),
+                frame.pixels.dtype_name()
+            ),
+        )
+    };
+    let planar = |channels, data| PlanarFrame {
+        channels,
+        height: bh,
+        width: bw,
+        data,
+    };
+    match kind {
+        StreamKind::Image | StreamKind::Gray => {
+            let take = if c >= 3 { 3 } else { 1 };
+            let (mut values, unit) = match &frame.pixels {
+                Pixels::U8(v) => (filter(&whole(v, h, w, c), take, bh, bw), 1.0),
+                Pixels::U16(v) => (filter(&whole(v, h, w, c), take, bh, bw), 1.0 / 257.0),
+                Pixels::F32(_) => return Err(wrong("uint8 or uint16 pixels")),
+            };
+            if unit != 1.0 {
+                values.iter_mut().for_each(|v| *v *= unit);
+            }
+            let n = bh * bw;
+            let values = match (kind, take) {
+                (StreamKind::Image, 1) => values.repeat(3),
+                (StreamKind::Gray, 3) => (0..n)
+                    .map(|i| 0.299 * values[i] + 0.587 * values[n + i] + 0.114 * values[2 * n + i])
+                    .collect(),
+                _ => values,
+            };
+            Ok(planar(kind.channels(), Planes::U8(round_u8(&values))))
+        }
+        StreamKind::Depth => {
+            let converted: Vec<f32>;
+            let values: &[f32] = match &frame.pixels {
+                Pixels::F32(v) => v,
+                Pixels::U8(v) => {
+                    converted = v.iter().map(|&x| x as f32).collect();
+                    &converted
+                }
+                Pixels::U16(v) => {
+                    converted = v.iter().map(|&x| x as f32).collect();
+                    &converted
+                }
+            };
+            depth_base(path, values, h, w, c, cfg)
+        }
+        StreamKind::Flow => {
+            let Pixels::F32(v) = &frame.pixels else {
+                return Err(wrong("float32 or float16 values"));
+            };
+            if c < 2 {
+                return Err(wrong("2 channels (u, v)"));
+            }
+            if cfg.check_finite {
+                check_finite(path, v, c, 2)?;
+            }
+            let mut values = filter(&whole(v, h, w, c), 2, bh, bw);
+            let (su, sv) = (
+                bw as f32 / w as f32 * cfg.flow_scale,
+                bh as f32 / h as f32 * cfg.flow_scale,
+            );
+            let n = bh * bw;
+            values[..n].iter_mut().for_each(|x| *x *= su);
+            values[n..].iter_mut().for_each(|x| *x *= sv);
+            Ok(planar(2, Planes::F32(values)))
+        }
+        StreamKind::Mask | StreamKind::Seg => {
+            let Pixels::U8(v) = &frame.pixels else {
+                return Err(wrong("uint8 values"));
+            };
+            Ok(planar(1, Planes::U8(nearest(&whole(v, h, w, c), bh, bw))))
+        }
+    }
+}
+
+fn check_finite(path: &Path, values: &[f32], channels: usize, take: usize) -> Result<()> {
+    let bad = values
+        .chunks_exact(channels)
+        .position(|px| px[..take].iter().any(|v| !v.is_finite()));
+    match bad {
+        Some(i) => Err(LoaderError::content(
+            path,
+            format!("NaN or inf at pixel {i} (row-major); these are not allowed here"),
+        )),
+        None => Ok(()),
+    }
+}
+
+fn depth_base(
+    path: &Path,
+    values: &[f32],
+    h: usize,
+    w: usize,
+    c: usize,
+    cfg: &TransformConfig,
+) -> Result<PlanarFrame> {
+    let (bh, bw) = cfg.base_size();
+    if cfg.check_finite {
+        check_finite(path, values, c, 1)?;
+    }
+    let src = whole(values, h, w, c);
+    let mut out = match cfg.depth_mode {
+        DepthMode::Nearest => nearest(&src, bh, bw),
+        DepthMode::Min => footprint_min(&src, bh, bw),
+    };
+    scale_depth(&mut out, cfg);
+    Ok(PlanarFrame {
+        channels: 1,
+        height: bh,
+        width: bw,
+        data: Planes::F32(out),
+    })
+}
+
+fn scale_depth(values: &mut [f32], cfg: &TransformConfig) {
+    if cfg.depth_max.is_none() && cfg.depth_scale == 1.0 {
+        return;
+    }
+    let max = cfg.depth_max.unwrap_or(f32::INFINITY);
+    for v in values {
+        *v = v.min(max) * cfg.depth_scale;
+    }
+}
+
+// ------------------------------------------------------------------ stage 2
+
+/// The crop window `(y0, x0, h, w)` of one plane of width `row_width`.
+fn window_of<T>(plane: &[T], row_width: usize, (y0, x0, height, width): (usize, usize, usize, usize)) -> Window<'_, T> {
+    Window { data: plane, row_width, channels: 1, y0, x0, height, width }
+}
+
+/// Stage 2: crop, resize to the output size, flip and jitter one base frame of `kind`.
+pub fn augment(base: &PlanarFrame, kind: StreamKind, aug: &Augment, cfg: &TransformConfig) -> PlanarFrame {
+    let (oh, ow) = cfg.size;
+    let (y0, x0, ch, cw) = aug.crop;
+    let identity = (y0, x0, ch, cw) == (0, 0, base.height, base.width) && (ch, cw) == (oh, ow);
+    let n_in = base.height * base.width;
+    let mut out = if identity {
+        base.clone()
+    } else {
+        let data = match (&base.data, kind) {
+            (Planes::U8(v), StreamKind::Image | StreamKind::Gray) => {
+                let mut all = Vec::with_capacity(base.channels * oh * ow);
+                for c in 0..base.channels {
+                    let win = window_of(&v[c * n_in..(c + 1) * n_in], base.width, aug.crop);
+                    all.extend(round_u8(&filter(&win, 1, oh, ow)));
+                }
+                Planes::U8(all)
+            }
+            (Planes::U8(v), _) => {
+                let win = window_of(&v[..n_in], base.width, aug.crop);
+                Planes::U8(nearest(&win, oh, ow))
+            }
+            (Planes::F32(v), StreamKind::Flow) => {
+                let mut all = Vec::with_capacity(2 * oh * ow);
+                let scales = [ow as f32 / cw as f32, oh as f32 / ch as f32];
+                for (c, s) in scales.iter().enumerate() {
+                    let win = window_of(&v[c * n_in..(c + 1) * n_in], base.width, aug.crop);
+                    all.extend(filter(&win, 1, oh, ow).into_iter().map(|x| x * s));
+                }
+                Planes::F32(all)
+            }
+            (Planes::F32(v), _) => {
+                let win = window_of(&v[..n_in], base.width, aug.crop);
+                Planes::F32(match cfg.depth_mode {
+                    DepthMode::Nearest => nearest(&win, oh, ow),
+                    DepthMode::Min => footprint_min(&win, oh, ow),
+                })
+            }
+        };
+        PlanarFrame {
+            channels: base.channels,
+            height: oh,
+            width: ow,
+            data,
+        }
+    };
+    if aug.flip {
+        flip_horizontal(&mut out, kind);
+    }
+    if let (Some(j), StreamKind::Image | StreamKind::Gray) = (aug.jitter, kind) {
+        if let Planes::U8(v) = &mut out.data {
+            jitter(v, out.channels, j);
+        }
+    }
+    out
+}
+
+/// Mirrors every row; flow's u component changes sign.
+pub fn flip_horizontal(frame: &mut PlanarFrame, kind: StreamKind) {
+    let w = frame.width;
+    match &mut frame.data {
+        Planes::U8(v) => v.chunks_exact_mut(w).for_each(|row| row.reverse()),
+        Planes::F32(v) => {
+            v.chunks_exact_mut(w).for_each(|row| row.reverse());
+            if kind == StreamKind::Flow {
+                let n = frame.height * w;
+                v[..n].iter_mut().for_each(|u| *u = -*u);
+            }
+        }
+    }
+}
+
+/// Brightness, contrast and saturation, in that order, on planar uint8 (1 or 3 channels).
+fn jitter(v: &mut [u8], channels: usize, (b, c, s): (f32, f32, f32)) {
+    let n = v.len() / channels;
+    let mut f: Vec<f32> = v.iter().map(|&x| x as f32 * b).collect();
+    let gray = |f: &[f32], i: usize| {
+        if channels == 3 {
+            0.299 * f[i] + 0.587 * f[n + i] + 0.114 * f[2 * n + i]
+        } else {
+            f[i]
+        }
+    };
+    let mean = (0..n).map(|i| gray(&f, i)).sum::<f32>() / n.max(1) as f32;
+    f.iter_mut().for_each(|x| *x = mean + (*x - mean) * c);
+    if channels == 3 {
+        for i in 0..n {
+            let g = gray(&f, i);
+            for ch in 0..3 {
+                let x = &mut f[ch * n + i];
+                *x = g + (*x - g) * s;
+            }
+        }
+    }
+    v.copy_from_slice(&round_u8(&f));
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn frame_f32(h: usize, w: usize, c: usize, f: impl Fn(usize, usize, usize) -> f32) -> Frame {
+        let mut v = Vec::new();
+        for y in 0..h {
+            for x in 0..w {
+                for ch in 0..c {
+                    v.push(f(y, x, ch));
+                }
+            }
+        }
+        Frame { height: h, width: w, channels: c, pixels: Pixels::F32(v) }
+    }
+
+    fn cfg(h: usize, w: usize) -> TransformConfig {
+        TransformConfig { size: (h, w), ..Default::default() }
+    }
+
+    #[test]
+    fn area_downscale_averages_blocks() {
+        let v: Vec<u8> = (0..16).map(|i| (i * 10) as u8).collect();
+        let f = Frame { height: 4, width: 4, channels: 1, pixels: Pixels::U8(v) };
+        let out = to_base(Path::new("a.png"), &f, StreamKind::Gray, &cfg(2, 2)).unwrap();
+        // Means of 2x2 blocks: (0,10,40,50) -> 25, (20,30,60,70) -> 45, ...
+        assert_eq!(out.data, Planes::U8(vec![25, 45, 105, 125]));
+    }
+
+    #[test]
+    fn flow_vectors_scale_per_axis() {
+        let f = frame_f32(8, 16, 2, |_, _, c| if c == 0 { 4.0 } else { 2.0 });
+        let out = to_base(Path::new("f.npy"), &f, StreamKind::Flow, &cfg(4, 4)).unwrap();
+        let Planes::F32(v) = out.data else { panic!() };
+        // Width shrinks 4x, height 2x.
+        assert!(v[..16].iter().all(|&u| (u - 1.0).abs() < 1e-6));
+        assert!(v[16..].iter().all(|&x| (x - 1.0).abs() < 1e-6));
+    }
+
+    #[test]
+    fn flip_negates_u_and_mirrors() {
+        let f = frame_f32(2, 4, 2, |_, x, c| if c == 0 { x as f32 } else { 7.0 });
+        let mut out = to_base(Path::new("f.npy"), &f, StreamKind::Flow, &cfg(2, 4)).unwrap();
+        flip_horizontal(&mut out, StreamKind::Flow);
+        let Planes::F32(v) = out.data else { panic!() };
+        assert_eq!(&v[..4], &[-3.0, -2.0, -1.0, -0.0]);
+        assert_eq!(&v[8..12], &[7.0; 4]);
+    }
+
+    #[test]
+    fn depth_min_keeps_the_foreground_edge() {
+        // Column 0 sky, the rest a wall at 2 m; 6 -> 4 columns, so output column 0 covers
+        // source columns 0 and 1.
+        let f = frame_f32(2, 6, 1, |_, x, _| if x < 1 { 10000.0 } else { 2.0 });
+        let mut c = cfg(1, 4);
+        let near = to_base(Path::new("d.npy"), &f, StreamKind::Depth, &c).unwrap();
+        c.depth_mode = DepthMode::Min;
+        let min = to_base(Path::new("d.npy"), &f, StreamKind::Depth, &c).unwrap();
+        let (Planes::F32(a), Planes::F32(b)) = (near.data, min.data) else { panic!() };
+        // Every value is a real surface (no blend of 10000 and 2).
+        assert!(a.iter().chain(&b).all(|&d| d == 2.0 || d == 10000.0));
+        assert_eq!(a[0], 10000.0);
+        assert_eq!(b[0], 2.0); // the nearest surface in the footprint wins
+    }
+
+    #[test]
+    fn non_finite_depth_is_refused() {
+        let f = frame_f32(2, 2, 1, |y, x, _| if y == 1 && x == 1 { f32::NAN } else { 1.0 });
+        let err = to_base(Path::new("d.npy"), &f, StreamKind::Depth, &cfg(2, 2)).unwrap_err();
+        assert!(err.to_string().contains("NaN or inf"));
+    }
+
+    #[test]
+    fn crop_resize_and_intrinsics_agree() {
+        let mut c = cfg(4, 4);
+        c.crop_scale = (0.25, 0.25);
+        c.crop_ratio = (1.0, 1.0);
+        assert_eq!(c.base_size(), (8, 8));
+        let aug = Augment { crop: (2, 4, 4, 4), flip: false, jitter: None };
+        let f = frame_f32(8, 8, 2, |_, x, ch| if ch == 0 { x as f32 } else { 0.0 });
+        let base = to_base(Path::new("f.npy"), &f, StreamKind::Flow, &c).unwrap();
+        let out = augment(&base, StreamKind::Flow, &aug, &c);
+        let Planes::F32(v) = out.data else { panic!() };
+        assert_eq!(&v[..4], &[4.0, 5.0, 6.0, 7.0]);
+        let k = Intrinsics { fx: 4.0, fy: 4.0, cx: 4.0, cy: 4.0 };
+        let o = output_intrinsics(&k, (8, 8), &aug, &c);
+        assert_eq!((o.fx, o.cx, o.cy), (4.0, 0.0, 2.0));
+    }
+
+    #[test]
+    fn identity_augment_is_a_copy() {
+        let c = cfg(2, 2);
+        let base = PlanarFrame { channels: 3, height: 2, width: 2, data: Planes::U8((0..12).collect()) };
+        let aug = draw_augment(&mut Rng::new(1), &c);
+        assert_eq!(augment(&base, StreamKind::Image, &aug, &c), base);
+    }
+}
