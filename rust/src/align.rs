@@ -82,7 +82,12 @@ fn nearest(times: &[f64], t: f64, tol: f64) -> Option<u32> {
 }
 
 /// For each anchor time, the matched sample index of a point stream, by `policy`.
-pub fn match_points(anchor: &[f64], times: &[f64], policy: AlignPolicy, tol: f64) -> Vec<Option<u32>> {
+pub fn match_points(
+    anchor: &[f64],
+    times: &[f64],
+    policy: AlignPolicy,
+    tol: f64,
+) -> Vec<Option<u32>> {
     anchor
         .iter()
         .map(|&t| match policy {
@@ -232,8 +237,14 @@ mod tests {
     fn poses_are_interpolated_with_slerp() {
         let h = (0.5f64).sqrt();
         let poses = [
-            Pose { t: [0.0, 0.0, 0.0], q: [0.0, 0.0, 0.0, 1.0] },
-            Pose { t: [2.0, 0.0, 0.0], q: [0.0, 0.0, h, h] },
+            Pose {
+                t: [0.0, 0.0, 0.0],
+                q: [0.0, 0.0, 0.0, 1.0],
+            },
+            Pose {
+                t: [2.0, 0.0, 0.0],
+                q: [0.0, 0.0, h, h],
+            },
         ];
         let p = pose_at(&[0.0, 1.0], &poses, 0.5, 0.1).unwrap();
         assert!((p.t[0] - 1.0).abs() < 1e-12);

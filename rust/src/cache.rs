@@ -35,7 +35,9 @@ impl FrameCache {
     }
 
     fn shard(&self, key: &FrameKey) -> &Mutex<HashMap<FrameKey, Arc<PlanarFrame>>> {
-        let h = (key.0 as usize).wrapping_mul(31) ^ (key.1 as usize) ^ (key.2 as usize).wrapping_mul(0x9E37);
+        let h = (key.0 as usize).wrapping_mul(31)
+            ^ (key.1 as usize)
+            ^ (key.2 as usize).wrapping_mul(0x9E37);
         &self.shards[h % SHARDS]
     }
 
@@ -45,7 +47,11 @@ impl FrameCache {
             .lock()
             .ok()
             .and_then(|map| map.get(key).cloned());
-        let counter = if found.is_some() { &self.hits } else { &self.misses };
+        let counter = if found.is_some() {
+            &self.hits
+        } else {
+            &self.misses
+        };
         counter.fetch_add(1, Ordering::Relaxed);
         found
     }
@@ -90,7 +96,12 @@ mod tests {
     #[test]
     fn respects_the_budget() {
         let cache = FrameCache::new(10);
-        let frame = Arc::new(PlanarFrame { channels: 1, height: 2, width: 3, data: Planes::U8(vec![0; 6]) });
+        let frame = Arc::new(PlanarFrame {
+            channels: 1,
+            height: 2,
+            width: 3,
+            data: Planes::U8(vec![0; 6]),
+        });
         assert!(cache.insert((0, 0, 0), frame.clone()));
         assert!(!cache.insert((0, 0, 1), frame.clone()));
         assert_eq!(cache.used_bytes(), 6);

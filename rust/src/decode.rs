@@ -46,6 +46,102 @@ pub struct Frame {
     pub pixels: Pixels,
 }
 
+/// Borrowed decoded samples: what the hot path works on, so that buffers are reused.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum PixelsRef<'a> {
+    U8(&'a [u8]),
+    U16(&'a [u16]),
+    F32(&'a [f32]),
+}
+
+impl PixelsRef<'_> {
+    pub fn dtype_name(&self) -> &'static str {
+        match self {
+            PixelsRef::U8(_) => "uint8",
+            PixelsRef::U16(_) => "uint16",
+            PixelsRef::F32(_) => "float32",
+        }
+    }
+}
+
+/// A decoded frame that borrows its samples (from a [`Scratch`] or a [`Frame`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FrameRef<'a> {
+    pub height: usize,
+    pub width: usize,
+    pub channels: usize,
+    pub pixels: PixelsRef<'a>,
+}
+
+impl Frame {
+    pub fn as_ref(&self) -> FrameRef<'_> {
+        FrameRef {
+            height: self.height,
+            width: self.width,
+            channels: self.channels,
+            pixels: match &self.pixels {
+                Pixels::U8(v) => PixelsRef::U8(v),
+                Pixels::U16(v) => PixelsRef::U16(v),
+                Pixels::F32(v) => PixelsRef::F32(v),
+            },
+        }
+    }
+}
+
+impl FrameRef<'_> {
+    pub fn to_owned(&self) -> Frame {
+        Frame {
+            height: self.height,
+            width: self.width,
+            channels: self.channels,
+            pixels: match self.pixels {
+                PixelsRef::U8(v) => Pixels::U8(v.to_vec()),
+                PixelsRef::U16(v) => Pixels::U16(v.to_vec()),
+                PixelsRef::F32(v) => Pixels::F32(v.to_vec()),
+            },
+        }
+    }
+}
+
+/// Buffers reused from frame to frame by one worker thread. Reading into fresh multi-megabyte
+/// allocations costs a page fault per 4 KiB each time (a 2.4 MB flow file read 8x slower than
+/// it decoded); reused buffers cost that once.
+#[derive(Debug, Default)]
+pub struct Scratch {
+    bytes: Vec<u8>,
+    samples: Samples,
+}
+
+/// Output buffers of the decoders.
+#[derive(Debug, Default)]
+struct Samples {
+    u8s: Vec<u8>,
+    u16s: Vec<u16>,
+    f32s: Vec<f32>,
+}
+
+/// Reads `path` into `buf` (reusing its capacity).
+pub fn read_into(path: &Path, buf: &mut Vec<u8>) -> Result<()> {
+    use std::io::Read;
+    let mut file = fs::File::open(path).map_err(|e| LoaderError::io(path, e))?;
+    let len = file.metadata().map(|m| m.len() as usize).unwrap_or(0);
+    buf.clear();
+    buf.reserve(len + 1);
+    file.read_to_end(buf)
+        .map_err(|e| LoaderError::io(path, e))?;
+    Ok(())
+}
+
+/// Reads and decodes `path` using `scratch`'s buffers; the frame borrows them.
+///
+/// # Errors
+/// As [`decode_file`].
+pub fn decode_file_into<'a>(path: &Path, scratch: &'a mut Scratch) -> Result<FrameRef<'a>> {
+    let Scratch { bytes, samples } = scratch;
+    read_into(path, bytes)?;
+    decode_slice(path, bytes, samples)
+}
+
 /// Reads and decodes a file, choosing the decoder by its extension (`.png`, `.jpg`/`.jpeg`,
 /// `.npy`).
 ///
@@ -59,15 +155,22 @@ pub fn decode_file(path: &Path) -> Result<Frame> {
 
 /// Decodes `bytes` that were read from `path` (the path chooses the format and names errors).
 pub fn decode_bytes(path: &Path, bytes: &[u8]) -> Result<Frame> {
-    let ext = path
-        .extension()
+    let mut samples = Samples::default();
+    Ok(decode_slice(path, bytes, &mut samples)?.to_owned())
+}
+
+fn extension(path: &Path) -> String {
+    path.extension()
         .and_then(|e| e.to_str())
         .map(|e| e.to_ascii_lowercase())
-        .unwrap_or_default();
-    match ext.as_str() {
-        "png" => decode_png(path, bytes),
-        "jpg" | "jpeg" => decode_jpeg(path, bytes),
-        "npy" => decode_npy(path, bytes),
+        .unwrap_or_default()
+}
+
+fn decode_slice<'a>(path: &Path, bytes: &'a [u8], out: &'a mut Samples) -> Result<FrameRef<'a>> {
+    match extension(path).as_str() {
+        "png" => decode_png(path, bytes, out),
+        "jpg" | "jpeg" => decode_jpeg(path, bytes, out),
+        "npy" => decode_npy(path, bytes, out),
         other => Err(LoaderError::decode(
             path,
             format!("unsupported file extension {other:?} (expected .png, .jpg, .jpeg or .npy)"),
@@ -81,12 +184,7 @@ pub fn decode_bytes(path: &Path, bytes: &[u8]) -> Result<Frame> {
 /// As `decode_file`.
 pub fn probe_size(path: &Path) -> Result<(usize, usize)> {
     let bytes = fs::read(path).map_err(|e| LoaderError::io(path, e))?;
-    let ext = path
-        .extension()
-        .and_then(|e| e.to_str())
-        .map(|e| e.to_ascii_lowercase())
-        .unwrap_or_default();
-    match ext.as_str() {
+    match extension(path).as_str() {
         "png" => {
             let reader = png::Decoder::new(Cursor::new(&bytes[..]))
                 .read_info()
@@ -98,7 +196,10 @@ pub fn probe_size(path: &Path) -> Result<(usize, usize)> {
             let header = parse_npy_header(path, &bytes)?;
             match header.shape.as_slice() {
                 [h, w] | [h, w, _] => Ok((*h, *w)),
-                other => Err(LoaderError::content(path, format!("expected (H, W[, C]), got {other:?}"))),
+                other => Err(LoaderError::content(
+                    path,
+                    format!("expected (H, W[, C]), got {other:?}"),
+                )),
             }
         }
         _ => {
@@ -110,7 +211,7 @@ pub fn probe_size(path: &Path) -> Result<(usize, usize)> {
 
 /// Decodes a PNG of 1-16 bits, gray, gray+alpha, RGB, RGBA or palette. Palette and sub-byte
 /// images are expanded to 8 bits; 16-bit samples are kept (as `U16`).
-pub fn decode_png(path: &Path, bytes: &[u8]) -> Result<Frame> {
+fn decode_png<'a>(path: &Path, bytes: &[u8], out: &'a mut Samples) -> Result<FrameRef<'a>> {
     let mut decoder = png::Decoder::new(Cursor::new(bytes));
     decoder.set_transformations(png::Transformations::EXPAND);
     let mut reader = decoder
@@ -119,20 +220,25 @@ pub fn decode_png(path: &Path, bytes: &[u8]) -> Result<Frame> {
     let size = reader
         .output_buffer_size()
         .ok_or_else(|| LoaderError::decode(path, "PNG too large"))?;
-    let mut buf = vec![0u8; size];
+    let buf = &mut out.u8s;
+    buf.clear();
+    buf.resize(size, 0);
     let info = reader
-        .next_frame(&mut buf)
+        .next_frame(buf)
         .map_err(|e| LoaderError::decode(path, format!("PNG data: {e}")))?;
     let channels = info.color_type.samples();
     let (width, height) = (info.width as usize, info.height as usize);
     buf.truncate(info.buffer_size());
     let pixels = match info.bit_depth {
-        png::BitDepth::Sixteen => Pixels::U16(
-            buf.chunks_exact(2)
-                .map(|b| u16::from_be_bytes([b[0], b[1]]))
-                .collect(),
-        ),
-        png::BitDepth::Eight => Pixels::U8(buf),
+        png::BitDepth::Sixteen => {
+            out.u16s.clear();
+            out.u16s.extend(
+                buf.chunks_exact(2)
+                    .map(|b| u16::from_be_bytes([b[0], b[1]])),
+            );
+            PixelsRef::U16(&out.u16s)
+        }
+        png::BitDepth::Eight => PixelsRef::U8(buf),
         other => {
             return Err(LoaderError::decode(
                 path,
@@ -140,49 +246,49 @@ pub fn decode_png(path: &Path, bytes: &[u8]) -> Result<Frame> {
             ))
         }
     };
-    check_len(path, &pixels, height, width, channels)?;
-    Ok(Frame {
-        height,
-        width,
-        channels,
-        pixels,
-    })
+    frame(path, pixels, height, width, channels)
 }
 
 /// Decodes a baseline or progressive JPEG to 8-bit RGB (gray JPEGs come back with 3 equal
 /// channels).
-pub fn decode_jpeg(path: &Path, bytes: &[u8]) -> Result<Frame> {
+fn decode_jpeg<'a>(path: &Path, bytes: &[u8], out: &'a mut Samples) -> Result<FrameRef<'a>> {
     use zune_core::colorspace::ColorSpace;
     use zune_core::options::DecoderOptions;
     let options = DecoderOptions::default().jpeg_set_out_colorspace(ColorSpace::RGB);
     let mut decoder = zune_jpeg::JpegDecoder::new_with_options(bytes, options);
-    let data = decoder
+    out.u8s = decoder
         .decode()
         .map_err(|e| LoaderError::decode(path, format!("JPEG: {e:?}")))?;
     let (width, height) = decoder
         .dimensions()
         .ok_or_else(|| LoaderError::decode(path, "JPEG without dimensions"))?;
-    let pixels = Pixels::U8(data);
-    check_len(path, &pixels, height, width, 3)?;
-    Ok(Frame {
-        height,
-        width,
-        channels: 3,
-        pixels,
-    })
+    frame(path, PixelsRef::U8(&out.u8s), height, width, 3)
 }
 
-fn check_len(path: &Path, pixels: &Pixels, h: usize, w: usize, c: usize) -> Result<()> {
-    if pixels.len() != h * w * c {
+fn frame<'a>(
+    path: &Path,
+    pixels: PixelsRef<'a>,
+    h: usize,
+    w: usize,
+    c: usize,
+) -> Result<FrameRef<'a>> {
+    let len = match pixels {
+        PixelsRef::U8(v) => v.len(),
+        PixelsRef::U16(v) => v.len(),
+        PixelsRef::F32(v) => v.len(),
+    };
+    if len != h * w * c {
         return Err(LoaderError::decode(
             path,
-            format!(
-                "decoded {} samples, expected {h}x{w}x{c}",
-                pixels.len()
-            ),
+            format!("decoded {len} samples, expected {h}x{w}x{c}"),
         ));
     }
-    Ok(())
+    Ok(FrameRef {
+        height: h,
+        width: w,
+        channels: c,
+        pixels,
+    })
 }
 
 /// The dtypes a `.npy` stream may hold.
@@ -214,7 +320,9 @@ struct NpyHeader {
 
 /// Decodes a `.npy` array of shape `(H, W)` or `(H, W, C)`: float32 and float16 become `F32`,
 /// uint8 `U8`, uint16 `U16`. Big-endian, Fortran-ordered, object and other dtypes are refused.
-pub fn decode_npy(path: &Path, bytes: &[u8]) -> Result<Frame> {
+/// float32, uint16 and uint8 data is borrowed in place when aligned (numpy pads its headers to
+/// 64 bytes).
+fn decode_npy<'a>(path: &Path, bytes: &'a [u8], out: &'a mut Samples) -> Result<FrameRef<'a>> {
     let header = parse_npy_header(path, bytes)?;
     let (height, width, channels) = match header.shape.as_slice() {
         [h, w] => (*h, *w, 1),
@@ -241,29 +349,49 @@ pub fn decode_npy(path: &Path, bytes: &[u8]) -> Result<Frame> {
     }
     let data = &data[..need];
     let pixels = match header.dtype {
-        NpyDtype::U8 => Pixels::U8(data.to_vec()),
-        NpyDtype::U16 => Pixels::U16(
-            data.chunks_exact(2)
-                .map(|b| u16::from_le_bytes([b[0], b[1]]))
-                .collect(),
-        ),
-        NpyDtype::F16 => Pixels::F32(
-            data.chunks_exact(2)
-                .map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32())
-                .collect(),
-        ),
-        NpyDtype::F32 => Pixels::F32(
-            data.chunks_exact(4)
-                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                .collect(),
-        ),
+        NpyDtype::U8 => PixelsRef::U8(data),
+        NpyDtype::U16 => match cast_le::<u16>(data) {
+            Some(v) => PixelsRef::U16(v),
+            None => {
+                out.u16s.clear();
+                out.u16s.extend(
+                    data.chunks_exact(2)
+                        .map(|b| u16::from_le_bytes([b[0], b[1]])),
+                );
+                PixelsRef::U16(&out.u16s)
+            }
+        },
+        NpyDtype::F16 => {
+            out.f32s.clear();
+            out.f32s.extend(
+                data.chunks_exact(2)
+                    .map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32()),
+            );
+            PixelsRef::F32(&out.f32s)
+        }
+        NpyDtype::F32 => match cast_le::<f32>(data) {
+            Some(v) => PixelsRef::F32(v),
+            None => {
+                out.f32s.clear();
+                out.f32s.extend(
+                    data.chunks_exact(4)
+                        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])),
+                );
+                PixelsRef::F32(&out.f32s)
+            }
+        },
     };
-    Ok(Frame {
-        height,
-        width,
-        channels,
-        pixels,
-    })
+    frame(path, pixels, height, width, channels)
+}
+
+/// Little-endian bytes viewed as `T` without a copy, when the host is little-endian and the
+/// bytes are aligned for `T`.
+fn cast_le<T: bytemuck::Pod>(data: &[u8]) -> Option<&[T]> {
+    if cfg!(target_endian = "little") {
+        bytemuck::try_cast_slice(data).ok()
+    } else {
+        None
+    }
 }
 
 fn parse_npy_header(path: &Path, bytes: &[u8]) -> Result<NpyHeader> {
@@ -332,7 +460,9 @@ fn parse_npy_header(path: &Path, bytes: &[u8]) -> Result<NpyHeader> {
         .filter(|s| !s.is_empty())
         .map(|s| s.trim_end_matches('L').parse::<usize>())
         .collect::<std::result::Result<Vec<_>, _>>()
-        .map_err(|_| LoaderError::decode(path, format!("bad shape ({shape_text}) in .npy header")))?;
+        .map_err(|_| {
+            LoaderError::decode(path, format!("bad shape ({shape_text}) in .npy header"))
+        })?;
     Ok(NpyHeader {
         dtype,
         shape,
@@ -383,7 +513,11 @@ pub fn encode_png(width: u32, height: u32, channels: usize, data: &[u8]) -> Resu
         2 => png::ColorType::GrayscaleAlpha,
         3 => png::ColorType::Rgb,
         4 => png::ColorType::Rgba,
-        c => return Err(LoaderError::config(format!("cannot encode {c} channels as PNG"))),
+        c => {
+            return Err(LoaderError::config(format!(
+                "cannot encode {c} channels as PNG"
+            )))
+        }
     };
     let mut out = Vec::new();
     {
@@ -412,7 +546,7 @@ mod tests {
     fn npy_float32_round_trip() {
         let values: Vec<f32> = (0..12).map(|i| i as f32 * 0.5).collect();
         let bytes = encode_npy(&[2, 3, 2], "<f4", &f32_bytes(&values));
-        let frame = decode_npy(Path::new("x.npy"), &bytes).unwrap();
+        let frame = decode_bytes(Path::new("x.npy"), &bytes).unwrap();
         assert_eq!((frame.height, frame.width, frame.channels), (2, 3, 2));
         assert_eq!(frame.pixels, Pixels::F32(values));
     }
@@ -423,50 +557,50 @@ mod tests {
             .iter()
             .flat_map(|v| half::f16::from_f32(*v).to_le_bytes())
             .collect();
-        let frame = decode_npy(Path::new("h.npy"), &encode_npy(&[1, 2], "<f2", &h)).unwrap();
+        let frame = decode_bytes(Path::new("h.npy"), &encode_npy(&[1, 2], "<f2", &h)).unwrap();
         assert_eq!(frame.pixels, Pixels::F32(vec![1.5, -2.0]));
         let u: Vec<u8> = [7u16, 65535].iter().flat_map(|v| v.to_le_bytes()).collect();
-        let frame = decode_npy(Path::new("u.npy"), &encode_npy(&[2, 1], "<u2", &u)).unwrap();
+        let frame = decode_bytes(Path::new("u.npy"), &encode_npy(&[2, 1], "<u2", &u)).unwrap();
         assert_eq!(frame.pixels, Pixels::U16(vec![7, 65535]));
     }
 
     #[test]
     fn npy_refuses_other_dtypes_and_layouts() {
         let bytes = encode_npy(&[1, 1], "<f8", &[0; 8]);
-        let err = decode_npy(Path::new("d.npy"), &bytes).unwrap_err();
+        let err = decode_bytes(Path::new("d.npy"), &bytes).unwrap_err();
         assert!(matches!(err, LoaderError::Content { .. }), "{err}");
         assert!(err.to_string().contains("<f8"));
         let bytes = encode_npy(&[1, 1], ">f4", &[0; 4]);
-        assert!(decode_npy(Path::new("b.npy"), &bytes).is_err());
+        assert!(decode_bytes(Path::new("b.npy"), &bytes).is_err());
         let mut bytes = encode_npy(&[2, 2], "<f4", &[0; 16]);
         let at = bytes.windows(5).position(|w| w == b"False").unwrap();
         bytes[at..at + 5].copy_from_slice(b"True ");
         assert!(matches!(
-            decode_npy(Path::new("f.npy"), &bytes),
+            decode_bytes(Path::new("f.npy"), &bytes),
             Err(LoaderError::Content { .. })
         ));
         let bytes = encode_npy(&[4], "<f4", &[0; 16]);
-        assert!(decode_npy(Path::new("s.npy"), &bytes).is_err());
+        assert!(decode_bytes(Path::new("s.npy"), &bytes).is_err());
     }
 
     #[test]
     fn npy_truncated_is_a_decode_error() {
         let bytes = encode_npy(&[4, 4], "<f4", &[0; 40]);
-        let err = decode_npy(Path::new("t.npy"), &bytes).unwrap_err();
+        let err = decode_bytes(Path::new("t.npy"), &bytes).unwrap_err();
         assert!(matches!(err, LoaderError::Decode { .. }));
         assert!(err.to_string().contains("truncated"));
-        assert!(decode_npy(Path::new("t.npy"), b"\x93NUMP").is_err());
+        assert!(decode_bytes(Path::new("t.npy"), b"\x93NUMP").is_err());
     }
 
     #[test]
     fn png_round_trip_rgb_and_gray() {
         let rgb: Vec<u8> = (0..4 * 3 * 3).map(|i| (i * 7) as u8).collect();
         let bytes = encode_png(4, 3, 3, &rgb).unwrap();
-        let frame = decode_png(Path::new("a.png"), &bytes).unwrap();
+        let frame = decode_bytes(Path::new("a.png"), &bytes).unwrap();
         assert_eq!((frame.height, frame.width, frame.channels), (3, 4, 3));
         assert_eq!(frame.pixels, Pixels::U8(rgb));
         let gray = vec![9u8; 6];
-        let frame = decode_png(Path::new("g.png"), &encode_png(3, 2, 1, &gray).unwrap()).unwrap();
+        let frame = decode_bytes(Path::new("g.png"), &encode_png(3, 2, 1, &gray).unwrap()).unwrap();
         assert_eq!(frame.channels, 1);
     }
 
@@ -474,7 +608,7 @@ mod tests {
     fn png_truncated_is_a_decode_error() {
         let rgb = vec![1u8; 16 * 16 * 3];
         let bytes = encode_png(16, 16, 3, &rgb).unwrap();
-        let err = decode_png(Path::new("cut.png"), &bytes[..bytes.len() / 2]).unwrap_err();
+        let err = decode_bytes(Path::new("cut.png"), &bytes[..bytes.len() / 2]).unwrap_err();
         assert!(matches!(err, LoaderError::Decode { .. }));
         assert!(err.to_string().contains("cut.png"));
     }

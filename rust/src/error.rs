@@ -116,7 +116,10 @@ mod tests {
     #[test]
     fn messages_name_the_file_and_the_reason() {
         let e = LoaderError::decode(Path::new("a/b/000001_left.png"), "truncated PNG");
-        assert_eq!(e.to_string(), "a/b/000001_left.png: cannot decode: truncated PNG");
+        assert_eq!(
+            e.to_string(),
+            "a/b/000001_left.png: cannot decode: truncated PNG"
+        );
         let e = LoaderError::io(
             Path::new("x.npy"),
             io::Error::new(io::ErrorKind::NotFound, "gone"),

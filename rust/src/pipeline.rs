@@ -1,30 +1,86 @@
-//! The loader: its own worker pool (not rayon's global one), a bounded prefetch queue, batches
-//! in plan order, clean shutdown.
+//! The loader: its own worker threads, a bounded prefetch queue, batches in plan order, clean
+//! shutdown.
 //!
-//! One coordinator thread per running epoch walks the epoch plan; each batch is decoded by the
-//! pool (one task per clip frame, all modalities of that frame) and assembled into one
-//! contiguous array per modality, `[B, N, C, SL, H, W]`, then queued. The consumer takes
-//! batches with a timeout so that the Python side can check for Ctrl-C between waits.
+//! One coordinator thread per running epoch walks the epoch plan. Each batch becomes one task
+//! per clip frame (all modalities of that frame) in a FIFO queue that the workers drain; the
+//! coordinator keeps two batches queued, so workers never idle at the end of a batch, and FIFO
+//! order finishes the older batch first. (A work-stealing pool did worse here: a worker
+//! blocked in a join of batch k would pick up batch k+1 and delay k.) The coordinator assembles
+//! each batch into one contiguous array per modality, `[B, N, C, SL, H, W]`, and queues it. The
+//! consumer takes batches with a timeout so that the Python side can check for Ctrl-C.
 
+use std::collections::VecDeque;
+use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::Duration;
 
-use crossbeam_channel::{bounded, Receiver, RecvTimeoutError};
-use rayon::prelude::*;
+use crossbeam_channel::{bounded, unbounded, Receiver, RecvTimeoutError, Sender};
 
 use crate::align::{align_trajectory, pose_at, AlignOptions, AlignedTrajectory};
 use crate::cache::FrameCache;
-use crate::decode::decode_file;
+use crate::decode::{decode_file_into, Scratch};
 use crate::error::{LoaderError, Result};
 use crate::index::{Dataset, StreamKind};
 use crate::sample::{
     batches_per_epoch, candidates, plan_epoch, same_moment, Candidates, ClipRef, Cursor, Rng,
     SampleConfig,
 };
-use crate::transform::{augment, draw_augment, output_intrinsics, to_base, Augment, PlanarFrame, Planes, TransformConfig};
+use crate::transform::{
+    augment, draw_augment, output_intrinsics, to_base, Augment, PlanarFrame, Planes,
+    TransformConfig,
+};
+
+/// Batches whose frame tasks are queued at the same time.
+const BATCHES_IN_FLIGHT: usize = 2;
+
+/// A unit of work for a worker thread.
+type Task = Box<dyn FnOnce() + Send>;
+
+/// Worker threads draining one FIFO queue of tasks. Dropping it closes the queue and joins
+/// the threads once the queued tasks are done.
+struct WorkerPool {
+    tasks: Option<Sender<Task>>,
+    threads: Vec<JoinHandle<()>>,
+}
+
+impl WorkerPool {
+    fn new(count: usize) -> Result<WorkerPool> {
+        let (tx, rx) = unbounded::<Task>();
+        let mut threads = Vec::with_capacity(count);
+        for i in 0..count {
+            let rx = rx.clone();
+            let handle = std::thread::Builder::new()
+                .name(format!("compass-loader-{i}"))
+                .spawn(move || {
+                    while let Ok(task) = rx.recv() {
+                        task();
+                    }
+                })
+                .map_err(|e| LoaderError::config(format!("cannot start worker thread {i}: {e}")))?;
+            threads.push(handle);
+        }
+        Ok(WorkerPool {
+            tasks: Some(tx),
+            threads,
+        })
+    }
+
+    fn sender(&self) -> Option<Sender<Task>> {
+        self.tasks.clone()
+    }
+}
+
+impl Drop for WorkerPool {
+    fn drop(&mut self) {
+        self.tasks = None;
+        for handle in self.threads.drain(..) {
+            let _ = handle.join();
+        }
+    }
+}
 
 /// What to do when a clip's file is missing or broken.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -146,7 +202,6 @@ struct Shared {
     aligned: Vec<AlignedTrajectory>,
     candidates: Candidates,
     skipped_trajectories: Vec<String>,
-    pool: rayon::ThreadPool,
     cache: Option<FrameCache>,
     batches: AtomicUsize,
     clips: AtomicUsize,
@@ -176,6 +231,9 @@ pub struct ClipLoader {
     shared: Arc<Shared>,
     cursor: Cursor,
     running: Option<Running>,
+    // Declared after `running`: the coordinator stops before the workers are joined.
+    pool: WorkerPool,
+    threads: usize,
     pid: u32,
 }
 
@@ -189,7 +247,9 @@ impl ClipLoader {
         config.sample.validate()?;
         config.transform.validate()?;
         if config.modalities.is_empty() {
-            return Err(LoaderError::config("modalities must name at least one stream"));
+            return Err(LoaderError::config(
+                "modalities must name at least one stream",
+            ));
         }
         let anchor = match &config.anchor {
             Some(a) => a.clone(),
@@ -219,7 +279,12 @@ impl ClipLoader {
                     })
                     .collect();
             }
-            aligned.push(align_trajectory(traj, &anchor, &config.modalities, &config.align)?);
+            aligned.push(align_trajectory(
+                traj,
+                &anchor,
+                &config.modalities,
+                &config.align,
+            )?);
             trajectories.push(ti);
         }
         if trajectories.is_empty() {
@@ -243,15 +308,13 @@ impl ClipLoader {
             )));
         }
         let threads = if config.num_threads == 0 {
-            std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+            std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(1)
         } else {
             config.num_threads
         };
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .thread_name(|i| format!("compass-loader-{i}"))
-            .build()
-            .map_err(|e| LoaderError::config(format!("cannot start {threads} worker threads: {e}")))?;
+        let pool = WorkerPool::new(threads)?;
         let cache = (config.cache_bytes > 0).then(|| FrameCache::new(config.cache_bytes));
         Ok(ClipLoader {
             shared: Arc::new(Shared {
@@ -262,7 +325,6 @@ impl ClipLoader {
                 aligned,
                 candidates,
                 skipped_trajectories,
-                pool,
                 cache,
                 batches: AtomicUsize::new(0),
                 clips: AtomicUsize::new(0),
@@ -271,13 +333,18 @@ impl ClipLoader {
             }),
             cursor: Cursor::default(),
             running: None,
+            pool,
+            threads,
             pid: std::process::id(),
         })
     }
 
     /// Batches per epoch on this rank.
     pub fn len(&self) -> usize {
-        batches_per_epoch(self.shared.candidates.clips.len(), &self.shared.config.sample)
+        batches_per_epoch(
+            self.shared.candidates.clips.len(),
+            &self.shared.config.sample,
+        )
     }
 
     pub fn is_empty(&self) -> bool {
@@ -290,7 +357,7 @@ impl ClipLoader {
     }
 
     pub fn num_threads(&self) -> usize {
-        self.shared.pool.current_num_threads()
+        self.threads
     }
 
     pub fn cursor(&self) -> Cursor {
@@ -319,8 +386,14 @@ impl ClipLoader {
             skipped_unaligned: s.candidates.skipped_unaligned,
             skipped_no_negative: s.candidates.skipped_no_negative,
             skipped_trajectories: s.skipped_trajectories.clone(),
-            cache_hits: s.cache.as_ref().map_or(0, |c| c.hits.load(Ordering::Relaxed)),
-            cache_misses: s.cache.as_ref().map_or(0, |c| c.misses.load(Ordering::Relaxed)),
+            cache_hits: s
+                .cache
+                .as_ref()
+                .map_or(0, |c| c.hits.load(Ordering::Relaxed)),
+            cache_misses: s
+                .cache
+                .as_ref()
+                .map_or(0, |c| c.misses.load(Ordering::Relaxed)),
             cache_bytes: s.cache.as_ref().map_or(0, |c| c.used_bytes()),
             errors: s.errors.lock().map(|e| e.clone()).unwrap_or_default(),
         }
@@ -340,22 +413,38 @@ impl ClipLoader {
         }
         let shared = self.shared.clone();
         let cursor = self.cursor;
-        let plan = plan_epoch(&shared.candidates, &shared.config.sample, cursor.epoch);
-        let (tx, rx) = bounded(shared.config.prefetch.max(1));
+        let plan = Arc::new(plan_epoch(
+            &shared.candidates,
+            &shared.config.sample,
+            cursor.epoch,
+        ));
+        let tasks = self
+            .pool
+            .sender()
+            .ok_or_else(|| LoaderError::config("the loader's workers have stopped"))?;
+        // The queue holds what `prefetch` leaves beyond the batches in flight.
+        let (tx, rx) = bounded(shared.config.prefetch.saturating_sub(1).max(1));
         let stop = Arc::new(AtomicBool::new(false));
         let stop_flag = stop.clone();
         let handle = std::thread::Builder::new()
             .name("compass-loader-coordinator".into())
             .spawn(move || {
-                for (index, clips) in plan.batches.iter().enumerate().skip(cursor.batch) {
-                    if stop_flag.load(Ordering::Relaxed) {
-                        return;
+                let mut inflight: VecDeque<PendingBatch> = VecDeque::new();
+                let mut next = cursor.batch;
+                loop {
+                    while inflight.len() < BATCHES_IN_FLIGHT
+                        && next < plan.batches.len()
+                        && !stop_flag.load(Ordering::Relaxed)
+                    {
+                        inflight.push_back(submit(&shared, &tasks, &plan, next, &stop_flag));
+                        next += 1;
                     }
-                    let batch = shared
-                        .pool
-                        .install(|| assemble(&shared, cursor.epoch, index, clips));
+                    let Some(pending) = inflight.pop_front() else {
+                        return;
+                    };
+                    let batch = pending.finish(&shared, cursor.epoch, &plan);
                     let failed = batch.is_err();
-                    if tx.send(batch).is_err() || failed {
+                    if stop_flag.load(Ordering::Relaxed) || tx.send(batch).is_err() || failed {
                         return;
                     }
                 }
@@ -426,6 +515,11 @@ impl Drop for ClipLoader {
 
 // ------------------------------------------------------------------ batch assembly
 
+thread_local! {
+    /// Each worker thread reuses its read and decode buffers from frame to frame.
+    static SCRATCH: std::cell::RefCell<Scratch> = std::cell::RefCell::new(Scratch::default());
+}
+
 /// A clip to decode: a positive (its position in the batch) or one of its hard negatives.
 struct Item {
     clip: ClipRef,
@@ -435,7 +529,13 @@ struct Item {
 /// The decoded frames of one (item, frame): one planar frame per stream.
 type FrameResult = Result<Vec<PlanarFrame>>;
 
-fn load_frame(shared: &Shared, traj_pos: usize, stream_pos: usize, anchor_frame: usize, aug: &Augment) -> Result<PlanarFrame> {
+fn load_frame(
+    shared: &Shared,
+    traj_pos: usize,
+    stream_pos: usize,
+    anchor_frame: usize,
+    aug: &Augment,
+) -> Result<PlanarFrame> {
     let s = &shared.streams[stream_pos];
     let traj = &shared.dataset.trajectories[shared.trajectories[traj_pos]];
     let stream = &traj.streams[&s.name];
@@ -451,8 +551,12 @@ fn load_frame(shared: &Shared, traj_pos: usize, stream_pos: usize, anchor_frame:
         Some(hit) => hit,
         None => {
             let path: PathBuf = stream.files.path(sample);
-            let frame = decode_file(&path)?;
-            let base = Arc::new(to_base(&path, &frame, s.kind, cfg)?);
+            let base = SCRATCH.with(|scratch| -> Result<PlanarFrame> {
+                let mut scratch = scratch.borrow_mut();
+                let frame = decode_file_into(&path, &mut scratch)?;
+                to_base(&path, &frame, s.kind, cfg)
+            })?;
+            let base = Arc::new(base);
             if let Some(c) = &shared.cache {
                 c.insert(key, base.clone());
             }
@@ -462,14 +566,28 @@ fn load_frame(shared: &Shared, traj_pos: usize, stream_pos: usize, anchor_frame:
     Ok(augment(&base, s.kind, aug, cfg))
 }
 
-fn assemble(shared: &Shared, epoch: u64, index: usize, planned: &[crate::sample::PlannedClip]) -> Result<Batch> {
+/// A batch whose frame tasks are queued: its items and where their results arrive.
+struct PendingBatch {
+    index: usize,
+    items: Arc<Vec<Item>>,
+    results: Receiver<(usize, FrameResult)>,
+    tasks: usize,
+}
+
+/// Queues the frame tasks of batch `index`: positives first, then the negatives of clip b at
+/// `B + b * K + k`, each frame of each item one task.
+fn submit(
+    shared: &Arc<Shared>,
+    queue: &Sender<Task>,
+    plan: &Arc<crate::sample::EpochPlan>,
+    index: usize,
+    stop: &Arc<AtomicBool>,
+) -> PendingBatch {
     let cfg = &shared.config;
     let spec = cfg.sample.clip;
-    let (n_blocks, sl) = (spec.num_blocks, spec.block_len);
+    let per_item = spec.frames_per_clip();
+    let planned = &plan.batches[index];
     let k_neg = cfg.sample.hard_negatives;
-    let per_item = n_blocks * sl;
-
-    // Items: positives first, then the negatives of clip b at B + b * K + k.
     let mut items: Vec<Item> = Vec::with_capacity(planned.len() * (1 + k_neg));
     for p in planned {
         let aug = draw_augment(&mut Rng::new(p.key), &cfg.transform);
@@ -477,22 +595,102 @@ fn assemble(shared: &Shared, epoch: u64, index: usize, planned: &[crate::sample:
     }
     for p in planned {
         for (k, neg) in p.negatives.iter().enumerate() {
-            let aug = draw_augment(&mut Rng::new(crate::sample::key(&[p.key, 1 + k as u64])), &cfg.transform);
+            let aug = draw_augment(
+                &mut Rng::new(crate::sample::key(&[p.key, 1 + k as u64])),
+                &cfg.transform,
+            );
             items.push(Item { clip: *neg, aug });
         }
     }
-
-    let results: Vec<FrameResult> = (0..items.len() * per_item)
-        .into_par_iter()
-        .map(|task| {
+    let items = Arc::new(items);
+    let tasks = items.len() * per_item;
+    let (result_tx, results) = bounded(tasks);
+    for task in 0..tasks {
+        let (shared, items, result_tx) = (shared.clone(), items.clone(), result_tx.clone());
+        let stop = stop.clone();
+        let job: Task = Box::new(move || {
+            if stop.load(Ordering::Relaxed) {
+                // The epoch was stopped: nobody waits for this frame.
+                return;
+            }
             let item = &items[task / per_item];
             let j = task % per_item;
-            let frame = spec.frame(item.clip.start as usize, j / sl, j % sl);
-            (0..shared.streams.len())
-                .map(|s| load_frame(shared, item.clip.traj as usize, s, frame, &item.aug))
-                .collect()
-        })
-        .collect();
+            let frame = spec.frame(
+                item.clip.start as usize,
+                j / spec.block_len,
+                j % spec.block_len,
+            );
+            let result = catch_unwind(AssertUnwindSafe(|| {
+                (0..shared.streams.len())
+                    .map(|s| load_frame(&shared, item.clip.traj as usize, s, frame, &item.aug))
+                    .collect::<Result<Vec<_>>>()
+            }))
+            .unwrap_or_else(|_| {
+                Err(LoaderError::config(
+                    "internal error: a loader worker panicked",
+                ))
+            });
+            let _ = result_tx.send((task, result));
+        });
+        if queue.send(job).is_err() {
+            break;
+        }
+    }
+    PendingBatch {
+        index,
+        items,
+        results,
+        tasks,
+    }
+}
+
+impl PendingBatch {
+    /// Waits for every frame of the batch and assembles it.
+    fn finish(self, shared: &Shared, epoch: u64, plan: &crate::sample::EpochPlan) -> Result<Batch> {
+        let mut slots: Vec<Option<FrameResult>> = (0..self.tasks).map(|_| None).collect();
+        for _ in 0..self.tasks {
+            match self.results.recv() {
+                Ok((task, result)) => slots[task] = Some(result),
+                Err(_) => {
+                    return Err(LoaderError::config(
+                        "internal error: a loader worker stopped",
+                    ))
+                }
+            }
+        }
+        let results: Vec<FrameResult> = slots
+            .into_iter()
+            .map(|r| {
+                r.unwrap_or_else(|| {
+                    Err(LoaderError::config("internal error: a frame task was lost"))
+                })
+            })
+            .collect();
+        assemble(
+            shared,
+            epoch,
+            self.index,
+            &plan.batches[self.index],
+            &self.items,
+            results,
+        )
+    }
+}
+
+/// Assembles a batch from the decoded frames of its items (`results[item * per_item + j]`).
+fn assemble(
+    shared: &Shared,
+    epoch: u64,
+    index: usize,
+    planned: &[crate::sample::PlannedClip],
+    items: &[Item],
+    results: Vec<FrameResult>,
+) -> Result<Batch> {
+    let cfg = &shared.config;
+    let spec = cfg.sample.clip;
+    let (n_blocks, sl) = (spec.num_blocks, spec.block_len);
+    let k_neg = cfg.sample.hard_negatives;
+    let per_item = n_blocks * sl;
 
     // Which positives survive: under `skip`, a clip with any failed frame (its own or one of
     // its negatives') is left out.
@@ -502,7 +700,11 @@ fn assemble(shared: &Shared, epoch: u64, index: usize, planned: &[crate::sample:
     for (task, r) in results.iter().enumerate() {
         if let Err(e) = r {
             let item = task / per_item;
-            let owner = if item < b_in { item } else { (item - b_in) / k_neg.max(1) };
+            let owner = if item < b_in {
+                item
+            } else {
+                (item - b_in) / k_neg.max(1)
+            };
             keep[owner] = false;
             if first_error.is_none() {
                 first_error = Some((task, e.to_string()));
@@ -583,10 +785,20 @@ fn assemble(shared: &Shared, epoch: u64, index: usize, planned: &[crate::sample:
             }
         };
         let data = fill(b, &|slot| kept[slot]);
-        arrays.push(NamedArray { name: stream.name.clone(), shape: shape_pos, data });
+        arrays.push(NamedArray {
+            name: stream.name.clone(),
+            shape: shape_pos,
+            data,
+        });
         if k_neg > 0 {
-            let data = fill(b * k_neg, &|slot| b_in + kept[slot / k_neg] * k_neg + slot % k_neg);
-            arrays.push(NamedArray { name: format!("neg_{}", stream.name), shape: shape_neg, data });
+            let data = fill(b * k_neg, &|slot| {
+                b_in + kept[slot / k_neg] * k_neg + slot % k_neg
+            });
+            arrays.push(NamedArray {
+                name: format!("neg_{}", stream.name),
+                shape: shape_neg,
+                data,
+            });
         }
     }
 
@@ -633,13 +845,41 @@ fn assemble(shared: &Shared, epoch: u64, index: usize, planned: &[crate::sample:
         }
     }
     let meta_shape = vec![b, n_blocks, sl];
-    arrays.push(NamedArray { name: "traj_index".into(), shape: vec![b], data: ArrayData::I64(traj_index) });
-    arrays.push(NamedArray { name: "frames".into(), shape: meta_shape.clone(), data: ArrayData::I64(frames) });
-    arrays.push(NamedArray { name: "timestamps".into(), shape: meta_shape.clone(), data: ArrayData::F64(times) });
-    arrays.push(NamedArray { name: "poses".into(), shape: vec![b, n_blocks, sl, 7], data: ArrayData::F64(poses) });
-    arrays.push(NamedArray { name: "intrinsics".into(), shape: vec![b, 4], data: ArrayData::F64(intrinsics) });
-    arrays.push(NamedArray { name: "flipped".into(), shape: vec![b], data: ArrayData::Bool(flipped) });
-    arrays.push(NamedArray { name: "same_moment".into(), shape: vec![b, b], data: ArrayData::Bool(mask) });
+    arrays.push(NamedArray {
+        name: "traj_index".into(),
+        shape: vec![b],
+        data: ArrayData::I64(traj_index),
+    });
+    arrays.push(NamedArray {
+        name: "frames".into(),
+        shape: meta_shape.clone(),
+        data: ArrayData::I64(frames),
+    });
+    arrays.push(NamedArray {
+        name: "timestamps".into(),
+        shape: meta_shape.clone(),
+        data: ArrayData::F64(times),
+    });
+    arrays.push(NamedArray {
+        name: "poses".into(),
+        shape: vec![b, n_blocks, sl, 7],
+        data: ArrayData::F64(poses),
+    });
+    arrays.push(NamedArray {
+        name: "intrinsics".into(),
+        shape: vec![b, 4],
+        data: ArrayData::F64(intrinsics),
+    });
+    arrays.push(NamedArray {
+        name: "flipped".into(),
+        shape: vec![b],
+        data: ArrayData::Bool(flipped),
+    });
+    arrays.push(NamedArray {
+        name: "same_moment".into(),
+        shape: vec![b, b],
+        data: ArrayData::Bool(mask),
+    });
     if k_neg > 0 {
         let mut neg_frames = Vec::with_capacity(b * k_neg * per_item);
         for &slot in &kept {
@@ -688,7 +928,12 @@ mod tests {
             modalities: vec!["rgb".into(), "depth".into(), "flow".into()],
             anchor: None,
             sample: SampleConfig {
-                clip: ClipSpec { num_blocks: 3, block_len: 1, frame_stride: 1, start_step: 1 },
+                clip: ClipSpec {
+                    num_blocks: 3,
+                    block_len: 1,
+                    frame_stride: 1,
+                    start_step: 1,
+                },
                 batch_size: 3,
                 shuffle: true,
                 seed: 11,
@@ -728,7 +973,14 @@ mod tests {
         let (_dir, ds) = fixture();
         let mut one = ClipLoader::new(ds.clone(), config(1)).unwrap();
         let mut two = ClipLoader::new(ds.clone(), config(2)).unwrap();
-        let mut cached = ClipLoader::new(ds, LoaderConfig { cache_bytes: 1 << 30, ..config(2) }).unwrap();
+        let mut cached = ClipLoader::new(
+            ds,
+            LoaderConfig {
+                cache_bytes: 1 << 30,
+                ..config(2)
+            },
+        )
+        .unwrap();
         let (a, b) = (epoch(&mut one), epoch(&mut two));
         assert!(!a.is_empty());
         assert_eq!(a.len(), one.len());
@@ -771,7 +1023,9 @@ mod tests {
     #[test]
     fn broken_files_raise_or_are_skipped() {
         let (dir, ds) = fixture();
-        let bad = dir.path().join("env/Easy/P000/depth_left/000004_left_depth.npy");
+        let bad = dir
+            .path()
+            .join("env/Easy/P000/depth_left/000004_left_depth.npy");
         std::fs::write(&bad, b"not an npy").unwrap();
         let mut cfg = config(2);
         cfg.sample.shuffle = false;

@@ -100,7 +100,20 @@ mod tests {
     #[test]
     fn matrix_to_quaternion_about_z() {
         let a = std::f64::consts::FRAC_PI_2;
-        let m = [a.cos(), -a.sin(), 0.0, 1.0, a.sin(), a.cos(), 0.0, 2.0, 0.0, 0.0, 1.0, 3.0];
+        let m = [
+            a.cos(),
+            -a.sin(),
+            0.0,
+            1.0,
+            a.sin(),
+            a.cos(),
+            0.0,
+            2.0,
+            0.0,
+            0.0,
+            1.0,
+            3.0,
+        ];
         let p = Pose::from_matrix_3x4(&m).unwrap();
         let h = (0.5f64).sqrt();
         for (x, y) in p.q.iter().zip([0.0, 0.0, h, h]) {

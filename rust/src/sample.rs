@@ -50,9 +50,9 @@ fn mix(mut z: u64) -> u64 {
 
 /// A key for an RNG stream from a list of integers.
 pub fn key(parts: &[u64]) -> u64 {
-    parts
-        .iter()
-        .fold(0x5EED_C0DE_u64, |acc, &p| mix(acc ^ mix(p.wrapping_add(0x632B_E59B_D9B4_E019))))
+    parts.iter().fold(0x5EED_C0DE_u64, |acc, &p| {
+        mix(acc ^ mix(p.wrapping_add(0x632B_E59B_D9B4_E019)))
+    })
 }
 
 /// The shape of a clip in anchor frames.
@@ -173,7 +173,10 @@ pub fn candidates(aligned: &[AlignedTrajectory], cfg: &SampleConfig) -> Candidat
                 .all(|b| (0..spec.block_len).all(|k| al.frame_ok[spec.frame(s, b, k)]))
         };
         let all_valid: Vec<u32> = if cfg.hard_negatives > 0 && n >= span {
-            (0..=n - span).filter(|&s| valid(s)).map(|s| s as u32).collect()
+            (0..=n - span)
+                .filter(|&s| valid(s))
+                .map(|s| s as u32)
+                .collect()
         } else {
             Vec::new()
         };
@@ -380,9 +383,16 @@ mod tests {
 
     #[test]
     fn clip_frames_follow_blocks_and_stride() {
-        let spec = ClipSpec { num_blocks: 3, block_len: 2, frame_stride: 2, start_step: 0 };
+        let spec = ClipSpec {
+            num_blocks: 3,
+            block_len: 2,
+            frame_stride: 2,
+            start_step: 0,
+        };
         assert_eq!(spec.span(), 11);
-        let frames: Vec<_> = (0..3).flat_map(|n| (0..2).map(move |k| spec.frame(5, n, k))).collect();
+        let frames: Vec<_> = (0..3)
+            .flat_map(|n| (0..2).map(move |k| spec.frame(5, n, k)))
+            .collect();
         assert_eq!(frames, [5, 7, 9, 11, 13, 15]);
     }
 
@@ -390,7 +400,10 @@ mod tests {
     fn unaligned_clips_are_skipped_and_counted() {
         let c = candidates(&[aligned(16, &[5])], &config(2));
         // Tiles 0..4, 4..8 (holds frame 5), 8..12, 12..16.
-        assert_eq!(c.clips.iter().map(|c| c.start).collect::<Vec<_>>(), [0, 8, 12]);
+        assert_eq!(
+            c.clips.iter().map(|c| c.start).collect::<Vec<_>>(),
+            [0, 8, 12]
+        );
         assert_eq!(c.skipped_unaligned, 1);
     }
 
@@ -408,7 +421,11 @@ mod tests {
         let mut seen = HashSet::new();
         let mut lengths = Vec::new();
         for rank in 0..3 {
-            let cfg = SampleConfig { rank, world_size: 3, ..config(3) };
+            let cfg = SampleConfig {
+                rank,
+                world_size: 3,
+                ..config(3)
+            };
             let plan = plan_epoch(&c, &cfg, 0);
             lengths.push(plan.batches.len());
             for clip in plan.batches.iter().flatten() {
@@ -439,7 +456,9 @@ mod tests {
         cfg.allow_overlap = true;
         let plan = plan_epoch(&c, &cfg, 0);
         let any = plan.batches.iter().any(|b| {
-            b.iter().enumerate().any(|(i, x)| b[i + 1..].iter().any(|y| same_moment(x.clip, y.clip, span)))
+            b.iter()
+                .enumerate()
+                .any(|(i, x)| b[i + 1..].iter().any(|y| same_moment(x.clip, y.clip, span)))
         });
         assert!(any);
     }

@@ -15,7 +15,7 @@
 
 use std::path::Path;
 
-use crate::decode::{Frame, Pixels};
+use crate::decode::{FrameRef, PixelsRef};
 use crate::error::{LoaderError, Result};
 use crate::index::{Intrinsics, StreamKind};
 use crate::sample::Rng;
@@ -92,14 +92,18 @@ impl TransformConfig {
         }
         let (rlo, rhi) = self.crop_ratio;
         if !(0.0 < rlo && rlo <= rhi) {
-            return Err(LoaderError::config("crop_ratio must satisfy 0 < min <= max"));
+            return Err(LoaderError::config(
+                "crop_ratio must satisfy 0 < min <= max",
+            ));
         }
         if !(0.0..=1.0).contains(&self.hflip) {
             return Err(LoaderError::config("hflip is a probability in [0, 1]"));
         }
         let (b, c, s) = self.color_jitter;
         if [b, c, s].iter().any(|v| !(0.0..=1.0).contains(v)) {
-            return Err(LoaderError::config("color_jitter strengths must be in [0, 1]"));
+            return Err(LoaderError::config(
+                "color_jitter strengths must be in [0, 1]",
+            ));
         }
         Ok(())
     }
@@ -116,7 +120,10 @@ impl TransformConfig {
             return (h, w);
         }
         let f = 1.0 / self.crop_scale.0.sqrt();
-        ((h as f64 * f).ceil() as usize, (w as f64 * f).ceil() as usize)
+        (
+            (h as f64 * f).ceil() as usize,
+            (w as f64 * f).ceil() as usize,
+        )
     }
 }
 
@@ -280,33 +287,57 @@ struct Window<'a, T> {
 }
 
 /// Resamples the first `take` channels of a window to `dh x dw` planar float planes.
+///
+/// The vertical pass runs first: it is a weighted sum of whole source rows (contiguous, so it
+/// vectorises) and leaves only `dh` rows for the strided horizontal pass.
 fn filter<T: Copy + Into<f32>>(src: &Window<T>, take: usize, dh: usize, dw: usize) -> Vec<f32> {
     let tx = Taps::resample(src.width, dw);
     let ty = Taps::resample(src.height, dh);
-    // Horizontal pass: (take, source rows, dw).
-    let mut rows = vec![0f32; take * src.height * dw];
-    for y in 0..src.height {
-        let row = &src.data[((src.y0 + y) * src.row_width + src.x0) * src.channels..];
-        for (dx, (first, w)) in tx.iter().enumerate() {
-            for c in 0..take {
-                let mut acc = 0f32;
-                for (j, &wt) in w.iter().enumerate() {
-                    acc += wt * row[(first + j) * src.channels + c].into();
-                }
-                rows[(c * src.height + y) * dw + dx] = acc;
+    let row_len = src.width * src.channels;
+    ROWS.with(|rows| {
+        let mut rows = rows.borrow_mut();
+        rows.clear();
+        rows.resize(dh * row_len, 0.0);
+        filter_with(src, take, dh, dw, &tx, &ty, &mut rows)
+    })
+}
+
+thread_local! {
+    /// The intermediate rows of `filter`, reused: a fresh megabyte per frame costs page faults.
+    static ROWS: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+fn filter_with<T: Copy + Into<f32>>(
+    src: &Window<T>,
+    take: usize,
+    dh: usize,
+    dw: usize,
+    tx: &Taps,
+    ty: &Taps,
+    rows: &mut [f32],
+) -> Vec<f32> {
+    let row_len = src.width * src.channels;
+    for (acc, (first, w)) in rows.chunks_exact_mut(row_len).zip(ty.iter()) {
+        for (j, &wt) in w.iter().enumerate() {
+            let start = ((src.y0 + first + j) * src.row_width + src.x0) * src.channels;
+            let srow = &src.data[start..start + row_len];
+            for (a, &v) in acc.iter_mut().zip(srow) {
+                *a += wt * v.into();
             }
         }
     }
-    // Vertical pass, a weighted sum of whole rows.
     let mut out = vec![0f32; take * dh * dw];
-    for c in 0..take {
-        for (dy, (first, w)) in ty.iter().enumerate() {
-            let dst = &mut out[(c * dh + dy) * dw..(c * dh + dy + 1) * dw];
-            for (j, &wt) in w.iter().enumerate() {
-                let srow = &rows[(c * src.height + first + j) * dw..][..dw];
-                for (o, &s) in dst.iter_mut().zip(srow) {
-                    *o += wt * s;
-                }
+    let channels = src.channels;
+    for (dy, row) in rows.chunks_exact(row_len).enumerate() {
+        for (dx, (first, w)) in tx.iter().enumerate() {
+            let px = &row[first * channels..(first + w.len()) * channels];
+            for c in 0..take {
+                let acc: f32 = w
+                    .iter()
+                    .zip(px.chunks_exact(channels))
+                    .map(|(&wt, p)| wt * p[c])
+                    .sum();
+                out[(c * dh + dy) * dw + dx] = acc;
             }
         }
     }
@@ -383,7 +414,12 @@ fn whole<T>(data: &[T], height: usize, width: usize, channels: usize) -> Window<
 /// # Errors
 /// `Content` when the frame's dtype or channels do not suit the kind, or depth/flow hold NaN or
 /// inf while `check_finite` is on.
-pub fn to_base(path: &Path, frame: &Frame, kind: StreamKind, cfg: &TransformConfig) -> Result<PlanarFrame> {
+pub fn to_base(
+    path: &Path,
+    frame: &FrameRef<'_>,
+    kind: StreamKind,
+    cfg: &TransformConfig,
+) -> Result<PlanarFrame> {
     let (bh, bw) = cfg.base_size();
     let (h, w, c) = (frame.height, frame.width, frame.channels);
     if h == 0 || w == 0 || c == 0 {
@@ -408,10 +444,10 @@ pub fn to_base(path: &Path, frame: &Frame, kind: StreamKind, cfg: &TransformConf
     match kind {
         StreamKind::Image | StreamKind::Gray => {
             let take = if c >= 3 { 3 } else { 1 };
-            let (mut values, unit) = match &frame.pixels {
-                Pixels::U8(v) => (filter(&whole(v, h, w, c), take, bh, bw), 1.0),
-                Pixels::U16(v) => (filter(&whole(v, h, w, c), take, bh, bw), 1.0 / 257.0),
-                Pixels::F32(_) => return Err(wrong("uint8 or uint16 pixels")),
+            let (mut values, unit) = match frame.pixels {
+                PixelsRef::U8(v) => (filter(&whole(v, h, w, c), take, bh, bw), 1.0),
+                PixelsRef::U16(v) => (filter(&whole(v, h, w, c), take, bh, bw), 1.0 / 257.0),
+                PixelsRef::F32(_) => return Err(wrong("uint8 or uint16 pixels")),
             };
             if unit != 1.0 {
                 values.iter_mut().for_each(|v| *v *= unit);
@@ -428,13 +464,13 @@ pub fn to_base(path: &Path, frame: &Frame, kind: StreamKind, cfg: &TransformConf
         }
         StreamKind::Depth => {
             let converted: Vec<f32>;
-            let values: &[f32] = match &frame.pixels {
-                Pixels::F32(v) => v,
-                Pixels::U8(v) => {
+            let values: &[f32] = match frame.pixels {
+                PixelsRef::F32(v) => v,
+                PixelsRef::U8(v) => {
                     converted = v.iter().map(|&x| x as f32).collect();
                     &converted
                 }
-                Pixels::U16(v) => {
+                PixelsRef::U16(v) => {
                     converted = v.iter().map(|&x| x as f32).collect();
                     &converted
                 }
@@ -442,7 +478,7 @@ pub fn to_base(path: &Path, frame: &Frame, kind: StreamKind, cfg: &TransformConf
             depth_base(path, values, h, w, c, cfg)
         }
         StreamKind::Flow => {
-            let Pixels::F32(v) = &frame.pixels else {
+            let PixelsRef::F32(v) = frame.pixels else {
                 return Err(wrong("float32 or float16 values"));
             };
             if c < 2 {
@@ -462,7 +498,7 @@ pub fn to_base(path: &Path, frame: &Frame, kind: StreamKind, cfg: &TransformConf
             Ok(planar(2, Planes::F32(values)))
         }
         StreamKind::Mask | StreamKind::Seg => {
-            let Pixels::U8(v) = &frame.pixels else {
+            let PixelsRef::U8(v) = frame.pixels else {
                 return Err(wrong("uint8 values"));
             };
             Ok(planar(1, Planes::U8(nearest(&whole(v, h, w, c), bh, bw))))
@@ -471,6 +507,14 @@ pub fn to_base(path: &Path, frame: &Frame, kind: StreamKind, cfg: &TransformConf
 }
 
 fn check_finite(path: &Path, values: &[f32], channels: usize, take: usize) -> Result<()> {
+    // Fast path: a branch-free scan per chunk vectorises; only a failure pays for the precise
+    // search.
+    if values
+        .chunks(4096)
+        .all(|c| c.iter().fold(true, |ok, v| ok & v.is_finite()))
+    {
+        return Ok(());
+    }
     let bad = values
         .chunks_exact(channels)
         .position(|px| px[..take].iter().any(|v| !v.is_finite()));
@@ -522,12 +566,29 @@ fn scale_depth(values: &mut [f32], cfg: &TransformConfig) {
 // ------------------------------------------------------------------ stage 2
 
 /// The crop window `(y0, x0, h, w)` of one plane of width `row_width`.
-fn window_of<T>(plane: &[T], row_width: usize, (y0, x0, height, width): (usize, usize, usize, usize)) -> Window<'_, T> {
-    Window { data: plane, row_width, channels: 1, y0, x0, height, width }
+fn window_of<T>(
+    plane: &[T],
+    row_width: usize,
+    (y0, x0, height, width): (usize, usize, usize, usize),
+) -> Window<'_, T> {
+    Window {
+        data: plane,
+        row_width,
+        channels: 1,
+        y0,
+        x0,
+        height,
+        width,
+    }
 }
 
 /// Stage 2: crop, resize to the output size, flip and jitter one base frame of `kind`.
-pub fn augment(base: &PlanarFrame, kind: StreamKind, aug: &Augment, cfg: &TransformConfig) -> PlanarFrame {
+pub fn augment(
+    base: &PlanarFrame,
+    kind: StreamKind,
+    aug: &Augment,
+    cfg: &TransformConfig,
+) -> PlanarFrame {
     let (oh, ow) = cfg.size;
     let (y0, x0, ch, cw) = aug.crop;
     let identity = (y0, x0, ch, cw) == (0, 0, base.height, base.width) && (ch, cw) == (oh, ow);
@@ -626,6 +687,7 @@ fn jitter(v: &mut [u8], channels: usize, (b, c, s): (f32, f32, f32)) {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::decode::{Frame, Pixels};
 
     fn frame_f32(h: usize, w: usize, c: usize, f: impl Fn(usize, usize, usize) -> f32) -> Frame {
         let mut v = Vec::new();
@@ -636,18 +698,37 @@ mod tests {
                 }
             }
         }
-        Frame { height: h, width: w, channels: c, pixels: Pixels::F32(v) }
+        Frame {
+            height: h,
+            width: w,
+            channels: c,
+            pixels: Pixels::F32(v),
+        }
     }
 
     fn cfg(h: usize, w: usize) -> TransformConfig {
-        TransformConfig { size: (h, w), ..Default::default() }
+        TransformConfig {
+            size: (h, w),
+            ..Default::default()
+        }
     }
 
     #[test]
     fn area_downscale_averages_blocks() {
         let v: Vec<u8> = (0..16).map(|i| (i * 10) as u8).collect();
-        let f = Frame { height: 4, width: 4, channels: 1, pixels: Pixels::U8(v) };
-        let out = to_base(Path::new("a.png"), &f, StreamKind::Gray, &cfg(2, 2)).unwrap();
+        let f = Frame {
+            height: 4,
+            width: 4,
+            channels: 1,
+            pixels: Pixels::U8(v),
+        };
+        let out = to_base(
+            Path::new("a.png"),
+            &f.as_ref(),
+            StreamKind::Gray,
+            &cfg(2, 2),
+        )
+        .unwrap();
         // Means of 2x2 blocks: (0,10,40,50) -> 25, (20,30,60,70) -> 45, ...
         assert_eq!(out.data, Planes::U8(vec![25, 45, 105, 125]));
     }
@@ -655,7 +736,13 @@ mod tests {
     #[test]
     fn flow_vectors_scale_per_axis() {
         let f = frame_f32(8, 16, 2, |_, _, c| if c == 0 { 4.0 } else { 2.0 });
-        let out = to_base(Path::new("f.npy"), &f, StreamKind::Flow, &cfg(4, 4)).unwrap();
+        let out = to_base(
+            Path::new("f.npy"),
+            &f.as_ref(),
+            StreamKind::Flow,
+            &cfg(4, 4),
+        )
+        .unwrap();
         let Planes::F32(v) = out.data else { panic!() };
         // Width shrinks 4x, height 2x.
         assert!(v[..16].iter().all(|&u| (u - 1.0).abs() < 1e-6));
@@ -665,7 +752,13 @@ mod tests {
     #[test]
     fn flip_negates_u_and_mirrors() {
         let f = frame_f32(2, 4, 2, |_, x, c| if c == 0 { x as f32 } else { 7.0 });
-        let mut out = to_base(Path::new("f.npy"), &f, StreamKind::Flow, &cfg(2, 4)).unwrap();
+        let mut out = to_base(
+            Path::new("f.npy"),
+            &f.as_ref(),
+            StreamKind::Flow,
+            &cfg(2, 4),
+        )
+        .unwrap();
         flip_horizontal(&mut out, StreamKind::Flow);
         let Planes::F32(v) = out.data else { panic!() };
         assert_eq!(&v[..4], &[-3.0, -2.0, -1.0, -0.0]);
@@ -678,10 +771,12 @@ mod tests {
         // source columns 0 and 1.
         let f = frame_f32(2, 6, 1, |_, x, _| if x < 1 { 10000.0 } else { 2.0 });
         let mut c = cfg(1, 4);
-        let near = to_base(Path::new("d.npy"), &f, StreamKind::Depth, &c).unwrap();
+        let near = to_base(Path::new("d.npy"), &f.as_ref(), StreamKind::Depth, &c).unwrap();
         c.depth_mode = DepthMode::Min;
-        let min = to_base(Path::new("d.npy"), &f, StreamKind::Depth, &c).unwrap();
-        let (Planes::F32(a), Planes::F32(b)) = (near.data, min.data) else { panic!() };
+        let min = to_base(Path::new("d.npy"), &f.as_ref(), StreamKind::Depth, &c).unwrap();
+        let (Planes::F32(a), Planes::F32(b)) = (near.data, min.data) else {
+            panic!()
+        };
         // Every value is a real surface (no blend of 10000 and 2).
         assert!(a.iter().chain(&b).all(|&d| d == 2.0 || d == 10000.0));
         assert_eq!(a[0], 10000.0);
@@ -690,8 +785,19 @@ mod tests {
 
     #[test]
     fn non_finite_depth_is_refused() {
-        let f = frame_f32(2, 2, 1, |y, x, _| if y == 1 && x == 1 { f32::NAN } else { 1.0 });
-        let err = to_base(Path::new("d.npy"), &f, StreamKind::Depth, &cfg(2, 2)).unwrap_err();
+        let f = frame_f32(
+            2,
+            2,
+            1,
+            |y, x, _| if y == 1 && x == 1 { f32::NAN } else { 1.0 },
+        );
+        let err = to_base(
+            Path::new("d.npy"),
+            &f.as_ref(),
+            StreamKind::Depth,
+            &cfg(2, 2),
+        )
+        .unwrap_err();
         assert!(err.to_string().contains("NaN or inf"));
     }
 
@@ -701,13 +807,22 @@ mod tests {
         c.crop_scale = (0.25, 0.25);
         c.crop_ratio = (1.0, 1.0);
         assert_eq!(c.base_size(), (8, 8));
-        let aug = Augment { crop: (2, 4, 4, 4), flip: false, jitter: None };
+        let aug = Augment {
+            crop: (2, 4, 4, 4),
+            flip: false,
+            jitter: None,
+        };
         let f = frame_f32(8, 8, 2, |_, x, ch| if ch == 0 { x as f32 } else { 0.0 });
-        let base = to_base(Path::new("f.npy"), &f, StreamKind::Flow, &c).unwrap();
+        let base = to_base(Path::new("f.npy"), &f.as_ref(), StreamKind::Flow, &c).unwrap();
         let out = augment(&base, StreamKind::Flow, &aug, &c);
         let Planes::F32(v) = out.data else { panic!() };
         assert_eq!(&v[..4], &[4.0, 5.0, 6.0, 7.0]);
-        let k = Intrinsics { fx: 4.0, fy: 4.0, cx: 4.0, cy: 4.0 };
+        let k = Intrinsics {
+            fx: 4.0,
+            fy: 4.0,
+            cx: 4.0,
+            cy: 4.0,
+        };
         let o = output_intrinsics(&k, (8, 8), &aug, &c);
         assert_eq!((o.fx, o.cx, o.cy), (4.0, 0.0, 2.0));
     }
@@ -715,7 +830,12 @@ mod tests {
     #[test]
     fn identity_augment_is_a_copy() {
         let c = cfg(2, 2);
-        let base = PlanarFrame { channels: 3, height: 2, width: 2, data: Planes::U8((0..12).collect()) };
+        let base = PlanarFrame {
+            channels: 3,
+            height: 2,
+            width: 2,
+            data: Planes::U8((0..12).collect()),
+        };
         let aug = draw_augment(&mut Rng::new(1), &c);
         assert_eq!(augment(&base, StreamKind::Image, &aug, &c), base);
     }

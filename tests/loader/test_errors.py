@@ -131,10 +131,10 @@ def test_unknown_layout(tmp_path: Path) -> None:
 def test_unreadable_file(tartanair_copy: Path) -> None:
     # A folder where a frame should be: reading fails with an OS error (not "missing"), which
     # works the same for root, whom permissions would not stop.
-    path = tartanair_copy / P0 / "image_left/000000_left.png"
+    path = tartanair_copy / P0 / "image_left/000001_left.png"
     path.unlink()
     path.mkdir()
-    check(first_error(tartanair_copy, ["rgb"]), LoaderIOError, OSError, "000000_left.png")
+    check(first_error(tartanair_copy, ["rgb"]), LoaderIOError, OSError, "000001_left.png")
 
 
 def test_skip_mode_counts_and_reports(tartanair_copy: Path) -> None:

@@ -9,8 +9,8 @@ use std::sync::Arc;
 
 use super::text::{read_kitti_poses, read_kitti_projection, read_times};
 use super::{
-    probe_trajectory_size, list_dirs, list_files, nominal_times, numbered, FileList, IndexOptions, Intrinsics, Stream,
-    StreamKind, Trajectory,
+    list_dirs, list_files, nominal_times, numbered, probe_trajectory_size, FileList, IndexOptions,
+    Intrinsics, Stream, StreamKind, Trajectory,
 };
 use crate::error::{LoaderError, Result};
 
@@ -27,7 +27,10 @@ const STREAMS: &[(&str, &str, &str, StreamKind, bool)] = &[
 /// Indexes every KITTI sequence below `root` that the filters keep.
 pub fn index(root: &Path, options: &IndexOptions) -> Result<Vec<Trajectory>> {
     let (sequences, poses_dir) = if root.file_name().is_some_and(|n| n == "sequences") {
-        (root.to_path_buf(), root.parent().unwrap_or(root).join("poses"))
+        (
+            root.to_path_buf(),
+            root.parent().unwrap_or(root).join("poses"),
+        )
     } else {
         (root.join("sequences"), root.join("poses"))
     };
@@ -85,7 +88,11 @@ fn index_sequence(
             }
         };
         let times: Arc<[f64]> = match &clock {
-            Some(_) => numbers.iter().map(|&n| at(n)).collect::<Result<Vec<_>>>()?.into(),
+            Some(_) => numbers
+                .iter()
+                .map(|&n| at(n))
+                .collect::<Result<Vec<_>>>()?
+                .into(),
             None => nominal_times(&numbers, options.rate),
         };
         let end_times = if pair {
@@ -183,7 +190,9 @@ mod tests {
         for i in 0..3 {
             write_png(&seq.join(format!("image_2/{i:06}.png")), 6, 4, i as u8);
         }
-        write_f32_npy(&seq.join("flow/000000_000001_flow.npy"), &[4, 6, 2], |_| 0.5);
+        write_f32_npy(&seq.join("flow/000000_000001_flow.npy"), &[4, 6, 2], |_| {
+            0.5
+        });
         fs::write(seq.join("times.txt"), "0.0\n0.1036\n0.2072\n").unwrap();
         fs::write(
             seq.join("calib.txt"),

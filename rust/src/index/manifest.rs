@@ -9,7 +9,9 @@ use std::sync::Arc;
 use serde::Deserialize;
 
 use super::text::read_text;
-use super::{probe_trajectory_size, FileList, IndexOptions, Intrinsics, Stream, StreamKind, Trajectory};
+use super::{
+    probe_trajectory_size, FileList, IndexOptions, Intrinsics, Stream, StreamKind, Trajectory,
+};
 use crate::error::{LoaderError, Result};
 use crate::pose::{normalize, Pose};
 
@@ -87,7 +89,10 @@ pub fn index(root: &Path, options: &IndexOptions) -> Result<Vec<Trajectory>> {
     if manifest.version != 1 {
         return Err(LoaderError::layout(
             &path,
-            format!("unsupported manifest version {} (expected 1)", manifest.version),
+            format!(
+                "unsupported manifest version {} (expected 1)",
+                manifest.version
+            ),
         ));
     }
     let mut trajectories = Vec::new();
@@ -111,10 +116,14 @@ pub fn index(root: &Path, options: &IndexOptions) -> Result<Vec<Trajectory>> {
 
 fn check_increasing(path: &Path, what: &str, times: &[f64]) -> Result<()> {
     for (i, w) in times.windows(2).enumerate() {
-        if w[1] <= w[0] || w[0].is_nan() || w[1].is_nan() || !w[0].is_finite() || !w[1].is_finite() {
+        if w[1] <= w[0] || w[0].is_nan() || w[1].is_nan() || !w[0].is_finite() || !w[1].is_finite()
+        {
             return Err(LoaderError::layout(
                 path,
-                format!("{what}: timestamps must be finite and increasing (index {})", i + 1),
+                format!(
+                    "{what}: timestamps must be finite and increasing (index {})",
+                    i + 1
+                ),
             ));
         }
     }
@@ -136,13 +145,20 @@ fn build(
         let kind = StreamKind::parse(&s.kind).ok_or_else(|| {
             LoaderError::layout(
                 path,
-                format!("{what}: unknown kind {:?} (image, gray, depth, flow, mask, seg)", s.kind),
+                format!(
+                    "{what}: unknown kind {:?} (image, gray, depth, flow, mask, seg)",
+                    s.kind
+                ),
             )
         })?;
         if s.files.len() != s.timestamps.len() {
             return Err(LoaderError::layout(
                 path,
-                format!("{what}: {} files but {} timestamps", s.files.len(), s.timestamps.len()),
+                format!(
+                    "{what}: {} files but {} timestamps",
+                    s.files.len(),
+                    s.timestamps.len()
+                ),
             ));
         }
         check_increasing(path, &what, &s.timestamps)?;
@@ -150,10 +166,18 @@ fn build(
             if ends.len() != s.timestamps.len() {
                 return Err(LoaderError::layout(
                     path,
-                    format!("{what}: {} end_timestamps for {} files", ends.len(), s.files.len()),
+                    format!(
+                        "{what}: {} end_timestamps for {} files",
+                        ends.len(),
+                        s.files.len()
+                    ),
                 ));
             }
-            if ends.iter().zip(&s.timestamps).any(|(e, s)| e <= s || e.is_nan()) {
+            if ends
+                .iter()
+                .zip(&s.timestamps)
+                .any(|(e, s)| e <= s || e.is_nan())
+            {
                 return Err(LoaderError::layout(
                     path,
                     format!("{what}: each end_timestamp must come after its timestamp"),
@@ -162,7 +186,9 @@ fn build(
         } else if kind == StreamKind::Flow {
             return Err(LoaderError::layout(
                 path,
-                format!("{what}: a flow stream needs end_timestamps (the time each flow field ends)"),
+                format!(
+                    "{what}: a flow stream needs end_timestamps (the time each flow field ends)"
+                ),
             ));
         }
         let files = s.files.iter().map(|f| base.join(f)).collect();
@@ -182,7 +208,11 @@ fn build(
             if p.values.len() != p.timestamps.len() {
                 return Err(LoaderError::layout(
                     path,
-                    format!("{what}: {} values for {} timestamps", p.values.len(), p.timestamps.len()),
+                    format!(
+                        "{what}: {} values for {} timestamps",
+                        p.values.len(),
+                        p.timestamps.len()
+                    ),
                 ));
             }
             check_increasing(path, &what, &p.timestamps)?;
@@ -190,8 +220,9 @@ fn build(
                 .values
                 .iter()
                 .map(|v| {
-                    let q = normalize([v[3], v[4], v[5], v[6]])
-                        .ok_or_else(|| LoaderError::layout(path, format!("{what}: zero quaternion")))?;
+                    let q = normalize([v[3], v[4], v[5], v[6]]).ok_or_else(|| {
+                        LoaderError::layout(path, format!("{what}: zero quaternion"))
+                    })?;
                     Ok(Pose {
                         t: [v[0], v[1], v[2]],
                         q,
@@ -264,10 +295,19 @@ mod tests {
         let path = dir.path().join("m.json");
         fs::write(&path, MANIFEST.replace("[0.0, 0.1]}", "[0.1, 0.0]}")).unwrap();
         let err = Dataset::open(&path, &IndexOptions::default()).unwrap_err();
-        assert!(err.to_string().contains("m.json") && err.to_string().contains("increasing"), "{err}");
+        assert!(
+            err.to_string().contains("m.json") && err.to_string().contains("increasing"),
+            "{err}"
+        );
         fs::write(&path, MANIFEST.replace(", \"end_timestamps\": [0.1]", "")).unwrap();
-        assert!(Dataset::open(&path, &IndexOptions::default()).unwrap_err().to_string().contains("end_timestamps"));
+        assert!(Dataset::open(&path, &IndexOptions::default())
+            .unwrap_err()
+            .to_string()
+            .contains("end_timestamps"));
         fs::write(&path, "{\"trajectories\": [}").unwrap();
-        assert!(Dataset::open(&path, &IndexOptions::default()).unwrap_err().to_string().contains("m.json:1"));
+        assert!(Dataset::open(&path, &IndexOptions::default())
+            .unwrap_err()
+            .to_string()
+            .contains("m.json:1"));
     }
 }

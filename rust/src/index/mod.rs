@@ -166,10 +166,16 @@ pub struct Trajectory {
 
 /// The stored size of a trajectory's frames: the header of the first file of its first image
 /// stream (`rgb`, then any image, depth or flow stream).
-pub(crate) fn probe_trajectory_size(streams: &BTreeMap<String, Stream>) -> Result<Option<(usize, usize)>> {
+pub(crate) fn probe_trajectory_size(
+    streams: &BTreeMap<String, Stream>,
+) -> Result<Option<(usize, usize)>> {
     let preferred = streams
         .get("rgb")
-        .or_else(|| streams.values().find(|s| matches!(s.kind, StreamKind::Image | StreamKind::Gray)))
+        .or_else(|| {
+            streams
+                .values()
+                .find(|s| matches!(s.kind, StreamKind::Image | StreamKind::Gray))
+        })
         .or_else(|| streams.values().next());
     match preferred {
         Some(s) if !s.files.is_empty() => Ok(Some(crate::decode::probe_size(&s.files.path(0))?)),
@@ -450,18 +456,33 @@ pub(crate) mod testutil {
     pub fn write_tartanair_trajectory(dir: &Path, n: usize, w: usize, h: usize) {
         let mut poses = String::new();
         for i in 0..n {
-            write_png(&dir.join(format!("image_left/{i:06}_left.png")), w as u32, h as u32, i as u8);
-            write_f32_npy(&dir.join(format!("depth_left/{i:06}_left_depth.npy")), &[h, w], |p| {
-                1.0 + (p % 7) as f32 + i as f32
-            });
-            write_u8_npy(&dir.join(format!("seg_left/{i:06}_left_seg.npy")), &[h, w], i as u8);
+            write_png(
+                &dir.join(format!("image_left/{i:06}_left.png")),
+                w as u32,
+                h as u32,
+                i as u8,
+            );
+            write_f32_npy(
+                &dir.join(format!("depth_left/{i:06}_left_depth.npy")),
+                &[h, w],
+                |p| 1.0 + (p % 7) as f32 + i as f32,
+            );
+            write_u8_npy(
+                &dir.join(format!("seg_left/{i:06}_left_seg.npy")),
+                &[h, w],
+                i as u8,
+            );
             if i + 1 < n {
                 write_f32_npy(
                     &dir.join(format!("flow/{i:06}_{:06}_flow.npy", i + 1)),
                     &[h, w, 2],
                     |p| if p % 2 == 0 { 1.0 + i as f32 } else { -0.5 },
                 );
-                write_u8_npy(&dir.join(format!("flow/{i:06}_{:06}_mask.npy", i + 1)), &[h, w], 0);
+                write_u8_npy(
+                    &dir.join(format!("flow/{i:06}_{:06}_mask.npy", i + 1)),
+                    &[h, w],
+                    0,
+                );
             }
             poses.push_str(&format!("{} 0 0 0 0 0 1\n", i as f64 * 0.5));
         }

@@ -9,21 +9,45 @@ use std::sync::Arc;
 
 use super::text::read_tartanair_poses;
 use super::{
-    probe_trajectory_size, list_dirs, list_files, nominal_times, numbered, FileList, IndexOptions, Intrinsics, Stream,
-    StreamKind, Trajectory,
+    list_dirs, list_files, nominal_times, numbered, probe_trajectory_size, FileList, IndexOptions,
+    Intrinsics, Stream, StreamKind, Trajectory,
 };
 use crate::error::{LoaderError, Result};
 
 /// (stream name, folder, file suffix, kind, pairwise file name)
 const STREAMS: &[(&str, &str, &str, StreamKind, bool)] = &[
     ("rgb", "image_left", "_left.png", StreamKind::Image, false),
-    ("depth", "depth_left", "_left_depth.npy", StreamKind::Depth, false),
+    (
+        "depth",
+        "depth_left",
+        "_left_depth.npy",
+        StreamKind::Depth,
+        false,
+    ),
     ("seg", "seg_left", "_left_seg.npy", StreamKind::Seg, false),
     ("flow", "flow", "_flow.npy", StreamKind::Flow, true),
     ("flow_mask", "flow", "_mask.npy", StreamKind::Mask, true),
-    ("rgb_right", "image_right", "_right.png", StreamKind::Image, false),
-    ("depth_right", "depth_right", "_right_depth.npy", StreamKind::Depth, false),
-    ("seg_right", "seg_right", "_right_seg.npy", StreamKind::Seg, false),
+    (
+        "rgb_right",
+        "image_right",
+        "_right.png",
+        StreamKind::Image,
+        false,
+    ),
+    (
+        "depth_right",
+        "depth_right",
+        "_right_depth.npy",
+        StreamKind::Depth,
+        false,
+    ),
+    (
+        "seg_right",
+        "seg_right",
+        "_right_seg.npy",
+        StreamKind::Seg,
+        false,
+    ),
 ];
 
 /// TartanAir's camera (fx = fy = 320, cx = 320, cy = 240 at 640x480, a 90 degree field of
@@ -57,7 +81,10 @@ pub fn looks_like(root: &Path) -> bool {
         is_difficulty(name)
             || is_trajectory_dir(path)
             || list_dirs(path)
-                .map(|sub| sub.iter().any(|(n, p)| is_difficulty(n) || p.join(n).is_dir()))
+                .map(|sub| {
+                    sub.iter()
+                        .any(|(n, p)| is_difficulty(n) || p.join(n).is_dir())
+                })
                 .unwrap_or(false)
     })
 }
@@ -278,13 +305,17 @@ mod tests {
         let ds = Dataset::open(dir.path(), &IndexOptions::default()).unwrap();
         assert_eq!(ds.layout, Layout::TartanAir);
         let ids: Vec<_> = ds.trajectories.iter().map(|t| t.id.as_str()).collect();
-        assert_eq!(ids, ["ocean/Easy/P002", "office/Easy/P000", "office/Hard/P001"]);
+        assert_eq!(
+            ids,
+            ["ocean/Easy/P002", "office/Easy/P000", "office/Hard/P001"]
+        );
         let t = &ds.trajectories[2];
         assert_eq!(t.streams["rgb"].files.len(), 4);
         assert_eq!(t.streams["flow"].files.len(), 3);
         assert_eq!(
             t.streams["flow"].files.path(1),
-            dir.path().join("office/Hard/P001/flow/000001_000002_flow.npy")
+            dir.path()
+                .join("office/Hard/P001/flow/000001_000002_flow.npy")
         );
         assert_eq!(t.streams["flow"].end_times.as_ref().unwrap()[1], 0.2);
         assert_eq!(t.poses.len(), 4);
@@ -304,9 +335,16 @@ mod tests {
             trajectories: vec!["P000".into()],
             ..Default::default()
         };
-        assert_eq!(Dataset::open(dir.path(), &one).unwrap().trajectories.len(), 1);
+        assert_eq!(
+            Dataset::open(dir.path(), &one).unwrap().trajectories.len(),
+            1
+        );
         // A trajectory folder as the root.
-        let ds = Dataset::open(&dir.path().join("office/Easy/P000"), &IndexOptions::default()).unwrap();
+        let ds = Dataset::open(
+            &dir.path().join("office/Easy/P000"),
+            &IndexOptions::default(),
+        )
+        .unwrap();
         assert_eq!(ds.trajectories[0].id, "office/Easy/P000");
     }
 

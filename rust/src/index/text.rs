@@ -25,7 +25,11 @@ fn float_rows(path: &Path, text: &str) -> Result<Vec<(usize, Vec<f64>)>> {
                 .parse()
                 .map_err(|_| LoaderError::parse(path, i + 1, format!("not a number: {token:?}")))?;
             if !v.is_finite() {
-                return Err(LoaderError::parse(path, i + 1, format!("non-finite value {token}")));
+                return Err(LoaderError::parse(
+                    path,
+                    i + 1,
+                    format!("non-finite value {token}"),
+                ));
             }
             values.push(v);
         }
@@ -44,7 +48,10 @@ pub fn read_tartanair_poses(path: &Path) -> Result<Vec<Pose>> {
                 return Err(LoaderError::parse(
                     path,
                     line,
-                    format!("expected 7 numbers (tx ty tz qx qy qz qw), found {}", v.len()),
+                    format!(
+                        "expected 7 numbers (tx ty tz qx qy qz qw), found {}",
+                        v.len()
+                    ),
                 ));
             }
             let q = normalize([v[3], v[4], v[5], v[6]])
@@ -64,7 +71,11 @@ pub fn read_kitti_poses(path: &Path) -> Result<Vec<Pose>> {
         .into_iter()
         .map(|(line, v)| {
             let m: [f64; 12] = v.as_slice().try_into().map_err(|_| {
-                LoaderError::parse(path, line, format!("expected 12 numbers (3x4 matrix), found {}", v.len()))
+                LoaderError::parse(
+                    path,
+                    line,
+                    format!("expected 12 numbers (3x4 matrix), found {}", v.len()),
+                )
             })?;
             Pose::from_matrix_3x4(&m)
                 .ok_or_else(|| LoaderError::parse(path, line, "degenerate rotation"))
@@ -79,7 +90,11 @@ pub fn read_times(path: &Path) -> Result<Vec<f64>> {
     let mut times = Vec::with_capacity(rows.len());
     for (line, v) in rows {
         if v.len() != 1 {
-            return Err(LoaderError::parse(path, line, "expected one timestamp per line"));
+            return Err(LoaderError::parse(
+                path,
+                line,
+                "expected one timestamp per line",
+            ));
         }
         if let Some(&last) = times.last() {
             if v[0] <= last {
@@ -107,7 +122,11 @@ pub fn read_kitti_projection(path: &Path, label: &str) -> Result<Option<[f64; 12
             .collect::<std::result::Result<_, _>>()
             .map_err(|_| LoaderError::parse(path, i + 1, format!("bad number in {label}")))?;
         let m: [f64; 12] = values.as_slice().try_into().map_err(|_| {
-            LoaderError::parse(path, i + 1, format!("{label} needs 12 numbers, found {}", values.len()))
+            LoaderError::parse(
+                path,
+                i + 1,
+                format!("{label} needs 12 numbers, found {}", values.len()),
+            )
         })?;
         return Ok(Some(m));
     }
@@ -136,14 +155,21 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("times.txt");
         fs::write(&p, "0.0\n0.1\n0.1\n").unwrap();
-        assert!(read_times(&p).unwrap_err().to_string().contains("times.txt:3"));
+        assert!(read_times(&p)
+            .unwrap_err()
+            .to_string()
+            .contains("times.txt:3"));
     }
 
     #[test]
     fn calib_projection() {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("calib.txt");
-        fs::write(&p, "P0: 1 0 2 0 0 3 4 0 0 0 1 0\nP2: 7 0 6 0 0 7 5 0 0 0 1 0\n").unwrap();
+        fs::write(
+            &p,
+            "P0: 1 0 2 0 0 3 4 0 0 0 1 0\nP2: 7 0 6 0 0 7 5 0 0 0 1 0\n",
+        )
+        .unwrap();
         let m = read_kitti_projection(&p, "P2").unwrap().unwrap();
         assert_eq!((m[0], m[2], m[5], m[6]), (7.0, 6.0, 7.0, 5.0));
         assert!(read_kitti_projection(&p, "P3").unwrap().is_none());

@@ -12,13 +12,21 @@ use crate::pipeline::ArrayData;
 use super::to_pyerr;
 
 /// Moves `data` into a numpy array of `shape`.
-pub fn vec_to_numpy<'py, T: Element>(py: Python<'py>, shape: &[usize], data: Vec<T>) -> PyResult<Bound<'py, PyAny>> {
+pub fn vec_to_numpy<'py, T: Element>(
+    py: Python<'py>,
+    shape: &[usize],
+    data: Vec<T>,
+) -> PyResult<Bound<'py, PyAny>> {
     let array = ArrayD::from_shape_vec(IxDyn(shape), data)
         .map_err(|e| to_pyerr(LoaderError::config(format!("array shape {shape:?}: {e}"))))?;
     Ok(array.into_pyarray(py).into_any())
 }
 
-pub fn pixels_to_numpy<'py>(py: Python<'py>, shape: &[usize], pixels: Pixels) -> PyResult<Bound<'py, PyAny>> {
+pub fn pixels_to_numpy<'py>(
+    py: Python<'py>,
+    shape: &[usize],
+    pixels: Pixels,
+) -> PyResult<Bound<'py, PyAny>> {
     match pixels {
         Pixels::U8(v) => vec_to_numpy(py, shape, v),
         Pixels::U16(v) => vec_to_numpy(py, shape, v),
@@ -26,7 +34,11 @@ pub fn pixels_to_numpy<'py>(py: Python<'py>, shape: &[usize], pixels: Pixels) ->
     }
 }
 
-pub fn array_to_numpy<'py>(py: Python<'py>, shape: &[usize], data: ArrayData) -> PyResult<Bound<'py, PyAny>> {
+pub fn array_to_numpy<'py>(
+    py: Python<'py>,
+    shape: &[usize],
+    data: ArrayData,
+) -> PyResult<Bound<'py, PyAny>> {
     match data {
         ArrayData::U8(v) => vec_to_numpy(py, shape, v),
         ArrayData::F32(v) => vec_to_numpy(py, shape, v),

@@ -166,7 +166,10 @@ impl PyDataset {
             )))
         })?;
         let s = t.streams.get(stream).ok_or_else(|| {
-            to_pyerr(LoaderError::config(format!("trajectory {} has no stream {stream:?}", t.id)))
+            to_pyerr(LoaderError::config(format!(
+                "trajectory {} has no stream {stream:?}",
+                t.id
+            )))
         })?;
         Ok((0..s.files.len()).map(|i| s.files.path(i)).collect())
     }
@@ -174,10 +177,15 @@ impl PyDataset {
     /// The timestamps (seconds) of one stream of trajectory number `trajectory`.
     fn stream_times(&self, trajectory: usize, stream: &str) -> PyResult<Vec<f64>> {
         let t = self.inner.trajectories.get(trajectory).ok_or_else(|| {
-            to_pyerr(LoaderError::config(format!("trajectory {trajectory} out of range")))
+            to_pyerr(LoaderError::config(format!(
+                "trajectory {trajectory} out of range"
+            )))
         })?;
         let s = t.streams.get(stream).ok_or_else(|| {
-            to_pyerr(LoaderError::config(format!("trajectory {} has no stream {stream:?}", t.id)))
+            to_pyerr(LoaderError::config(format!(
+                "trajectory {} has no stream {stream:?}",
+                t.id
+            )))
         })?;
         Ok(s.times.to_vec())
     }
@@ -185,12 +193,16 @@ impl PyDataset {
     /// The poses of trajectory number `trajectory` as rows `tx ty tz qx qy qz qw`.
     fn poses(&self, trajectory: usize) -> PyResult<Vec<[f64; 7]>> {
         let t = self.inner.trajectories.get(trajectory).ok_or_else(|| {
-            to_pyerr(LoaderError::config(format!("trajectory {trajectory} out of range")))
+            to_pyerr(LoaderError::config(format!(
+                "trajectory {trajectory} out of range"
+            )))
         })?;
         Ok(t.poses.iter().map(|p| p.to_array()).collect())
     }
 
-    fn __reduce__<'py>(slf: &Bound<'py, Self>) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyTuple>)> {
+    fn __reduce__<'py>(
+        slf: &Bound<'py, Self>,
+    ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyTuple>)> {
         let py = slf.py();
         let a = &slf.get().args;
         let args = (

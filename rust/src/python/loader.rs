@@ -35,7 +35,9 @@ pub struct PyClipLoader {
 
 fn parse<T>(what: &str, value: &str, f: impl Fn(&str) -> Option<T>, expected: &str) -> PyResult<T> {
     f(value).ok_or_else(|| {
-        to_pyerr(LoaderError::config(format!("unknown {what} {value:?} (expected {expected})")))
+        to_pyerr(LoaderError::config(format!(
+            "unknown {what} {value:?} (expected {expected})"
+        )))
     })
 }
 
@@ -124,7 +126,12 @@ impl PyClipLoader {
                 check_finite,
             },
             align: AlignOptions {
-                policy: parse("align", align, AlignPolicy::parse, "exact, nearest or previous")?,
+                policy: parse(
+                    "align",
+                    align,
+                    AlignPolicy::parse,
+                    "exact, nearest or previous",
+                )?,
                 tolerance,
             },
             num_threads,

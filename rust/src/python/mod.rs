@@ -34,7 +34,9 @@ where
                 .cloned()
                 .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
                 .unwrap_or_else(|| "unknown panic".into());
-            Err(to_pyerr(LoaderError::config(format!("internal error (please report): {what}"))))
+            Err(to_pyerr(LoaderError::config(format!(
+                "internal error (please report): {what}"
+            ))))
         }
     }
 }
@@ -72,8 +74,11 @@ fn load_frame<'py>(
 ) -> PyResult<Bound<'py, PyAny>> {
     let kind = StreamKind::parse(kind)
         .ok_or_else(|| to_pyerr(LoaderError::config(format!("unknown kind {kind:?}"))))?;
-    let depth_mode = DepthMode::parse(depth_mode)
-        .ok_or_else(|| to_pyerr(LoaderError::config(format!("unknown depth_mode {depth_mode:?}"))))?;
+    let depth_mode = DepthMode::parse(depth_mode).ok_or_else(|| {
+        to_pyerr(LoaderError::config(format!(
+            "unknown depth_mode {depth_mode:?}"
+        )))
+    })?;
     let cfg = TransformConfig {
         size,
         depth_mode,
@@ -85,7 +90,7 @@ fn load_frame<'py>(
     cfg.validate().map_err(to_pyerr)?;
     let planar = run_detached(py, move || {
         let frame = decode_file_core(&path)?;
-        to_base(&path, &frame, kind, &cfg)
+        to_base(&path, &frame.as_ref(), kind, &cfg)
     })?;
     let shape = [planar.channels, planar.height, planar.width];
     let pixels = match planar.data {

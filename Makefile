@@ -1,0 +1,64 @@
+# compass: `make help` lists the targets. Everything runs inside .venv, which sees the
+# machine's own packages (a torch already installed is used, not downloaded again).
+
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.compass-installed
+RUST_SRC := $(shell find rust -name '*.rs') Cargo.toml Cargo.lock pyproject.toml
+
+.DEFAULT_GOAL := help
+
+.PHONY: help
+help: ## List the targets
+	@grep -E '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*## "} {printf "  %-14s %s\n", $$1, $$2}'
+
+$(PY):
+	python3 -m venv --system-site-packages $(VENV)
+
+$(STAMP): $(PY) $(RUST_SRC)
+	$(PY) -m pip install --upgrade --quiet pip
+	$(PY) -m pip install --quiet -e '.[dev]'
+	@touch $(STAMP)
+
+.PHONY: setup
+setup: $(STAMP) ## Create .venv and install compass with its native loader (release build) and dev tools
+
+.PHONY: build
+build: $(PY) ## Rebuild the native extension after a Rust change (release, in place)
+	$(PY) -m pip install --quiet --no-deps -e .
+	@touch $(STAMP)
+
+.PHONY: test
+test: setup ## Run all tests: Rust unit tests, then pytest
+	cargo test --quiet
+	$(PY) -m pytest -q
+
+.PHONY: lint
+lint: setup ## rustfmt, clippy (with and without the python feature), mypy, stubs, the PyO3 boundary
+	cargo fmt --check
+	cargo clippy --quiet --all-targets -- -D warnings
+	cargo clippy --quiet --all-targets --features python -- -D warnings
+	$(PY) -m mypy python/compass
+	$(PY) -m mypy.stubtest compass._loader
+	@if grep -rl 'pyo3' rust/src | grep -v '^rust/src/python/'; then echo "pyo3 used outside rust/src/python"; exit 1; fi
+
+.PHONY: fmt
+fmt: ## Format the Rust code
+	cargo fmt
+
+.PHONY: bench
+bench: setup ## Criterion benches (cargo bench) and the loader-vs-DataLoader benchmark
+	cargo bench --bench loader
+	$(PY) benches/loader_vs_torch.py --rounds 5 --frames 120
+
+.PHONY: bench-loader
+bench-loader: setup ## The loader against a torch DataLoader (about a minute; prints RESULT ...)
+	$(PY) benches/loader_vs_torch.py --rounds 5 --frames 120
+
+.PHONY: all
+all: lint test ## Lint and test (what CI runs)
+
+.PHONY: clean
+clean: ## Remove build outputs and the benchmark data
+	cargo clean
+	rm -rf $(VENV) bench-data

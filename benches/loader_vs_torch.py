@@ -1,0 +1,353 @@
+"""compass._loader against a torch DataLoader that decodes with OpenCV, on the same data.
+
+Writes (or reuses) a TartanAir-format set of 640x480 frames (RGB PNG, float32 depth and flow
+.npy), then measures, interleaved over ``--rounds`` rounds, clips/s for clips of 8 time steps x
+{RGB, depth, flow} resized to 128x128 in batches of 8:
+
+- ``compass._loader`` with 1 and 2 threads;
+- ``torch.utils.data.DataLoader`` over a plain ``Dataset`` that reads with ``cv2.imread`` and
+  ``np.load`` and resizes with ``cv2.resize``, with num_workers 0, 1 and 2 (the best is the peer).
+
+Also: time to first batch, the hand-over time of a ready batch, peak memory above the
+post-import baseline (each in a fresh process), CPU seconds per clip, and the rate of an epoch
+served from the decoded cache. It ends with one line that scripts can read::
+
+    RESULT ratio_vs_best_dataloader=X parallel_efficiency=X peak_extra_mb=X first_batch_s=X cached_speedup=X
+
+Run: ``python benches/loader_vs_torch.py --rounds 5 --frames 120`` (about a minute).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import cv2
+import numpy as np
+
+SIZE = (128, 128)
+STEPS = 8
+BATCH = 8
+W, H = 640, 480
+
+
+# ----------------------------------------------------------------------------- data
+
+
+def synth_frame(i: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A frame that compresses like a rendered one: gradients, blocks, mild noise."""
+    rng = np.random.default_rng(seed * 100_003 + i)
+    yy, xx = np.mgrid[0:H, 0:W]
+    block = (((xx // 40) + (yy // 30) + i + seed) % 5) * 30
+    rgb = np.stack([(xx * (c + 1) // 5 + yy // 3 + block) for c in range(3)], axis=-1)
+    rgb = np.clip(rgb + rng.integers(-4, 5, rgb.shape), 0, 255).astype(np.uint8)
+    depth = (1.0 + xx * 0.01 + yy * 0.02 + i).astype(np.float32)
+    depth[:60] = 10000.0  # sky
+    flow = np.stack([np.full((H, W), 1.5 + 0.01 * i), (yy - H / 2) * 0.01], axis=-1).astype(np.float32)
+    return rgb, depth, flow
+
+
+def write_dataset(root: Path, frames: int) -> Path:
+    marker = root / f".complete-{frames}"
+    if marker.exists():
+        return root
+    per_traj = frames // 2
+    for t in range(2):
+        d = root / "bench" / "Easy" / f"P{t:03d}"
+        for sub in ("image_left", "depth_left", "flow"):
+            (d / sub).mkdir(parents=True, exist_ok=True)
+        lines = []
+        for i in range(per_traj):
+            rgb, depth, flow = synth_frame(i, t)
+            cv2.imwrite(str(d / f"image_left/{i:06d}_left.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+            np.save(d / f"depth_left/{i:06d}_left_depth.npy", depth)
+            if i + 1 < per_traj:
+                np.save(d / f"flow/{i:06d}_{i + 1:06d}_flow.npy", flow)
+            lines.append(f"{i * 0.1} 0 0 0 0 0 1")
+        (d / "pose_left.txt").write_text("\n".join(lines) + "\n")
+    marker.write_text("ok")
+    return root
+
+
+# ----------------------------------------------------------------------------- peers
+
+
+def clip_starts(root: Path) -> list[tuple[Path, int]]:
+    """A clip at every start frame of every trajectory (as the Rust loader with start_step=1)."""
+    out = []
+    for traj in sorted((root / "bench" / "Easy").iterdir()):
+        n = len(list((traj / "flow").iterdir()))  # frames with a flow to the next frame
+        out.extend((traj, s) for s in range(0, n - STEPS + 1))
+    return out
+
+
+class OpenCVClips:
+    """A plain torch Dataset: one clip per item, decoded with OpenCV and numpy."""
+
+    def __init__(self, root: Path) -> None:
+        self.items = clip_starts(root)
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        import torch
+
+        traj, start = self.items[index]
+        rgb = np.empty((STEPS, 3, 1, *SIZE), np.uint8)
+        depth = np.empty((STEPS, 1, 1, *SIZE), np.float32)
+        flow = np.empty((STEPS, 2, 1, *SIZE), np.float32)
+        for n in range(STEPS):
+            f = start + n
+            img = cv2.imread(str(traj / f"image_left/{f:06d}_left.png"), cv2.IMREAD_COLOR)
+            img = cv2.cvtColor(cv2.resize(img, SIZE[::-1], interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2RGB)
+            rgb[n, :, 0] = img.transpose(2, 0, 1)
+            d = np.load(traj / f"depth_left/{f:06d}_left_depth.npy")
+            depth[n, 0, 0] = cv2.resize(d, SIZE[::-1], interpolation=cv2.INTER_NEAREST)
+            fl = np.load(traj / f"flow/{f:06d}_{f + 1:06d}_flow.npy")
+            fl = cv2.resize(fl, SIZE[::-1], interpolation=cv2.INTER_AREA)
+            fl[..., 0] *= SIZE[1] / W
+            fl[..., 1] *= SIZE[0] / H
+            flow[n, :, 0] = fl.transpose(2, 0, 1)
+        return {"rgb": torch.from_numpy(rgb), "depth": torch.from_numpy(depth), "flow": torch.from_numpy(flow)}
+
+
+def make_dataloader(root: Path, workers: int) -> Any:
+    import torch.utils.data as tud
+
+    return tud.DataLoader(
+        OpenCVClips(root),
+        batch_size=BATCH,
+        shuffle=True,
+        num_workers=workers,
+        drop_last=True,
+        persistent_workers=workers > 0,
+        prefetch_factor=2 if workers > 0 else None,
+    )
+
+
+def make_rust(root: Path, threads: int, cache_bytes: int = 0) -> Any:
+    from compass import _loader
+
+    ds = _loader.Dataset(root, modalities=["rgb", "depth", "flow"])
+    return _loader.ClipLoader(
+        ds, ["rgb", "depth", "flow"], batch_size=BATCH, num_blocks=STEPS, size=SIZE,
+        num_threads=threads, prefetch=2, cache_bytes=cache_bytes,
+        # A clip at every start, as the DataLoader peer: the decode work per clip is the same.
+        start_step=1, allow_overlap=True,
+    )
+
+
+class Endless:
+    """Batches from an iterable, restarting it at the end of each epoch."""
+
+    def __init__(self, loader: Any) -> None:
+        self.loader = loader
+        self.it = iter(loader)
+
+    def next(self) -> Any:
+        try:
+            return next(self.it)
+        except StopIteration:
+            self.it = iter(self.loader)
+            return next(self.it)
+
+
+def cpu_seconds() -> float:
+    self_ = resource.getrusage(resource.RUSAGE_SELF)
+    try:
+        import psutil
+
+        kids = sum(c.cpu_times().user + c.cpu_times().system for c in psutil.Process().children(recursive=True))
+    except Exception:
+        kids = 0.0
+    return self_.ru_utime + self_.ru_stime + kids
+
+
+def timed_batches(source: Endless, batches: int) -> tuple[float, float]:
+    """(clips/s, CPU seconds per clip) over `batches` batches."""
+    cpu0, t0 = cpu_seconds(), time.perf_counter()
+    for _ in range(batches):
+        source.next()
+    dt, dcpu = time.perf_counter() - t0, cpu_seconds() - cpu0
+    clips = batches * BATCH
+    return clips / dt, dcpu / clips
+
+
+# ----------------------------------------------------------------------------- memory / first batch
+
+
+def child_measure(kind: str, root: Path, batches: int) -> dict[str, float]:
+    """Run in a fresh process: peak RSS (process tree) above the post-import baseline."""
+    import psutil
+    import torch  # noqa: F401  (the baseline includes torch, as in training)
+
+    from compass import _loader  # noqa: F401
+
+    proc = psutil.Process()
+
+    def tree_rss() -> int:
+        total = proc.memory_info().rss
+        for c in proc.children(recursive=True):
+            try:
+                total += c.memory_info().rss
+            except psutil.Error:
+                pass
+        return total
+
+    baseline = tree_rss()
+    peak = [baseline]
+    done = threading.Event()
+    # Time to first batch, with nothing else running (the sampler below costs CPU).
+    t0 = time.perf_counter()
+    if kind.startswith("rust"):
+        loader = make_rust(root, int(kind[-1]))
+    else:
+        loader = make_dataloader(root, int(kind[-1]))
+    it = Endless(loader)
+    it.next()
+    first = time.perf_counter() - t0
+    handoff = float("nan")
+    if kind.startswith("rust"):
+        time.sleep(1.0)  # let the prefetch queue fill, then time the hand-over of a ready batch
+        h0 = time.perf_counter()
+        it.next()
+        handoff = time.perf_counter() - h0
+
+    def sample() -> None:
+        while not done.is_set():
+            peak[0] = max(peak[0], tree_rss())
+            time.sleep(0.005)
+
+    peak[0] = max(peak[0], tree_rss())
+    sampler = threading.Thread(target=sample, daemon=True)
+    sampler.start()
+    for _ in range(batches):
+        it.next()
+    done.set()
+    sampler.join()
+    batch_bytes = BATCH * STEPS * SIZE[0] * SIZE[1] * (3 * 1 + 1 * 4 + 2 * 4)
+    return {
+        "first_batch_s": first,
+        "handoff_ms": handoff * 1e3,
+        "peak_extra_mb": (peak[0] - baseline) / 2**20,
+        "batch_mb": batch_bytes / 2**20,
+    }
+
+
+def measure_in_child(kind: str, root: Path, batches: int) -> dict[str, float]:
+    out = subprocess.run(
+        [sys.executable, __file__, "--child", kind, "--data", str(root), "--child-batches", str(batches)],
+        capture_output=True, text=True, check=True,
+    )
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+# ----------------------------------------------------------------------------- main
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--rounds", type=int, default=5, help="interleaved rounds (the median is reported); at least 5 for RESULTS.md")
+    parser.add_argument("--frames", type=int, default=120, help="frames in the generated set (3.7 MB of .npy each); more frames, longer epochs")
+    parser.add_argument("--batches", type=int, default=5, help="batches timed per configuration and round")
+    parser.add_argument("--data", type=Path, default=Path("bench-data/loader_vs_torch"), help="where the set is written (reused if complete)")
+    parser.add_argument("--json", type=Path, default=None, help="also write all figures to this JSON file")
+    parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--child-batches", type=int, default=4, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+
+    if args.child:
+        print(json.dumps(child_measure(args.child, args.data, args.child_batches)))
+        return
+
+    t0 = time.perf_counter()
+    root = write_dataset(args.data, args.frames)
+    print(f"data: {root} ({args.frames} frames of {W}x{H}; written/checked in {time.perf_counter() - t0:.1f} s)")
+    from compass import _loader
+
+    ds = _loader.Dataset(root)
+    print(f"index: {len(ds)} trajectories, {ds.num_frames} frames in {ds.index_seconds * 1e3:.2f} ms")
+
+    configs: dict[str, Callable[[], Any]] = {
+        "compass 1 thread": lambda: make_rust(root, 1),
+        "compass 2 threads": lambda: make_rust(root, 2),
+        "DataLoader workers=0": lambda: make_dataloader(root, 0),
+        "DataLoader workers=1": lambda: make_dataloader(root, 1),
+        "DataLoader workers=2": lambda: make_dataloader(root, 2),
+    }
+    rates: dict[str, list[float]] = {name: [] for name in configs}
+    cpus: dict[str, list[float]] = {name: [] for name in configs}
+    for r in range(args.rounds):
+        for name, make in configs.items():
+            # One configuration runs at a time: nothing else prefetches in the background.
+            loader = make()
+            source = Endless(loader)
+            source.next()  # warm-up: thread or worker start, first batch
+            rate, cpu = timed_batches(source, args.batches)
+            rates[name].append(rate)
+            cpus[name].append(cpu)
+            if hasattr(loader, "close"):
+                loader.close()
+            del source, loader
+        print(f"round {r + 1}/{args.rounds}: " + ", ".join(f"{n} {rates[n][-1]:.1f}" for n in configs), flush=True)
+
+    # Cached epochs: warm the cache with one epoch, then time epochs served from it.
+    cached = make_rust(root, 2, cache_bytes=4 << 30)
+    list(cached)
+    cached_rates = []
+    for _ in range(max(args.rounds, 3)):
+        t = time.perf_counter()
+        n = sum(b["rgb"].shape[0] for b in cached)
+        cached_rates.append(n / (time.perf_counter() - t))
+    stats = cached.stats()
+    del cached
+
+    mem_rust = measure_in_child("rust2", root, args.batches)
+    best_dl = max((n for n in configs if n.startswith("DataLoader")), key=lambda n: statistics.median(rates[n]))
+    mem_dl = measure_in_child(f"dataloader{best_dl[-1]}", root, args.batches)
+
+    med = {n: statistics.median(v) for n, v in rates.items()}
+    print()
+    print(f"{'configuration':<24} {'clips/s (median)':>17} {'min':>7} {'max':>7} {'CPU s/clip':>11}")
+    for n in configs:
+        print(f"{n:<24} {med[n]:>17.1f} {min(rates[n]):>7.1f} {max(rates[n]):>7.1f} {statistics.median(cpus[n]):>11.4f}")
+    cached_rate = statistics.median(cached_rates)
+    print(f"{'compass 2 threads cached':<24} {cached_rate:>17.1f} {min(cached_rates):>7.1f} {max(cached_rates):>7.1f}"
+          f"   (cache {stats['cache_bytes'] / 2**20:.0f} MB, {stats['cache_hits']} hits)")
+    ratio = med["compass 2 threads"] / med[best_dl]
+    efficiency = med["compass 2 threads"] / (2 * med["compass 1 thread"])
+    bound = (2 + 2) * mem_rust["batch_mb"] + 64
+    print()
+    print(f"best DataLoader: {best_dl}; compass 2 threads / best = {ratio:.2f}x")
+    print(f"parallel efficiency (2 threads / twice 1 thread) = {efficiency:.2f}")
+    print(f"first batch: compass {mem_rust['first_batch_s']:.3f} s, {best_dl} {mem_dl['first_batch_s']:.3f} s")
+    print(f"hand-over of a ready batch: {mem_rust['handoff_ms']:.3f} ms")
+    print(f"peak memory above baseline: compass {mem_rust['peak_extra_mb']:.0f} MB (bound {bound:.0f} MB for prefetch 2, "
+          f"batch {mem_rust['batch_mb']:.1f} MB), {best_dl} {mem_dl['peak_extra_mb']:.0f} MB")
+    print(f"cached epoch: {cached_rate / med['compass 2 threads']:.1f}x the uncached 2-thread rate")
+    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}")
+    result = {
+        "ratio_vs_best_dataloader": ratio,
+        "parallel_efficiency": efficiency,
+        "peak_extra_mb": mem_rust["peak_extra_mb"],
+        "first_batch_s": mem_rust["first_batch_s"],
+        "cached_speedup": cached_rate / med["compass 2 threads"],
+    }
+    if args.json:
+        args.json.write_text(json.dumps({"median_clips_per_s": med, "rates": rates, "memory": [mem_rust, mem_dl], **result}, indent=2))
+    print("RESULT " + " ".join(f"{k}={v:.3f}" for k, v in result.items()))
+
+
+if __name__ == "__main__":
+    main()
