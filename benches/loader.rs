@@ -148,6 +148,7 @@ fn config(threads: usize) -> LoaderConfig {
         prefetch: 2,
         on_error: OnError::Raise,
         cache_bytes: 0,
+        cache_dir: None,
     }
 }
 

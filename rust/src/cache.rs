@@ -1,40 +1,89 @@
-//! An optional in-memory cache of decoded and stage-1-resized frames (see `transform`), so that
-//! epochs after the first cost a copy, not a decode. Augmentation (stage 2) runs after the
-//! cache, so it still varies per epoch. Bounded by a byte budget: once full, new frames are
-//! decoded every time.
+//! An optional cache of decoded and stage-1-resized frames (see `transform`), so that epochs
+//! after the first cost a copy, not a decode. Augmentation (stage 2) runs after the cache, so it
+//! still varies per epoch. Bounded by a byte budget: once full, new frames are decoded every
+//! time. Frames live in memory, or in a memory-mapped file (`cache_dir`): page cache rather than
+//! process memory, which the kernel may write out when memory is short.
 
 use std::collections::HashMap;
+use std::fs::OpenOptions;
+use std::path::Path;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 
-use crate::transform::PlanarFrame;
+use crate::error::{LoaderError, Result};
+use crate::transform::{PlanarFrame, Planes};
 
 /// (trajectory, stream, sample) in the loader's numbering.
 pub type FrameKey = (u32, u16, u32);
 
 const SHARDS: usize = 16;
 
+/// Where a cached frame is.
+#[derive(Debug, Clone)]
+enum Entry {
+    Memory(Arc<PlanarFrame>),
+    /// Bytes at `offset` of the cache file.
+    File {
+        offset: usize,
+        channels: usize,
+        height: usize,
+        width: usize,
+        float: bool,
+    },
+}
+
 /// A sharded map from frame to its stage-1 planes.
 pub struct FrameCache {
     budget: usize,
     used: AtomicUsize,
-    shards: Vec<Mutex<HashMap<FrameKey, Arc<PlanarFrame>>>>,
+    shards: Vec<Mutex<HashMap<FrameKey, Entry>>>,
+    file: Option<Mutex<memmap2::MmapMut>>,
     pub hits: AtomicUsize,
     pub misses: AtomicUsize,
 }
 
 impl FrameCache {
-    pub fn new(budget_bytes: usize) -> FrameCache {
-        FrameCache {
+    /// A cache of at most `budget_bytes`, in memory, or in a file created in `dir`.
+    ///
+    /// # Errors
+    /// `Io`/`NotFound` when the cache file cannot be created or mapped.
+    pub fn new(budget_bytes: usize, dir: Option<&Path>) -> Result<FrameCache> {
+        let file = match dir {
+            None => None,
+            Some(dir) => {
+                let path = dir.join(format!(
+                    ".compass-cache-{}-{:p}",
+                    std::process::id(),
+                    &budget_bytes
+                ));
+                let file = OpenOptions::new()
+                    .read(true)
+                    .write(true)
+                    .create_new(true)
+                    .open(&path)
+                    .map_err(|e| LoaderError::io(&path, e))?;
+                // Nothing is left on disk, even after a crash: the open file keeps the space.
+                let _ = std::fs::remove_file(&path);
+                file.set_len(budget_bytes as u64)
+                    .map_err(|e| LoaderError::io(&path, e))?;
+                // SAFETY: the file was just created by this process (create_new) and unlinked,
+                // so no other process or handle can change it under the mapping.
+                let map = unsafe { memmap2::MmapMut::map_mut(&file) }
+                    .map_err(|e| LoaderError::io(&path, e))?;
+                Some(Mutex::new(map))
+            }
+        };
+        Ok(FrameCache {
             budget: budget_bytes,
             used: AtomicUsize::new(0),
             shards: (0..SHARDS).map(|_| Mutex::new(HashMap::new())).collect(),
+            file,
             hits: AtomicUsize::new(0),
             misses: AtomicUsize::new(0),
-        }
+        })
     }
 
-    fn shard(&self, key: &FrameKey) -> &Mutex<HashMap<FrameKey, Arc<PlanarFrame>>> {
+    fn shard(&self, key: &FrameKey) -> &Mutex<HashMap<FrameKey, Entry>> {
         let h = (key.0 as usize).wrapping_mul(31)
             ^ (key.1 as usize)
             ^ (key.2 as usize).wrapping_mul(0x9E37);
@@ -42,11 +91,12 @@ impl FrameCache {
     }
 
     pub fn get(&self, key: &FrameKey) -> Option<Arc<PlanarFrame>> {
-        let found = self
+        let entry = self
             .shard(key)
             .lock()
             .ok()
             .and_then(|map| map.get(key).cloned());
+        let found = entry.and_then(|e| self.load(e));
         let counter = if found.is_some() {
             &self.hits
         } else {
@@ -56,30 +106,80 @@ impl FrameCache {
         found
     }
 
-    /// Stores `frame` if the budget allows; returns whether it was stored.
-    pub fn insert(&self, key: FrameKey, frame: Arc<PlanarFrame>) -> bool {
-        let size = frame.nbytes();
-        let reserved = self
-            .used
+    fn load(&self, entry: Entry) -> Option<Arc<PlanarFrame>> {
+        match entry {
+            Entry::Memory(frame) => Some(frame),
+            Entry::File {
+                offset,
+                channels,
+                height,
+                width,
+                float,
+            } => {
+                let map = self.file.as_ref()?.lock().ok()?;
+                let n = channels * height * width;
+                let data = if float {
+                    let bytes = map.get(offset..offset + 4 * n)?;
+                    Planes::F32(bytemuck::pod_collect_to_vec(bytes))
+                } else {
+                    Planes::U8(map.get(offset..offset + n)?.to_vec())
+                };
+                Some(Arc::new(PlanarFrame {
+                    channels,
+                    height,
+                    width,
+                    data,
+                }))
+            }
+        }
+    }
+
+    /// Reserves `size` bytes of the budget; returns the offset of the reservation.
+    fn reserve(&self, size: usize) -> Option<usize> {
+        self.used
             .fetch_update(Ordering::Relaxed, Ordering::Relaxed, |used| {
                 (used + size <= self.budget).then_some(used + size)
             })
-            .is_ok();
-        if !reserved {
+            .ok()
+    }
+
+    /// Stores `frame` if the budget allows; returns whether it was stored.
+    pub fn insert(&self, key: FrameKey, frame: Arc<PlanarFrame>) -> bool {
+        // File slots start on 64-byte boundaries, so float planes read back aligned.
+        let size = frame.nbytes().div_ceil(64) * 64;
+        let Some(offset) = self.reserve(size) else {
             return false;
-        }
-        match self.shard(&key).lock() {
-            Ok(mut map) => {
-                if map.insert(key, frame).is_some() {
-                    // Another worker stored the same frame first: give the bytes back.
-                    self.used.fetch_sub(size, Ordering::Relaxed);
+        };
+        let entry = match &self.file {
+            None => Entry::Memory(frame.clone()),
+            Some(file) => {
+                let Ok(mut map) = file.lock() else {
+                    return false;
+                };
+                let (bytes, float): (&[u8], bool) = match &frame.data {
+                    Planes::U8(v) => (v, false),
+                    Planes::F32(v) => (bytemuck::cast_slice(v), true),
+                };
+                let Some(slot) = map.get_mut(offset..offset + bytes.len()) else {
+                    return false;
+                };
+                slot.copy_from_slice(bytes);
+                Entry::File {
+                    offset,
+                    channels: frame.channels,
+                    height: frame.height,
+                    width: frame.width,
+                    float,
                 }
+            }
+        };
+        match self.shard(&key).lock() {
+            // A frame stored twice (two workers raced) wastes its slot; the budget stays exact.
+            Ok(mut map) => {
+                map.insert(key, entry);
                 true
             }
-            Err(_) => {
-                self.used.fetch_sub(size, Ordering::Relaxed);
-                false
-            }
+            Err(_) => false,
         }
     }
 
@@ -91,22 +191,41 @@ impl FrameCache {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::transform::Planes;
 
-    #[test]
-    fn respects_the_budget() {
-        let cache = FrameCache::new(10);
-        let frame = Arc::new(PlanarFrame {
+    fn frame(float: bool) -> Arc<PlanarFrame> {
+        let data = if float {
+            Planes::F32(vec![1.5; 6])
+        } else {
+            Planes::U8(vec![7; 6])
+        };
+        Arc::new(PlanarFrame {
             channels: 1,
             height: 2,
             width: 3,
-            data: Planes::U8(vec![0; 6]),
-        });
-        assert!(cache.insert((0, 0, 0), frame.clone()));
-        assert!(!cache.insert((0, 0, 1), frame.clone()));
-        assert_eq!(cache.used_bytes(), 6);
+            data,
+        })
+    }
+
+    #[test]
+    fn memory_cache_respects_the_budget() {
+        let cache = FrameCache::new(100, None).unwrap();
+        assert!(cache.insert((0, 0, 0), frame(false)));
+        assert!(!cache.insert((0, 0, 1), frame(false)));
+        assert_eq!(cache.used_bytes(), 64);
         assert!(cache.get(&(0, 0, 0)).is_some());
         assert!(cache.get(&(0, 0, 1)).is_none());
         assert_eq!(cache.hits.load(Ordering::Relaxed), 1);
+    }
+
+    #[test]
+    fn file_cache_round_trips_and_leaves_no_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let cache = FrameCache::new(256, Some(dir.path())).unwrap();
+        assert!(cache.insert((0, 0, 0), frame(true)));
+        assert!(cache.insert((0, 1, 0), frame(false)));
+        assert_eq!(*cache.get(&(0, 0, 0)).unwrap(), *frame(true));
+        assert_eq!(*cache.get(&(0, 1, 0)).unwrap(), *frame(false));
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
+        assert!(FrameCache::new(16, Some(&dir.path().join("missing"))).is_err());
     }
 }

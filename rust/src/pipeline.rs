@@ -109,6 +109,8 @@ pub struct LoaderConfig {
     pub on_error: OnError,
     /// Byte budget of the decoded-frame cache; 0 turns it off.
     pub cache_bytes: usize,
+    /// Keep the cache in a memory-mapped file in this folder instead of process memory.
+    pub cache_dir: Option<PathBuf>,
 }
 
 /// A named array of a batch, row-major.
@@ -315,7 +317,10 @@ impl ClipLoader {
             config.num_threads
         };
         let pool = WorkerPool::new(threads)?;
-        let cache = (config.cache_bytes > 0).then(|| FrameCache::new(config.cache_bytes));
+        let cache = match config.cache_bytes {
+            0 => None,
+            n => Some(FrameCache::new(n, config.cache_dir.as_deref())?),
+        };
         Ok(ClipLoader {
             shared: Arc::new(Shared {
                 dataset,
@@ -957,6 +962,7 @@ mod tests {
             prefetch: 2,
             on_error: OnError::Raise,
             cache_bytes: 0,
+            cache_dir: None,
         }
     }
 
@@ -973,10 +979,12 @@ mod tests {
         let (_dir, ds) = fixture();
         let mut one = ClipLoader::new(ds.clone(), config(1)).unwrap();
         let mut two = ClipLoader::new(ds.clone(), config(2)).unwrap();
+        let cache_dir = tempfile::tempdir().unwrap();
         let mut cached = ClipLoader::new(
             ds,
             LoaderConfig {
-                cache_bytes: 1 << 30,
+                cache_bytes: 1 << 28,
+                cache_dir: Some(cache_dir.path().to_path_buf()),
                 ..config(2)
             },
         )

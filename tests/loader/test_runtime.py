@@ -136,3 +136,80 @@ class TestTorchClipLoader:
         loader.load_state_dict(state)
         assert next(iter(loader))["index"] == 1
         loader.close()
+
+
+def _loader_threads() -> int:
+    """Threads of this process named by the loader (compass-loader-*)."""
+    count = 0
+    for comm in Path("/proc/self/task").glob("*/comm"):
+        try:
+            count += comm.read_text().startswith("compass-loader")
+        except OSError:
+            pass
+    return count
+
+
+@pytest.fixture(scope="module")
+def large_rgb(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """40 full-size 640x480 frames: a batch of 16 clips x 8 steps takes a while to decode."""
+    import cv2
+
+    root = tmp_path_factory.mktemp("large")
+    folder = root / "e/Easy/P000/image_left"
+    folder.mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    for i in range(40):
+        cv2.imwrite(str(folder / f"{i:06d}_left.png"), rng.integers(0, 255, (480, 640, 3), dtype=np.uint8))
+    return root
+
+
+def slow_loader(root: Path) -> _loader.ClipLoader:
+    ds = _loader.Dataset(root)
+    return _loader.ClipLoader(
+        ds, ["rgb"], batch_size=16, num_blocks=8, start_step=1, allow_overlap=True, num_threads=1, size=(64, 64)
+    )
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="/proc")
+def test_ctrl_c_interrupts_a_waiting_next(large_rgb: Path) -> None:
+    import _thread
+
+    loader = slow_loader(large_rgb)
+    start = time.perf_counter()
+    timer = threading.Timer(0.05, _thread.interrupt_main)
+    timer.start()
+    with pytest.raises(KeyboardInterrupt):
+        next(iter(loader))
+    elapsed = time.perf_counter() - start
+    # The wait is interrupted within one 100 ms poll, long before 128 full frames decode.
+    assert elapsed < 0.5, elapsed
+    # The loader still works afterwards.
+    assert next(iter(loader))["rgb"].shape[0] == 16
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="/proc")
+def test_dropping_or_breaking_out_stops_the_threads(large_rgb: Path) -> None:
+    before = _loader_threads()
+    loader = slow_loader(large_rgb)
+    for _ in loader:
+        break  # leave the epoch running with batches in flight
+    assert _loader_threads() > before
+    start = time.perf_counter()
+    del loader
+    assert _loader_threads() == before
+    # At most the frames already being decoded are finished first.
+    assert time.perf_counter() - start < 1.0
+
+
+def test_file_backed_cache(tartanair: Path, tmp_path: Path) -> None:
+    ds = _loader.Dataset(tartanair)
+    kw: dict[str, Any] = dict(batch_size=2, size=(8, 8), hflip=0.5, crop_scale=(0.5, 1.0), seed=2)
+    plain = _loader.ClipLoader(ds, ["rgb", "flow"], **kw)
+    cached = _loader.ClipLoader(ds, ["rgb", "flow"], cache_bytes=64 << 20, cache_dir=str(tmp_path), **kw)
+    for _ in range(2):  # the second epoch is served from the cache, augmented afresh
+        for a, b in zip(list(plain), list(cached), strict=True):
+            np.testing.assert_array_equal(a["rgb"], b["rgb"])
+            np.testing.assert_array_equal(a["flow"], b["flow"])
+    stats = cached.stats()
+    assert stats["cache_hits"] > 0 and stats["cache_bytes"] > 0
+    assert not list(tmp_path.iterdir())  # the cache file was unlinked at once

@@ -80,6 +80,7 @@ class LoaderConfig:
         prefetch: Batches decoded ahead.
         on_error: ``raise`` or ``skip`` (leave a broken clip out and count it).
         cache_bytes: Budget of the decoded-frame cache in bytes (0: off).
+        cache_dir: Keep the cache in a memory-mapped file in this folder (None: in memory).
     """
 
     modalities: tuple[str, ...] = ("rgb", "depth", "flow")
@@ -113,6 +114,7 @@ class LoaderConfig:
     prefetch: int = 2
     on_error: str = "raise"
     cache_bytes: int = 0
+    cache_dir: str | None = None
 
     def kwargs(self) -> dict[str, Any]:
         """The keyword arguments of ``compass._loader.ClipLoader`` (without ``modalities``)."""

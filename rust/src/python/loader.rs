@@ -57,7 +57,7 @@ fn batch_to_dict<'py>(py: Python<'py>, batch: Batch) -> PyResult<Bound<'py, PyDi
 impl PyClipLoader {
     #[new]
     #[allow(clippy::too_many_arguments)]
-    #[pyo3(signature = (dataset, modalities, *, batch_size=8, num_blocks=4, block_len=1, frame_stride=1, start_step=0, size=(128, 128), shuffle=true, seed=0, rank=0, world_size=1, drop_last=true, allow_overlap=false, hard_negatives=0, min_gap=0, anchor=None, align="nearest", tolerance=None, crop_scale=(1.0, 1.0), crop_ratio=(0.75, 4.0 / 3.0), hflip=0.0, color_jitter=(0.0, 0.0, 0.0), depth_mode="nearest", depth_scale=1.0, depth_max=None, flow_scale=1.0, check_finite=true, num_threads=0, prefetch=2, on_error="raise", cache_bytes=0))]
+    #[pyo3(signature = (dataset, modalities, *, batch_size=8, num_blocks=4, block_len=1, frame_stride=1, start_step=0, size=(128, 128), shuffle=true, seed=0, rank=0, world_size=1, drop_last=true, allow_overlap=false, hard_negatives=0, min_gap=0, anchor=None, align="nearest", tolerance=None, crop_scale=(1.0, 1.0), crop_ratio=(0.75, 4.0 / 3.0), hflip=0.0, color_jitter=(0.0, 0.0, 0.0), depth_mode="nearest", depth_scale=1.0, depth_max=None, flow_scale=1.0, check_finite=true, num_threads=0, prefetch=2, on_error="raise", cache_bytes=0, cache_dir=None))]
     fn py_new(
         py: Python<'_>,
         dataset: &Bound<'_, PyDataset>,
@@ -92,6 +92,7 @@ impl PyClipLoader {
         prefetch: usize,
         on_error: &str,
         cache_bytes: usize,
+        cache_dir: Option<std::path::PathBuf>,
     ) -> PyResult<Self> {
         let config = LoaderConfig {
             modalities,
@@ -147,6 +148,7 @@ impl PyClipLoader {
                 "raise or skip",
             )?,
             cache_bytes,
+            cache_dir,
         };
         let dataset = dataset.get().inner.clone();
         let inner = run_detached(py, move || ClipLoader::new(dataset, config))?;
