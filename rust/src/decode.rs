@@ -106,6 +106,9 @@ impl FrameRef<'_> {
 /// Buffers reused from frame to frame by one worker thread. Reading into fresh multi-megabyte
 /// allocations costs a page fault per 4 KiB each time (a 2.4 MB flow file read 8x slower than
 /// it decoded); reused buffers cost that once.
+///
+/// (Mapping files instead of reading them was measured slower: 3.4 against 3.2 ms per
+/// RGB + depth + flow frame, the unmapping costing more than the copy it saves.)
 #[derive(Debug, Default)]
 pub struct Scratch {
     bytes: Vec<u8>,
@@ -221,8 +224,11 @@ fn decode_png<'a>(path: &Path, bytes: &[u8], out: &'a mut Samples) -> Result<Fra
         .output_buffer_size()
         .ok_or_else(|| LoaderError::decode(path, "PNG too large"))?;
     let buf = &mut out.u8s;
-    buf.clear();
-    buf.resize(size, 0);
+    // The decoder writes every byte: a buffer of the right length needs no zeroing.
+    if buf.len() != size {
+        buf.clear();
+        buf.resize(size, 0);
+    }
     let info = reader
         .next_frame(buf)
         .map_err(|e| LoaderError::decode(path, format!("PNG data: {e}")))?;

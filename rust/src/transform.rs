@@ -296,7 +296,7 @@ fn filter<T: Copy + Into<f32>>(src: &Window<T>, take: usize, dh: usize, dw: usiz
     let row_len = src.width * src.channels;
     ROWS.with(|rows| {
         let mut rows = rows.borrow_mut();
-        rows.clear();
+        // No zeroing: the first tap of each row overwrites it.
         rows.resize(dh * row_len, 0.0);
         filter_with(src, take, dh, dw, &tx, &ty, &mut rows)
     })
@@ -321,23 +321,33 @@ fn filter_with<T: Copy + Into<f32>>(
         for (j, &wt) in w.iter().enumerate() {
             let start = ((src.y0 + first + j) * src.row_width + src.x0) * src.channels;
             let srow = &src.data[start..start + row_len];
-            for (a, &v) in acc.iter_mut().zip(srow) {
-                *a += wt * v.into();
+            if j == 0 {
+                for (a, &v) in acc.iter_mut().zip(srow) {
+                    *a = wt * v.into();
+                }
+            } else {
+                for (a, &v) in acc.iter_mut().zip(srow) {
+                    *a += wt * v.into();
+                }
             }
         }
     }
+    debug_assert!(take <= 4 && take <= src.channels);
     let mut out = vec![0f32; take * dh * dw];
     let channels = src.channels;
+    let plane = dh * dw;
     for (dy, row) in rows.chunks_exact(row_len).enumerate() {
         for (dx, (first, w)) in tx.iter().enumerate() {
-            let px = &row[first * channels..(first + w.len()) * channels];
-            for c in 0..take {
-                let acc: f32 = w
-                    .iter()
-                    .zip(px.chunks_exact(channels))
-                    .map(|(&wt, p)| wt * p[c])
-                    .sum();
-                out[(c * dh + dy) * dw + dx] = acc;
+            // All channels of a tap at once: one pass over the interleaved pixels (take <= 4).
+            let mut acc = [0f32; 4];
+            for (j, &wt) in w.iter().enumerate() {
+                let px = &row[(first + j) * channels..(first + j) * channels + take];
+                for (a, &v) in acc.iter_mut().zip(px) {
+                    *a += wt * v;
+                }
+            }
+            for (c, &a) in acc.iter().take(take).enumerate() {
+                out[c * plane + dy * dw + dx] = a;
             }
         }
     }
