@@ -682,6 +682,40 @@ impl PendingBatch {
     }
 }
 
+/// Where the planes of each clip frame go in a `[count, N, C, SL, H, W]` array.
+struct Scatter<'a> {
+    count: usize,
+    per_item: usize,
+    channels: usize,
+    plane: usize,
+    /// Offset of (slot * per_item + frame, channel) in the array.
+    offset: &'a dyn Fn(usize, usize) -> usize,
+}
+
+impl Scatter<'_> {
+    /// The array, with the planes of `frame_of(slot, j)` copied in (zeros where absent).
+    fn gather<'f, T: Copy + Default + 'f>(
+        &self,
+        frame_of: &dyn Fn(usize, usize) -> Option<&'f PlanarFrame>,
+        planes: impl Fn(&'f PlanarFrame) -> Option<&'f Vec<T>>,
+    ) -> Vec<T> {
+        let mut out = vec![T::default(); self.count * self.per_item * self.channels * self.plane];
+        for slot in 0..self.count {
+            for j in 0..self.per_item {
+                let Some(v) = frame_of(slot, j).and_then(&planes) else {
+                    continue;
+                };
+                for ch in 0..self.channels {
+                    let o = (self.offset)(slot * self.per_item + j, ch);
+                    out[o..o + self.plane]
+                        .copy_from_slice(&v[ch * self.plane..(ch + 1) * self.plane]);
+                }
+            }
+        }
+        out
+    }
+}
+
 /// Assembles a batch from the decoded frames of its items (`results[item * per_item + j]`).
 fn assemble(
     shared: &Shared,
@@ -742,14 +776,6 @@ fn assemble(
     // Per stream: [B, N, C, SL, H, W], and [B, K, N, C, SL, H, W] for negatives.
     for (s, stream) in shared.streams.iter().enumerate() {
         let c = stream.kind.channels();
-        let frame_len = c * plane;
-        let write = |dst: &mut dyn FnMut(usize, &PlanarFrame), item: usize, slot: usize| {
-            for j in 0..per_item {
-                if let Ok(frames) = &results[item * per_item + j] {
-                    dst(slot * per_item + j, &frames[s]);
-                }
-            }
-        };
         let shape_pos = vec![b, n_blocks, c, sl, oh, ow];
         let shape_neg = vec![b, k_neg, n_blocks, c, sl, oh, ow];
         // Offset of (clip slot, frame j = n * SL + k, channel ch) in [.., N, C, SL, H, W].
@@ -758,35 +784,31 @@ fn assemble(
             let (n, k) = (j / sl, j % sl);
             (((slot * n_blocks + n) * c + ch) * sl + k) * plane
         };
+        // `count` clip slots, slot i filled from item `source(i)`.
         let fill = |count: usize, source: &dyn Fn(usize) -> usize| -> ArrayData {
+            let frame_of = |slot: usize, j: usize| {
+                results[source(slot) * per_item + j]
+                    .as_ref()
+                    .ok()
+                    .map(|f| &f[s])
+            };
+            let layout = Scatter {
+                count,
+                per_item,
+                channels: c,
+                plane,
+                offset: &offset,
+            };
             if stream.kind.is_float() {
-                let mut out = vec![0f32; count * per_item * frame_len];
-                let mut put = |sf: usize, f: &PlanarFrame| {
-                    if let Planes::F32(v) = &f.data {
-                        for ch in 0..c {
-                            let o = offset(sf, ch);
-                            out[o..o + plane].copy_from_slice(&v[ch * plane..(ch + 1) * plane]);
-                        }
-                    }
-                };
-                for slot in 0..count {
-                    write(&mut put, source(slot), slot);
-                }
-                ArrayData::F32(out)
+                ArrayData::F32(layout.gather(&frame_of, |f| match &f.data {
+                    Planes::F32(v) => Some(v),
+                    Planes::U8(_) => None,
+                }))
             } else {
-                let mut out = vec![0u8; count * per_item * frame_len];
-                let mut put = |sf: usize, f: &PlanarFrame| {
-                    if let Planes::U8(v) = &f.data {
-                        for ch in 0..c {
-                            let o = offset(sf, ch);
-                            out[o..o + plane].copy_from_slice(&v[ch * plane..(ch + 1) * plane]);
-                        }
-                    }
-                };
-                for slot in 0..count {
-                    write(&mut put, source(slot), slot);
-                }
-                ArrayData::U8(out)
+                ArrayData::U8(layout.gather(&frame_of, |f| match &f.data {
+                    Planes::U8(v) => Some(v),
+                    Planes::F32(_) => None,
+                }))
             }
         };
         let data = fill(b, &|slot| kept[slot]);

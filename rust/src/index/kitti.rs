@@ -3,19 +3,17 @@
 //! TartanAir-style `NNNNNN_MMMMMM_flow.npy` (and `_mask.npy`) files is indexed too: the built-in
 //! odometry set writes one.
 
-use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::Arc;
 
 use super::text::{read_kitti_poses, read_kitti_projection, read_times};
 use super::{
-    list_dirs, list_files, nominal_times, numbered, probe_trajectory_size, FileList, IndexOptions,
-    Intrinsics, Stream, StreamKind, Trajectory,
+    list_dirs, numbered_streams, probe_trajectory_size, IndexOptions, Intrinsics, NumberedSpec,
+    StreamKind, Trajectory,
 };
 use crate::error::{LoaderError, Result};
 
-/// (stream name, folder, suffix, kind, pairwise)
-const STREAMS: &[(&str, &str, &str, StreamKind, bool)] = &[
+const STREAMS: &[NumberedSpec] = &[
     ("gray", "image_0", ".png", StreamKind::Gray, false),
     ("gray_right", "image_1", ".png", StreamKind::Gray, false),
     ("rgb", "image_2", ".png", StreamKind::Image, false),
@@ -62,66 +60,19 @@ fn index_sequence(
     } else {
         None
     };
-    let mut streams = BTreeMap::new();
-    let mut listings: BTreeMap<&str, Vec<String>> = BTreeMap::new();
-    for &(stream, folder, suffix, kind, pair) in STREAMS {
-        if !options.keeps_modality(stream) {
-            continue;
+    let rate = options.rate;
+    let at = |folder: &str, n: u32| -> Result<f64> {
+        match &clock {
+            Some(c) => c.get(n as usize).copied().ok_or_else(|| {
+                LoaderError::layout(
+                    &times_path,
+                    format!("{} timestamps, but {folder} has frame {n:06}", c.len()),
+                )
+            }),
+            None => Ok(n as f64 / rate),
         }
-        if !listings.contains_key(folder) {
-            listings.insert(folder, list_files(&dir.join(folder))?);
-        }
-        let folder_dir = dir.join(folder);
-        let numbers = numbered(&folder_dir, &listings[folder], suffix, pair)?;
-        if numbers.is_empty() {
-            continue;
-        }
-        let at = |n: u32| -> Result<f64> {
-            match &clock {
-                Some(c) => c.get(n as usize).copied().ok_or_else(|| {
-                    LoaderError::layout(
-                        &times_path,
-                        format!("{} timestamps, but {folder} has frame {n:06}", c.len()),
-                    )
-                }),
-                None => Ok(n as f64 / options.rate),
-            }
-        };
-        let times: Arc<[f64]> = match &clock {
-            Some(_) => numbers
-                .iter()
-                .map(|&n| at(n))
-                .collect::<Result<Vec<_>>>()?
-                .into(),
-            None => nominal_times(&numbers, options.rate),
-        };
-        let end_times = if pair {
-            Some(
-                numbers
-                    .iter()
-                    .map(|&n| at(n + 1))
-                    .collect::<Result<Vec<_>>>()?
-                    .into(),
-            )
-        } else {
-            None
-        };
-        streams.insert(
-            stream.to_string(),
-            Stream {
-                kind,
-                files: FileList::Numbered {
-                    dir: folder_dir,
-                    width: 6,
-                    suffix: suffix.to_string(),
-                    pair,
-                    numbers,
-                },
-                times,
-                end_times,
-            },
-        );
-    }
+    };
+    let streams = numbered_streams(dir, STREAMS, options, false, &at)?;
 
     let calib_path = dir.join("calib.txt");
     let intrinsics = if calib_path.is_file() {

@@ -418,9 +418,83 @@ pub(crate) fn numbered(dir: &Path, names: &[String], suffix: &str, pair: bool) -
     Ok(numbers)
 }
 
-/// Times `n / rate` for frame numbers `n`.
-pub(crate) fn nominal_times(numbers: &[u32], rate: f64) -> Arc<[f64]> {
-    numbers.iter().map(|&n| n as f64 / rate).collect()
+/// A stream of a numbered layout: (name, folder, file suffix, kind, whether the file names join
+/// two frame numbers, as flow's `NNNNNN_MMMMMM_flow.npy`).
+pub(crate) type NumberedSpec = (&'static str, &'static str, &'static str, StreamKind, bool);
+
+/// Indexes the numbered streams of `dir` that the filters keep, one listing per folder.
+/// `clock(folder, n)` is the time of frame number `n`; pairwise streams end at frame `n + 1`.
+/// With `contiguous`, a gap in the numbers is a missing file.
+pub(crate) fn numbered_streams(
+    dir: &Path,
+    specs: &[NumberedSpec],
+    options: &IndexOptions,
+    contiguous: bool,
+    clock: &dyn Fn(&str, u32) -> Result<f64>,
+) -> Result<BTreeMap<String, Stream>> {
+    let mut listings: BTreeMap<&str, Vec<String>> = BTreeMap::new();
+    let mut streams = BTreeMap::new();
+    for &(name, folder, suffix, kind, pair) in specs {
+        if !options.keeps_modality(name) {
+            continue;
+        }
+        if !listings.contains_key(folder) {
+            listings.insert(folder, list_files(&dir.join(folder))?);
+        }
+        let folder_dir = dir.join(folder);
+        let numbers = numbered(&folder_dir, &listings[folder], suffix, pair)?;
+        if numbers.is_empty() {
+            continue;
+        }
+        if contiguous {
+            check_contiguous(&folder_dir, &numbers, suffix)?;
+        }
+        let times: Arc<[f64]> = numbers
+            .iter()
+            .map(|&n| clock(folder, n))
+            .collect::<Result<Vec<_>>>()?
+            .into();
+        let end_times: Option<Arc<[f64]>> = if pair {
+            Some(
+                numbers
+                    .iter()
+                    .map(|&n| clock(folder, n + 1))
+                    .collect::<Result<Vec<_>>>()?
+                    .into(),
+            )
+        } else {
+            None
+        };
+        streams.insert(
+            name.to_string(),
+            Stream {
+                kind,
+                files: FileList::Numbered {
+                    dir: folder_dir,
+                    width: 6,
+                    suffix: suffix.to_string(),
+                    pair,
+                    numbers,
+                },
+                times,
+                end_times,
+            },
+        );
+    }
+    Ok(streams)
+}
+
+/// Frame numbers must run 0, 1, 2, ... without gaps: a gap is a missing file.
+fn check_contiguous(dir: &Path, numbers: &[u32], suffix: &str) -> Result<()> {
+    for (i, &n) in numbers.iter().enumerate() {
+        if n as usize != i {
+            return Err(LoaderError::NotFound {
+                path: dir.join(format!("{i:06}{suffix}")),
+                reason: format!("frame {i} is missing from the sequence (next file is {n:06})"),
+            });
+        }
+    }
+    Ok(())
 }
 
 #[cfg(test)]

@@ -9,13 +9,12 @@ use std::sync::Arc;
 
 use super::text::read_tartanair_poses;
 use super::{
-    list_dirs, list_files, nominal_times, numbered, probe_trajectory_size, FileList, IndexOptions,
-    Intrinsics, Stream, StreamKind, Trajectory,
+    list_dirs, numbered_streams, probe_trajectory_size, IndexOptions, Intrinsics, NumberedSpec,
+    Stream, StreamKind, Trajectory,
 };
 use crate::error::{LoaderError, Result};
 
-/// (stream name, folder, file suffix, kind, pairwise file name)
-const STREAMS: &[(&str, &str, &str, StreamKind, bool)] = &[
+const STREAMS: &[NumberedSpec] = &[
     ("rgb", "image_left", "_left.png", StreamKind::Image, false),
     (
         "depth",
@@ -167,44 +166,8 @@ fn index_trajectory(
     difficulty: String,
     options: &IndexOptions,
 ) -> Result<Trajectory> {
-    let mut listings: BTreeMap<&str, Vec<String>> = BTreeMap::new();
-    let mut streams = BTreeMap::new();
-    for &(name, folder, suffix, kind, pair) in STREAMS {
-        if !options.keeps_modality(name) {
-            continue;
-        }
-        if !listings.contains_key(folder) {
-            listings.insert(folder, list_files(&dir.join(folder))?);
-        }
-        let folder_dir = dir.join(folder);
-        let numbers = numbered(&folder_dir, &listings[folder], suffix, pair)?;
-        if numbers.is_empty() {
-            continue;
-        }
-        check_contiguous(&folder_dir, &numbers, suffix)?;
-        let times = nominal_times(&numbers, options.rate);
-        let end_times: Option<Arc<[f64]>> = pair.then(|| {
-            numbers
-                .iter()
-                .map(|&n| (n + 1) as f64 / options.rate)
-                .collect()
-        });
-        streams.insert(
-            name.to_string(),
-            Stream {
-                kind,
-                files: FileList::Numbered {
-                    dir: folder_dir,
-                    width: 6,
-                    suffix: suffix.to_string(),
-                    pair,
-                    numbers,
-                },
-                times,
-                end_times,
-            },
-        );
-    }
+    let rate = options.rate;
+    let streams = numbered_streams(dir, STREAMS, options, true, &|_, n| Ok(n as f64 / rate))?;
     check_counts(dir, &streams)?;
 
     let pose_path = dir.join("pose_left.txt");
@@ -240,19 +203,6 @@ fn index_trajectory(
         intrinsics: size.map(|(h, w)| intrinsics(h, w)),
         size,
     })
-}
-
-/// Frame numbers must run 0, 1, 2, ... without gaps: a gap is a missing file.
-fn check_contiguous(dir: &Path, numbers: &[u32], suffix: &str) -> Result<()> {
-    for (i, &n) in numbers.iter().enumerate() {
-        if n as usize != i {
-            return Err(LoaderError::NotFound {
-                path: dir.join(format!("{i:06}{suffix}")),
-                reason: format!("frame {i} is missing from the sequence (next file is {n:06})"),
-            });
-        }
-    }
-    Ok(())
 }
 
 /// Per-frame streams must have as many files as the RGB stream; flow one fewer.

@@ -7,7 +7,7 @@ use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList, PyTuple};
 
 use crate::error::LoaderError;
-use crate::index::{Dataset, IndexOptions, Layout};
+use crate::index::{Dataset, IndexOptions, Layout, Stream, Trajectory};
 
 use super::{run_detached, to_pyerr};
 
@@ -43,6 +43,27 @@ struct IndexArgs {
     trajectories: Option<Vec<String>>,
     modalities: Option<Vec<String>>,
     rate: f64,
+}
+
+impl PyDataset {
+    fn trajectory(&self, index: usize) -> PyResult<&Trajectory> {
+        self.inner.trajectories.get(index).ok_or_else(|| {
+            to_pyerr(LoaderError::config(format!(
+                "trajectory {index} out of range ({} trajectories)",
+                self.inner.trajectories.len()
+            )))
+        })
+    }
+
+    fn stream(&self, trajectory: usize, name: &str) -> PyResult<&Stream> {
+        let t = self.trajectory(trajectory)?;
+        t.streams.get(name).ok_or_else(|| {
+            to_pyerr(LoaderError::config(format!(
+                "trajectory {} has no stream {name:?}",
+                t.id
+            )))
+        })
+    }
 }
 
 #[pymethods]
@@ -159,45 +180,23 @@ impl PyDataset {
 
     /// The files of one stream of trajectory number `trajectory`, in sample order.
     fn stream_files(&self, trajectory: usize, stream: &str) -> PyResult<Vec<PathBuf>> {
-        let t = self.inner.trajectories.get(trajectory).ok_or_else(|| {
-            to_pyerr(LoaderError::config(format!(
-                "trajectory {trajectory} out of range ({} trajectories)",
-                self.inner.trajectories.len()
-            )))
-        })?;
-        let s = t.streams.get(stream).ok_or_else(|| {
-            to_pyerr(LoaderError::config(format!(
-                "trajectory {} has no stream {stream:?}",
-                t.id
-            )))
-        })?;
+        let s = self.stream(trajectory, stream)?;
         Ok((0..s.files.len()).map(|i| s.files.path(i)).collect())
     }
 
     /// The timestamps (seconds) of one stream of trajectory number `trajectory`.
     fn stream_times(&self, trajectory: usize, stream: &str) -> PyResult<Vec<f64>> {
-        let t = self.inner.trajectories.get(trajectory).ok_or_else(|| {
-            to_pyerr(LoaderError::config(format!(
-                "trajectory {trajectory} out of range"
-            )))
-        })?;
-        let s = t.streams.get(stream).ok_or_else(|| {
-            to_pyerr(LoaderError::config(format!(
-                "trajectory {} has no stream {stream:?}",
-                t.id
-            )))
-        })?;
-        Ok(s.times.to_vec())
+        Ok(self.stream(trajectory, stream)?.times.to_vec())
     }
 
     /// The poses of trajectory number `trajectory` as rows `tx ty tz qx qy qz qw`.
     fn poses(&self, trajectory: usize) -> PyResult<Vec<[f64; 7]>> {
-        let t = self.inner.trajectories.get(trajectory).ok_or_else(|| {
-            to_pyerr(LoaderError::config(format!(
-                "trajectory {trajectory} out of range"
-            )))
-        })?;
-        Ok(t.poses.iter().map(|p| p.to_array()).collect())
+        Ok(self
+            .trajectory(trajectory)?
+            .poses
+            .iter()
+            .map(|p| p.to_array())
+            .collect())
     }
 
     fn __reduce__<'py>(
