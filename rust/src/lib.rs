@@ -13,6 +13,7 @@ pub mod index;
 pub mod pipeline;
 pub mod pose;
 pub mod sample;
+pub mod synth;
 pub mod transform;
 
 #[cfg(feature = "python")]

@@ -6,6 +6,7 @@ mod arrays;
 mod dataset;
 mod errors;
 mod loader;
+mod synth;
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::PathBuf;
@@ -108,6 +109,8 @@ fn loader_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<loader::PyClipLoader>()?;
     m.add_function(wrap_pyfunction!(decode_file, m)?)?;
     m.add_function(wrap_pyfunction!(load_frame, m)?)?;
+    m.add_function(wrap_pyfunction!(synth::synth_render, m)?)?;
+    m.add_function(wrap_pyfunction!(synth::synth_write_tartanair, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }
