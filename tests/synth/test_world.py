@@ -205,3 +205,34 @@ def test_cli(tmp_path: Path) -> None:
     assert ok.returncode == 0, ok.stderr
     assert (tmp_path / "o/rooms/Easy/P000/flow/000000_000001_flow.npy").is_file()
     assert parse_size("640x480") == (480, 640)
+
+
+def test_default_dataset_is_generated_once_and_reused(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from compass.synth import tartanair as synth_tartanair
+
+    monkeypatch.setenv("COMPASS_DATA_DIR", str(tmp_path))
+    tiny = TartanAirSpec(envs=("rooms",), difficulties=("Easy",), frames=2, size=(16, 24))
+    root = synth_tartanair.default_dataset(progress=False, spec=tiny)
+    assert root == tmp_path / "builtin-tartanair-v1" == synth_tartanair.default_root()
+    stamp = (root / "rooms/Easy/P000/pose_left.txt").stat().st_mtime_ns
+    assert synth_tartanair.default_dataset(progress=False, spec=tiny) == root
+    assert (root / "rooms/Easy/P000/pose_left.txt").stat().st_mtime_ns == stamp  # reused
+    # A different spec regenerates the set.
+    other = TartanAirSpec(envs=("garden",), difficulties=("Easy",), frames=2, size=(16, 24))
+    synth_tartanair.default_dataset(progress=False, spec=other)
+    assert (root / "garden").is_dir() and not (root / "rooms").exists()
+    # The default spec stays under 1 GB even uncompressed: RGB 3 + depth 4 + flow 8 + mask 1 +
+    # seg 1 bytes per pixel, 8 x 2 x 150 frames of 160x120.
+    d = synth_tartanair.DEFAULT_SPEC
+    assert len(d.envs) * len(d.difficulties) * d.frames * d.size[0] * d.size[1] * 17 < 1e9
+
+
+def test_interrupted_run_resumes(tmp_path: Path) -> None:
+    spec = TartanAirSpec(envs=("rooms",), difficulties=("Easy", "Hard"), frames=3, size=(16, 24))
+    out = write_tartanair(tmp_path, spec, progress=False)
+    # Lose one trajectory's completion (as an interrupted run would): only it is rewritten.
+    (out / "rooms/Hard/P000/pose_left.txt").unlink()
+    easy = (out / "rooms/Easy/P000/image_left/000000_left.png").stat().st_mtime_ns
+    write_tartanair(tmp_path, spec, progress=False)
+    assert (out / "rooms/Hard/P000/pose_left.txt").is_file()
+    assert (out / "rooms/Easy/P000/image_left/000000_left.png").stat().st_mtime_ns == easy
