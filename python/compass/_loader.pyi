@@ -7,7 +7,7 @@ import numpy as np
 import numpy.typing as npt
 
 __version__: str
-__all__ = ["ClipLoader", "Dataset", "__version__", "decode_file", "load_frame", "synth_render", "synth_write_tartanair"]
+__all__ = ["ClipLoader", "Dataset", "__version__", "decode_file", "load_frame", "synth_render", "synth_write_frames"]
 
 _Path = str | PathLike[str]
 
@@ -103,11 +103,12 @@ def load_frame(
     flow_scale: float = 1.0,
 ) -> npt.NDArray[np.generic]: ...
 def synth_render(scene: str, pose: list[float] | tuple[float, ...], size: tuple[int, int]) -> dict[str, npt.NDArray[Any]]: ...
-def synth_write_tartanair(
+def synth_write_frames(
     scene: str,
     poses: list[list[float]],
     size: tuple[int, int],
     out_dir: _Path,
+    layout: str = "tartanair",
     start: int = 0,
     end: int | None = None,
     num_threads: int = 0,

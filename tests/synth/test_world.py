@@ -120,7 +120,7 @@ def two_frame_scene(tmp_path: Path, move: list[float]) -> tuple[dict[str, np.nda
     p0 = [0.0, 0.0, -1.5, 0, 0, 0, 1]
     p1 = [move[0], move[1], -1.5 + move[2], 0, 0, 0, 1]
     out = tmp_path / "t"
-    _loader.synth_write_tartanair(json.dumps(scene), [p0, p1], SIZE, out)
+    _loader.synth_write_frames(json.dumps(scene), [p0, p1], SIZE, out)
     return {
         "flow": np.load(out / "flow/000000_000001_flow.npy"),
         "mask": np.load(out / "flow/000000_000001_mask.npy"),

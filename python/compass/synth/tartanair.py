@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import sys
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -14,12 +13,12 @@ import numpy as np
 
 from compass import _loader
 from compass.synth import paths, scenes
+from compass.synth.common import MARKER, Progress, seed_of, write_text_atomic
 
 __all__ = ["TartanAirSpec", "default_dataset", "default_root", "write_tartanair"]
 
 # Frames rendered per call into the native writer: the unit of progress.
 CHUNK = 16
-MARKER = "synth-complete.json"
 
 
 @dataclass(frozen=True)
@@ -54,21 +53,6 @@ class TartanAirSpec:
             raise ValueError("need at least 2 frames, 1 trajectory and images of at least 8x8")
 
 
-def _seed(*parts: object) -> int:
-    """A stable seed from parts (Python's hash() of a str changes between runs)."""
-    text = "/".join(str(p) for p in parts).encode()
-    h = 1469598103934665603
-    for b in text:
-        h = ((h ^ b) * 1099511628211) % (1 << 64)
-    return h
-
-
-def _write_text_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def write_tartanair(
     out: Path, spec: TartanAirSpec, *, num_threads: int = 0, progress: bool = True
 ) -> Path:
@@ -91,10 +75,10 @@ def write_tartanair(
         for k in range(spec.trajectories)
     ]
     total = len(jobs) * spec.frames
-    bar = _progress(total, progress, f"compass.synth tartanair -> {out}")
+    bar = Progress(total, progress, f"compass.synth tartanair -> {out}")
     for env_name, difficulty, k in jobs:
-        env = scenes.build(env_name, _seed(spec.seed, env_name))
-        rng = np.random.default_rng(_seed(spec.seed, env_name, difficulty, k))
+        env = scenes.build(env_name, seed_of(spec.seed, env_name))
+        rng = np.random.default_rng(seed_of(spec.seed, env_name, difficulty, k))
         poses = paths.camera_path(
             env.route, env.height, spec.frames, paths.STYLES[difficulty], rng, env.jitter, env.closed
         )
@@ -107,41 +91,15 @@ def write_tartanair(
         pose_rows = [list(map(float, p)) for p in poses]
         for start in range(0, spec.frames, CHUNK):
             end = min(start + CHUNK, spec.frames)
-            _loader.synth_write_tartanair(
+            _loader.synth_write_frames(
                 scene_json, pose_rows, spec.size, folder, start=start, end=end, num_threads=num_threads
             )
             bar.update(end - start)
         lines = "".join(" ".join(f"{v:.9g}" for v in p) + "\n" for p in poses)
-        _write_text_atomic(folder / "pose_left.txt", lines)
+        write_text_atomic(folder / "pose_left.txt", lines)
     bar.close()
-    _write_text_atomic(out / MARKER, json.dumps(asdict(spec), indent=1) + "\n")
+    write_text_atomic(out / MARKER, json.dumps(asdict(spec), indent=1) + "\n")
     return out
-
-
-class _Bar:
-    """tqdm when it is installed and wanted, else a silent counter."""
-
-    def __init__(self, total: int, enabled: bool, desc: str) -> None:
-        self._bar = None
-        if enabled:
-            try:
-                from tqdm import tqdm
-
-                self._bar = tqdm(total=total, desc=desc, unit="frame", file=sys.stderr)
-            except ImportError:  # pragma: no cover - tqdm is a dependency of torch
-                print(desc, file=sys.stderr)
-
-    def update(self, n: int) -> None:
-        if self._bar is not None:
-            self._bar.update(n)
-
-    def close(self) -> None:
-        if self._bar is not None:
-            self._bar.close()
-
-
-def _progress(total: int, enabled: bool, desc: str) -> _Bar:
-    return _Bar(total, enabled, desc)
 
 
 # The set that commands use when given no data path: small images, every environment, both

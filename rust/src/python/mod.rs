@@ -110,7 +110,7 @@ fn loader_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(decode_file, m)?)?;
     m.add_function(wrap_pyfunction!(load_frame, m)?)?;
     m.add_function(wrap_pyfunction!(synth::synth_render, m)?)?;
-    m.add_function(wrap_pyfunction!(synth::synth_write_tartanair, m)?)?;
+    m.add_function(wrap_pyfunction!(synth::synth_write_frames, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }

@@ -9,7 +9,7 @@ use crate::error::LoaderError;
 use crate::pose::{normalize, Pose};
 use crate::synth::render::{render_frame, Camera, Prepared};
 use crate::synth::scene::Scene;
-use crate::synth::write_tartanair_frames;
+use crate::synth::{write_frames, FrameLayout};
 
 use super::arrays::vec_to_numpy;
 use super::{run_detached, to_pyerr};
@@ -56,22 +56,29 @@ pub fn synth_render<'py>(
     Ok(d)
 }
 
-/// Renders frames `start..end` of a trajectory and writes them in TartanAir's layout under
-/// `out_dir` (image_left, depth_left, seg_left, flow with masks), on `num_threads` threads
-/// (0: every core) with the GIL released. `pose_left.txt` is the caller's.
+/// Renders frames `start..end` of a trajectory and writes them under `out_dir` in `layout`:
+/// "tartanair" (image_left, depth_left, seg_left, flow with masks), "kitti" (image_2, flow with
+/// masks) or "rgb" (NNNNNN.png alone), on `num_threads` threads (0: every core) with the GIL
+/// released. Poses, times and calibration files are the caller's.
 #[pyfunction]
 #[allow(clippy::too_many_arguments)]
-#[pyo3(signature = (scene, poses, size, out_dir, start=0, end=None, num_threads=0))]
-pub fn synth_write_tartanair(
+#[pyo3(signature = (scene, poses, size, out_dir, layout="tartanair", start=0, end=None, num_threads=0))]
+pub fn synth_write_frames(
     py: Python<'_>,
     scene: &str,
     poses: Vec<[f64; 7]>,
     size: (usize, usize),
     out_dir: PathBuf,
+    layout: &str,
     start: usize,
     end: Option<usize>,
     num_threads: usize,
 ) -> PyResult<()> {
+    let layout = FrameLayout::parse(layout).ok_or_else(|| {
+        to_pyerr(LoaderError::config(format!(
+            "unknown layout {layout:?} (tartanair, kitti or rgb)"
+        )))
+    })?;
     let scene = Prepared::new(Scene::from_json(scene).map_err(to_pyerr)?);
     let poses = poses
         .into_iter()
@@ -87,6 +94,6 @@ pub fn synth_write_tartanair(
         num_threads
     };
     run_detached(py, move || {
-        write_tartanair_frames(&scene, &cam, &poses, &out_dir, start, end, threads)
+        write_frames(&scene, &cam, &poses, &out_dir, layout, start, end, threads)
     })
 }

@@ -1,5 +1,5 @@
 //! The built-in world: a ray-casting renderer of analytic scenes that writes exact RGB, depth,
-//! optical flow (with TartanAir's mask), segmentation and poses in TartanAir's layout. Scenes
+//! optical flow (with TartanAir's mask) and segmentation in TartanAir's or KITTI's layout. Scenes
 //! and camera paths are built in Python (`compass.synth`); the pixels are made here, in
 //! parallel.
 
@@ -65,18 +65,62 @@ fn f32_bytes(values: &[f32]) -> &[u8] {
     bytemuck::cast_slice(values)
 }
 
-/// Renders frames `start..end` of a trajectory seen from `poses` and writes them in
-/// TartanAir's layout under `dir`: `image_left/NNNNNN_left.png`, `depth_left/NNNNNN_left_depth.npy`,
-/// `seg_left/NNNNNN_left_seg.npy` and, for every frame with a successor,
-/// `flow/NNNNNN_MMMMMM_{flow,mask}.npy`. (The caller writes `pose_left.txt`.)
+/// Which files a trajectory gets, and their names.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FrameLayout {
+    /// `image_left/NNNNNN_left.png`, `depth_left/NNNNNN_left_depth.npy`,
+    /// `seg_left/NNNNNN_left_seg.npy`, `flow/NNNNNN_MMMMMM_{flow,mask}.npy`.
+    TartanAir,
+    /// KITTI odometry's `image_2/NNNNNN.png`, plus `flow/NNNNNN_MMMMMM_{flow,mask}.npy`.
+    Kitti,
+    /// RGB alone, `NNNNNN.png` (the racing and drone sets).
+    Rgb,
+}
+
+impl FrameLayout {
+    pub fn parse(name: &str) -> Option<FrameLayout> {
+        match name {
+            "tartanair" => Some(FrameLayout::TartanAir),
+            "kitti" => Some(FrameLayout::Kitti),
+            "rgb" => Some(FrameLayout::Rgb),
+            _ => None,
+        }
+    }
+
+    fn folders(self) -> &'static [&'static str] {
+        match self {
+            FrameLayout::TartanAir => &["image_left", "depth_left", "seg_left", "flow"],
+            FrameLayout::Kitti => &["image_2", "flow"],
+            FrameLayout::Rgb => &[],
+        }
+    }
+
+    fn image(self, t: usize) -> String {
+        match self {
+            FrameLayout::TartanAir => format!("image_left/{t:06}_left.png"),
+            FrameLayout::Kitti => format!("image_2/{t:06}.png"),
+            FrameLayout::Rgb => format!("{t:06}.png"),
+        }
+    }
+
+    fn flow(self) -> bool {
+        self != FrameLayout::Rgb
+    }
+}
+
+/// Renders frames `start..end` of a trajectory seen from `poses` and writes them under `dir`
+/// in `layout` (for every frame with a successor, flow and mask too, where the layout has
+/// them). Poses, times and calibration files are the caller's.
 ///
 /// # Errors
 /// `Config` for a bad range, `Io` when a file cannot be written.
-pub fn write_tartanair_frames(
+#[allow(clippy::too_many_arguments)]
+pub fn write_frames(
     scene: &Prepared,
     cam: &Camera,
     poses: &[Pose],
     dir: &Path,
+    layout: FrameLayout,
     start: usize,
     end: usize,
     threads: usize,
@@ -87,12 +131,16 @@ pub fn write_tartanair_frames(
             poses.len()
         )));
     }
-    for sub in ["image_left", "depth_left", "seg_left", "flow"] {
+    for sub in std::iter::once(&"").chain(layout.folders()) {
         let d = dir.join(sub);
         fs::create_dir_all(&d).map_err(|e| LoaderError::io(&d, e))?;
     }
     // One frame past the range, so that its last frame gets its flow.
-    let last = (end + 1).min(poses.len());
+    let last = if layout.flow() {
+        (end + 1).min(poses.len())
+    } else {
+        end
+    };
     let frames: Vec<RenderedFrame> = parallel_map(last - start, threads, |i| {
         render_frame(scene, cam, &poses[start + i])
     });
@@ -100,13 +148,15 @@ pub fn write_tartanair_frames(
     let results = parallel_map(end - start, threads, |i| -> Result<()> {
         let t = start + i;
         let f = &frames[i];
-        let p = dir.join(format!("image_left/{t:06}_left.png"));
+        let p = dir.join(layout.image(t));
         write(&p, &png_rgb(&p, w, h, &f.rgb)?)?;
-        let p = dir.join(format!("depth_left/{t:06}_left_depth.npy"));
-        write(&p, &encode_npy(&[h, w], "<f4", f32_bytes(&f.depth)))?;
-        let p = dir.join(format!("seg_left/{t:06}_left_seg.npy"));
-        write(&p, &encode_npy(&[h, w], "|u1", &f.seg))?;
-        if t + 1 < poses.len() {
+        if layout == FrameLayout::TartanAir {
+            let p = dir.join(format!("depth_left/{t:06}_left_depth.npy"));
+            write(&p, &encode_npy(&[h, w], "<f4", f32_bytes(&f.depth)))?;
+            let p = dir.join(format!("seg_left/{t:06}_left_seg.npy"));
+            write(&p, &encode_npy(&[h, w], "|u1", &f.seg))?;
+        }
+        if layout.flow() && t + 1 < poses.len() {
             let next = &frames[i + 1];
             let (flow, mask) =
                 flow::flow_and_mask(cam, &f.depth, &next.depth, &poses[t], &poses[t + 1]);
@@ -186,12 +236,50 @@ mod tests {
         let cam = Camera::tartanair(32, 24);
         let poses: Vec<Pose> = (0..4).map(|i| pose(0.2 * i as f64, 0.0)).collect();
         let dir = tempfile::tempdir().unwrap();
-        write_tartanair_frames(&scene, &cam, &poses, dir.path(), 0, 2, 2).unwrap();
-        write_tartanair_frames(&scene, &cam, &poses, dir.path(), 2, 4, 2).unwrap();
+        write_frames(
+            &scene,
+            &cam,
+            &poses,
+            dir.path(),
+            FrameLayout::TartanAir,
+            0,
+            2,
+            2,
+        )
+        .unwrap();
+        write_frames(
+            &scene,
+            &cam,
+            &poses,
+            dir.path(),
+            FrameLayout::TartanAir,
+            2,
+            4,
+            2,
+        )
+        .unwrap();
         assert!(dir.path().join("image_left/000003_left.png").is_file());
         assert!(dir.path().join("flow/000002_000003_flow.npy").is_file());
         assert!(!dir.path().join("flow/000003_000004_flow.npy").exists());
-        assert!(write_tartanair_frames(&scene, &cam, &poses, dir.path(), 3, 9, 1).is_err());
+        assert!(write_frames(
+            &scene,
+            &cam,
+            &poses,
+            dir.path(),
+            FrameLayout::TartanAir,
+            3,
+            9,
+            1
+        )
+        .is_err());
+        let kitti = dir.path().join("kitti");
+        write_frames(&scene, &cam, &poses, &kitti, FrameLayout::Kitti, 0, 4, 2).unwrap();
+        assert!(kitti.join("image_2/000003.png").is_file());
+        assert!(kitti.join("flow/000002_000003_mask.npy").is_file());
+        assert!(!kitti.join("depth_left").exists());
+        let rgb = dir.path().join("rgb");
+        write_frames(&scene, &cam, &poses, &rgb, FrameLayout::Rgb, 0, 4, 2).unwrap();
+        assert_eq!(fs::read_dir(&rgb).unwrap().count(), 4);
     }
 
     #[test]

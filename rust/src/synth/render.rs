@@ -251,10 +251,23 @@ impl Prepared {
         Prepared { scene, bounds }
     }
 
-    fn trace(&self, o: V3, d: V3, max_t: f64) -> Option<Hit> {
+    /// Objects that can be seen from `eye`: all, or those within the scene's `max_distance`
+    /// (fog hides the rest), which keeps large scenes fast.
+    fn visible_from(&self, eye: V3) -> Vec<usize> {
+        let limit = self.scene.lighting.max_distance;
+        (0..self.scene.objects.len())
+            .filter(|&i| match (self.bounds[i], limit) {
+                (Some((c, r)), Some(limit)) => dot(sub(c, eye), sub(c, eye)).sqrt() - r <= limit,
+                _ => true,
+            })
+            .collect()
+    }
+
+    fn trace(&self, o: V3, d: V3, max_t: f64, objects: &[usize]) -> Option<Hit> {
         let dd = dot(d, d);
         let mut best: Option<Hit> = None;
-        for (i, obj) in self.scene.objects.iter().enumerate() {
+        for &i in objects {
+            let obj = &self.scene.objects[i];
             if let Some((c, r)) = self.bounds[i] {
                 // Reject when the ray misses the bounding sphere.
                 let oc = sub(o, c);
@@ -279,9 +292,9 @@ impl Prepared {
     }
 
     /// Colour of the first surface along `o + t d`, its depth parameter and id.
-    fn shade(&self, o: V3, d: V3) -> ([f32; 3], f64, u8) {
+    fn shade(&self, o: V3, d: V3, objects: &[usize]) -> ([f32; 3], f64, u8) {
         let light = &self.scene.lighting;
-        let Some(hit) = self.trace(o, d, f64::INFINITY) else {
+        let Some(hit) = self.trace(o, d, f64::INFINITY, objects) else {
             let elevation = (-d[2] / dot(d, d).sqrt()).clamp(0.0, 1.0).sqrt() as f32;
             let sky = mix(light.sky_horizon, light.sky_top, elevation);
             return (sky, f64::INFINITY, 0);
@@ -296,7 +309,7 @@ impl Prepared {
         let lambert = dot(n, light.sun_dir).max(0.0);
         let lit = if lambert > 0.0 && light.shadows {
             let origin = add(p, n, 1e-4);
-            if self.trace(origin, light.sun_dir, 1e4).is_some() {
+            if self.trace(origin, light.sun_dir, 1e4, objects).is_some() {
                 0.0
             } else {
                 lambert
@@ -427,6 +440,7 @@ fn to_srgb(c: f32) -> u8 {
 /// Renders one frame seen from `pose` (camera-to-world, NED).
 pub fn render_frame(scene: &Prepared, cam: &Camera, pose: &Pose) -> RenderedFrame {
     let r = rotation(pose.q);
+    let objects = scene.visible_from(pose.t);
     let (w, h) = (cam.width, cam.height);
     let mut rgb = Vec::with_capacity(w * h * 3);
     let mut depth = Vec::with_capacity(w * h);
@@ -439,7 +453,7 @@ pub fn render_frame(scene: &Prepared, cam: &Camera, pose: &Pose) -> RenderedFram
                 (v as f64 - cam.cy) / cam.fy,
             ];
             let d = mat_vec(&r, body);
-            let (c, t, id) = scene.shade(pose.t, d);
+            let (c, t, id) = scene.shade(pose.t, d, &objects);
             rgb.extend(c.map(to_srgb));
             // With body x = 1 the ray parameter is the z-depth.
             depth.push(if t.is_finite() {

@@ -92,6 +92,10 @@ pub struct Lighting {
     pub fog_density: f64,
     #[serde(default = "yes")]
     pub shadows: bool,
+    /// Objects farther than this (metres) from the camera are not drawn; pair it with fog
+    /// dense enough to hide them. `None` draws everything.
+    #[serde(default)]
+    pub max_distance: Option<f64>,
 }
 
 fn yes() -> bool {

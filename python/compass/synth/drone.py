@@ -1,0 +1,167 @@
+"""The drone set: a quadrotor flying through gates, in the reference drone annotation format
+(SPEC.md 4.2).
+
+Gates vary in shape (square frames, rings), size, colour and texture, on a soccer field. The
+drone follows a spline through the gate centres; the velocity command of frame t is what takes
+it to frame t+1: body-frame (NED: x forward, y right, z down) linear velocity in m/s and yaw
+rate in rad/s, ``vel = [vx, vy, vz, vyaw]`` at 10 Hz, inside the reference normalisation
+ranges (vx [-1, 7], vy and vz [-3, 3], vyaw [-1, 1]). Written: ``images/<run>/NNNNNN.png``,
+``poses/<run>.txt`` (TartanAir pose lines, the ground truth) and
+``drone_{train,val}_ann.json`` (runs split 80/20) and a loader manifest, ``manifest.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from compass import _loader
+from compass.synth import scenes
+from compass.synth.common import MARKER, Progress, manifest_entry, seed_of, write_json_atomic, write_text_atomic
+from compass.synth.paths import _catmull_rom, quaternion_from_euler
+
+__all__ = ["DT", "DroneSpec", "write_drone"]
+
+DT = 0.1  # seconds between frames
+CHUNK = 32
+
+
+@dataclass(frozen=True)
+class DroneSpec:
+    """What to generate: `runs` flights of `frames` frames, images of `size` (H, W)."""
+
+    runs: int = 10
+    frames: int = 300
+    size: tuple[int, int] = (120, 160)
+    seed: int = 0
+    version: int = 1
+
+
+def gate_objects(centre: np.ndarray, heading: float, rng: np.random.Generator) -> list[dict[str, Any]]:
+    """A gate at `centre` (x, y, z) facing along `heading`: a square frame or a ring."""
+    palette = [(0.95, 0.4, 0.05), (0.9, 0.1, 0.1), (0.1, 0.3, 0.9), (0.95, 0.9, 0.1), (0.9, 0.9, 0.9), (0.6, 0.1, 0.8)]
+    colour = palette[int(rng.integers(len(palette)))]
+    texture = str(rng.choice(["solid", "stripes", "checker"]))
+    mat = scenes.material(texture, colour, (0.1, 0.1, 0.1), rng.uniform(0.1, 0.3))
+    size = rng.uniform(0.9, 1.6)  # inner half size, m
+    bar = rng.uniform(0.08, 0.15)
+    across = np.array([-math.sin(heading), math.cos(heading), 0.0])
+    cx, cy, cz = centre
+    out = []
+    if rng.uniform() < 0.5:
+        yaw = math.atan2(across[1], across[0])
+        for dz in (-(size + bar), size + bar):  # top and bottom bars
+            out.append(scenes.box((cx, cy, cz + dz), (size + 2 * bar, bar, bar), mat, scenes.POST, yaw=yaw))
+        for side in (-1, 1):  # posts
+            x, y, _ = centre + side * (size + bar) * across
+            out.append(scenes.box((float(x), float(y), cz), (bar, bar, size + 2 * bar), mat, scenes.POST, yaw=yaw))
+        # A stand down to the ground for gates in the air.
+        for side in (-1, 1):
+            x, y, _ = centre + side * (size + bar) * across
+            out.append(scenes.cylinder(float(x), float(y), bar * 0.6, -(cz + size + bar), mat, scenes.PILLAR, z1=0.0))
+    else:
+        beads = 18
+        for b in range(beads):
+            a = 2 * math.pi * b / beads
+            p = centre + (size + bar) * (math.cos(a) * across + math.sin(a) * np.array([0, 0, 1.0]))
+            out.append(scenes.sphere((float(p[0]), float(p[1]), float(p[2])), bar * 1.6, mat, scenes.BALL))
+        out.append(scenes.cylinder(float(cx), float(cy), bar * 0.6, -(cz + size + bar), mat, scenes.PILLAR, z1=0.0))
+    return out
+
+
+def course(seed: int, run: int) -> tuple[dict[str, Any], np.ndarray]:
+    """The scene of one flight and the control points (gate centres) of its path."""
+    rng = np.random.default_rng(seed_of(seed, "drone", run))
+    gates = int(rng.integers(7, 11))
+    t = np.linspace(0, 2 * math.pi, gates, endpoint=False) + rng.uniform(-0.15, 0.15, gates)
+    rx, ry = rng.uniform(14, 22), rng.uniform(10, 16)
+    # High enough that the largest gate (1.6 m + bar) clears the ground.
+    centres = np.stack([rx * np.cos(t), ry * np.sin(t), -rng.uniform(2.2, 3.2, gates)], axis=1)
+    objects: list[dict[str, Any]] = [scenes.ground(scenes.material("stripes", (0.2, 0.55, 0.2), (0.25, 0.62, 0.25), 6.0))]
+    for i in range(gates):
+        d = centres[(i + 1) % gates] - centres[i - 1]
+        objects.extend(gate_objects(centres[i], math.atan2(d[1], d[0]), rng))
+    # The field's edges: goals and a few trees well away from the course.
+    for sx in (-1, 1):
+        objects.append(scenes.box((sx * (rx + 12), 0.0, -1.2), (0.3, 3.6, 1.2),
+                                  scenes.material("checker", (0.95, 0.95, 0.95), (0.7, 0.7, 0.7), 0.5), scenes.WALL))
+    for _ in range(12):
+        a = rng.uniform(0, 2 * math.pi)
+        x, y = (rx + rng.uniform(15, 30)) * math.cos(a), (ry + rng.uniform(15, 30)) * math.sin(a)
+        objects.append(scenes.cylinder(x, y, 0.3, 6.0, scenes.material("stripes", (0.35, 0.25, 0.15), (0.25, 0.17, 0.1), 0.15), scenes.TRUNK))
+        objects.append(scenes.sphere((x, y, -6.5), 2.0, scenes.material("noise", (0.15, 0.4, 0.12), (0.25, 0.5, 0.15), 0.4), scenes.CANOPY))
+    return {"objects": objects, "lighting": scenes.lighting("day", rng)}, centres
+
+
+def fly(centres: np.ndarray, frames: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Poses (frames x 7, NED) and velocity commands (frames x 4) of a flight through the gates."""
+    dense = _catmull_rom(centres, closed=True, samples_per_segment=200)
+    arc = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))])
+    speed = rng.uniform(3.0, 5.0) * DT  # m per frame
+    s = (rng.uniform(0, arc[-1]) + speed * np.arange(frames + 1)) % arc[-1]
+    pos = np.stack([np.interp(s, arc, dense[:, k]) for k in range(3)], axis=1)
+    ahead = np.stack([np.interp((s + 1.0) % arc[-1], arc, dense[:, k]) for k in range(3)], axis=1)
+    heading = np.unwrap(np.arctan2(ahead[:, 1] - pos[:, 1], ahead[:, 0] - pos[:, 0]))
+    yaw_rate = np.gradient(heading) / DT
+    roll = np.clip(0.15 * yaw_rate, -0.3, 0.3)  # banking into turns
+    pitch = np.full(frames + 1, -0.08)  # nose slightly down in forward flight
+    q = quaternion_from_euler(heading, pitch, roll)
+    poses = np.concatenate([pos, q], axis=1)
+    vel = np.zeros((frames, 4))
+    for t in range(frames):
+        r = _rotation(q[t])
+        vel[t, :3] = r.T @ (pos[t + 1] - pos[t]) / DT
+        vel[t, 3] = (heading[t + 1] - heading[t]) / DT
+    return poses[:frames], vel
+
+
+def _rotation(q: np.ndarray) -> np.ndarray:
+    x, y, z, w = q
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def write_drone(out: Path, spec: DroneSpec, *, num_threads: int = 0, progress: bool = True) -> Path:
+    """Writes the drone set under `out`; returns `out`."""
+    if spec.runs < 2 or spec.frames < 2:
+        raise ValueError("need at least 2 runs (train and validation) and 2 frames")
+    out = Path(out)
+    (out / "poses").mkdir(parents=True, exist_ok=True)
+    bar = Progress(spec.runs * spec.frames, progress, f"compass.synth drone -> {out}")
+    videos: dict[str, list[dict[str, Any]]] = {}
+    manifest: list[dict[str, Any]] = []
+    for r in range(spec.runs):
+        name = f"run{r:02d}"
+        scene, centres = course(spec.seed, r)
+        poses, vel = fly(centres, spec.frames, np.random.default_rng(seed_of(spec.seed, "fly", r)))
+        rows = [list(map(float, p)) for p in poses]
+        scene_json = json.dumps(scene, separators=(",", ":"))
+        for start in range(0, spec.frames, CHUNK):
+            end = min(start + CHUNK, spec.frames)
+            _loader.synth_write_frames(scene_json, rows, spec.size, out / "images" / name, layout="rgb",
+                                       start=start, end=end, num_threads=num_threads)
+            bar.update(end - start)
+        write_text_atomic(out / "poses" / f"{name}.txt", "".join(" ".join(f"{v:.9g}" for v in p) + "\n" for p in poses))
+        videos[name] = [
+            {"timestamp": round(DT * t, 6), "img_rel_path": f"images/{name}/{t:06d}.png", "vel": [float(v) for v in vel[t]]}
+            for t in range(spec.frames)
+        ]
+        manifest.append(manifest_entry(name, [f["img_rel_path"] for f in videos[name]], poses, spec.size, DT))
+    bar.close()
+    write_json_atomic(out / "manifest.json", {"version": 1, "trajectories": manifest})
+    names = sorted(videos)
+    n_train = max(1, min(len(names) - 1, round(0.8 * len(names))))
+    write_json_atomic(out / "drone_train_ann.json", {"type": "video", "ann": {v: videos[v] for v in names[:n_train]}})
+    write_json_atomic(out / "drone_val_ann.json", {"type": "video", "ann": {v: videos[v] for v in names[n_train:]}})
+    write_json_atomic(out / MARKER, {"set": "drone", **asdict(spec)})
+    return out

@@ -1,0 +1,184 @@
+"""The racing set: closed two-lane tracks bordered by coloured cones, in the reference car-racing
+annotation format (SPEC.md 4.1).
+
+Nine track environments. A car camera is driven along one lane by a pure-pursuit controller
+while a random steering perturbation pushes it off its line, so recoveries are in the data; the
+label is the controller's steering, normalised to [0, 1] (0.5 straight, 0 full left, 1 full
+right at +-``MAX_STEER`` rad). Written: ``images/<video>/NNNNNN.png`` and the annotation files
+``racing_{seen,unseen}_{train,test}_ann.json`` and a loader manifest, ``manifest.json`` (seen: every track, the first 80 % of each run for
+training and the rest for testing; unseen: the last two tracks (7 and 8 of nine) for testing
+only, the others for training).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from compass import _loader
+from compass.synth import scenes
+from compass.synth.common import MARKER, Progress, manifest_entry, dense_loop, seed_of, tangents, wrap, write_json_atomic
+from compass.synth.paths import quaternion_from_euler
+
+__all__ = ["MAX_STEER", "RacingSpec", "write_racing"]
+
+MAX_STEER = 0.6  # rad, steering that maps to 0 or 1
+WHEELBASE = 2.5  # m
+LOOKAHEAD = 5.0  # m
+HALF_WIDTH = 3.2  # m, centre to the border cones; lanes are centred at +-HALF_WIDTH/2
+TRACKS = 9
+CHUNK = 32
+
+
+@dataclass(frozen=True)
+class RacingSpec:
+    """What to generate: `runs` runs of `frames` frames per track, images of `size` (H, W)."""
+
+    tracks: int = TRACKS
+    runs: int = 2
+    frames: int = 200
+    size: tuple[int, int] = (120, 160)
+    seed: int = 0
+    version: int = 1
+
+
+def track(k: int, seed: int) -> tuple[dict[str, Any], np.ndarray]:
+    """Track environment `k`: its scene and centre line (dense closed curve)."""
+    rng = np.random.default_rng(seed_of(seed, "track", k))
+    wobble = [(2, rng.uniform(0.05, 0.2), rng.uniform(0, 6.3)), (3, rng.uniform(0.0, 0.12), rng.uniform(0, 6.3))]
+    centre = dense_loop(rng.uniform(22, 32), wobble)
+    tang = tangents(centre)
+    normal = np.stack([-tang[:, 1], tang[:, 0]], axis=1)
+    palette = [(0.95, 0.45, 0.05), (0.1, 0.3, 0.9), (0.95, 0.9, 0.1), (0.9, 0.1, 0.1), (0.95, 0.95, 0.95), (0.1, 0.7, 0.2)]
+    left, right, middle = (palette[i] for i in rng.permutation(len(palette))[:3])
+    grounds = [("noise", (0.3, 0.5, 0.2), (0.4, 0.45, 0.25)), ("checker", (0.45, 0.45, 0.42), (0.38, 0.38, 0.36)),
+               ("noise", (0.6, 0.5, 0.35), (0.5, 0.42, 0.3)), ("stripes", (0.25, 0.45, 0.2), (0.3, 0.5, 0.22))]
+    g = grounds[k % len(grounds)]
+    objects: list[dict[str, Any]] = [scenes.ground(scenes.material(g[0], g[1], g[2], rng.uniform(0.8, 2.0)))]
+    arc = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(centre, axis=0), axis=1))])
+    spacing = rng.uniform(2.0, 3.0)
+    for s in np.arange(0, arc[-1], spacing):
+        i = int(np.searchsorted(arc, s))
+        i = min(i, len(centre) - 1)
+        for side, colour in ((1, left), (-1, right)):
+            x, y = centre[i] + side * HALF_WIDTH * normal[i]
+            objects.append(scenes.cylinder(float(x), float(y), 0.16, 0.55,
+                                           scenes.material("stripes", colour, (0.95, 0.95, 0.95), 0.25), scenes.POST))
+    for s in np.arange(0, arc[-1], 2 * spacing):
+        i = min(int(np.searchsorted(arc, s)), len(centre) - 1)
+        x, y = centre[i]
+        objects.append(scenes.cylinder(float(x), float(y), 0.12, 0.4, scenes.material("solid", middle), scenes.POST))
+    # Distractors outside the track: billboards, tyre stacks, stands, fences.
+    for _ in range(int(rng.integers(10, 18))):
+        i = int(rng.integers(len(centre)))
+        side = rng.choice([-1, 1])
+        dist = HALF_WIDTH + rng.uniform(3, 12)
+        x, y = centre[i] + side * dist * normal[i]
+        heading = math.atan2(tang[i, 1], tang[i, 0])
+        kind = rng.integers(4)
+        colour = scenes.jitter_color(rng, palette[int(rng.integers(len(palette)))], 0.15)
+        if kind == 0:  # billboard facing the track
+            objects.append(scenes.box((float(x), float(y), -2.0), (1.8, 0.1, 1.0),
+                                      scenes.material("checker", colour, (0.1, 0.1, 0.1), 0.6), scenes.WALL, yaw=heading))
+        elif kind == 1:  # tyre stack
+            for level in range(3):
+                objects.append(scenes.cylinder(float(x), float(y), 0.4, 0.3,
+                                               scenes.material("stripes", (0.08, 0.08, 0.08), (0.3, 0.3, 0.3), 0.1),
+                                               scenes.CRATE, z1=-0.3 * level))
+        elif kind == 2:  # grandstand
+            objects.append(scenes.box((float(x), float(y), -1.5), (4.0, 1.5, 1.5),
+                                      scenes.material("stripes", colour, (0.7, 0.7, 0.7), 0.5), scenes.BUILDING, yaw=heading))
+        else:  # fence
+            objects.append(scenes.box((float(x), float(y), -0.6), (5.0, 0.05, 0.6),
+                                      scenes.material("checker", (0.7, 0.7, 0.72), (0.4, 0.4, 0.45), 0.3), scenes.WALL, yaw=heading))
+    light = scenes.lighting("day" if k % 3 else "desert", rng)
+    return {"objects": objects, "lighting": light}, centre
+
+
+def drive(centre: np.ndarray, frames: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Drives one lane: camera poses (frames x 7, NED) and normalised steering labels."""
+    tang = tangents(centre)
+    normal = np.stack([-tang[:, 1], tang[:, 0]], axis=1)
+    lane = centre + rng.choice([-1.0, 1.0]) * HALF_WIDTH / 2 * normal
+    seg = np.linalg.norm(np.diff(np.concatenate([lane, lane[:1]]), axis=0), axis=1)
+    arc = np.concatenate([[0], np.cumsum(seg)])
+    total = arc[-1]
+    i0 = int(rng.integers(len(lane)))
+    x, y = lane[i0]
+    yaw = math.atan2(tang[i0, 1], tang[i0, 0])
+    speed = rng.uniform(0.4, 0.6)  # m per frame
+    noise = 0.0
+    poses, labels = [], []
+    for _ in range(frames):
+        near = int(np.argmin(np.sum((lane - (x, y)) ** 2, axis=1)))
+        target_s = (arc[near] + LOOKAHEAD) % total
+        j = min(int(np.searchsorted(arc, target_s)), len(lane) - 1)
+        tx, ty = lane[j]
+        alpha = float(wrap(math.atan2(ty - y, tx - x) - yaw))
+        pursuit = math.atan2(2 * WHEELBASE * math.sin(alpha), LOOKAHEAD)
+        # The perturbation (an Ornstein-Uhlenbeck process) is what the car does on top of the
+        # controller; the label is the controller's corrective command.
+        noise = 0.85 * noise + rng.normal(0, 0.025)
+        applied = float(np.clip(pursuit + noise, -MAX_STEER, MAX_STEER))
+        q = quaternion_from_euler(np.array(yaw), np.array(-0.04), np.array(0.0))
+        poses.append([x, y, -1.1, *q])
+        labels.append(0.5 + 0.5 * float(np.clip(pursuit / MAX_STEER, -1, 1)))
+        x += speed * math.cos(yaw)
+        y += speed * math.sin(yaw)
+        yaw += speed / WHEELBASE * math.tan(applied)
+    return np.array(poses), np.array(labels)
+
+
+def write_racing(out: Path, spec: RacingSpec, *, num_threads: int = 0, progress: bool = True) -> Path:
+    """Writes the racing set under `out`; returns `out`."""
+    if spec.tracks < 2 or spec.frames < 2 or spec.runs < 1:
+        raise ValueError("need at least 2 tracks, 1 run and 2 frames")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    bar = Progress(spec.tracks * spec.runs * spec.frames, progress, f"compass.synth racing -> {out}")
+    videos: dict[str, list[dict[str, Any]]] = {}
+    manifest: list[dict[str, Any]] = []
+    for k in range(spec.tracks):
+        scene, centre = track(k, spec.seed)
+        scene_json = json.dumps(scene, separators=(",", ":"))
+        for r in range(spec.runs):
+            name = f"track{k}_run{r}"
+            rng = np.random.default_rng(seed_of(spec.seed, "drive", k, r))
+            poses, steering = drive(centre, spec.frames, rng)
+            rows = [list(map(float, p)) for p in poses]
+            folder = out / "images" / name
+            for start in range(0, spec.frames, CHUNK):
+                end = min(start + CHUNK, spec.frames)
+                _loader.synth_write_frames(scene_json, rows, spec.size, folder, layout="rgb",
+                                           start=start, end=end, num_threads=num_threads)
+                bar.update(end - start)
+            videos[name] = [
+                {"timestamp": round(0.1 * t, 6), "img_rel_path": f"images/{name}/{t:06d}.png", "steering": float(s)}
+                for t, s in enumerate(steering)
+            ]
+            manifest.append(manifest_entry(name, [f["img_rel_path"] for f in videos[name]], poses, spec.size, 0.1))
+    bar.close()
+
+    def ann(selected: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
+        return {"type": "video", "ann": selected}
+
+    def cut(frames: list[dict[str, Any]]) -> int:
+        return int(0.8 * len(frames))
+
+    write_json_atomic(out / "racing_seen_train_ann.json", ann({v: f[: cut(f)] for v, f in videos.items()}))
+    write_json_atomic(out / "racing_seen_test_ann.json", ann({v: f[cut(f):] for v, f in videos.items()}))
+    unseen = {f"track{k}" for k in (spec.tracks - 2, spec.tracks - 1)}
+
+    def is_unseen(video: str) -> bool:
+        return video.split("_")[0] in unseen
+
+    write_json_atomic(out / "racing_unseen_train_ann.json", ann({v: f for v, f in videos.items() if not is_unseen(v)}))
+    write_json_atomic(out / "racing_unseen_test_ann.json", ann({v: f for v, f in videos.items() if is_unseen(v)}))
+    write_json_atomic(out / "manifest.json", {"version": 1, "trajectories": manifest})
+    write_json_atomic(out / MARKER, {"set": "racing", **asdict(spec)})
+    return out
