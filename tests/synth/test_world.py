@@ -236,3 +236,54 @@ def test_interrupted_run_resumes(tmp_path: Path) -> None:
     write_tartanair(tmp_path, spec, progress=False)
     assert (out / "rooms/Hard/P000/pose_left.txt").is_file()
     assert (out / "rooms/Easy/P000/image_left/000000_left.png").stat().st_mtime_ns == easy
+
+
+def clearance(objects: list[dict], p: np.ndarray) -> float:
+    """Distance from point `p` to the nearest solid (bounded) object, negative inside one."""
+    best = np.inf
+    for o in objects:
+        s = o["shape"]
+        if s["type"] == "sphere":
+            d = np.linalg.norm(p - np.array(s["center"])) - s["radius"]
+        elif s["type"] == "cylinder":
+            radial = np.hypot(p[0] - s["x"], p[1] - s["y"]) - s["radius"]
+            vertical = max(s["z0"] - p[2], p[2] - s["z1"])
+            d = max(radial, vertical) if radial < 0 or vertical < 0 else np.hypot(radial, vertical)
+        elif s["type"] == "box":
+            c, half, yaw = np.array(s["center"]), np.array(s["half"]), s.get("yaw", 0.0)
+            q = p - c
+            local = np.array([np.cos(yaw) * q[0] + np.sin(yaw) * q[1], -np.sin(yaw) * q[0] + np.cos(yaw) * q[1], q[2]])
+            e = np.abs(local) - half
+            d = np.linalg.norm(np.maximum(e, 0)) + min(e.max(), 0)
+        else:
+            continue
+        best = min(best, d)
+    return float(best)
+
+
+@pytest.mark.parametrize("name", list(scenes.ENVIRONMENTS))
+def test_camera_paths_never_pass_through_geometry(name: str) -> None:
+    from compass.synth import paths
+
+    env = scenes.build(name, 11)
+    for difficulty, style in paths.STYLES.items():
+        poses = paths.camera_path(env.route, env.height, 400, style, np.random.default_rng(1), env.jitter, env.closed)
+        gaps = [clearance(env.objects, p[:3]) for p in poses[::4]]
+        assert min(gaps) > 0.25, (name, difficulty, min(gaps))
+        # Above the ground (z < 0 in NED) and below any ceiling.
+        assert (poses[:, 2] < -0.3).all()
+
+
+def test_other_sets_are_deterministic(tmp_path: Path) -> None:
+    from compass.synth.drone import DroneSpec, write_drone
+    from compass.synth.kitti import KittiSpec, write_kitti
+    from compass.synth.racing import RacingSpec, write_racing
+
+    for name, write, spec in (
+        ("racing", write_racing, RacingSpec(tracks=2, runs=1, frames=3, size=(16, 24))),
+        ("drone", write_drone, DroneSpec(runs=2, frames=3, size=(16, 24))),
+        ("kitti", write_kitti, KittiSpec(sequences=2, frames=3, long_m=5, size=(16, 24))),
+    ):
+        a = digest(write(tmp_path / f"{name}-a", spec, progress=False, num_threads=1))
+        b = digest(write(tmp_path / f"{name}-b", spec, progress=False, num_threads=2))
+        assert a == b, name
