@@ -99,12 +99,12 @@ class TestDrone:
         assert len(clips(train, 3)) == 2 * 18
 
     def test_velocities_integrate_to_the_ground_truth_poses(self, drone: Path) -> None:
-        from compass.synth.drone import _rotation
+        from tests.synth.test_world import quat_to_matrix
 
         poses = np.loadtxt(drone / "poses/run00.txt")
         vel = np.array([f.target for f in read_video_annotations(drone / "drone_train_ann.json", "vel")["run00"] if f])
         for t in range(len(poses) - 1):
-            step = _rotation(poses[t, 3:]) @ vel[t, :3] * DT
+            step = quat_to_matrix(poses[t, 3:]) @ vel[t, :3] * DT
             np.testing.assert_allclose(poses[t, :3] + step, poses[t + 1, :3], atol=1e-6)
 
     def test_reader_errors_name_the_file(self, tmp_path: Path) -> None:

@@ -22,7 +22,7 @@ import numpy as np
 
 from compass import _loader
 from compass.synth import scenes
-from compass.synth.common import MARKER, Progress, manifest_entry, seed_of, write_json_atomic, write_text_atomic
+from compass.synth.common import MARKER, Progress, manifest_entry, rotation_matrix, seed_of, write_json_atomic, write_text_atomic
 from compass.synth.paths import _catmull_rom, quaternion_from_euler
 
 __all__ = ["DT", "DroneSpec", "write_drone"]
@@ -114,21 +114,10 @@ def fly(centres: np.ndarray, frames: int, rng: np.random.Generator) -> tuple[np.
     poses = np.concatenate([pos, q], axis=1)
     vel = np.zeros((frames, 4))
     for t in range(frames):
-        r = _rotation(q[t])
+        r = rotation_matrix(q[t])
         vel[t, :3] = r.T @ (pos[t + 1] - pos[t]) / DT
         vel[t, 3] = (heading[t + 1] - heading[t]) / DT
     return poses[:frames], vel
-
-
-def _rotation(q: np.ndarray) -> np.ndarray:
-    x, y, z, w = q
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
 
 
 def write_drone(out: Path, spec: DroneSpec, *, num_threads: int = 0, progress: bool = True) -> Path:

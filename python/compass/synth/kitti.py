@@ -20,7 +20,7 @@ import numpy as np
 
 from compass import _loader
 from compass.synth import scenes
-from compass.synth.common import MARKER, Progress, dense_loop, seed_of, tangents, write_json_atomic, write_text_atomic
+from compass.synth.common import MARKER, Progress, dense_loop, rotation_matrix, seed_of, tangents, write_json_atomic, write_text_atomic
 from compass.synth.paths import quaternion_from_euler
 
 __all__ = ["KittiSpec", "ned_to_kitti", "write_kitti"]
@@ -98,16 +98,8 @@ def drive(road: np.ndarray, frames: int, speed: float, rng: np.random.Generator)
 
 
 def _matrix(pose: np.ndarray) -> np.ndarray:
-    x, y, z, w = pose[3:]
-    r = np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
     m = np.eye(4)
-    m[:3, :3], m[:3, 3] = r, pose[:3]
+    m[:3, :3], m[:3, 3] = rotation_matrix(pose[3:]), pose[:3]
     return m
 
 
