@@ -51,6 +51,10 @@ bench: setup ## Criterion benches (cargo bench) and the loader-vs-DataLoader ben
 	cargo bench --bench loader
 	$(PY) benches/loader_vs_torch.py --rounds 5 --frames 120
 
+.PHONY: pretrain
+pretrain: setup ## Pretrain COMPASS on the built-in world (CPU-sized; generated once; a few minutes)
+	$(PY) -m compass.pretrain --out runs/pretrain
+
 .PHONY: bench-loader
 bench-loader: setup ## The loader against a torch DataLoader (about a minute; prints RESULT ...)
 	$(PY) benches/loader_vs_torch.py --rounds 5 --frames 120

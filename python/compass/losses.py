@@ -69,6 +69,7 @@ def dense_info_nce(
     same_moment: torch.Tensor | None = None,
     normalize: bool = False,
     temperature: float = 1.0,
+    gather: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """InfoNCE over every (clip, step, cell): DPC's score tensor [B, P, s, B, P, s] with the
     diagonal as positives.
@@ -77,6 +78,9 @@ def dense_info_nce(
         pred: (B, P, D, h, w) predicted (or anchor) features.
         target: (B, P, D, h, w) features they must pick out.
         same_moment: (B, B) clips sharing a moment; their cross pairs are not negatives.
+        gather: Under DDP, contrast against the keys of every rank (gathered with gradients).
+            Clips of other ranks are other shards: with the default non-overlapping clip
+            tiling none shares a moment with a local clip.
 
     Returns:
         (mean loss, top-1 accuracy).
@@ -88,10 +92,18 @@ def dense_info_nce(
     q = pred.permute(0, 1, 3, 4, 2).reshape(-1, d)
     k = target.permute(0, 1, 3, 4, 2).reshape(-1, d)
     n = q.shape[0]
-    positive = torch.arange(n, device=q.device)
+    offset = 0
+    if gather:
+        from compass.utils.dist import gather_with_grad, rank
+
+        k = gather_with_grad(k)
+        offset = rank() * n
+    positive = torch.arange(n, device=q.device) + offset
     exclude = None
     if same_moment is not None:
         clip = torch.arange(b, device=q.device).repeat_interleave(p * h * w)
         pair = same_moment.to(q.device)[clip[:, None], clip[None, :]]
-        exclude = pair & (clip[:, None] != clip[None, :])
+        local = pair & (clip[:, None] != clip[None, :])
+        exclude = torch.zeros(n, k.shape[0], dtype=torch.bool, device=q.device)
+        exclude[:, offset : offset + n] = local
     return info_nce(q, k, positive, exclude, normalize, temperature)

@@ -1,0 +1,329 @@
+"""``python -m compass.pretrain``: COMPASS pretraining (or a baseline) on any dataset the loader
+reads, on the CPU by default, on many GPUs with ``torchrun --nproc-per-node N -m
+compass.pretrain``.
+
+With no arguments it pretrains the ``compass`` preset on the built-in world (generated once)
+at a CPU-sized configuration, prints the losses as they fall, and ends with the path of the
+final checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import hashlib
+import json
+import os
+import subprocess
+import sys
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from compass import checkpoint as ckpt
+from compass.config import PRESET_CONFIGS, DataConfig, OptimConfig, PretrainConfig
+from compass.data.loader import LoaderConfig, TorchClipLoader
+from compass.methods import METHODS, method_config
+from compass.models.graph import MultimodalGraph
+from compass.utils import dist
+
+__all__ = ["main", "train"]
+
+
+def git_commit() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                             cwd=Path(__file__).parent, timeout=5)
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def pick_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda: no CUDA device is available")
+    return torch.device(name)
+
+
+def weights_digest(model: torch.nn.Module) -> str:
+    """A digest of the parameters (not the BatchNorm running statistics, which each rank
+    updates from its own last batch after DDP broadcast rank 0's)."""
+    h = hashlib.sha256()
+    for k, v in sorted(model.named_parameters()):
+        h.update(k.encode())
+        h.update(v.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
+def plot_losses(csv_path: Path, png: Path) -> None:
+    """Loss curves (PNG) from the metrics CSV."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = list(csv.DictReader(csv_path.open()))
+    if not rows:
+        return
+    steps = [int(r["step"]) for r in rows]
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for key in [k for k in rows[0] if k.startswith("loss")]:
+        ax.plot(steps, [float(r[key]) for r in rows], label=key)
+    ax.set_xlabel("step")
+    ax.set_ylabel("InfoNCE loss")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    tmp = png.with_name(png.stem + ".tmp.png")
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    os.replace(tmp, png)
+
+
+def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool = True) -> Path:
+    """Runs pretraining; returns the path of the final weights."""
+    device = pick_device(cfg.device)
+    distributed = dist.init_from_env(device)
+    rank, world = dist.rank(), dist.world_size()
+    main_rank = rank == 0
+    torch.manual_seed(cfg.seed)
+    if device.type == "cuda":
+        torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
+    overrides: dict[str, Any] = {"width": cfg.width}
+    if cfg.spatial is not None:
+        overrides["spatial"] = cfg.spatial
+    if cfg.temporal is not None:
+        overrides["temporal"] = cfg.temporal
+    if cfg.loss_weights is not None:
+        overrides["weights"] = {**method_config(cfg.preset).weights, **cfg.loss_weights}
+    graph_cfg = method_config(cfg.preset, **overrides)
+    if main_rank:
+        out.mkdir(parents=True, exist_ok=True)
+        print(f"compass.pretrain {cfg.preset} (git {git_commit()}, {world} process(es), {device})")
+        print(cfg.to_json())
+        cfg.save(out / "config.json")
+
+    model = MultimodalGraph(graph_cfg).to(device)
+    folder = out / "checkpoints"
+    if not graph_cfg.losses:  # scratch: a random initialisation is the whole method
+        path = ckpt.save_checkpoint(folder, 0, model, {"config": asdict(cfg), "modalities": list(graph_cfg.modalities)}, {"step": 0})
+        if main_rank:
+            print(f"final checkpoint: {path}")
+        return path
+
+    root = cfg.data.root
+    if root is None:
+        from compass.synth import default_dataset
+
+        if main_rank:
+            root = str(default_dataset(progress=progress))
+        if distributed:
+            torch.distributed.barrier()
+        root = str(default_dataset(progress=False)) if not main_rank else root
+    assert root is not None
+    d = cfg.data
+    loader = TorchClipLoader(
+        root,
+        LoaderConfig(
+            modalities=graph_cfg.modalities, batch_size=d.batch_size, num_blocks=d.num_blocks, size=d.size,
+            seed=cfg.seed, rank=rank, world_size=world, num_threads=d.threads, prefetch=d.prefetch,
+            cache_bytes=d.cache_bytes, hflip=d.hflip, crop_scale=d.crop_scale, color_jitter=d.color_jitter,
+            depth_max=d.depth_max, depth_scale=d.depth_scale, flow_scale=d.flow_scale,
+        ),
+    )
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
+    step = 0
+    start = ckpt.latest_step(folder) if resume == "auto" else (None if resume == "none" else int(resume))
+    if start is not None:
+        model.load_state_dict(ckpt.load_weights(folder / f"step_{start:07d}.safetensors"))
+        state = ckpt.load_state(folder, start)
+        optimizer.load_state_dict(state["optimizer"])
+        torch.set_rng_state(state["torch_rng"])
+        loader.load_state_dict(state["loader"])
+        step = int(state["step"])
+        if main_rank:
+            print(f"resumed from step {step} ({folder})")
+    net: torch.nn.Module = model
+    if distributed:
+        net = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
+    if cfg.compile:
+        net = torch.compile(net)  # type: ignore[assignment]
+    steps_per_epoch = len(loader)
+    total = cfg.optim.epochs * steps_per_epoch
+    if cfg.optim.max_steps is not None:
+        total = min(total, cfg.optim.max_steps)
+    metrics_path = out / "metrics.csv"
+    writer = None
+    if main_rank:
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+
+            writer = SummaryWriter(str(out / "tensorboard"))
+        except ImportError:
+            pass
+    bar = None
+    if main_rank and progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, initial=step, desc="pretrain", unit="step", file=sys.stderr)
+    amp = cfg.amp and device.type == "cuda"
+    last_path: Path | None = None
+
+    def save() -> Path | None:
+        if not main_rank:
+            return None
+        sidecar = {"config": asdict(cfg), "preset": cfg.preset, "modalities": list(graph_cfg.modalities)}
+        state = {"optimizer": optimizer.state_dict(), "step": step, "torch_rng": torch.get_rng_state(),
+                 "loader": loader.state_dict()}
+        return ckpt.save_checkpoint(folder, step, model, sidecar, state)
+
+    model.train()
+    while step < total:
+        waited = 0.0
+        t_wait = time.perf_counter()
+        for batch in loader:
+            t0 = time.perf_counter()
+            waited = t0 - t_wait
+            batch = {k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
+            with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=amp):
+                losses = net(batch)
+            optimizer.zero_grad(set_to_none=True)
+            losses["loss"].backward()
+            optimizer.step()
+            step += 1
+            t1 = time.perf_counter()
+            clips = batch["rgb"].shape[0] * world if "rgb" in batch else 0
+            row = {"step": step, "epoch": loader.epoch, **{k: round(float(v.detach()), 6) for k, v in losses.items()},
+                   "clips_per_s": round(clips / max(t1 - t_wait, 1e-9), 2), "wait_share": round(waited / max(t1 - t_wait, 1e-9), 4)}
+            if main_rank:
+                new = not metrics_path.exists()
+                with metrics_path.open("a", newline="") as f:
+                    w = csv.DictWriter(f, fieldnames=list(row))
+                    if new:
+                        w.writeheader()
+                    w.writerow(row)
+                if writer is not None:
+                    for k, v in row.items():
+                        if k not in ("step", "epoch"):
+                            writer.add_scalar(k, v, step)
+                if bar is not None:
+                    bar.set_postfix(loss=f"{row['loss']:.3f}", clips_s=row["clips_per_s"], wait=f"{100 * row['wait_share']:.0f}%")
+                    bar.update(1)
+            if (cfg.save_every and step % cfg.save_every == 0) or step == total:
+                last_path = save() or last_path
+            if step >= total:
+                break
+            t_wait = time.perf_counter()
+        else:
+            if not cfg.save_every:
+                last_path = save() or last_path
+    if bar is not None:
+        bar.close()
+    if writer is not None:
+        writer.close()
+    print(f"rank {rank} weights {weights_digest(model)}", flush=True)
+    if main_rank:
+        plot_losses(metrics_path, out / "loss_curves.png")
+        final = last_path or (folder / f"step_{step:07d}.safetensors")
+        print(f"final checkpoint: {final}")
+        return final
+    return folder / f"step_{step:07d}.safetensors"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m compass.pretrain",
+        description="COMPASS pretraining (or a baseline) on the built-in world or any dataset the loader reads. "
+        "With no arguments: the compass preset, CPU-sized, on the built-in data (generated once, about 20 s).",
+    )
+    p.add_argument("--preset", default="compass", choices=sorted(METHODS),
+                   help="method: compass (the paper), or a baseline: cpc, cmc, joint, disjoint, rgb, scratch (default compass)")
+    p.add_argument("--preset-config", default="cpu", choices=sorted(PRESET_CONFIGS),
+                   help="base settings: cpu (small images, width 0.25, a few epochs: minutes on a laptop) or "
+                   "paper (SPEC.md 8: 128x128, full width, batch 16, 600 epochs; for GPUs)")
+    p.add_argument("--data", default=None, help="dataset root (TartanAir, KITTI or a manifest); default: the built-in world")
+    p.add_argument("--out", type=Path, default=Path("runs/pretrain"), help="where config.json, metrics.csv, checkpoints/ and loss_curves.png go")
+    p.add_argument("--epochs", type=int, default=None, help="epochs (overrides the preset config)")
+    p.add_argument("--max-steps", type=int, default=None, help="stop after this many optimiser steps (short runs, tests)")
+    p.add_argument("--batch-size", type=int, default=None, help="clips per batch per process")
+    p.add_argument("--size", default=None, help="input size HxW, e.g. 128x128 (more pixels: slower, better features)")
+    p.add_argument("--blocks", type=int, default=None, help="time steps per clip (N; one is predicted)")
+    p.add_argument("--width", type=float, default=None, help="encoder width multiplier (1.0 is the paper's network)")
+    p.add_argument("--spatial", default=None,
+                   help="spatial modalities, comma-separated (the preset's by default; compass: rgb,depth; add seg for segmentation)")
+    p.add_argument("--temporal", default=None, help="temporal modalities, comma-separated (compass: flow)")
+    p.add_argument("--loss-weights", default=None,
+                   help="objective weights, e.g. m=1,s=0.5,sm=1 (default all 1: L = L_m + L_s + L_sm)")
+    p.add_argument("--lr", type=float, default=None, help="Adam learning rate (default 1e-3)")
+    p.add_argument("--threads", type=int, default=None, help="loader threads (default: every core)")
+    p.add_argument("--cache-mb", type=int, default=None, help="decoded-frame cache in MB (0: off); epochs after the first skip decoding")
+    p.add_argument("--seed", type=int, default=None, help="seed of initialisation, sampling and augmentation")
+    p.add_argument("--device", default=None, choices=["auto", "cpu", "cuda"], help="auto picks CUDA when available")
+    p.add_argument("--no-amp", action="store_true", help="disable bfloat16 mixed precision on CUDA")
+    p.add_argument("--compile", action="store_true", help="torch.compile the model (slow first step, faster after)")
+    p.add_argument("--save-every", type=int, default=None, help="steps between checkpoints (default: every epoch)")
+    p.add_argument("--resume", default="auto", help="auto (the latest checkpoint in --out, if any), none, or a step number")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    cfg = PRESET_CONFIGS[args.preset_config]
+    data: dict[str, Any] = {}
+    if args.data is not None:
+        data["root"] = str(args.data)
+    if args.batch_size is not None:
+        data["batch_size"] = args.batch_size
+    if args.size is not None:
+        try:
+            h, w = (int(v) for v in args.size.lower().split("x"))
+        except ValueError:
+            build_parser().error(f"--size must look like 128x128, got {args.size!r}")
+        data["size"] = (h, w)
+    if args.blocks is not None:
+        data["num_blocks"] = args.blocks
+    if args.threads is not None:
+        data["threads"] = args.threads
+    if args.cache_mb is not None:
+        data["cache_bytes"] = args.cache_mb << 20
+    optim: dict[str, Any] = {}
+    if args.epochs is not None:
+        optim["epochs"] = args.epochs
+    if args.max_steps is not None:
+        optim["max_steps"] = args.max_steps
+    if args.lr is not None:
+        optim["lr"] = args.lr
+    top: dict[str, Any] = {"preset": args.preset}
+    if args.spatial is not None:
+        top["spatial"] = tuple(m for m in args.spatial.split(",") if m)
+    if args.temporal is not None:
+        top["temporal"] = tuple(m for m in args.temporal.split(",") if m)
+    if args.loss_weights is not None:
+        try:
+            top["loss_weights"] = {k: float(v) for k, v in (item.split("=") for item in args.loss_weights.split(","))}
+        except ValueError:
+            build_parser().error(f"--loss-weights must look like m=1,s=0.5,sm=1, got {args.loss_weights!r}")
+    for name in ("width", "seed", "device", "save_every"):
+        if getattr(args, name) is not None:
+            top[name] = getattr(args, name)
+    if args.no_amp:
+        top["amp"] = False
+    if args.compile:
+        top["compile"] = True
+    cfg = replace(cfg, data=replace(cfg.data, **data), optim=replace(cfg.optim, **optim), **top)
+    try:
+        train(cfg, args.out, resume=args.resume, progress=not args.quiet)
+    except ValueError as e:
+        print(f"compass.pretrain: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,145 @@
+"""Presets, the training loop, exact resume, checkpoints, the reference importer and DDP."""
+
+from __future__ import annotations
+
+import csv
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from compass import checkpoint as ckpt
+from compass.methods import METHODS, method_config
+from compass.models.graph import MultimodalGraph
+from compass.pretrain import main
+
+TINY = ["--size", "32x32", "--width", "0.125", "--batch-size", "2", "--blocks", "3", "--threads", "1", "--quiet"]
+
+
+def batch(b: int = 3, n: int = 3, size: int = 32) -> dict[str, torch.Tensor]:
+    return {
+        "rgb": torch.randint(0, 255, (b, n, 3, 1, size, size), dtype=torch.uint8),
+        "depth": torch.rand(b, n, 1, 1, size, size) * 10,
+        "flow": torch.randn(b, n, 2, 1, size, size),
+        "same_moment": torch.eye(b, dtype=torch.bool),
+    }
+
+
+@pytest.mark.parametrize("preset", sorted(METHODS))
+def test_every_preset_builds_and_takes_a_step(preset: str) -> None:
+    torch.manual_seed(0)
+    model = MultimodalGraph(method_config(preset, width=0.125))
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    out = model(batch())
+    assert torch.isfinite(out["loss"])
+    if preset == "scratch":
+        assert set(out) == {"loss"}
+        return
+    before = [p.detach().clone() for p in model.parameters()]
+    out["loss"].backward()
+    opt.step()
+    assert any(not torch.equal(a, p) for a, p in zip(before, model.parameters()))
+    assert any(k.startswith("acc_") for k in out)
+
+
+def losses(out: Path) -> dict[int, float]:
+    return {int(r["step"]): float(r["loss"]) for r in csv.DictReader((out / "metrics.csv").open())}
+
+
+def test_a_resumed_run_reproduces_the_uninterrupted_one(tartanair: Path, tmp_path: Path) -> None:
+    common = ["--data", str(tartanair), *TINY, "--save-every", "2"]
+    assert main(["--out", str(tmp_path / "full"), "--max-steps", "4", *common]) == 0
+    assert main(["--out", str(tmp_path / "cut"), "--max-steps", "2", *common]) == 0
+    assert main(["--out", str(tmp_path / "cut"), "--max-steps", "4", "--resume", "auto", *common]) == 0
+    full, cut = losses(tmp_path / "full"), losses(tmp_path / "cut")
+    assert sorted(cut) == [1, 2, 3, 4]
+    for step in (3, 4):
+        assert cut[step] == full[step], (step, cut[step], full[step])
+    # Artefacts: config, checkpoints with sidecars, the loss plot.
+    folder = tmp_path / "full" / "checkpoints"
+    assert ckpt.latest_step(folder) == 4
+    assert (tmp_path / "full/config.json").is_file() and (tmp_path / "full/loss_curves.png").is_file()
+    assert '"keys"' in (folder / "step_0000004.json").read_text()
+
+
+def test_safetensors_round_trip(tmp_path: Path) -> None:
+    model = MultimodalGraph(method_config("compass", width=0.125))
+    path = ckpt.save_checkpoint(tmp_path, 7, model, {"preset": "compass"}, {"step": 7, "torch_rng": torch.get_rng_state()})
+    again = MultimodalGraph(method_config("compass", width=0.125))
+    again.load_state_dict(ckpt.load_weights(path))
+    for (k, a), b in zip(model.state_dict().items(), again.state_dict().values()):
+        assert torch.equal(a, b), k
+    state = ckpt.load_state(tmp_path, 7)
+    assert state["step"] == 7 and not list(tmp_path.glob("*.tmp"))
+
+
+def test_reference_layout_importer(tmp_path: Path) -> None:
+    model = MultimodalGraph(method_config("compass", width=0.125))
+    sd = model.state_dict()
+    reference = {}
+    for k, v in sd.items():
+        for ours, theirs in (("encoders.rgb.", "backbone_rgb."), ("encoders.flow.", "backbone_flow."),
+                             ("aggregate.agg_f.", "agg_f_flow."), ("aggregate.agg_b.", "agg_b_flow.")):
+            if k.startswith(ours):
+                reference[theirs + k[len(ours):]] = v.clone()
+    reference["fc.weight"] = torch.zeros(3)  # unknown keys are dropped
+    path = tmp_path / "new-checkpoint.pth.tar"
+    torch.save({"state_dict": reference, "epoch": 600}, path)
+    imported = ckpt.import_reference(path)
+    assert "encoders.rgb.layer4.1.n2.weight" in imported and "aggregate.agg_f.ConvGRUCell_00.out_gate.bias" in imported
+    fresh = MultimodalGraph(method_config("compass", width=0.125))
+    missing, unexpected = fresh.load_state_dict(imported, strict=False)
+    assert not unexpected and all(k.startswith(("encoders.depth", "project", "predict")) for k in missing)
+    torch.save({"state_dict": {"other.w": torch.zeros(1)}}, tmp_path / "bad.pth.tar")
+    with pytest.raises(ValueError, match="bad.pth.tar"):
+        ckpt.import_reference(tmp_path / "bad.pth.tar")
+
+
+def test_two_gloo_processes_end_with_the_same_weights(tartanair: Path, tmp_path: Path) -> None:
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    result = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29517",
+         "-m", "compass.pretrain", "--data", str(tartanair), "--out", str(tmp_path / "ddp"), "--max-steps", "2",
+         "--device", "cpu", *TINY],
+        capture_output=True, text=True, timeout=300, env=env,
+    )
+    assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-3000:]
+    digests = dict(re.findall(r"rank (\d) weights (\w+)", result.stdout))
+    assert set(digests) == {"0", "1"} and digests["0"] == digests["1"]
+    rows = list(csv.DictReader((tmp_path / "ddp/metrics.csv").open()))
+    assert [r["step"] for r in rows] == ["1", "2"]  # rank 0 alone writes
+
+
+def test_modalities_and_weights_from_the_command_line(tartanair: Path, tmp_path: Path) -> None:
+    out = tmp_path / "seg"
+    args = ["--data", str(tartanair), "--out", str(out), "--max-steps", "1", "--spatial", "rgb,depth,seg",
+            "--loss-weights", "s=0.5", *TINY]
+    assert main(args) == 0
+    import json
+
+    sidecar = json.loads((out / "checkpoints/step_0000001.json").read_text())
+    assert sidecar["modalities"] == ["rgb", "depth", "seg", "flow"]
+    assert any(k.startswith("encoders.seg.") for k in sidecar["keys"])
+    assert sidecar["config"]["loss_weights"] == {"s": 0.5}
+
+
+def test_help_explains_every_flag(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    text = capsys.readouterr().out
+    for flag in ("--preset", "--preset-config", "--data", "--out", "--max-steps", "--epochs", "--device", "--compile", "--resume"):
+        assert flag in text
+
+
+def test_config_json_round_trips(tmp_path: Path) -> None:
+    import json
+
+    from compass.config import PRESET_CONFIGS, PretrainConfig
+
+    for cfg in PRESET_CONFIGS.values():
+        cfg.save(tmp_path / "config.json")
+        assert PretrainConfig.from_dict(json.loads((tmp_path / "config.json").read_text())) == cfg
