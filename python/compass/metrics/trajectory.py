@@ -1,0 +1,172 @@
+"""Trajectories as (N, 4, 4) camera-to-world matrices: readers of the formats in use, frame
+conversion and alignment (Umeyama sim(3), per-frame scale)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from compass.errors import MissingFileError, ParseError
+
+__all__ = ["FORMATS", "align_sim3", "cam_to_ned", "chain", "motions", "ned_to_cam", "per_frame_scale",
+           "quat_to_matrix", "read_trajectory", "to_tum_lines", "to_kitti_lines"]
+
+FORMATS = ("kitti", "tum", "tartanair", "motion")
+# (x, y, z)_camera -> (z, x, y)_NED: P_ned = T P_cam T^-1 (the reference code's kitti2tartan).
+T = np.array([[0.0, 0.0, 1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """(..., 4) quaternions (qx, qy, qz, qw) -> (..., 3, 3) rotations."""
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    x, y, z, w = np.moveaxis(q, -1, 0)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
+
+
+def matrix_to_quat(r: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) rotations -> (N, 4) quaternions (qx, qy, qz, qw)."""
+    out = []
+    for m in r:
+        tr = np.trace(m)
+        if tr > 0:
+            s = np.sqrt(tr + 1.0) * 2
+            q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s]
+        elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+            s = np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
+            q = [0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s]
+        elif m[1, 1] > m[2, 2]:
+            s = np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
+            q = [(m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s]
+        else:
+            s = np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
+            q = [(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s]
+        out.append(q)
+    arr = np.array(out)
+    return np.asarray(arr / np.linalg.norm(arr, axis=1, keepdims=True))
+
+
+def rotvec_to_matrix(v: np.ndarray) -> np.ndarray:
+    """(N, 3) rotation vectors -> (N, 3, 3) (Rodrigues)."""
+    theta = np.linalg.norm(v, axis=1)
+    k = np.where(theta[:, None] > 1e-12, v / np.maximum(theta, 1e-12)[:, None], 0.0)
+    kx = np.zeros((len(v), 3, 3))
+    kx[:, 0, 1], kx[:, 0, 2], kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    kx[:, 1, 0], kx[:, 2, 0], kx[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
+    s, c = np.sin(theta)[:, None, None], np.cos(theta)[:, None, None]
+    return np.asarray(np.eye(3) + s * kx + (1 - c) * kx @ kx)
+
+
+def _rows(path: Path, width: int) -> np.ndarray:
+    if not path.is_file():
+        raise MissingFileError(f"{path}: trajectory file not found")
+    rows = []
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        try:
+            values = [float(v) for v in line.replace(",", " ").split()]
+        except ValueError:
+            raise ParseError(f"{path}:{n}: not numbers") from None
+        if len(values) != width:
+            raise ParseError(f"{path}:{n}: expected {width} numbers, found {len(values)}")
+        rows.append(values)
+    if not rows:
+        raise ParseError(f"{path}: no poses")
+    return np.array(rows)
+
+
+def _poses(t: np.ndarray, r: np.ndarray) -> np.ndarray:
+    out = np.tile(np.eye(4), (len(t), 1, 1))
+    out[:, :3, :3], out[:, :3, 3] = r, t
+    return out
+
+
+def chain(steps: np.ndarray) -> np.ndarray:
+    """Relative motions (N-1, 4, 4), P_i^-1 P_{i+1}, chained from the identity into N poses."""
+    poses = [np.eye(4)]
+    for m in steps:
+        poses.append(poses[-1] @ m)
+    return np.array(poses)
+
+
+def motions(poses: np.ndarray) -> np.ndarray:
+    """P_i^-1 P_{i+1} with full matrix inverses (ground-truth rotations are not exactly orthonormal)."""
+    return np.asarray(np.linalg.inv(poses[:-1]) @ poses[1:])
+
+
+def ned_to_cam(poses: np.ndarray) -> np.ndarray:
+    return np.asarray(np.linalg.inv(T) @ poses @ T)
+
+
+def cam_to_ned(poses: np.ndarray) -> np.ndarray:
+    return np.asarray(T @ poses @ np.linalg.inv(T))
+
+
+def read_trajectory(path: str | Path, fmt: str) -> tuple[np.ndarray, np.ndarray | None]:
+    """Reads poses in the KITTI camera frame: (N, 4, 4) and TUM stamps (or None).
+
+    Formats: ``kitti`` (12 numbers per line, camera frame), ``tum`` (stamp tx ty tz qx qy qz qw,
+    camera frame), ``tartanair`` (tx ty tz qx qy qz qw, NED), ``motion`` (tx ty tz rx ry rz per
+    frame pair, NED, chained from the identity).
+
+    Raises:
+        MissingFileError, ParseError: naming the file (and the line).
+    """
+    path = Path(path)
+    if fmt == "kitti":
+        rows = _rows(path, 12)
+        return _poses(rows[:, [3, 7, 11]], rows.reshape(-1, 3, 4)[:, :, :3]), None
+    if fmt == "tum":
+        rows = _rows(path, 8)
+        return _poses(rows[:, 1:4], quat_to_matrix(rows[:, 4:8])), rows[:, 0]
+    if fmt == "tartanair":
+        rows = _rows(path, 7)
+        return ned_to_cam(_poses(rows[:, :3], quat_to_matrix(rows[:, 3:7]))), None
+    if fmt == "motion":
+        rows = _rows(path, 6)
+        return ned_to_cam(chain(_poses(rows[:, :3], rotvec_to_matrix(rows[:, 3:6])))), None
+    raise ValueError(f"unknown trajectory format {fmt!r} (known: {', '.join(FORMATS)})")
+
+
+def per_frame_scale(est: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """Each estimated step rescaled to the ground-truth step length (the reference test path)."""
+    em, gm = motions(est), motions(gt)
+    norm = np.linalg.norm(em[:, :3, 3], axis=1, keepdims=True)
+    em[:, :3, 3] *= np.linalg.norm(gm[:, :3, 3], axis=1, keepdims=True) / np.maximum(norm, 1e-12)
+    return np.asarray(est[0] @ chain(em))
+
+
+def align_sim3(est: np.ndarray, gt: np.ndarray, with_scale: bool = True) -> tuple[np.ndarray, float]:
+    """Umeyama alignment of the estimated positions to the ground truth's (7-DoF with scale,
+    6-DoF without); returns the aligned poses and the scale."""
+    x, y = est[:, :3, 3], gt[:, :3, 3]
+    mx, my = x.mean(0), y.mean(0)
+    cov = (y - my).T @ (x - mx) / len(x)
+    u, d, vt = np.linalg.svd(cov)
+    s = np.eye(3)
+    if np.linalg.det(u) * np.linalg.det(vt) < 0:
+        s[2, 2] = -1
+    r = u @ s @ vt
+    scale = float(np.trace(np.diag(d) @ s) / ((x - mx) ** 2).sum(1).mean()) if with_scale else 1.0
+    t = my - scale * r @ mx
+    out = est.copy()
+    out[:, :3, :3] = r @ est[:, :3, :3]
+    out[:, :3, 3] = scale * (r @ x.T).T + t
+    return out, scale
+
+
+def to_kitti_lines(poses: np.ndarray) -> str:
+    return "".join(" ".join(f"{v:.6e}" for v in p[:3].reshape(-1)) + "\n" for p in poses)
+
+
+def to_tum_lines(poses: np.ndarray, stamps: np.ndarray) -> str:
+    q = matrix_to_quat(poses[:, :3, :3])
+    return "".join(f"{s:.6f} " + " ".join(f"{v:.9f}" for v in (*p[:3, 3], *qq)) + "\n" for s, p, qq in zip(stamps, poses, q))
