@@ -102,7 +102,7 @@ def test_reference_layout_importer(tmp_path: Path) -> None:
 def test_two_gloo_processes_end_with_the_same_weights(tartanair: Path, tmp_path: Path) -> None:
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     result = subprocess.run(
-        [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29517",
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
          "-m", "compass.pretrain", "--data", str(tartanair), "--out", str(tmp_path / "ddp"), "--max-steps", "2",
          "--device", "cpu", *TINY],
         capture_output=True, text=True, timeout=300, env=env,

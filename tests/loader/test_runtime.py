@@ -173,10 +173,21 @@ def slow_loader(root: Path) -> _loader.ClipLoader:
 @pytest.mark.skipif(sys.platform != "linux", reason="/proc")
 def test_ctrl_c_interrupts_a_waiting_next(large_rgb: Path) -> None:
     import _thread
+    import signal
 
+    # A process started in the background inherits SIGINT as ignored, and then Python (and
+    # interrupt_main) leave it alone: handle it for this test, as an interactive run does.
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        _check_ctrl_c(large_rgb, _thread.interrupt_main)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def _check_ctrl_c(large_rgb: Path, interrupt: Any) -> None:
     loader = slow_loader(large_rgb)
     start = time.perf_counter()
-    timer = threading.Timer(0.05, _thread.interrupt_main)
+    timer = threading.Timer(0.05, interrupt)
     timer.start()
     with pytest.raises(KeyboardInterrupt):
         next(iter(loader))
@@ -189,6 +200,9 @@ def test_ctrl_c_interrupts_a_waiting_next(large_rgb: Path) -> None:
 
 @pytest.mark.skipif(sys.platform != "linux", reason="/proc")
 def test_dropping_or_breaking_out_stops_the_threads(large_rgb: Path) -> None:
+    import gc
+
+    gc.collect()  # loaders of earlier tests
     before = _loader_threads()
     loader = slow_loader(large_rgb)
     for _ in loader:
@@ -196,7 +210,7 @@ def test_dropping_or_breaking_out_stops_the_threads(large_rgb: Path) -> None:
     assert _loader_threads() > before
     start = time.perf_counter()
     del loader
-    assert _loader_threads() == before
+    assert _loader_threads() <= before
     # At most the frames already being decoded are finished first.
     assert time.perf_counter() - start < 1.0
 
