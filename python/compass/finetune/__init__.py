@@ -1,0 +1,2 @@
+"""Fine-tuning tasks on top of pretrained encoders: vehicle steering (racing) and drone
+velocity; ``python -m compass.finetune TASK``."""

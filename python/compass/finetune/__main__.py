@@ -1,0 +1,101 @@
+"""``python -m compass.finetune TASK``: fine-tune a pretrained encoder for vehicle steering
+(``racing``) or drone velocity (``drone``)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from compass.errors import LoaderError
+from compass.finetune.task import RegressionConfig, mean_std, run
+
+# Reference normalisation ranges of the drone velocities (SPEC.md 4.2): vx, vy, vz, vyaw.
+DRONE_LO = np.array([-1.0, -3.0, -3.0, -1.0], np.float32)
+DRONE_HI = np.array([7.0, 3.0, 3.0, 1.0], np.float32)
+AXES = ("vx_m_s", "vy_m_s", "vz_m_s", "vyaw_rad_s")
+
+
+def drone_normalize(v: np.ndarray) -> np.ndarray:
+    return np.asarray(2 * (v - DRONE_LO) / (DRONE_HI - DRONE_LO) - 1, np.float32)
+
+
+def drone_denormalize(v: np.ndarray) -> np.ndarray:
+    return np.asarray((v + 1) / 2 * (DRONE_HI - DRONE_LO) + DRONE_LO)
+
+
+def racing_metrics(pred: np.ndarray, target: np.ndarray) -> dict[str, float]:
+    return {"val_l1": float(np.abs(pred[:, 0] - target[:, 0]).mean())}
+
+
+def drone_metrics(pred: np.ndarray, target: np.ndarray) -> dict[str, float]:
+    err = np.abs(drone_denormalize(pred) - drone_denormalize(target)).mean(axis=0)
+    return {f"val_mae_{a}": float(e) for a, e in zip(AXES, err)} | {"val_mae_mean": float(err.mean())}
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", type=Path, required=True, help="the set's folder (python -m compass.synth racing/drone writes one)")
+    p.add_argument("--out", type=Path, required=True, help="where config.json, metrics.csv, checkpoints/ and curves.png go")
+    p.add_argument("--checkpoint", default=None,
+                   help="pretrained weights: ours (OUT/checkpoints/step_S.safetensors) or the reference .pth.tar; default: from scratch")
+    p.add_argument("--freeze", action="store_true", help="freeze the encoder and train the head only (default: fine-tune all)")
+    p.add_argument("--width", type=float, default=0.25, help="encoder width when training from scratch (a checkpoint brings its own)")
+    p.add_argument("--size", default="64x64", help="input HxW (the reference uses 224x224)")
+    p.add_argument("--epochs", type=int, default=5, help="epochs (default 5)")
+    p.add_argument("--batch-size", type=int, default=16, help="clips per batch")
+    p.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate (reference 1e-4)")
+    p.add_argument("--seed", type=int, default=0, help="seed of initialisation and shuffling")
+    p.add_argument("--no-resume", action="store_true", help="start afresh even if OUT has checkpoints")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m compass.finetune", description=__doc__)
+    sub = parser.add_subparsers(dest="task", required=True, metavar="TASK")
+    r = sub.add_parser("racing", help="steering in [0, 1] from 2-frame RGB clips (L1 by default)",
+                       description="Vehicle steering: RGB encoder + MLP, the last frame's steering of 2-frame clips.")
+    _common(r)
+    r.add_argument("--split", default="unseen", choices=["seen", "unseen"],
+                   help="seen: test on the training tracks; unseen: on tracks never trained on (default)")
+    r.add_argument("--loss", default="l1", choices=["l1", "mse"], help="l1 as the paper (the reference code used MSE)")
+    r.add_argument("--runs", type=int, default=1, help="independent runs (the paper's Table I: 5), reporting mean and std of L1")
+    d = sub.add_parser("drone", help="velocity (vx, vy, vz, vyaw) from 3-frame RGB clips, per-axis errors in m/s",
+                       description="Drone navigation: RGB encoder + MLP, normalised with the reference ranges.")
+    _common(d)
+    d.add_argument("--data-fraction", type=float, default=1.0, help="share of the training clips used (data-efficiency sweeps)")
+    d.add_argument("--loss", default="mse", choices=["l1", "mse"], help="on normalised velocities (the reference: MSE)")
+    args = parser.parse_args(argv)
+    try:
+        h, w = (int(v) for v in args.size.lower().split("x"))
+    except ValueError:
+        parser.error(f"--size must look like 64x64, got {args.size!r}")
+    if args.task == "racing":
+        cfg = RegressionConfig(task="racing", data=str(args.data), train_ann=f"racing_{args.split}_train_ann.json",
+                               val_ann=f"racing_{args.split}_test_ann.json", target="steering", outputs=1,
+                               clip_len=2, loss=args.loss)
+        metrics, normalize, runs = racing_metrics, None, args.runs
+    else:
+        cfg = RegressionConfig(task="drone", data=str(args.data), train_ann="drone_train_ann.json",
+                               val_ann="drone_val_ann.json", target="vel", outputs=4, clip_len=3, loss=args.loss,
+                               data_fraction=args.data_fraction)
+        metrics, normalize, runs = drone_metrics, drone_normalize, 1
+    cfg = replace(cfg, checkpoint=args.checkpoint, freeze=args.freeze, width=args.width, size=(h, w),
+                  epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed)
+    try:
+        results = []
+        for k in range(runs):
+            out = args.out if runs == 1 else args.out / f"run{k}"
+            results.append(run(replace(cfg, seed=cfg.seed + k), out, metrics, normalize, resume=not args.no_resume))
+    except (LoaderError, ValueError) as e:
+        print(f"compass.finetune: error: {e}", file=sys.stderr)
+        return 2
+    key = "val_l1" if args.task == "racing" else "val_mae_mean"
+    m, s = mean_std([r[key] for r in results])
+    print(f"{args.task} ({'frozen encoder' if args.freeze else 'fine-tuned'}, {len(results)} run(s)): {key} {m:.4f} +- {s:.4f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,200 @@
+"""The regression tasks' model and training loop: an encoder from a checkpoint (ours or the
+reference layout) or from scratch, a two-layer MLP head on the pooled features, L1 (default) or
+MSE, per-epoch validation, CSV metrics, atomic checkpoints, resume, and train/validation curves.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from compass import checkpoint as ckpt
+from compass.data.annotations import clips, read_video_annotations
+from compass.finetune.data import ClipDataset
+from compass.models.encoders import create_encoder
+
+__all__ = ["RegressionConfig", "RegressionModel", "load_encoder", "run"]
+
+
+@dataclass(frozen=True)
+class RegressionConfig:
+    """One fine-tuning run (saved as config.json)."""
+
+    task: str
+    data: str
+    train_ann: str
+    val_ann: str
+    target: str  # annotation key: "steering" or "vel"
+    outputs: int
+    checkpoint: str | None = None  # ours (.safetensors) or the reference .pth.tar; None: scratch
+    freeze: bool = False
+    width: float = 0.25
+    size: tuple[int, int] = (64, 64)
+    clip_len: int = 2
+    batch_size: int = 16
+    epochs: int = 5
+    lr: float = 1e-4
+    loss: str = "l1"
+    data_fraction: float = 1.0
+    max_train_clips: int | None = None
+    seed: int = 0
+
+
+class RegressionModel(nn.Module):
+    """Encoder -> mean over (T, H, W) -> Linear(D, 128) -> ReLU -> Linear(128, outputs)
+    (the reference's MLP head; orthogonal init, gain 0.1)."""
+
+    def __init__(self, encoder: nn.Module, outputs: int) -> None:
+        super().__init__()
+        self.encoder = encoder
+        dim = int(getattr(encoder, "feature_dim"))
+        self.head = nn.Sequential(nn.Linear(dim, 128), nn.ReLU(inplace=True), nn.Linear(128, outputs))
+        for m in self.head:
+            if isinstance(m, nn.Linear):
+                nn.init.orthogonal_(m.weight, gain=0.1)
+                nn.init.zeros_(m.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        features = self.encoder(x).mean(dim=(2, 3, 4))  # (B, D)
+        out: torch.Tensor = self.head(features)
+        return out
+
+
+def load_encoder(path: str | None, modality: str, width: float) -> tuple[nn.Module, float]:
+    """An encoder with the weights of `path` (our checkpoint, whose sidecar gives the width, or a
+    reference ``.pth.tar``), or a random one; returns it and its width."""
+    if path is None:
+        return create_encoder("resnet18_2d3d", modality, width=width), width
+    p = Path(path)
+    if p.suffix == ".safetensors":
+        sidecar = p.with_suffix(".json")
+        if sidecar.is_file():
+            width = float(json.loads(sidecar.read_text())["config"].get("width", width))
+        state = ckpt.load_weights(p)
+    else:
+        state = ckpt.import_reference(p)
+        width = 1.0
+    prefix = f"encoders.{modality}."
+    sub = {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
+    if not sub:
+        raise ValueError(f"{p}: no {modality} encoder in the checkpoint")
+    encoder = create_encoder("resnet18_2d3d", modality, width=width)
+    encoder.load_state_dict(sub)
+    return encoder, width
+
+
+def _plot(rows: list[dict[str, Any]], png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    epochs = [r["epoch"] for r in rows]
+    for key in [k for k in rows[0] if k not in ("epoch",)]:
+        ax.plot(epochs, [r[key] for r in rows], marker="o", label=key)
+    ax.set_xlabel("epoch")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    tmp = png.with_name(png.stem + ".tmp.png")
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    os.replace(tmp, png)
+
+
+def run(
+    cfg: RegressionConfig,
+    out: Path,
+    metrics: Callable[[np.ndarray, np.ndarray], dict[str, float]],
+    normalize: Callable[[np.ndarray], np.ndarray] | None = None,
+    resume: bool = True,
+    log: Callable[[str], None] = print,
+) -> dict[str, float]:
+    """Trains and validates; returns the last epoch's validation metrics."""
+    torch.manual_seed(cfg.seed)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
+    root = Path(cfg.data)
+    train_clips = clips(read_video_annotations(root / cfg.train_ann, cfg.target), cfg.clip_len)
+    val_clips = clips(read_video_annotations(root / cfg.val_ann, cfg.target), cfg.clip_len)
+    if cfg.data_fraction < 1.0:
+        keep = np.random.default_rng(cfg.seed).permutation(len(train_clips))[: max(1, round(cfg.data_fraction * len(train_clips)))]
+        train_clips = [train_clips[i] for i in sorted(keep)]
+    if cfg.max_train_clips is not None:
+        train_clips = train_clips[: cfg.max_train_clips]
+    if not train_clips or not val_clips:
+        raise ValueError(f"{root}: no clips of {cfg.clip_len} valid frames in {cfg.train_ann} or {cfg.val_ann}")
+    encoder, width = load_encoder(cfg.checkpoint, "rgb", cfg.width)
+    model = RegressionModel(encoder, cfg.outputs)
+    if cfg.freeze:
+        for p in model.encoder.parameters():
+            p.requires_grad_(False)
+    mode = "frozen encoder, head trained" if cfg.freeze else "full fine-tuning"
+    source = cfg.checkpoint or "scratch (random initialisation)"
+    log(f"compass.finetune {cfg.task}: {mode}; encoder from {source} (width {width}); "
+        f"{len(train_clips)} training clips, {len(val_clips)} validation clips")
+    train = torch.utils.data.DataLoader(ClipDataset(root, train_clips, cfg.size, normalize), batch_size=cfg.batch_size,
+                                        shuffle=True, generator=torch.Generator().manual_seed(cfg.seed))
+    val = torch.utils.data.DataLoader(ClipDataset(root, val_clips, cfg.size, normalize), batch_size=cfg.batch_size)
+    optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.lr)
+    loss_fn = nn.L1Loss() if cfg.loss == "l1" else nn.MSELoss()
+    folder = out / "checkpoints"
+    start = ckpt.latest_step(folder) if resume else None
+    rows: list[dict[str, Any]] = []
+    if start is not None:
+        model.load_state_dict(ckpt.load_weights(folder / f"step_{start:07d}.safetensors"))
+        state = ckpt.load_state(folder, start)
+        optimizer.load_state_dict(state["optimizer"])
+        torch.set_rng_state(state["torch_rng"])
+        rows = list(csv.DictReader((out / "metrics.csv").open())) if (out / "metrics.csv").is_file() else []
+        rows = [{k: float(v) for k, v in r.items()} for r in rows]
+        log(f"resumed after epoch {start}")
+    result: dict[str, float] = {}
+    for epoch in range((start or 0) + 1, cfg.epochs + 1):
+        model.train()
+        if cfg.freeze:
+            model.encoder.eval()  # frozen: batch statistics stay those of pretraining
+        total, count = 0.0, 0
+        for x, y in train:
+            loss = loss_fn(model(x), y)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            total, count = total + loss.item() * len(x), count + len(x)
+        model.eval()
+        preds, targets = [], []
+        with torch.no_grad():
+            for x, y in val:
+                preds.append(model(x).numpy())
+                targets.append(y.numpy())
+        result = metrics(np.concatenate(preds), np.concatenate(targets))
+        row = {"epoch": epoch, f"train_{cfg.loss}": total / max(count, 1), **result}
+        rows.append(row)
+        with (out / "metrics.csv").open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(row))
+            w.writeheader()
+            w.writerows(rows)
+        ckpt.save_checkpoint(folder, epoch, model, {"config": asdict(cfg), "task": cfg.task},
+                             {"optimizer": optimizer.state_dict(), "step": epoch, "torch_rng": torch.get_rng_state()})
+        log(f"epoch {epoch}: " + ", ".join(f"{k} {v:.4f}" for k, v in row.items() if k != "epoch"))
+    if rows:
+        _plot(rows, out / "curves.png")
+    if not result and rows:
+        result = {k: float(v) for k, v in rows[-1].items() if k not in ("epoch",) and not k.startswith("train_")}
+    return result
+
+
+def mean_std(values: list[float]) -> tuple[float, float]:
+    m = sum(values) / len(values)
+    return m, math.sqrt(sum((v - m) ** 2 for v in values) / max(len(values) - 1, 1))
