@@ -66,7 +66,37 @@ def main(argv: list[str] | None = None) -> int:
     _common(d)
     d.add_argument("--data-fraction", type=float, default=1.0, help="share of the training clips used (data-efficiency sweeps)")
     d.add_argument("--loss", default="mse", choices=["l1", "mse"], help="on normalised velocities (the reference: MSE)")
+    v = sub.add_parser("vo", help="visual odometry on flow: flow encoder + pose head, KITTI metric on test sequences",
+                       description="Visual odometry: trains on flow of KITTI-layout sequences (python -m compass.synth kitti "
+                       "writes them; image-only sequences get DIS flow), chains the predicted motions of the test sequences "
+                       "and scores them with the KITTI metric (per-frame scale, devkit and reference protocols).")
+    v.add_argument("--data", type=Path, required=True, help="a KITTI-layout root (sequences/XX, poses/XX.txt)")
+    v.add_argument("--out", type=Path, required=True, help="where config.json, metrics.csv, checkpoints/ and results.json go")
+    v.add_argument("--train", default="00,01,02,03,04,05,06,07,08", help="training sequences (default 00-08)")
+    v.add_argument("--test", default="09,10", help="test sequences (default 09,10)")
+    v.add_argument("--checkpoint", default=None, help="pretrained weights with a flow encoder (ours or the reference .pth.tar)")
+    v.add_argument("--freeze", action="store_true", help="freeze the encoder, train the pose head only")
+    v.add_argument("--width", type=float, default=0.25, help="encoder width when training from scratch")
+    v.add_argument("--size", default="64x192", help="flow input HxW (the reference: 112x160)")
+    v.add_argument("--steps", type=int, default=200, help="optimiser steps (the reference: 30000)")
+    v.add_argument("--batch-size", type=int, default=16, help="frame pairs per batch (the reference: 64)")
+    v.add_argument("--lr", type=float, default=2e-4, help="Adam learning rate (the reference: 2e-4)")
+    v.add_argument("--seed", type=int, default=0, help="seed")
+    v.add_argument("--save-every", type=int, default=100, help="steps between checkpoints (resume continues from the last)")
+    v.add_argument("--no-resume", action="store_true", help="start afresh even if OUT has checkpoints")
+    v.add_argument("--quiet", action="store_true", help="no progress bar")
+    e = sub.add_parser("export", help="export a trained encoder to ONNX (checked with onnxruntime when installed)",
+                       description="Export the encoder of a checkpoint to ONNX and check it against torch.")
+    e.add_argument("checkpoint", help="a checkpoint (.safetensors with its sidecar, or a reference .pth.tar)")
+    e.add_argument("--modality", default="rgb", help="which encoder (rgb, depth, flow, seg)")
+    e.add_argument("--size", default="64x64", help="input HxW of the exported graph")
+    e.add_argument("--frames", type=int, default=1, help="frames (T) of the input clip")
+    e.add_argument("--out", type=Path, required=True, help="the .onnx file to write")
     args = parser.parse_args(argv)
+    if args.task == "export":
+        return _export(args)
+    if args.task == "vo":
+        return _vo(args)
     try:
         h, w = (int(v) for v in args.size.lower().split("x"))
     except ValueError:
@@ -87,13 +117,57 @@ def main(argv: list[str] | None = None) -> int:
         results = []
         for k in range(runs):
             out = args.out if runs == 1 else args.out / f"run{k}"
-            results.append(run(replace(cfg, seed=cfg.seed + k), out, metrics, normalize, resume=not args.no_resume))
+            results.append(run(replace(cfg, seed=cfg.seed + k), out, metrics, normalize, resume=not args.no_resume, progress=True))
     except (LoaderError, ValueError) as e:
         print(f"compass.finetune: error: {e}", file=sys.stderr)
         return 2
     key = "val_l1" if args.task == "racing" else "val_mae_mean"
     m, s = mean_std([r[key] for r in results])
     print(f"{args.task} ({'frozen encoder' if args.freeze else 'fine-tuned'}, {len(results)} run(s)): {key} {m:.4f} +- {s:.4f}")
+    return 0
+
+
+def _size(text: str) -> tuple[int, int]:
+    h, w = (int(v) for v in text.lower().split("x"))
+    return h, w
+
+
+def _vo(args: argparse.Namespace) -> int:
+    from compass.finetune.vo import VOConfig, run_vo
+
+    cfg = VOConfig(data=str(args.data), train=tuple(args.train.split(",")), test=tuple(args.test.split(",")),
+                   checkpoint=args.checkpoint, freeze=args.freeze, width=args.width, size=_size(args.size),
+                   steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed, save_every=args.save_every)
+    try:
+        results = run_vo(cfg, args.out, resume=not args.no_resume, progress=not args.quiet)
+    except (LoaderError, ValueError) as e:
+        print(f"compass.finetune: error: {e}", file=sys.stderr)
+        return 2
+    for seq in cfg.test:
+        for protocol, r in results[seq].items():
+            if "t_rel" in r:
+                print(f"{seq}: t_rel {r['t_rel']:.2f} % r_rel {r['r_rel']:.2f} deg/100m [protocol={protocol} scale=per-frame]")
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    import torch
+
+    from compass.export import export_onnx
+    from compass.finetune.task import load_encoder
+
+    try:
+        encoder, _ = load_encoder(args.checkpoint, args.modality, 1.0)
+    except (LoaderError, ValueError) as e:
+        print(f"compass.finetune: error: {e}", file=sys.stderr)
+        return 2
+    from compass.models.encoders import MODALITY_CHANNELS
+
+    h, w = _size(args.size)
+    example = torch.randn(1, MODALITY_CHANNELS[args.modality], args.frames, h, w)
+    diff = export_onnx(encoder, example, args.out)
+    check = "onnxruntime not installed: not checked" if diff is None else f"onnxruntime matches torch within {diff:.1e}"
+    print(f"wrote {args.out} ({check})")
     return 0
 
 

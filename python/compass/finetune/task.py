@@ -120,6 +120,7 @@ def run(
     normalize: Callable[[np.ndarray], np.ndarray] | None = None,
     resume: bool = True,
     log: Callable[[str], None] = print,
+    progress: bool = False,
 ) -> dict[str, float]:
     """Trains and validates; returns the last epoch's validation metrics."""
     torch.manual_seed(cfg.seed)
@@ -166,7 +167,14 @@ def run(
         if cfg.freeze:
             model.encoder.eval()  # frozen: batch statistics stay those of pretraining
         total, count = 0.0, 0
-        for x, y in train:
+        batches: Any = train
+        if progress:
+            import sys
+
+            from tqdm import tqdm
+
+            batches = tqdm(train, desc=f"{cfg.task} epoch {epoch}/{cfg.epochs}", unit="batch", leave=False, file=sys.stderr)
+        for x, y in batches:
             loss = loss_fn(model(x), y)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()

@@ -1,0 +1,267 @@
+"""Visual odometry on flow (SPEC.md 4.3): a flow encoder + pose head regresses the motion of each
+frame pair in the NED body frame; at test time the motions are chained into a trajectory and
+scored with the KITTI metric (``compass.metrics``).
+
+Targets: translation / 0.13 made unit-length (monocular scale is unobservable), rotation vector
+/ 0.013; loss = (L1 of the unit translations + L1 of the rotations) / 2. Inputs: the loader's flow
+resized to the input size (its vectors scaled with the size, unlike the reference code) times
+0.05 (PWC-Net's scale). Sequences with images but no flow get OpenCV's DIS optical flow.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from torch import nn
+
+from compass import _loader
+from compass import checkpoint as ckpt
+from compass.errors import DecodeError
+from compass.finetune.task import load_encoder
+from compass.metrics.kitti import evaluate
+from compass.metrics.trajectory import T, chain, quat_to_matrix
+
+__all__ = ["POSE_NORM", "PoseHead", "VOConfig", "dis_flow", "ensure_flow", "run_vo"]
+
+POSE_NORM = (0.13, 0.013)  # translation, rotation
+
+
+def dis_flow(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """OpenCV's DIS optical flow (medium preset) from RGB `a` to `b`: (H, W, 2), u right, v down."""
+    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)  # type: ignore[attr-defined]
+    ga, gb = (cv2.cvtColor(x, cv2.COLOR_RGB2GRAY) for x in (a, b))
+    return np.asarray(dis.calc(ga, gb, None), np.float32)
+
+
+def ensure_flow(sequence: Path) -> int:
+    """Writes ``flow/NNNNNN_MMMMMM_flow.npy`` with DIS flow for a KITTI-layout sequence that has
+    ``image_2`` but no flow; returns the number of files written."""
+    flow_dir = sequence / "flow"
+    if flow_dir.is_dir() and any(flow_dir.glob("*_flow.npy")):
+        return 0
+    images = sorted((sequence / "image_2").glob("*.png"))
+    flow_dir.mkdir(exist_ok=True)
+    prev = None
+    written = 0
+    for i, path in enumerate(images):
+        raw = cv2.imread(str(path))
+        if raw is None:
+            raise DecodeError(f"{path}: cannot decode the image")
+        img = cv2.cvtColor(raw, cv2.COLOR_BGR2RGB)
+        if prev is not None:
+            np.save(flow_dir / f"{i - 1:06d}_{i:06d}_flow.npy", dis_flow(prev, img))
+            written += 1
+        prev = img
+    return written
+
+
+class PoseHead(nn.Module):
+    """Two MLPs on the pooled flow features: translation and rotation (256 -> 128 -> 32 -> 3)."""
+
+    def __init__(self, encoder: nn.Module) -> None:
+        super().__init__()
+        self.encoder = encoder
+        dim = int(getattr(encoder, "feature_dim"))
+
+        def mlp() -> nn.Sequential:
+            return nn.Sequential(nn.Linear(dim, 128), nn.ReLU(inplace=True), nn.Linear(128, 32),
+                                 nn.ReLU(inplace=True), nn.Linear(32, 3))
+
+        self.translation, self.rotation = mlp(), mlp()
+
+    def forward(self, flow: torch.Tensor) -> torch.Tensor:
+        f = self.encoder(flow).mean(dim=(2, 3, 4))
+        return torch.cat([self.translation(f), self.rotation(f)], dim=1)
+
+
+def _rotvec(r: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) -> (N, 3) rotation vectors."""
+    out = np.zeros((len(r), 3))
+    for i, m in enumerate(r):
+        angle = np.arccos(np.clip((np.trace(m) - 1) / 2, -1, 1))
+        if angle > 1e-9:
+            axis = np.array([m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]]) / (2 * np.sin(angle))
+            out[i] = axis * angle
+    return out
+
+
+def _from_rotvec(v: np.ndarray) -> np.ndarray:
+    from compass.metrics.trajectory import rotvec_to_matrix
+
+    return rotvec_to_matrix(v)
+
+
+def ned_motions(poses_cam: np.ndarray) -> np.ndarray:
+    """Motions P_i^-1 P_{i+1} of camera-frame poses, in the NED body frame, as (N-1, 6) t + rotvec."""
+    m = np.linalg.inv(poses_cam[:-1]) @ poses_cam[1:]
+    m = T @ m @ np.linalg.inv(T)
+    return np.concatenate([m[:, :3, 3], _rotvec(m[:, :3, :3])], axis=1)
+
+
+def vo_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """(L1 of unit translations + L1 of normalised rotations) / 2 (SPEC.md 4.3)."""
+    t_hat = pred[:, :3] / pred[:, :3].norm(dim=1, keepdim=True).clamp_min(1e-6)
+    t = target[:, :3] / target[:, :3].norm(dim=1, keepdim=True).clamp_min(1e-6)
+    loss: torch.Tensor = 0.5 * ((t_hat - t).abs().mean() + (pred[:, 3:] - target[:, 3:] / POSE_NORM[1]).abs().mean())
+    return loss
+
+
+@dataclass(frozen=True)
+class VOConfig:
+    data: str
+    train: tuple[str, ...]
+    test: tuple[str, ...]
+    checkpoint: str | None = None
+    freeze: bool = False
+    width: float = 0.25
+    size: tuple[int, int] = (64, 192)
+    batch_size: int = 16
+    steps: int = 200
+    lr: float = 2e-4
+    seed: int = 0
+    save_every: int = 100
+
+
+def _poses(ds: _loader.Dataset, index: int) -> np.ndarray:
+    rows = np.array(ds.poses(index))
+    out = np.tile(np.eye(4), (len(rows), 1, 1))
+    out[:, :3, :3], out[:, :3, 3] = quat_to_matrix(rows[:, 3:]), rows[:, :3]
+    return out
+
+
+def _bar(total: int, initial: int, enabled: bool) -> Any:
+    if not enabled:
+        return None
+    import sys
+
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, desc="vo", unit="step", file=sys.stderr)
+
+
+def _save(folder: Path, step: int, model: nn.Module, optimizer: torch.optim.Optimizer, loader: Any, cfg: "VOConfig",
+          rows: list[dict[str, float]], out: Path) -> None:
+    """Metrics, training state and weights of `step`, each written atomically."""
+    tmp = out / "metrics.csv.tmp"
+    with tmp.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=["step", "loss"])
+        w.writeheader()
+        w.writerows(rows)
+    tmp.replace(out / "metrics.csv")
+    state = {"optimizer": optimizer.state_dict(), "step": step, "torch_rng": torch.get_rng_state(), "loader": loader.state_dict()}
+    ckpt.save_checkpoint(folder, step, model, {"config": asdict(cfg), "task": "vo"}, state)
+
+
+def _plot_trajectory(gt: np.ndarray, est: np.ndarray, png: Path, seq: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 6))
+    ax.plot(gt[:, 0, 3], gt[:, 2, 3], label="ground truth")
+    ax.plot(est[:, 0, 3], est[:, 2, 3], label="estimate (per-frame scale)")
+    ax.set_title(f"sequence {seq}")
+    ax.axis("equal")
+    ax.legend()
+    fig.savefig(png, dpi=100)
+    plt.close(fig)
+
+
+def run_vo(cfg: VOConfig, out: Path, log: Any = print, resume: bool = True, progress: bool = False) -> dict[str, Any]:
+    """Trains on `cfg.train` sequences for `cfg.steps` steps, then evaluates each test sequence
+    (per-frame scale, both protocols); returns the results per sequence."""
+    torch.manual_seed(cfg.seed)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
+    root = Path(cfg.data)
+    for seq in (*cfg.train, *cfg.test):
+        if ensure_flow(root / "sequences" / seq):
+            log(f"sequence {seq}: no flow files, wrote DIS optical flow")
+    train_ds = _loader.Dataset(root, trajectories=list(cfg.train), modalities=["flow"])
+    motions = {i: ned_motions(_poses(train_ds, i)) for i in range(len(train_ds))}
+    loader = _loader.ClipLoader(train_ds, ["flow"], batch_size=cfg.batch_size, num_blocks=1, start_step=1,
+                                size=cfg.size, flow_scale=0.05, seed=cfg.seed, allow_overlap=True)
+    encoder, width = load_encoder(cfg.checkpoint, "flow", cfg.width)
+    model = PoseHead(encoder)
+    if cfg.freeze:
+        for p in model.encoder.parameters():
+            p.requires_grad_(False)
+    optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.lr)
+    folder = out / "checkpoints"
+    step = 0
+    rows: list[dict[str, float]] = []
+    start = ckpt.latest_step(folder) if resume else None
+    if start is not None:
+        model.load_state_dict(ckpt.load_weights(folder / f"step_{start:07d}.safetensors"))
+        state = ckpt.load_state(folder, start)
+        optimizer.load_state_dict(state["optimizer"])
+        torch.set_rng_state(state["torch_rng"])
+        loader.load_state_dict(state["loader"])
+        step = start
+        if (out / "metrics.csv").is_file():
+            rows = [{k: float(v) for k, v in r.items()} for r in csv.DictReader((out / "metrics.csv").open())][:step]
+        log(f"resumed at step {step}")
+    log(f"compass.finetune vo: {'frozen encoder, head trained' if cfg.freeze else 'full fine-tuning'}; "
+        f"encoder from {cfg.checkpoint or 'scratch'} (width {width}); {loader.num_clips} training pairs")
+    bar = _bar(cfg.steps, step, progress)
+    model.train()
+    while step < cfg.steps:
+        for batch in loader:
+            flow = torch.from_numpy(batch["flow"][:, 0])  # (B, 2, 1, H, W)
+            target = np.stack([motions[int(t)][int(f)] for t, f in zip(batch["traj_index"], batch["frames"][:, 0, 0])])
+            target_t = torch.from_numpy(target.astype(np.float32))
+            target_t[:, :3] /= POSE_NORM[0]
+            loss = vo_loss(model(flow), target_t)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()  # type: ignore[no-untyped-call]
+            optimizer.step()
+            step += 1
+            rows.append({"step": step, "loss": loss.item()})
+            if bar is not None:
+                bar.set_postfix(loss=f"{rows[-1]['loss']:.3f}")
+                bar.update(1)
+            if cfg.save_every and step % cfg.save_every == 0 and step < cfg.steps:
+                _save(folder, step, model, optimizer, loader, cfg, rows, out)
+            if step >= cfg.steps:
+                break
+    if bar is not None:
+        bar.close()
+    _save(folder, step, model, optimizer, loader, cfg, rows, out)
+    results: dict[str, Any] = {"train_loss_first": rows[0]["loss"], "train_loss_last": rows[-1]["loss"]}
+    model.eval()
+    for seq in cfg.test:
+        ds = _loader.Dataset(root, trajectories=[seq], modalities=["flow"])
+        gt = _poses(ds, 0)
+        test = _loader.ClipLoader(ds, ["flow"], batch_size=1, num_blocks=1, start_step=1, size=cfg.size,
+                                  flow_scale=0.05, shuffle=False, allow_overlap=True)
+        preds = []
+        with torch.no_grad():
+            for batch in test:
+                preds.append(model(torch.from_numpy(batch["flow"][:, 0]))[0].numpy())
+        pred = np.array(preds)
+        m = np.tile(np.eye(4), (len(pred), 1, 1))
+        m[:, :3, 3] = pred[:, :3] * POSE_NORM[0]
+        m[:, :3, :3] = _from_rotvec(pred[:, 3:] * POSE_NORM[1])
+        est_cam = np.linalg.inv(T) @ chain(m) @ T  # NED motions -> camera-frame poses
+        n = len(est_cam)
+        seq_result = {}
+        for protocol in ("devkit", "reference"):
+            try:
+                r = evaluate(gt[:n], est_cam, protocol, "per-frame")
+                r.pop("estimate")
+                seq_result[protocol] = r
+            except ValueError as e:  # a test sequence shorter than 100 m
+                seq_result[protocol] = {"error": str(e)}
+        results[seq] = seq_result
+        _plot_trajectory(gt[:n], est_cam, out / f"trajectory_{seq}.png", seq)
+        log(f"sequence {seq}: " + json.dumps(seq_result))
+    (out / "results.json").write_text(json.dumps(results, indent=1))
+    return results

@@ -1,0 +1,99 @@
+"""Visual odometry on the built-in KITTI set, DIS flow against exact flow, ONNX parity."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from compass.finetune.__main__ import main
+from compass.finetune.vo import dis_flow, ensure_flow, ned_motions
+from compass.synth.kitti import KittiSpec, ned_to_kitti, write_kitti
+
+
+@pytest.fixture(scope="module")
+def kitti(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    spec = KittiSpec(sequences=11, frames=24, long_m=110.0, size=(32, 96))
+    return write_kitti(tmp_path_factory.mktemp("vo"), spec, progress=False)
+
+
+def test_vo_trains_and_scores_the_test_sequence(kitti: Path, tmp_path: Path) -> None:
+    out = tmp_path / "vo"
+    args = ["vo", "--data", str(kitti), "--out", str(out), "--train", "00,01,02,03", "--test", "09",
+            "--size", "32x96", "--steps", "60", "--width", "0.125", "--batch-size", "8", "--lr", "1e-3"]
+    assert main(args) == 0
+    losses = [float(r["loss"]) for r in csv.DictReader((out / "metrics.csv").open())]
+    assert len(losses) == 60 and np.mean(losses[-10:]) < np.mean(losses[:10])
+    assert (out / "trajectory_09.png").is_file()
+    results = json.loads((out / "results.json").read_text())
+    for protocol in ("devkit", "reference"):
+        r = results["09"][protocol]
+        assert r["protocol"] == protocol and r["scale"] == "per-frame" and r["segments"] > 0
+        assert np.isfinite(r["t_rel"]) and np.isfinite(r["r_rel"])
+
+
+def test_vo_resume_continues_the_run(kitti: Path, tmp_path: Path) -> None:
+    base = ["vo", "--data", str(kitti), "--train", "00,01", "--test", "09", "--size", "32x96", "--width", "0.125",
+            "--batch-size", "4", "--save-every", "3", "--quiet"]
+    assert main([*base, "--out", str(tmp_path / "full"), "--steps", "6"]) == 0
+    assert main([*base, "--out", str(tmp_path / "cut"), "--steps", "3"]) == 0
+    assert main([*base, "--out", str(tmp_path / "cut"), "--steps", "6"]) == 0
+    full = [float(r["loss"]) for r in csv.DictReader((tmp_path / "full/metrics.csv").open())]
+    cut = [float(r["loss"]) for r in csv.DictReader((tmp_path / "cut/metrics.csv").open())]
+    assert cut == full
+
+
+def test_motion_targets_are_in_the_ned_body_frame() -> None:
+    # A camera driving forward (NED +x) and turning right: translation +x, yaw rate about +z.
+    yaw = np.deg2rad(2.0)
+    poses_ned = np.array([[0, 0, 0, 0, 0, 0, 1], [1, 0, 0, 0, 0, np.sin(yaw / 2), np.cos(yaw / 2)]], float)
+    rows = ned_to_kitti(poses_ned)
+    cam = np.tile(np.eye(4), (2, 1, 1))
+    cam[:, :3, :] = rows.reshape(-1, 3, 4)
+    m = ned_motions(cam)[0]
+    np.testing.assert_allclose(m[:3], [1, 0, 0], atol=1e-9)
+    np.testing.assert_allclose(m[3:], [0, 0, yaw], atol=1e-9)
+
+
+def test_dis_flow_agrees_with_the_exact_flow(kitti: Path, tmp_path: Path) -> None:
+    seq = kitti / "sequences" / "00"
+    errors = []
+    for t in range(2, 20, 4):
+        a, b = (cv2.cvtColor(cv2.imread(str(seq / f"image_2/{i:06d}.png")), cv2.COLOR_BGR2RGB) for i in (t, t + 1))
+        exact = np.load(seq / f"flow/{t:06d}_{t + 1:06d}_flow.npy")
+        mask = np.load(seq / f"flow/{t:06d}_{t + 1:06d}_mask.npy")
+        errors.append(np.hypot(*(dis_flow(a, b) - exact).transpose(2, 0, 1))[mask == 0])
+    # Documented tolerance: the median end-point error of DIS (medium preset) on the built-in
+    # world is under 1 px at this size (about 0.45 px measured); its tails are larger.
+    assert np.median(np.concatenate(errors)) < 1.0
+    # An image-only sequence gets DIS flow files.
+    only = tmp_path / "sequences" / "00"
+    (only / "image_2").mkdir(parents=True)
+    for i in range(3):
+        (only / "image_2" / f"{i:06d}.png").write_bytes((seq / f"image_2/{i:06d}.png").read_bytes())
+    assert ensure_flow(only) == 2 and ensure_flow(only) == 0
+    assert np.load(only / "flow/000000_000001_flow.npy").shape == (32, 96, 2)
+
+
+def test_onnx_export_matches_torch(tmp_path: Path) -> None:
+    pytest.importorskip("onnx")
+    from compass import checkpoint as ckpt
+    from compass.export import export_onnx
+    from compass.methods import method_config
+    from compass.models.encoders import create_encoder
+    from compass.models.graph import MultimodalGraph
+
+    enc = create_encoder("resnet18_2d3d", "flow", width=0.125)
+    diff = export_onnx(enc, torch.randn(2, 2, 1, 32, 64), tmp_path / "flow.onnx")
+    assert (tmp_path / "flow.onnx").is_file()
+    if diff is not None:  # onnxruntime installed
+        assert diff < 1e-4
+    model = MultimodalGraph(method_config("compass", width=0.125))
+    path = ckpt.save_checkpoint(tmp_path / "c", 1, model, {"config": {"width": 0.125}}, {"step": 1})
+    assert main(["export", str(path), "--modality", "rgb", "--size", "32x32", "--out", str(tmp_path / "rgb.onnx")]) == 0
+    assert (tmp_path / "rgb.onnx").stat().st_size > 10_000
