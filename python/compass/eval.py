@@ -12,6 +12,7 @@ import numpy as np
 from compass.errors import LoaderError
 from compass.metrics.kitti import evaluate
 from compass.metrics.trajectory import FORMATS, read_trajectory, to_kitti_lines, to_tum_lines
+from compass.plots import plot_trajectory
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -49,21 +50,8 @@ def main(argv: list[str] | None = None) -> int:
         (args.write / "estimate_kitti.txt").write_text(to_kitti_lines(estimate))
         times = est_stamps if est_stamps is not None else np.arange(len(estimate), dtype=float)
         (args.write / "estimate_tum.txt").write_text(to_tum_lines(estimate, times))
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        g = np.linalg.inv(gt[0]) @ gt
-        fig, ax = plt.subplots(figsize=(6, 6))
-        ax.plot(g[:, 0, 3], g[:, 2, 3], label="ground truth")
-        ax.plot(estimate[:, 0, 3], estimate[:, 2, 3], label=f"estimate ({args.scale})")
-        ax.set_xlabel("x (m)")
-        ax.set_ylabel("z (m)")
-        ax.axis("equal")
-        ax.legend()
-        fig.savefig(args.write / "trajectory.png", dpi=100)
-        plt.close(fig)
+        plot_trajectory(np.linalg.inv(gt[0]) @ gt, estimate, args.write / "trajectory.png",
+                        f"{args.est.name} [{args.protocol}, {args.scale}]", f"estimate ({args.scale})")
     if args.json:
         print(json.dumps(result))
     else:

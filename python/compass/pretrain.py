@@ -28,6 +28,7 @@ from compass.config import PRESET_CONFIGS, DataConfig, OptimConfig, PretrainConf
 from compass.data.loader import LoaderConfig, TorchClipLoader
 from compass.methods import METHODS, method_config
 from compass.models.graph import MultimodalGraph
+from compass.plots import plot_curves
 from compass.utils import dist
 
 __all__ = ["main", "train"]
@@ -62,27 +63,9 @@ def weights_digest(model: torch.nn.Module) -> str:
 
 def plot_losses(csv_path: Path, png: Path) -> None:
     """Loss curves (PNG) from the metrics CSV."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     rows = list(csv.DictReader(csv_path.open()))
-    if not rows:
-        return
-    steps = [int(r["step"]) for r in rows]
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for key in [k for k in rows[0] if k.startswith("loss")]:
-        ax.plot(steps, [float(r[key]) for r in rows], label=key)
-    ax.set_xlabel("step")
-    ax.set_ylabel("InfoNCE loss")
-    ax.legend()
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    tmp = png.with_name(png.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    os.replace(tmp, png)
+    if rows:
+        plot_curves(rows, "step", [k for k in rows[0] if k.startswith("loss")], png, "InfoNCE loss")
 
 
 def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool = True) -> Path:

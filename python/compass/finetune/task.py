@@ -8,7 +8,6 @@ from __future__ import annotations
 import csv
 import json
 import math
-import os
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -22,6 +21,7 @@ from compass import checkpoint as ckpt
 from compass.data.annotations import clips, read_video_annotations
 from compass.finetune.data import ClipDataset
 from compass.models.encoders import create_encoder
+from compass.plots import plot_curves
 
 __all__ = ["RegressionConfig", "RegressionModel", "load_encoder", "run"]
 
@@ -91,26 +91,6 @@ def load_encoder(path: str | None, modality: str, width: float) -> tuple[nn.Modu
     encoder = create_encoder("resnet18_2d3d", modality, width=width)
     encoder.load_state_dict(sub)
     return encoder, width
-
-
-def _plot(rows: list[dict[str, Any]], png: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 4))
-    epochs = [r["epoch"] for r in rows]
-    for key in [k for k in rows[0] if k not in ("epoch",)]:
-        ax.plot(epochs, [r[key] for r in rows], marker="o", label=key)
-    ax.set_xlabel("epoch")
-    ax.legend()
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    tmp = png.with_name(png.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    os.replace(tmp, png)
 
 
 def run(
@@ -197,7 +177,7 @@ def run(
                              {"optimizer": optimizer.state_dict(), "step": epoch, "torch_rng": torch.get_rng_state()})
         log(f"epoch {epoch}: " + ", ".join(f"{k} {v:.4f}" for k, v in row.items() if k != "epoch"))
     if rows:
-        _plot(rows, out / "curves.png")
+        plot_curves(rows, "epoch", [k for k in rows[0] if k != "epoch"], out / "curves.png")
     if not result and rows:
         result = {k: float(v) for k, v in rows[-1].items() if k not in ("epoch",) and not k.startswith("train_")}
     return result

@@ -27,6 +27,7 @@ from compass.errors import DecodeError
 from compass.finetune.task import load_encoder
 from compass.metrics.kitti import evaluate
 from compass.metrics.trajectory import T, chain, quat_to_matrix
+from compass.plots import plot_trajectory
 
 __all__ = ["POSE_NORM", "PoseHead", "VOConfig", "dis_flow", "ensure_flow", "run_vo"]
 
@@ -159,22 +160,6 @@ def _save(folder: Path, step: int, model: nn.Module, optimizer: torch.optim.Opti
     ckpt.save_checkpoint(folder, step, model, {"config": asdict(cfg), "task": "vo"}, state)
 
 
-def _plot_trajectory(gt: np.ndarray, est: np.ndarray, png: Path, seq: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 6))
-    ax.plot(gt[:, 0, 3], gt[:, 2, 3], label="ground truth")
-    ax.plot(est[:, 0, 3], est[:, 2, 3], label="estimate (per-frame scale)")
-    ax.set_title(f"sequence {seq}")
-    ax.axis("equal")
-    ax.legend()
-    fig.savefig(png, dpi=100)
-    plt.close(fig)
-
-
 def run_vo(cfg: VOConfig, out: Path, log: Any = print, resume: bool = True, progress: bool = False) -> dict[str, Any]:
     """Trains on `cfg.train` sequences for `cfg.steps` steps, then evaluates each test sequence
     (per-frame scale, both protocols); returns the results per sequence."""
@@ -261,7 +246,7 @@ def run_vo(cfg: VOConfig, out: Path, log: Any = print, resume: bool = True, prog
             except ValueError as e:  # a test sequence shorter than 100 m
                 seq_result[protocol] = {"error": str(e)}
         results[seq] = seq_result
-        _plot_trajectory(gt[:n], est_cam, out / f"trajectory_{seq}.png", seq)
+        plot_trajectory(gt[:n], est_cam, out / f"trajectory_{seq}.png", f"sequence {seq}", "estimate (per-frame scale)")
         log(f"sequence {seq}: " + json.dumps(seq_result))
     (out / "results.json").write_text(json.dumps(results, indent=1))
     return results

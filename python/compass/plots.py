@@ -1,0 +1,61 @@
+"""PNG figures: metric curves and trajectories (matplotlib, no display needed). Each figure is
+written to a temporary file and renamed."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["plot_curves", "plot_trajectory"]
+
+
+def _figure() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig: Any, png: Path) -> None:
+    tmp = png.with_name(png.stem + ".tmp.png")
+    fig.savefig(tmp, dpi=100)
+    os.replace(tmp, png)
+
+
+def plot_curves(rows: Sequence[dict[str, Any]], x: str, keys: Sequence[str], png: Path, ylabel: str = "") -> None:
+    """One line per key of `rows` against `x` (e.g. losses against the step)."""
+    if not rows:
+        return
+    plt = _figure()
+    fig, ax = plt.subplots(figsize=(7, 4))
+    xs = [float(r[x]) for r in rows]
+    for key in keys:
+        ax.plot(xs, [float(r[key]) for r in rows], marker="o" if len(rows) < 30 else None, label=key)
+    ax.set_xlabel(x)
+    ax.set_ylabel(ylabel)
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    _save(fig, png)
+    plt.close(fig)
+
+
+def plot_trajectory(gt: np.ndarray, est: np.ndarray, png: Path, title: str = "", label: str = "estimate") -> None:
+    """Ground truth against an estimate, seen from above (x and z of KITTI's camera frame)."""
+    plt = _figure()
+    fig, ax = plt.subplots(figsize=(6, 6))
+    ax.plot(gt[:, 0, 3], gt[:, 2, 3], label="ground truth")
+    ax.plot(est[:, 0, 3], est[:, 2, 3], label=label)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("z (m)")
+    ax.set_title(title)
+    ax.axis("equal")
+    ax.legend()
+    _save(fig, png)
+    plt.close(fig)
