@@ -18,7 +18,7 @@ from typing import Any
 import torch
 from safetensors.torch import load_file, save_file
 
-__all__ = ["import_reference", "latest_step", "load_state", "load_weights", "save_checkpoint"]
+__all__ = ["import_reference", "latest_step", "load_state", "load_weights", "restore", "save_checkpoint"]
 
 # Reference key prefixes (SPEC.md 3.4) -> ours.
 REFERENCE_PREFIXES = {
@@ -68,6 +68,19 @@ def load_weights(path: Path) -> dict[str, torch.Tensor]:
 
 def load_state(folder: Path, step: int) -> dict[str, Any]:
     state: dict[str, Any] = torch.load(folder / f"step_{step:07d}.state.pt", map_location="cpu", weights_only=True)
+    return state
+
+
+def restore(folder: Path, step: int, model: torch.nn.Module, optimizer: torch.optim.Optimizer,
+            loader: Any = None) -> dict[str, Any]:
+    """Puts a run back where checkpoint `step` left it: weights, optimiser, torch's RNG and, if
+    given, the loader's position. Returns the training state."""
+    model.load_state_dict(load_weights(folder / f"step_{step:07d}.safetensors"))
+    state = load_state(folder, step)
+    optimizer.load_state_dict(state["optimizer"])
+    torch.set_rng_state(state["torch_rng"])
+    if loader is not None:
+        loader.load_state_dict(state["loader"])
     return state
 
 

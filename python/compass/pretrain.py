@@ -123,11 +123,7 @@ def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool =
     step = 0
     start = ckpt.latest_step(folder) if resume == "auto" else (None if resume == "none" else int(resume))
     if start is not None:
-        model.load_state_dict(ckpt.load_weights(folder / f"step_{start:07d}.safetensors"))
-        state = ckpt.load_state(folder, start)
-        optimizer.load_state_dict(state["optimizer"])
-        torch.set_rng_state(state["torch_rng"])
-        loader.load_state_dict(state["loader"])
+        state = ckpt.restore(folder, start, model, optimizer, loader)
         step = int(state["step"])
         if main_rank:
             print(f"resumed from step {step} ({folder})")

@@ -134,10 +134,7 @@ def run(
     start = ckpt.latest_step(folder) if resume else None
     rows: list[dict[str, Any]] = []
     if start is not None:
-        model.load_state_dict(ckpt.load_weights(folder / f"step_{start:07d}.safetensors"))
-        state = ckpt.load_state(folder, start)
-        optimizer.load_state_dict(state["optimizer"])
-        torch.set_rng_state(state["torch_rng"])
+        ckpt.restore(folder, start, model, optimizer)
         rows = list(csv.DictReader((out / "metrics.csv").open())) if (out / "metrics.csv").is_file() else []
         rows = [{k: float(v) for k, v in r.items()} for r in rows]
         log(f"resumed after epoch {start}")

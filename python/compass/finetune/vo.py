@@ -185,11 +185,7 @@ def run_vo(cfg: VOConfig, out: Path, log: Any = print, resume: bool = True, prog
     rows: list[dict[str, float]] = []
     start = ckpt.latest_step(folder) if resume else None
     if start is not None:
-        model.load_state_dict(ckpt.load_weights(folder / f"step_{start:07d}.safetensors"))
-        state = ckpt.load_state(folder, start)
-        optimizer.load_state_dict(state["optimizer"])
-        torch.set_rng_state(state["torch_rng"])
-        loader.load_state_dict(state["loader"])
+        state = ckpt.restore(folder, start, model, optimizer, loader)
         step = start
         if (out / "metrics.csv").is_file():
             rows = [{k: float(v) for k, v in r.items()} for r in csv.DictReader((out / "metrics.csv").open())][:step]
