@@ -185,7 +185,7 @@ def run_vo(cfg: VOConfig, out: Path, log: Any = print, resume: bool = True, prog
     rows: list[dict[str, float]] = []
     start = ckpt.latest_step(folder) if resume else None
     if start is not None:
-        state = ckpt.restore(folder, start, model, optimizer, loader)
+        ckpt.restore(folder, start, model, optimizer, loader)
         step = start
         if (out / "metrics.csv").is_file():
             rows = [{k: float(v) for k, v in r.items()} for r in csv.DictReader((out / "metrics.csv").open())][:step]
