@@ -50,11 +50,23 @@ def test_separable_positives_give_a_loss_near_zero() -> None:
     assert float(loss) < 1e-3 and float(acc) == 1.0
 
 
-def test_random_features_give_about_log_candidates() -> None:
-    torch.manual_seed(2)
-    pred = torch.randn(8, 2, 16, 2, 2) * 1e-3
-    loss, _ = dense_info_nce(pred, torch.randn(8, 2, 16, 2, 2) * 1e-3)
-    assert float(loss) == pytest.approx(math.log(8 * 2 * 4), rel=1e-3)
+def test_a_known_positive_margin_gives_the_closed_form_loss() -> None:
+    """Rows whose positive scores c and every negative 0 have loss log(e^c + N - 1) - c: log N at
+    c = 0, falling with c. Keys are a shuffled basis, so a wrong positive index (or a wrong row
+    order in the flattening) scores 0 instead of c and gives another loss."""
+    b, p, h, w = 3, 2, 2, 2
+    n = b * p * h * w
+    order = torch.randperm(n, generator=torch.Generator().manual_seed(2))
+    basis = torch.eye(n)[order]  # row r of the flattened keys is e_order[r]
+    keys = basis.reshape(b, p, h, w, n).permute(0, 1, 4, 2, 3)  # (B, P, D, h, w)
+    for c in (0.0, 1.0, 3.0):
+        loss, acc = dense_info_nce(keys * c, keys)
+        assert float(loss) == pytest.approx(math.log(math.exp(c) + n - 1) - c, rel=1e-5)
+        if c > 0:
+            assert float(acc) == 1.0
+    # The same features with the keys shifted by one clip: the positive is no longer the match.
+    shifted, _ = dense_info_nce(keys * 3.0, torch.roll(keys, 1, dims=0))
+    assert float(shifted) == pytest.approx(math.log(math.exp(3.0) + n - 1), rel=1e-5)
 
 
 def test_masked_false_negatives_are_excluded() -> None:

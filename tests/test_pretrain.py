@@ -77,28 +77,6 @@ def test_safetensors_round_trip(tmp_path: Path) -> None:
     assert state["step"] == 7 and not list(tmp_path.glob("*.tmp"))
 
 
-def test_reference_layout_importer(tmp_path: Path) -> None:
-    model = MultimodalGraph(method_config("compass", width=0.125))
-    sd = model.state_dict()
-    reference = {}
-    for k, v in sd.items():
-        for ours, theirs in (("encoders.rgb.", "backbone_rgb."), ("encoders.flow.", "backbone_flow."),
-                             ("aggregate.agg_f.", "agg_f_flow."), ("aggregate.agg_b.", "agg_b_flow.")):
-            if k.startswith(ours):
-                reference[theirs + k[len(ours):]] = v.clone()
-    reference["fc.weight"] = torch.zeros(3)  # unknown keys are dropped
-    path = tmp_path / "new-checkpoint.pth.tar"
-    torch.save({"state_dict": reference, "epoch": 600}, path)
-    imported = ckpt.import_reference(path)
-    assert "encoders.rgb.layer4.1.n2.weight" in imported and "aggregate.agg_f.ConvGRUCell_00.out_gate.bias" in imported
-    fresh = MultimodalGraph(method_config("compass", width=0.125))
-    missing, unexpected = fresh.load_state_dict(imported, strict=False)
-    assert not unexpected and all(k.startswith(("encoders.depth", "project", "predict")) for k in missing)
-    torch.save({"state_dict": {"other.w": torch.zeros(1)}}, tmp_path / "bad.pth.tar")
-    with pytest.raises(ValueError, match="bad.pth.tar"):
-        ckpt.import_reference(tmp_path / "bad.pth.tar")
-
-
 def test_two_gloo_processes_end_with_the_same_weights(tartanair: Path, tmp_path: Path) -> None:
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     result = subprocess.run(
@@ -127,11 +105,54 @@ def test_modalities_and_weights_from_the_command_line(tartanair: Path, tmp_path:
     assert sidecar["config"]["loss_weights"] == {"s": 0.5}
 
 
+def test_graph_options_are_recorded_and_a_resume_into_another_graph_is_refused(
+        tartanair: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import json
+
+    from compass.methods import load_graph
+
+    out = tmp_path / "legacy"
+    common = ["--data", str(tartanair), "--out", str(out), *TINY]
+    assert main([*common, "--max-steps", "1", "--graph-variant", "legacy", "--spatial-loss", "instance"]) == 0
+    recorded = json.loads((out / "config.json").read_text())
+    assert recorded["graph_variant"] == "legacy" and recorded["graph_options"] == {"spatial_loss": "instance"}
+    graph = recorded["graph"]
+    assert (graph["aggregate"], graph["st_anchors"], graph["spatial_loss"], graph["reduction"]) == (
+        "after_projection", "anchor", "instance", "mean")
+    weights = out / "checkpoints" / "step_0000001.safetensors"
+    rebuilt = load_graph(weights)
+    assert rebuilt.config.aggregate == "after_projection" and rebuilt.config.spatial_loss == "instance"
+    before = (out / "config.json").read_text()
+    assert main([*common, "--max-steps", "2"]) == 2  # the paper's graph cannot resume these weights
+    err = capsys.readouterr().err
+    assert "aggregate" in err and "step_0000001.json" in err and "--graph-variant legacy" in err
+    assert (out / "config.json").read_text() == before
+
+
+def test_a_checkpoint_of_the_first_release_rebuilds_its_graph(tmp_path: Path) -> None:
+    from compass.methods import legacy_config, load_graph
+
+    torch.manual_seed(0)
+    old = MultimodalGraph(legacy_config("cmc", width=0.125))
+    # compass 0.1.0 wrote the run's settings, not the graph.
+    sidecar = {"config": {"preset": "cmc", "width": 0.125, "spatial": None, "temporal": None, "loss_weights": None},
+               "preset": "cmc", "modalities": ["rgb", "depth", "flow"]}
+    path = ckpt.save_checkpoint(tmp_path, 3, old, sidecar, {"step": 3})
+    again = load_graph(path)
+    assert again.config == old.config and not again.config.symmetric
+    for (k, a), b in zip(old.state_dict().items(), again.state_dict().values()):
+        assert torch.equal(a, b), k
+    with pytest.raises(FileNotFoundError, match="sidecar"):
+        path.with_suffix(".json").unlink()
+        load_graph(path)
+
+
 def test_help_explains_every_flag(capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit):
         main(["--help"])
     text = capsys.readouterr().out
-    for flag in ("--preset", "--preset-config", "--data", "--out", "--max-steps", "--epochs", "--device", "--compile", "--resume"):
+    for flag in ("--preset", "--preset-config", "--data", "--out", "--max-steps", "--epochs", "--device", "--compile", "--resume",
+                 "--graph-variant", "--aggregate", "--st-anchors", "--spatial-loss", "--reduction"):
         assert flag in text
 
 

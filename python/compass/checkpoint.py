@@ -89,6 +89,11 @@ def import_reference(path: Path) -> dict[str, torch.Tensor]:
     ``backbone_flow.``, ``agg_f_flow.``, ``agg_b_flow.`` or ``module.backbone.`` keys) without
     unpickling code, and renames its keys to this package's (unknown prefixes are dropped).
 
+    The flow GRU (``agg_f_flow``, ``agg_b_flow``) becomes the shared aggregator G
+    (``aggregate.agg_f``, ``aggregate.agg_b``). The reference feeds it ``relu(backbone_flow(x))``;
+    so does the default graph (``aggregate="before_projection"``), so the weights are used on the
+    inputs they were trained on. Under ``aggregate="after_projection"`` they would sit behind F_m.
+
     Raises:
         ValueError: No known key in the file.
     """

@@ -41,9 +41,12 @@ class OptimConfig:
 
 @dataclass(frozen=True)
 class PretrainConfig:
-    """A whole run. `spatial`, `temporal` and `loss_weights` override the preset's graph."""
+    """A whole run. `spatial`, `temporal`, `loss_weights`, `graph_variant` and `graph_options`
+    override the preset's graph (``compass.models.graph.GRAPH_VARIANTS`` and ``GRAPH_OPTIONS``)."""
 
     preset: str = "compass"
+    graph_variant: str = "paper"
+    graph_options: dict[str, str] | None = None
     width: float = 0.25
     spatial: tuple[str, ...] | None = None
     temporal: tuple[str, ...] | None = None
@@ -59,9 +62,11 @@ class PretrainConfig:
     def to_json(self) -> str:
         return json.dumps(asdict(self), indent=1)
 
-    def save(self, path: Path) -> None:
+    def save(self, path: Path, graph: dict[str, Any] | None = None) -> None:
+        """Writes the run's settings (and, if given, the resolved graph as ``graph``) atomically."""
+        record = {**asdict(self), **({"graph": graph} if graph is not None else {})}
         tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(self.to_json() + "\n")
+        tmp.write_text(json.dumps(record, indent=1) + "\n")
         tmp.replace(path)
 
     @staticmethod
@@ -70,7 +75,7 @@ class PretrainConfig:
         data = DataConfig(**fields)
         optim = OptimConfig(**d.get("optim", {}))
         rest: dict[str, Any] = {k: tuple(v) if k in ("spatial", "temporal") and v is not None else v
-                                for k, v in d.items() if k not in ("data", "optim")}
+                                for k, v in d.items() if k not in ("data", "optim", "graph")}
         return PretrainConfig(data=data, optim=optim, **rest)
 
 

@@ -1,38 +1,69 @@
-"""The paper's methods as presets of one engine (SPEC.md 5): each names its modalities, heads
-and losses; none copies the engine.
+"""The paper's methods as presets of one engine: each names its modalities, heads, losses and
+scoring; none copies the engine (:class:`compass.models.graph.MultimodalGraph`).
 
 =========  =========================  ==================  ======================================
-preset     modalities                 heads               losses
+preset     modalities                 heads               losses and scoring
 =========  =========================  ==================  ======================================
-compass    RGB, depth (spatial);      F_s, F_m, G, P      L_m + L_s + L_sm
-           flow (temporal)
-rgb        RGB                        F_s, F_m, G, P      COMPASS on RGB alone: L_sm intra-modal
-cpc        RGB                        G, P (no F)         future prediction on RGB (DPC/CPC)
-cmc        RGB, depth, flow           one per modality    instance InfoNCE per pair, L2-normalised,
-                                      (128-d)             temperature 0.07
-joint      RGB, depth, flow           one shared head     instance InfoNCE, one space
-disjoint   RGB, depth, flow           one per pair        instance InfoNCE, a space per pair
+compass    RGB, depth (spatial);      F_s, F_m, G, P      L_m + L_s + L_sm (Eq. 1-2), raw dot
+           flow (temporal)                                products, no temperature
+rgb        RGB                        F_m, G, P           COMPASS on RGB alone: L_s and L_m
+                                                          vanish (one spatial modality, no
+                                                          temporal one); L_sm becomes
+                                                          intra-modal: P(F_m(G(E_rgb))) picks
+                                                          out F_m(E_rgb) of the next step
+cpc        RGB                        G, P (no F)         CPC/DPC: P(G(E_rgb)) picks out
+                                                          E_rgb of the next step; the same as
+                                                          ``rgb`` without the projection F_m
+cmc        RGB, depth, flow           one per modality    CMC (Tian et al.), full graph: every
+                                      (128-d)             pair of modalities at the same step,
+                                                          both directions, L2-normalised,
+                                                          temperature 0.07, in-batch negatives
+joint      RGB, depth, flow           one shared head     as CMC, but every modality through one
+                                      (128-d)             head into one space
+disjoint   RGB, depth, flow           one per pair        as CMC, but each pair in a space of
+                                      (2 x 128-d)         its own
 scratch    RGB                        none                none: random initialisation
 =========  =========================  ==================  ======================================
+
+The three instance baselines share CMC's scoring, so that they differ only by the topology of
+their latent spaces, which is what the paper compares (Sec. IV-A: one joint space, one space per
+pair); CMC's memory bank of 16,384 negatives is replaced by the batch's own negatives, as for
+every method here. The ``rgb`` preset builds F_s too (unused: L_s needs two spatial modalities).
 """
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
+from pathlib import Path
+from typing import Any
 
-from compass.models.graph import GraphConfig
+from compass.checkpoint import load_weights
+from compass.models.graph import GRAPH_VARIANTS, GraphConfig, MultimodalGraph
 
-__all__ = ["METHODS", "method_config"]
+__all__ = ["METHODS", "config_from_sidecar", "legacy_config", "load_graph", "method_config"]
+
+# CMC's scoring (Tian et al. 2019): cosine scores at temperature 0.07, the loss summed over the
+# two directions of each pair.
+_INSTANCE_SCORING: dict[str, Any] = {"proj_dim": 128, "normalize": True, "temperature": 0.07, "symmetric": True}
+_MULTIMODAL: dict[str, Any] = {"spatial": ("rgb", "depth"), "temporal": ("flow",), "losses": ("instance",)}
 
 METHODS: dict[str, GraphConfig] = {
     "compass": GraphConfig(),
     "rgb": GraphConfig(spatial=("rgb",), temporal=(), losses=("sm_intra",)),
     "cpc": GraphConfig(spatial=("rgb",), temporal=(), losses=("sm_intra",), projection="none"),
-    "cmc": GraphConfig(spatial=("rgb", "depth"), temporal=("flow",), losses=("instance",), projection="per_modality",
-                       proj_dim=128, normalize=True, temperature=0.07),
-    "joint": GraphConfig(spatial=("rgb", "depth"), temporal=("flow",), losses=("instance",), projection="shared"),
-    "disjoint": GraphConfig(spatial=("rgb", "depth"), temporal=("flow",), losses=("instance",), projection="per_pair"),
+    "cmc": GraphConfig(**_MULTIMODAL, projection="per_modality", **_INSTANCE_SCORING),
+    "joint": GraphConfig(**_MULTIMODAL, projection="shared", **_INSTANCE_SCORING),
+    "disjoint": GraphConfig(**_MULTIMODAL, projection="per_pair", **_INSTANCE_SCORING),
     "scratch": GraphConfig(spatial=("rgb",), temporal=(), losses=(), projection="none"),
+}
+
+# What the presets of compass 0.1.0 differed in, beyond the graph options of GRAPH_VARIANTS:
+# CMC contrasted one way; JOINT and DISJOINT scored raw dot products of encoder-wide heads.
+_LEGACY_SCORING: dict[str, dict[str, Any]] = {
+    "cmc": {"symmetric": False},
+    "joint": {"proj_dim": None, "normalize": False, "temperature": 1.0, "symmetric": False},
+    "disjoint": {"proj_dim": None, "normalize": False, "temperature": 1.0, "symmetric": False},
 }
 
 
@@ -40,8 +71,56 @@ def method_config(name: str, **overrides: object) -> GraphConfig:
     """The preset `name`, with fields replaced (e.g. ``width=0.25``).
 
     Raises:
-        ValueError: For an unknown preset.
+        ValueError: For an unknown preset, or a replaced field with a bad value.
     """
     if name not in METHODS:
         raise ValueError(f"unknown preset {name!r} (known: {', '.join(METHODS)})")
     return replace(METHODS[name], **overrides)  # type: ignore[arg-type]
+
+
+def legacy_config(name: str, **overrides: object) -> GraphConfig:
+    """The preset `name` as compass 0.1.0 built it (checkpoints written before graphs were
+    recorded were trained with it)."""
+    return method_config(name, **{**GRAPH_VARIANTS["legacy"], **_LEGACY_SCORING.get(name, {}), **overrides})
+
+
+def config_from_sidecar(sidecar: dict[str, Any]) -> GraphConfig:
+    """The graph a checkpoint was trained with, from its JSON sidecar: the recorded ``graph``, or,
+    for a checkpoint of compass 0.1.0 (no ``graph``), its preset as that release built it.
+
+    Raises:
+        ValueError: A sidecar with neither a graph nor a preset.
+    """
+    if "graph" in sidecar:
+        return GraphConfig.from_dict(sidecar["graph"])
+    run = sidecar.get("config", {})
+    if "preset" not in run:
+        raise ValueError("the checkpoint's sidecar records neither a graph nor a preset")
+    overrides: dict[str, Any] = {"width": run.get("width", 1.0)}
+    for key in ("spatial", "temporal"):
+        if run.get(key) is not None:
+            overrides[key] = tuple(run[key])
+    if run.get("loss_weights"):
+        overrides["weights"] = {**METHODS[run["preset"]].weights, **run["loss_weights"]}
+    return legacy_config(run["preset"], **overrides)
+
+
+def load_graph(path: str | Path) -> MultimodalGraph:
+    """A :class:`MultimodalGraph` rebuilt from a checkpoint (``.safetensors`` with its ``.json``
+    sidecar) as it was trained, with its weights.
+
+    Raises:
+        FileNotFoundError: No sidecar beside the weights.
+        ValueError: A sidecar that names no graph.
+    """
+    weights = Path(path)
+    sidecar = weights.with_suffix(".json")
+    if not sidecar.is_file():
+        raise FileNotFoundError(f"{sidecar}: no sidecar beside {weights.name}, so the graph it was trained with is unknown")
+    try:
+        config = config_from_sidecar(json.loads(sidecar.read_text()))
+    except (ValueError, KeyError) as e:
+        raise ValueError(f"{sidecar}: {e}") from e
+    model = MultimodalGraph(config)
+    model.load_state_dict(load_weights(weights))
+    return model

@@ -26,8 +26,8 @@ import torch
 from compass import checkpoint as ckpt
 from compass.config import PRESET_CONFIGS, DataConfig, OptimConfig, PretrainConfig
 from compass.data.loader import LoaderConfig, TorchClipLoader
-from compass.methods import METHODS, method_config
-from compass.models.graph import MultimodalGraph
+from compass.methods import METHODS, config_from_sidecar, method_config
+from compass.models.graph import GRAPH_OPTIONS, GRAPH_VARIANTS, GraphConfig, MultimodalGraph
 from compass.plots import plot_curves
 from compass.utils import dist
 
@@ -68,6 +68,39 @@ def plot_losses(csv_path: Path, png: Path) -> None:
         plot_curves(rows, "step", [k for k in rows[0] if k.startswith("loss")], png, "InfoNCE loss")
 
 
+def graph_config(cfg: PretrainConfig) -> GraphConfig:
+    """The graph a run trains: its preset, with the run's variant, options and overrides.
+
+    Raises:
+        ValueError: An unknown variant or option value.
+    """
+    if cfg.graph_variant not in GRAPH_VARIANTS:
+        raise ValueError(f"unknown graph variant {cfg.graph_variant!r} (known: {', '.join(GRAPH_VARIANTS)})")
+    overrides: dict[str, Any] = {"width": cfg.width, **GRAPH_VARIANTS[cfg.graph_variant], **(cfg.graph_options or {})}
+    if cfg.spatial is not None:
+        overrides["spatial"] = cfg.spatial
+    if cfg.temporal is not None:
+        overrides["temporal"] = cfg.temporal
+    if cfg.loss_weights is not None:
+        overrides["weights"] = {**method_config(cfg.preset).weights, **cfg.loss_weights}
+    return method_config(cfg.preset, **overrides)
+
+
+def check_resumable(folder: Path, step: int, graph: GraphConfig) -> None:
+    """Refuses to resume checkpoint `step` into another graph than the one it was trained with.
+
+    Raises:
+        ValueError: The graphs differ; the message names each differing setting.
+    """
+    sidecar = folder / f"step_{step:07d}.json"
+    trained = config_from_sidecar(json.loads(sidecar.read_text()))
+    if trained != graph:
+        diff = [f"{k}: {getattr(trained, k)!r} in the checkpoint, {getattr(graph, k)!r} now"
+                for k in asdict(graph) if getattr(trained, k) != getattr(graph, k)]
+        raise ValueError(f"{sidecar}: the checkpoint was trained with another graph ({'; '.join(diff)}); "
+                         "pass the same settings (e.g. --graph-variant legacy), another --out, or --resume none")
+
+
 def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool = True) -> Path:
     """Runs pretraining; returns the path of the final weights."""
     device = pick_device(cfg.device)
@@ -77,24 +110,19 @@ def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool =
     torch.manual_seed(cfg.seed)
     if device.type == "cuda":
         torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
-    overrides: dict[str, Any] = {"width": cfg.width}
-    if cfg.spatial is not None:
-        overrides["spatial"] = cfg.spatial
-    if cfg.temporal is not None:
-        overrides["temporal"] = cfg.temporal
-    if cfg.loss_weights is not None:
-        overrides["weights"] = {**method_config(cfg.preset).weights, **cfg.loss_weights}
-    graph_cfg = method_config(cfg.preset, **overrides)
+    graph_cfg = graph_config(cfg)
     if main_rank:
         out.mkdir(parents=True, exist_ok=True)
         print(f"compass.pretrain {cfg.preset} (git {git_commit()}, {world} process(es), {device})")
         print(cfg.to_json())
-        cfg.save(out / "config.json")
 
     model = MultimodalGraph(graph_cfg).to(device)
     folder = out / "checkpoints"
+    sidecar = {"config": asdict(cfg), "preset": cfg.preset, "graph": asdict(graph_cfg), "modalities": list(graph_cfg.modalities)}
     if not graph_cfg.losses:  # scratch: a random initialisation is the whole method
-        path = ckpt.save_checkpoint(folder, 0, model, {"config": asdict(cfg), "modalities": list(graph_cfg.modalities)}, {"step": 0})
+        if main_rank:
+            cfg.save(out / "config.json", graph=asdict(graph_cfg))
+        path = ckpt.save_checkpoint(folder, 0, model, sidecar, {"step": 0})
         if main_rank:
             print(f"final checkpoint: {path}")
         return path
@@ -123,10 +151,13 @@ def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool =
     step = 0
     start = ckpt.latest_step(folder) if resume == "auto" else (None if resume == "none" else int(resume))
     if start is not None:
+        check_resumable(folder, start, graph_cfg)
         state = ckpt.restore(folder, start, model, optimizer, loader)
         step = int(state["step"])
         if main_rank:
             print(f"resumed from step {step} ({folder})")
+    if main_rank:  # only once the run is known to start (a refused resume leaves the folder as it was)
+        cfg.save(out / "config.json", graph=asdict(graph_cfg))
     net: torch.nn.Module = model
     if distributed:
         net = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
@@ -156,7 +187,6 @@ def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool =
     def save() -> Path | None:
         if not main_rank:
             return None
-        sidecar = {"config": asdict(cfg), "preset": cfg.preset, "modalities": list(graph_cfg.modalities)}
         state = {"optimizer": optimizer.state_dict(), "step": step, "torch_rng": torch.get_rng_state(),
                  "loader": loader.state_dict()}
         return ckpt.save_checkpoint(folder, step, model, sidecar, state)
@@ -238,6 +268,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--temporal", default=None, help="temporal modalities, comma-separated (compass: flow)")
     p.add_argument("--loss-weights", default=None,
                    help="objective weights, e.g. m=1,s=0.5,sm=1 (default all 1: L = L_m + L_s + L_sm)")
+    p.add_argument("--graph-variant", default=None, choices=sorted(GRAPH_VARIANTS),
+                   help="the graph's reading of the paper: paper (default: G on encoder features before F_m, every spatial "
+                   "modality an L_sm anchor, instance-level L_s, terms summed) or legacy (compass 0.1.0: G after F_m, "
+                   "RGB the only L_sm anchor, dense L_s, terms averaged); the four flags below change one setting each")
+    p.add_argument("--aggregate", default=None, choices=GRAPH_OPTIONS["aggregate"],
+                   help="where G sits: before_projection (P(F_m(G(E))), the paper) or after_projection (P(G(F_m(E))))")
+    p.add_argument("--st-anchors", default=None, choices=GRAPH_OPTIONS["st_anchors"],
+                   help="L_sm anchors: all_spatial (every spatial modality, the paper) or anchor (RGB alone)")
+    p.add_argument("--spatial-loss", default=None, choices=GRAPH_OPTIONS["spatial_loss"],
+                   help="L_s: instance (one instance per clip step, the paper) or dense (one per spatial cell)")
+    p.add_argument("--reduction", default=None, choices=GRAPH_OPTIONS["reduction"],
+                   help="terms of one objective (modalities, anchors, directions): sum (the paper) or mean")
     p.add_argument("--lr", type=float, default=None, help="Adam learning rate (default 1e-3)")
     p.add_argument("--threads", type=int, default=None, help="loader threads (default: every core)")
     p.add_argument("--cache-mb", type=int, default=None, help="decoded-frame cache in MB (0: off); epochs after the first skip decoding")
@@ -288,6 +330,11 @@ def main(argv: list[str] | None = None) -> int:
             top["loss_weights"] = {k: float(v) for k, v in (item.split("=") for item in args.loss_weights.split(","))}
         except ValueError:
             build_parser().error(f"--loss-weights must look like m=1,s=0.5,sm=1, got {args.loss_weights!r}")
+    if args.graph_variant is not None:
+        top["graph_variant"] = args.graph_variant
+    options = {name: getattr(args, name) for name in GRAPH_OPTIONS if getattr(args, name) is not None}
+    if options:
+        top["graph_options"] = options
     for name in ("width", "seed", "device", "save_every"):
         if getattr(args, name) is not None:
             top[name] = getattr(args, name)

@@ -1,39 +1,75 @@
 """The COMPASS multimodal graph and the paper's baselines, as one configurable module.
 
-Symbols of the paper (Sec. III) and the modules here:
+The paper's symbols (Ma et al. 2022, Sec. III) and the modules that hold them:
 
-- ``E_i``: one encoder per modality, ``self.encoders[i]`` (2D/3D ResNet-18, SPEC.md 1);
-  its output, average-pooled over the remaining time axis, is ``z_i`` of shape
-  (B, N, D, s, s): one feature map per clip step (block).
-- ``F_s``: projection into the current-state space O_s, ``self.project["s"]``, shared by the
-  spatial modalities.
-- ``F_m``: projection into the motion-pattern space O_m, ``self.project["m"]``, shared by every
-  modality that maps there.
-- ``G``: the aggregator, ``self.aggregate`` (two ConvGRUs, on the sequence and on its time
-  reversal); ``P``: the prediction head, ``self.predict``; both shared across modalities.
+- ``E_i``: one encoder per modality, ``self.encoders[i]`` (the 2D/3D ResNet-18,
+  :mod:`compass.models.encoders`). Its output, average-pooled over the remaining time axis, is
+  ``z_i`` of shape (B, N, D, s, s): one signed (pre-ReLU) feature map per clip step.
+- ``F_s``: the projection into the current-state space O_s, ``self.project["s"]``, shared by
+  every spatial modality ("the modules in shaded gray share weights among all modalities",
+  caption of the connection-type figure).
+- ``F_m``: the projection into the motion-pattern space O_m, ``self.project["m"]``, shared by
+  every modality that maps there.
+- ``G``: the aggregator, ``self.aggregate``: the "bidirectional ConvGRU" of Sec. IV, which the
+  code lineage (MemDPC, and the ``agg_f_flow`` / ``agg_b_flow`` keys of the released
+  checkpoint) realises as two independent GRUs, one on the sequence and one on its time
+  reversal. Shared across modalities, as the paper says.
+- ``P``: the prediction head, ``self.predict`` (the "two-layer CNN"), shared.
 
-Objectives (each a dense InfoNCE, :func:`compass.losses.dense_info_nce`):
+The default graph follows the paper's text; each place where this package once read it
+differently is an option of :class:`GraphConfig`, and ``GRAPH_VARIANTS["legacy"]`` restores the
+graph of the first release (compass 0.1.0) in one step:
 
-- ``L_m`` (temporal): the temporal anchor's context steps, mapped by ``F_m`` and aggregated by
-  ``G``, predict ``P`` the next steps recursively; positives are ``F_m(E_i)`` of every temporal
-  modality at those steps.
-- ``L_s`` (spatial): at each step, ``F_s(E_a)`` of the spatial anchor against ``F_s(E_i)`` of
-  every other spatial modality at the same step and cell.
-- ``L_sm`` (spatio-temporal): the spatial anchor's context through ``F_m`` and ``G`` predicts
-  the temporal modalities' future ``F_m(E_i)``. The paper writes both ``F_m(G(.))`` and
-  ``G(.) -> P``; here the GRU runs on ``F_m`` outputs, so that predictions and targets both
-  live in O_m (SPEC.md 3.3).
+``aggregate`` -- where G sits.
+    ``"before_projection"`` (default): G aggregates the encoder's embeddings and ``F_m`` maps the
+    context into O_m, then ``P`` predicts: ``z_hat = P(F_m(G(relu(z_t..z_t+dt))))``. This joins
+    Sec. III-A, "``F_m(G({M_s,t, ..., M_s,t+dt}))`` -> O_m", with Sec. III-B, "``G([z_a,t, ...])
+    -> c_a``, ``P(c_a) -> z_hat_a``", and is how the released VO code consumes the GRU (it
+    feeds ``relu(backbone_flow(x))`` straight into ``agg_f_flow``), so reference GRU weights land
+    where they were trained. ``"after_projection"`` (legacy): ``P(G(relu(F_m(z))))``.
+    The paper does not say how a prediction re-enters G for a second future step; here, as in
+    DPC, ``P``'s output is fed back through G's cell, which needs O_m as wide as the encoder
+    when ``pred_steps > 1`` (the paper's own run predicts one step).
+``st_anchors`` -- which spatial modalities are aggregated for L_sm.
+    ``"all_spatial"`` (default): every spatial modality, as in "``{M_s,t, ...}^{i in [1,n]}``"
+    (Sec. III-A), each its own L_sm term. ``"anchor"`` (legacy): the spatial anchor alone.
+``spatial_loss`` -- the granularity of L_s.
+    ``"instance"`` (default): "this instance level contrastive loss" (Eq. 2) whose negatives are
+    "representations induced by spatial modalities at different time steps": each (clip, step)
+    is one instance, its feature map pooled over space; other steps of the clip and every step of
+    other clips are negatives, clips that share a moment excepted. ``"dense"`` (legacy): every
+    spatial cell is an instance, so other cells of the same frame are negatives too.
+``reduction`` -- how the terms of one objective combine.
+    ``"sum"`` (default): Eq. 1 and 2 sum over modalities ``i`` and the total is ``L = L_m + L_s
+    + L_sm`` (Sec. III-B), so the terms of each objective (target modalities, anchors, the two
+    directions of G) are summed. The sum over time steps ``t`` is a mean over rows, as DPC's
+    cross-entropy (a constant factor). ``"mean"`` (legacy): the terms are averaged.
 
-Prediction is bidirectional as in MemDPC: the forward GRU predicts the last ``pred_steps``
-steps from the others, the backward GRU the first ones from the reversed rest; the loss sums
-both directions. Instance baselines (CMC, JOINT, DISJOINT) pool the maps spatially and contrast
-modalities at the same step.
+Where the paper is silent, this module chooses and says so here:
+
+- L_s: the anchor is ``config.anchor`` (RGB) and the self term ``i = a`` of Eq. 2 is left out:
+  without two views of the anchor, ``z_a . z_a`` is unbounded and the term is trivial.
+- L_m: the anchor is the first temporal modality (flow); its context goes through G and P as in
+  the released code's flow GRU; the positives are every temporal modality's ``F_m(E_i)`` at the
+  predicted steps (intra- and cross-modal, Eq. 1).
+- Scores are raw dot products with no temperature (Eq. 1 and 2, and DPC); the instance
+  baselines use their own scoring (``normalize``, ``temperature``, ``symmetric``; see
+  :mod:`compass.methods`).
+- Bidirectional prediction (MemDPC): the forward GRU predicts the last ``pred_steps`` steps from
+  the others, the backward GRU the first ones from the reversed rest.
+- Clips that share a moment (the loader's ``same_moment``) are never each other's negatives,
+  in every objective.
+
+Instance baselines (CMC, JOINT, DISJOINT) pool the maps spatially and contrast modalities at the
+same step. :meth:`MultimodalGraph.contrasts` lists every term (objective, query, key) so that a
+test or a user can see which tensors reach which loss.
 """
 
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -45,7 +81,22 @@ from compass.models.aggregator import BidirectionalConvGRU, ConvGRU
 from compass.models.encoders import create_encoder
 from compass.models.heads import PredictionHead, ProjectionHead
 
-__all__ = ["GraphConfig", "MultimodalGraph"]
+__all__ = ["GRAPH_OPTIONS", "GRAPH_VARIANTS", "Contrast", "GraphConfig", "MultimodalGraph"]
+
+LOSSES = ("m", "s", "sm", "sm_intra", "instance")
+PROJECTIONS = ("compass", "none", "shared", "per_modality", "per_pair")
+# The graph options and their allowed values; the first is the paper's reading (the default).
+GRAPH_OPTIONS: dict[str, tuple[str, ...]] = {
+    "aggregate": ("before_projection", "after_projection"),
+    "st_anchors": ("all_spatial", "anchor"),
+    "spatial_loss": ("instance", "dense"),
+    "reduction": ("sum", "mean"),
+}
+# Named sets of the options: the paper's graph, and the first release's (compass 0.1.0).
+GRAPH_VARIANTS: dict[str, dict[str, str]] = {
+    "paper": {name: values[0] for name, values in GRAPH_OPTIONS.items()},
+    "legacy": {"aggregate": "after_projection", "st_anchors": "anchor", "spatial_loss": "dense", "reduction": "mean"},
+}
 
 
 @dataclass(frozen=True)
@@ -55,9 +106,9 @@ class GraphConfig:
     Attributes:
         spatial: Spatial modalities ("current state": RGB, depth, segmentation).
         temporal: Temporal modalities ("motion pattern": flow).
-        anchor: The spatial anchor of L_s and L_sm.
+        anchor: The spatial anchor of L_s (and of L_sm with ``st_anchors="anchor"``).
         losses: Which objectives: ``m``, ``s``, ``sm`` (COMPASS), ``sm_intra`` (predict the
-            anchor's own future, as CPC), ``instance`` (CMC/JOINT/DISJOINT).
+            spatial modality's own future, as CPC), ``instance`` (CMC/JOINT/DISJOINT).
         weights: Weight of each objective in the total loss.
         projection: ``compass`` (shared F_s and F_m), ``none`` (identity, CPC), ``per_modality``
             (CMC), ``shared`` (JOINT: one head), ``per_pair`` (DISJOINT).
@@ -66,8 +117,13 @@ class GraphConfig:
         proj_dim: Output size of projections (None: the encoder's).
         normalize: L2-normalise before scoring.
         temperature: Score temperature.
+        symmetric: Instance contrasts in both directions (a picks b, and b picks a), as CMC.
         gather: Under DDP, take negatives from every rank's batch (no effect in one process).
         encoder: The encoder family (``compass.models.list_encoders()``).
+        aggregate: Where G sits: ``before_projection`` (the paper) or ``after_projection``.
+        st_anchors: L_sm anchors: ``all_spatial`` (the paper) or ``anchor``.
+        spatial_loss: L_s granularity: ``instance`` (the paper) or ``dense``.
+        reduction: How an objective's terms combine: ``sum`` (the paper) or ``mean``.
     """
 
     spatial: tuple[str, ...] = ("rgb", "depth")
@@ -81,12 +137,65 @@ class GraphConfig:
     proj_dim: int | None = None
     normalize: bool = False
     temperature: float = 1.0
+    symmetric: bool = False
     gather: bool = True
     encoder: str = "resnet18_2d3d"
+    aggregate: str = "before_projection"
+    st_anchors: str = "all_spatial"
+    spatial_loss: str = "instance"
+    reduction: str = "sum"
+
+    def __post_init__(self) -> None:
+        for name, allowed in GRAPH_OPTIONS.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}")
+        unknown = set(self.losses) - set(LOSSES)
+        if unknown:
+            raise ValueError(f"unknown losses {sorted(unknown)} (known: {', '.join(LOSSES)})")
+        if self.projection not in PROJECTIONS:
+            raise ValueError(f"unknown projection {self.projection!r} (known: {', '.join(PROJECTIONS)})")
+        if self.anchor not in self.spatial and any(l in self.losses for l in ("s", "sm", "sm_intra")):
+            raise ValueError(f"anchor {self.anchor!r} must be a spatial modality")
+        if self.pred_steps < 1:
+            raise ValueError(f"pred_steps must be at least 1, got {self.pred_steps}")
+        if not self.temperature > 0:
+            raise ValueError(f"temperature must be positive, got {self.temperature}")
 
     @property
     def modalities(self) -> tuple[str, ...]:
         return tuple(dict.fromkeys(self.spatial + self.temporal))
+
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> GraphConfig:
+        """The inverse of ``dataclasses.asdict`` after a JSON round trip (lists -> tuples)."""
+        known = {f.name for f in fields(GraphConfig)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown graph settings {sorted(unknown)}")
+        values: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        return GraphConfig(**values)
+
+
+@dataclass
+class Contrast:
+    """One InfoNCE term: each row of `query` must pick out the same row of `key` among all keys.
+
+    Attributes:
+        objective: ``m``, ``s``, ``sm``, ``sm_intra`` or ``instance``.
+        name: What is contrasted, e.g. ``depth->flow:fwd`` (anchor, target, direction).
+        query: (B, P, D, h, w) predictions or anchor features.
+        key: (B, P, D, h, w) the features they must pick out.
+    """
+
+    objective: str
+    name: str
+    query: torch.Tensor
+    key: torch.Tensor
+
+
+def _pool(x: torch.Tensor) -> torch.Tensor:
+    """(B, P, D, h, w) -> (B, P, D, 1, 1): one instance per (clip, step)."""
+    return x.mean(dim=(-2, -1), keepdim=True)
 
 
 class MultimodalGraph(nn.Module):
@@ -102,11 +211,6 @@ class MultimodalGraph(nn.Module):
 
     def __init__(self, config: GraphConfig) -> None:
         super().__init__()
-        unknown = set(config.losses) - {"m", "s", "sm", "sm_intra", "instance"}
-        if unknown:
-            raise ValueError(f"unknown losses {sorted(unknown)}")
-        if config.anchor not in config.spatial and any(l in config.losses for l in ("s", "sm", "sm_intra")):
-            raise ValueError(f"anchor {config.anchor!r} must be a spatial modality")
         self.config = config
         self.encoders = nn.ModuleDict({m: create_encoder(config.encoder, m, width=config.width) for m in config.modalities})
         dim: int = int(getattr(next(iter(self.encoders.values())), "feature_dim"))
@@ -122,15 +226,18 @@ class MultimodalGraph(nn.Module):
             self.project = nn.ModuleDict({"joint": ProjectionHead(dim, out)})
         elif p == "per_modality":
             self.project = nn.ModuleDict({m: ProjectionHead(dim, out) for m in config.modalities})
-        elif p == "per_pair":
+        else:  # per_pair
             self.project = nn.ModuleDict(
                 {f"{a}__{b}__{side}": ProjectionHead(dim, out)
                  for a, b in itertools.combinations(config.modalities, 2) for side in (a, b)}
             )
-        else:
-            raise ValueError(f"unknown projection {p!r}")
         if any(l in config.losses for l in ("m", "sm", "sm_intra")):
-            self.aggregate = BidirectionalConvGRU(self.dim, self.dim)
+            before = config.aggregate == "before_projection"
+            if before and config.pred_steps > 1 and "m" in self.project and self.dim != dim:
+                raise ValueError(f"aggregate='before_projection' feeds predictions back into G: with pred_steps > 1, "
+                                 f"proj_dim ({self.dim}) must equal the encoder's width ({dim})")
+            g_dim = dim if before else self.dim
+            self.aggregate = BidirectionalConvGRU(g_dim, g_dim)
             self.predict = PredictionHead(self.dim)
 
     # ------------------------------------------------------------------ pieces
@@ -149,74 +256,94 @@ class MultimodalGraph(nn.Module):
         return self.project[name](z) if name in self.project else z
 
     def _rollout(self, gru: ConvGRU, context: torch.Tensor, steps: int) -> torch.Tensor:
-        """P's recursive prediction of `steps` steps after `context` (B, T, D, s, s)."""
-        _, hidden = gru(F.relu(context))
+        """P's recursive prediction, in O_m, of `steps` steps after `context` (B, T, D, s, s) of
+        encoder features; where F_m applies depends on ``config.aggregate``."""
+        before = self.config.aggregate == "before_projection"
+        gru_in = F.relu(context if before else self._proj("m", context))
+        _, hidden = gru(gru_in)
         h = hidden[:, -1]
         preds = []
         cell = gru.cell_list[0]
-        for _ in range(steps):
-            p = self.predict(h)
+        for i in range(steps):
+            p = self.predict(self._proj("m", h) if before else h)
             preds.append(p)
-            h = cell(F.relu(p), h)
+            if i + 1 < steps:
+                h = cell(F.relu(p), h)
         return torch.stack(preds, dim=1)
 
-    def _predictive(self, context_z: torch.Tensor, targets: list[torch.Tensor], same: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Forward and backward future prediction against each target sequence."""
+    def _predictive(self, objective: str, anchor: str, context: torch.Tensor,
+                    targets: dict[str, torch.Tensor]) -> list[Contrast]:
+        """Forward and backward future prediction from `context` (encoder features of `anchor`)
+        against each target sequence (already in O_m)."""
         k = self.config.pred_steps
-        n = context_z.shape[1]
+        n = context.shape[1]
         if n <= k:
             raise ValueError(f"clips of {n} steps cannot predict {k}: use more blocks")
-        fwd = self._rollout(self.aggregate.agg_f, context_z[:, : n - k], k)
-        bwd = self._rollout(self.aggregate.agg_b, torch.flip(context_z[:, k:], dims=[1]), k)
-        losses, accs = [], []
-        for t in targets:
-            for pred, target in ((fwd, t[:, n - k:]), (bwd, torch.flip(t[:, :k], dims=[1]))):
-                loss, acc = dense_info_nce(pred, target, same, self.config.normalize, self.config.temperature, self.config.gather)
-                losses.append(loss)
-                accs.append(acc)
-        return torch.stack(losses).sum() / 2, torch.stack(accs).mean()
+        fwd = self._rollout(self.aggregate.agg_f, context[:, : n - k], k)
+        bwd = self._rollout(self.aggregate.agg_b, torch.flip(context[:, k:], dims=[1]), k)
+        out = []
+        for name, t in targets.items():
+            out.append(Contrast(objective, f"{anchor}->{name}:fwd", fwd, t[:, n - k:]))
+            out.append(Contrast(objective, f"{anchor}->{name}:bwd", bwd, torch.flip(t[:, :k], dims=[1])))
+        return out
 
-    def _instance(self, a: torch.Tensor, b: torch.Tensor, same: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Instance-level contrast of two modalities at the same step (spatially pooled)."""
-        pa = a.mean(dim=(-2, -1), keepdim=True)
-        pb = b.mean(dim=(-2, -1), keepdim=True)
-        return dense_info_nce(pa, pb, same, self.config.normalize, self.config.temperature, self.config.gather)
+    def _instance_heads(self, a: str, b: str, z: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        p = self.config.projection
+        if p == "per_pair":
+            return self.project[f"{a}__{b}__{a}"](z[a]), self.project[f"{a}__{b}__{b}"](z[b])
+        if p == "shared":
+            return self.project["joint"](z[a]), self.project["joint"](z[b])
+        return self._proj(a, z[a]), self._proj(b, z[b])
 
     # ------------------------------------------------------------------ objectives
+
+    def contrasts(self, batch: dict[str, torch.Tensor]) -> list[Contrast]:
+        """Every InfoNCE term of the method on `batch`, in the order the losses sum them."""
+        cfg = self.config
+        z = {m: self.encode(batch, m) for m in cfg.modalities}
+        out: list[Contrast] = []
+        if "s" in cfg.losses:
+            anchor = self._proj("s", z[cfg.anchor])
+            for m in cfg.spatial:
+                if m == cfg.anchor:
+                    continue
+                key = self._proj("s", z[m])
+                if cfg.spatial_loss == "instance":
+                    out.append(Contrast("s", f"{cfg.anchor}->{m}", _pool(anchor), _pool(key)))
+                else:
+                    out.append(Contrast("s", f"{cfg.anchor}->{m}", anchor, key))
+        anchors = cfg.spatial if cfg.st_anchors == "all_spatial" else (cfg.anchor,)
+        if cfg.temporal and ("m" in cfg.losses or "sm" in cfg.losses):
+            motion_targets = {m: self._proj("m", z[m]) for m in cfg.temporal}
+            if "m" in cfg.losses:
+                out += self._predictive("m", cfg.temporal[0], z[cfg.temporal[0]], motion_targets)
+            if "sm" in cfg.losses:
+                for a in anchors:
+                    out += self._predictive("sm", a, z[a], motion_targets)
+        if "sm_intra" in cfg.losses:
+            for a in anchors:
+                out += self._predictive("sm_intra", a, z[a], {a: self._proj("m", z[a])})
+        if "instance" in cfg.losses:
+            for a, b in itertools.combinations(cfg.modalities, 2):
+                pa, pb = self._instance_heads(a, b, z)
+                out.append(Contrast("instance", f"{a}->{b}", _pool(pa), _pool(pb)))
+                if cfg.symmetric:
+                    out.append(Contrast("instance", f"{b}->{a}", _pool(pb), _pool(pa)))
+        return out
 
     def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """The weighted total ``loss`` and each objective's loss and top-1 accuracy."""
         cfg = self.config
         same = batch.get("same_moment")
-        z = {m: self.encode(batch, m) for m in cfg.modalities}
+        scored: dict[str, list[tuple[torch.Tensor, torch.Tensor]]] = {}
+        for c in self.contrasts(batch):
+            scored.setdefault(c.objective, []).append(
+                dense_info_nce(c.query, c.key, same, cfg.normalize, cfg.temperature, cfg.gather))
         out: dict[str, torch.Tensor] = {}
-        if "s" in cfg.losses:
-            anchor = self._proj("s", z[cfg.anchor])
-            parts = [dense_info_nce(anchor, self._proj("s", z[m]), same, cfg.normalize, cfg.temperature, cfg.gather)
-                     for m in cfg.spatial if m != cfg.anchor]
-            if parts:
-                out["loss_s"] = torch.stack([p[0] for p in parts]).mean()
-                out["acc_s"] = torch.stack([p[1] for p in parts]).mean()
-        temporal_targets = [self._proj("m", z[m]) for m in cfg.temporal]
-        if "m" in cfg.losses and cfg.temporal:
-            out["loss_m"], out["acc_m"] = self._predictive(self._proj("m", z[cfg.temporal[0]]), temporal_targets, same)
-        if "sm" in cfg.losses and cfg.temporal:
-            out["loss_sm"], out["acc_sm"] = self._predictive(self._proj("m", z[cfg.anchor]), temporal_targets, same)
-        if "sm_intra" in cfg.losses:
-            own = self._proj("m", z[cfg.anchor])
-            out["loss_sm_intra"], out["acc_sm_intra"] = self._predictive(own, [own], same)
-        if "instance" in cfg.losses:
-            parts = []
-            for a, b in itertools.combinations(cfg.modalities, 2):
-                if cfg.projection == "per_pair":
-                    pa, pb = self.project[f"{a}__{b}__{a}"](z[a]), self.project[f"{a}__{b}__{b}"](z[b])
-                elif cfg.projection == "shared":
-                    pa, pb = self.project["joint"](z[a]), self.project["joint"](z[b])
-                else:
-                    pa, pb = self._proj(a, z[a]), self._proj(b, z[b])
-                parts.append(self._instance(pa, pb, same))
-            out["loss_instance"] = torch.stack([p[0] for p in parts]).mean()
-            out["acc_instance"] = torch.stack([p[1] for p in parts]).mean()
+        for objective, parts in scored.items():
+            losses = torch.stack([p[0] for p in parts])
+            out[f"loss_{objective}"] = losses.sum() if cfg.reduction == "sum" else losses.mean()
+            out[f"acc_{objective}"] = torch.stack([p[1] for p in parts]).mean()
         terms = [cfg.weights.get(name[5:], 1.0) * v for name, v in out.items() if name.startswith("loss_")]
         out["loss"] = torch.stack(terms).sum() if terms else torch.zeros((), requires_grad=True)
         return out
