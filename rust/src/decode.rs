@@ -4,8 +4,79 @@
 use std::fs;
 use std::io::Cursor;
 use std::path::Path;
+use std::sync::OnceLock;
 
 use crate::error::{LoaderError, Result};
+
+/// Caps on what one file may make the loader read or allocate, checked before anything is
+/// allocated, so that a header that lies (a 74-byte PNG claiming 100000x100000) or a file that
+/// never ends (`/dev/zero`) is an error naming the file, not an aborted process.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Limits {
+    /// Bytes of one file read from disk (`COMPASS_MAX_FILE_BYTES`, default 1 GiB).
+    pub max_file_bytes: u64,
+    /// Bytes of one decoded frame, any dtype (`COMPASS_MAX_FRAME_BYTES`, default 1 GiB: a
+    /// 16384x16384 RGBA float frame).
+    pub max_frame_bytes: usize,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Limits {
+            max_file_bytes: 1 << 30,
+            max_frame_bytes: 1 << 30,
+        }
+    }
+}
+
+impl Limits {
+    /// The process's limits: the defaults, raised or lowered by the environment variables
+    /// `COMPASS_MAX_FILE_BYTES` and `COMPASS_MAX_FRAME_BYTES` (read once).
+    pub fn get() -> Limits {
+        static LIMITS: OnceLock<Limits> = OnceLock::new();
+        *LIMITS.get_or_init(|| {
+            let read = |name: &str| {
+                std::env::var(name)
+                    .ok()
+                    .and_then(|v| v.trim().parse::<u64>().ok())
+            };
+            let d = Limits::default();
+            Limits {
+                max_file_bytes: read("COMPASS_MAX_FILE_BYTES").unwrap_or(d.max_file_bytes),
+                max_frame_bytes: read("COMPASS_MAX_FRAME_BYTES")
+                    .and_then(|v| usize::try_from(v).ok())
+                    .unwrap_or(d.max_frame_bytes),
+            }
+        })
+    }
+
+    /// Checks that a frame of `dims` samples of `itemsize` bytes fits, with overflow-safe
+    /// arithmetic; `what` says where the dimensions came from.
+    pub fn check_frame(
+        &self,
+        path: &Path,
+        what: &str,
+        dims: &[usize],
+        itemsize: usize,
+    ) -> Result<usize> {
+        let bytes = dims
+            .iter()
+            .try_fold(itemsize, |acc, &d| acc.checked_mul(d))
+            .filter(|&b| b <= self.max_frame_bytes);
+        bytes.ok_or_else(|| {
+            let shape: Vec<String> = dims.iter().map(|d| d.to_string()).collect();
+            LoaderError::content(
+                path,
+                format!(
+                    "{what} {} ({itemsize}-byte samples) is over the limit of {} bytes per frame \
+                     (raise COMPASS_MAX_FRAME_BYTES if the file is right)",
+                    shape.join("x"),
+                    self.max_frame_bytes
+                ),
+            )
+        })
+    }
+}
 
 /// Decoded samples, interleaved height x width x channels.
 #[derive(Debug, Clone, PartialEq)]
@@ -123,16 +194,70 @@ struct Samples {
     f32s: Vec<f32>,
 }
 
-/// Reads `path` into `buf` (reusing its capacity).
+/// Reads `path` into `buf` (reusing its capacity), within the process's [`Limits`].
 pub fn read_into(path: &Path, buf: &mut Vec<u8>) -> Result<()> {
+    read_into_limited(path, buf, &Limits::get())
+}
+
+/// Reads `path` into `buf`: only a regular file (a FIFO would block, a device never end), and
+/// at most `limits.max_file_bytes` of it.
+///
+/// # Errors
+/// `NotFound`/`Io` when it cannot be read, `Content` for a non-regular file or one over the
+/// limit.
+pub fn read_into_limited(path: &Path, buf: &mut Vec<u8>, limits: &Limits) -> Result<()> {
     use std::io::Read;
-    let mut file = fs::File::open(path).map_err(|e| LoaderError::io(path, e))?;
-    let len = file.metadata().map(|m| m.len() as usize).unwrap_or(0);
+    // stat (following links) before open: opening a FIFO for reading blocks until a writer comes.
+    let meta = fs::metadata(path).map_err(|e| LoaderError::io(path, e))?;
+    check_regular(path, &meta, limits)?;
+    let file = fs::File::open(path).map_err(|e| LoaderError::io(path, e))?;
+    // And again on the open file, in case the path changed in between.
+    let meta = file.metadata().map_err(|e| LoaderError::io(path, e))?;
+    check_regular(path, &meta, limits)?;
+    let len = usize::try_from(meta.len()).unwrap_or(usize::MAX);
     buf.clear();
-    buf.reserve(len + 1);
-    file.read_to_end(buf)
+    buf.reserve(len.saturating_add(1));
+    // A file that grows while it is read is still cut at the limit.
+    let read = file
+        .take(limits.max_file_bytes.saturating_add(1))
+        .read_to_end(buf)
         .map_err(|e| LoaderError::io(path, e))?;
+    if read as u64 > limits.max_file_bytes {
+        return Err(too_large(path, read as u64, limits));
+    }
     Ok(())
+}
+
+fn check_regular(path: &Path, meta: &fs::Metadata, limits: &Limits) -> Result<()> {
+    if !meta.is_file() {
+        let kind = if meta.is_dir() {
+            "a directory"
+        } else {
+            "not a regular file (a pipe, socket or device)"
+        };
+        // An I/O error (OSError in Python), as reading a directory would give.
+        return Err(LoaderError::Io {
+            path: path.to_path_buf(),
+            source: std::io::Error::new(
+                std::io::ErrorKind::InvalidInput,
+                format!("{kind}: only regular files are read"),
+            ),
+        });
+    }
+    if meta.len() > limits.max_file_bytes {
+        return Err(too_large(path, meta.len(), limits));
+    }
+    Ok(())
+}
+
+fn too_large(path: &Path, len: u64, limits: &Limits) -> LoaderError {
+    LoaderError::content(
+        path,
+        format!(
+            "{len} bytes is over the limit of {} bytes per file (raise COMPASS_MAX_FILE_BYTES if the file is right)",
+            limits.max_file_bytes
+        ),
+    )
 }
 
 /// Reads and decodes `path` using `scratch`'s buffers; the frame borrows them.
@@ -152,7 +277,8 @@ pub fn decode_file_into<'a>(path: &Path, scratch: &'a mut Scratch) -> Result<Fra
 /// `NotFound`/`Io` when the file cannot be read, `Decode` when its bytes are not valid for the
 /// format, `Content` for a `.npy` of an unsupported dtype or layout.
 pub fn decode_file(path: &Path) -> Result<Frame> {
-    let bytes = fs::read(path).map_err(|e| LoaderError::io(path, e))?;
+    let mut bytes = Vec::new();
+    read_into(path, &mut bytes)?;
     decode_bytes(path, &bytes)
 }
 
@@ -186,7 +312,8 @@ fn decode_slice<'a>(path: &Path, bytes: &'a [u8], out: &'a mut Samples) -> Resul
 /// # Errors
 /// As `decode_file`.
 pub fn probe_size(path: &Path) -> Result<(usize, usize)> {
-    let bytes = fs::read(path).map_err(|e| LoaderError::io(path, e))?;
+    let mut bytes = Vec::new();
+    read_into(path, &mut bytes)?;
     match extension(path).as_str() {
         "png" => {
             let reader = png::Decoder::new(Cursor::new(&bytes[..]))
@@ -220,6 +347,19 @@ fn decode_png<'a>(path: &Path, bytes: &[u8], out: &'a mut Samples) -> Result<Fra
     let mut reader = decoder
         .read_info()
         .map_err(|e| LoaderError::decode(path, format!("PNG header: {e}")))?;
+    let (w, h) = reader.info().size();
+    let (color, depth) = reader.output_color_type();
+    let itemsize = if depth == png::BitDepth::Sixteen {
+        2
+    } else {
+        1
+    };
+    Limits::get().check_frame(
+        path,
+        "PNG header claims",
+        &[h as usize, w as usize, color.samples()],
+        itemsize,
+    )?;
     let size = reader
         .output_buffer_size()
         .ok_or_else(|| LoaderError::decode(path, "PNG too large"))?;
@@ -262,6 +402,13 @@ fn decode_jpeg<'a>(path: &Path, bytes: &[u8], out: &'a mut Samples) -> Result<Fr
     use zune_core::options::DecoderOptions;
     let options = DecoderOptions::default().jpeg_set_out_colorspace(ColorSpace::RGB);
     let mut decoder = zune_jpeg::JpegDecoder::new_with_options(bytes, options);
+    decoder
+        .decode_headers()
+        .map_err(|e| LoaderError::decode(path, format!("JPEG header: {e:?}")))?;
+    let (w, h) = decoder
+        .dimensions()
+        .ok_or_else(|| LoaderError::decode(path, "JPEG without dimensions"))?;
+    Limits::get().check_frame(path, "JPEG header claims", &[h, w, 3], 1)?;
     out.u8s = decoder
         .decode()
         .map_err(|e| LoaderError::decode(path, format!("JPEG: {e:?}")))?;
@@ -340,9 +487,16 @@ fn decode_npy<'a>(path: &Path, bytes: &'a [u8], out: &'a mut Samples) -> Result<
             ))
         }
     };
-    let count = height * width * channels;
+    // Checked: a header may claim a shape whose product overflows.
+    let need = Limits::get().check_frame(
+        path,
+        ".npy header claims shape",
+        &header.shape,
+        header.dtype.itemsize(),
+    )?;
+    // float16 is widened to float32: that buffer must fit too.
+    Limits::get().check_frame(path, ".npy header claims shape", &header.shape, 4)?;
     let data = &bytes[header.data_offset..];
-    let need = count * header.dtype.itemsize();
     if data.len() < need {
         return Err(LoaderError::decode(
             path,
@@ -424,7 +578,7 @@ fn parse_npy_header(path: &Path, bytes: &[u8]) -> Result<NpyHeader> {
             ))
         }
     };
-    let end = start + header_len;
+    let end = header_len.saturating_add(start);
     if bytes.len() < end {
         return Err(LoaderError::decode(path, "truncated .npy header"));
     }
@@ -622,5 +776,116 @@ mod tests {
     #[test]
     fn unknown_extension_is_refused() {
         assert!(decode_bytes(Path::new("a.bmp"), b"").is_err());
+    }
+
+    /// A PNG whose IHDR claims `w x h` but holds one tiny IDAT (valid chunk CRCs).
+    fn lying_png(w: u32, h: u32) -> Vec<u8> {
+        let mut png = encode_png(1, 1, 3, &[1, 2, 3]).unwrap();
+        // IHDR data starts at byte 16 (8 signature + 4 length + 4 type): width, height.
+        png[16..20].copy_from_slice(&w.to_be_bytes());
+        png[20..24].copy_from_slice(&h.to_be_bytes());
+        let crc = crc32(&png[12..29]);
+        png[29..33].copy_from_slice(&crc.to_be_bytes());
+        png
+    }
+
+    fn crc32(bytes: &[u8]) -> u32 {
+        let mut c = 0xFFFF_FFFFu32;
+        for &b in bytes {
+            c ^= b as u32;
+            for _ in 0..8 {
+                c = if c & 1 != 0 {
+                    0xEDB8_8320 ^ (c >> 1)
+                } else {
+                    c >> 1
+                };
+            }
+        }
+        !c
+    }
+
+    #[test]
+    fn a_header_that_claims_a_huge_frame_is_refused_before_allocating() {
+        let err = decode_bytes(Path::new("big.png"), &lying_png(100_000, 100_000))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("big.png")
+                && err.contains("100000x100000x3")
+                && err.contains("COMPASS_MAX_FRAME_BYTES"),
+            "{err}"
+        );
+        // A shape whose product overflows usize.
+        let huge = usize::MAX / 2 + 1;
+        let bytes = encode_npy(&[huge, 4, 2], "<f4", &[0; 64]);
+        let err = decode_bytes(Path::new("d.npy"), &bytes)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("d.npy") && err.contains("over the limit"),
+            "{err}"
+        );
+        let bytes = encode_npy(&[1 << 20, 1 << 20], "<f2", &[0; 64]);
+        assert!(decode_bytes(Path::new("h.npy"), &bytes)
+            .unwrap_err()
+            .to_string()
+            .contains("h.npy"));
+        let limits = Limits {
+            max_file_bytes: 10,
+            max_frame_bytes: 8,
+        };
+        assert!(limits
+            .check_frame(Path::new("x"), "shape", &[2, 2], 2)
+            .is_ok());
+        assert!(limits
+            .check_frame(Path::new("x"), "shape", &[3, 2], 2)
+            .is_err());
+    }
+
+    #[test]
+    fn only_regular_files_are_read_and_reads_are_capped() {
+        let dir = tempfile::tempdir().unwrap();
+        let limits = Limits {
+            max_file_bytes: 100,
+            max_frame_bytes: 1 << 20,
+        };
+        let mut buf = Vec::new();
+        let err = read_into_limited(dir.path(), &mut buf, &limits)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("directory"), "{err}");
+        let big = dir.path().join("big.npy");
+        fs::write(&big, vec![0u8; 101]).unwrap();
+        let err = read_into_limited(&big, &mut buf, &limits)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("big.npy") && err.contains("COMPASS_MAX_FILE_BYTES"),
+            "{err}"
+        );
+        #[cfg(unix)]
+        {
+            // A link to a device that never ends, and a FIFO that would block forever.
+            let zero = dir.path().join("zero.npy");
+            std::os::unix::fs::symlink("/dev/zero", &zero).unwrap();
+            let err = read_into_limited(&zero, &mut buf, &limits)
+                .unwrap_err()
+                .to_string();
+            assert!(
+                err.contains("zero.npy") && err.contains("not a regular file"),
+                "{err}"
+            );
+            let fifo = dir.path().join("pipe.png");
+            let made = std::process::Command::new("mkfifo").arg(&fifo).status();
+            if made.is_ok_and(|s| s.success()) {
+                let err = read_into_limited(&fifo, &mut buf, &limits)
+                    .unwrap_err()
+                    .to_string();
+                assert!(
+                    err.contains("pipe.png") && err.contains("not a regular file"),
+                    "{err}"
+                );
+            }
+        }
     }
 }

@@ -239,6 +239,55 @@ pub struct ClipLoader {
     pid: u32,
 }
 
+/// Most worker threads a loader starts: more than this only adds contention (and a typo such as
+/// 1000 would start a thread each).
+pub const MAX_THREADS: usize = 256;
+
+/// Checks the settings that are the pipeline's own (threads, prefetch, tolerance, batch size in
+/// bytes) before anything is started or allocated.
+fn validate_runtime(config: &LoaderConfig) -> Result<()> {
+    if config.num_threads > MAX_THREADS {
+        return Err(LoaderError::config(format!(
+            "num_threads must be at most {MAX_THREADS} (0: one per core), got {}",
+            config.num_threads
+        )));
+    }
+    if let Some(t) = config.align.tolerance {
+        if !(t.is_finite() && t >= 0.0) {
+            return Err(LoaderError::config(format!(
+                "tolerance must be finite and >= 0 seconds, got {t}"
+            )));
+        }
+    }
+    // A batch holds batch_size x (1 + hard negatives) clips of num_blocks x block_len frames per
+    // modality, at most 4 float channels each; it and the prefetched ones must fit the limit.
+    let (h, w) = config.transform.size;
+    let s = &config.sample;
+    let frames = [
+        s.batch_size,
+        1 + s.hard_negatives,
+        s.clip.num_blocks,
+        s.clip.block_len,
+        config.modalities.len(),
+        h,
+        w,
+        16,
+    ]
+    .iter()
+    .try_fold(1usize, |acc, &d| acc.checked_mul(d));
+    let limit = crate::decode::Limits::get()
+        .max_frame_bytes
+        .saturating_mul(16);
+    match frames {
+        Some(bytes) if bytes <= limit => Ok(()),
+        _ => Err(LoaderError::config(format!(
+            "a batch of {} clips ({} hard negatives each) of {}x{} frames of {:?} at {h}x{w} is over the limit of {limit} bytes \
+             (16 x COMPASS_MAX_FRAME_BYTES); use a smaller batch or size",
+            s.batch_size, s.hard_negatives, s.clip.num_blocks, s.clip.block_len, config.modalities
+        ))),
+    }
+}
+
 impl ClipLoader {
     /// Aligns the dataset's trajectories, enumerates clips and builds the worker pool.
     ///
@@ -248,6 +297,7 @@ impl ClipLoader {
     pub fn new(dataset: Arc<Dataset>, config: LoaderConfig) -> Result<ClipLoader> {
         config.sample.validate()?;
         config.transform.validate()?;
+        validate_runtime(&config)?;
         if config.modalities.is_empty() {
             return Err(LoaderError::config(
                 "modalities must name at least one stream",
@@ -559,6 +609,19 @@ fn load_frame(
             let base = SCRATCH.with(|scratch| -> Result<PlanarFrame> {
                 let mut scratch = scratch.borrow_mut();
                 let frame = decode_file_into(&path, &mut scratch)?;
+                // The trajectory's intrinsics describe the size of its first RGB frame: an RGB
+                // frame of another size would be resized with the wrong camera.
+                if let (Some((h, w)), "rgb") = (traj.size, s.name.as_str()) {
+                    if (frame.height, frame.width) != (h, w) {
+                        return Err(LoaderError::content(
+                            &path,
+                            format!(
+                                "frame is {}x{}, but the trajectory's first frame is {h}x{w} (one camera size per trajectory)",
+                                frame.height, frame.width
+                            ),
+                        ));
+                    }
+                }
                 to_base(&path, &frame, s.kind, cfg)
             })?;
             let base = Arc::new(base);

@@ -94,6 +94,18 @@ impl ClipSpec {
                 "num_blocks, block_len and frame_stride must be at least 1",
             ));
         }
+        // Frame numbers are u32: a clip must span fewer frames than that.
+        let span = self
+            .num_blocks
+            .checked_mul(self.block_len)
+            .and_then(|f| f.checked_mul(self.frame_stride))
+            .and_then(|f| f.checked_add(self.start_step));
+        if span.is_none_or(|f| f > u32::MAX as usize) {
+            return Err(LoaderError::config(format!(
+                "num_blocks x block_len x frame_stride (+ start_step) must be below {} frames",
+                u32::MAX
+            )));
+        }
         Ok(())
     }
 }
@@ -186,8 +198,10 @@ pub fn candidates(aligned: &[AlignedTrajectory], cfg: &SampleConfig) -> Candidat
                     out.skipped_unaligned += 1;
                     continue;
                 }
+                // Each clip needs as many distinct hard negatives as asked for.
                 if cfg.hard_negatives > 0
-                    && eligible_negatives(&all_valid, s as u32, cfg.negative_distance()) == 0
+                    && eligible_negatives(&all_valid, s as u32, cfg.negative_distance())
+                        < cfg.hard_negatives
                 {
                     out.skipped_no_negative += 1;
                     continue;
@@ -319,9 +333,15 @@ fn plan_clip(c: &Candidates, cfg: &SampleConfig, epoch: u64, index: u32) -> Plan
         let (lo, hi) = negative_ranges(starts, clip.start, cfg.negative_distance());
         let count = lo + (starts.len() - hi);
         let mut rng = Rng::new(key(&[clip_key, 0x004E_4547]));
-        for _ in 0..cfg.hard_negatives {
-            // `candidates` kept only clips with at least one eligible negative.
-            let r = rng.below(count.max(1));
+        // `candidates` kept only clips with at least `hard_negatives` eligible starts: draw that
+        // many distinct ones (Floyd's sampling, no repeats).
+        let k = cfg.hard_negatives.min(count);
+        let mut picked: Vec<usize> = Vec::with_capacity(k);
+        for j in count - k..count {
+            let t = rng.below(j + 1);
+            picked.push(if picked.contains(&t) { j } else { t });
+        }
+        for r in picked {
             let idx = if r < lo { r } else { hi + (r - lo) };
             if let Some(&start) = starts.get(idx) {
                 negatives.push(ClipRef {

@@ -105,6 +105,39 @@ impl TransformConfig {
                 "color_jitter strengths must be in [0, 1]",
             ));
         }
+        // The largest output frame (and its stage-1 base, bigger when cropping) is 4 float channels.
+        let (bh, bw) = self.base_size();
+        let limit = crate::decode::Limits::get().max_frame_bytes;
+        let fits = |h: usize, w: usize| {
+            h.checked_mul(w)
+                .and_then(|p| p.checked_mul(16))
+                .is_some_and(|b| b <= limit)
+        };
+        if !fits(h, w) || !fits(bh, bw) {
+            return Err(LoaderError::config(format!(
+                "size ({h}, {w}) needs frames over the limit of {limit} bytes (4 float channels of {bh}x{bw} \
+                 before cropping); raise COMPASS_MAX_FRAME_BYTES to allow it"
+            )));
+        }
+        if !(self.depth_scale.is_finite() && self.depth_scale > 0.0) {
+            return Err(LoaderError::config(format!(
+                "depth_scale must be finite and positive, got {}",
+                self.depth_scale
+            )));
+        }
+        if !self.flow_scale.is_finite() || self.flow_scale == 0.0 {
+            return Err(LoaderError::config(format!(
+                "flow_scale must be finite and non-zero, got {}",
+                self.flow_scale
+            )));
+        }
+        if let Some(m) = self.depth_max {
+            if !(m.is_finite() && m > 0.0) {
+                return Err(LoaderError::config(format!(
+                    "depth_max must be finite and positive, got {m}"
+                )));
+            }
+        }
         Ok(())
     }
 

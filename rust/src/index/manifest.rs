@@ -75,6 +75,13 @@ struct ManifestIntrinsics {
     cy: f64,
 }
 
+/// Whether `file` stays inside the folder it is relative to: no root, drive prefix or `..`.
+fn inside(file: &Path) -> bool {
+    use std::path::Component;
+    file.components()
+        .all(|c| matches!(c, Component::Normal(_) | Component::CurDir))
+}
+
 /// Reads the manifest at `root` (a `.json` file, or a folder holding `manifest.json`).
 pub fn index(root: &Path, options: &IndexOptions) -> Result<Vec<Trajectory>> {
     let path = if root.is_dir() {
@@ -188,6 +195,15 @@ fn build(
                 path,
                 format!(
                     "{what}: a flow stream needs end_timestamps (the time each flow field ends)"
+                ),
+            ));
+        }
+        if let Some(bad) = s.files.iter().find(|f| !inside(f)) {
+            return Err(LoaderError::layout(
+                path,
+                format!(
+                    "{what}: file {} is outside the manifest's folder (paths must be relative, without '..')",
+                    bad.display()
                 ),
             ));
         }
@@ -309,5 +325,25 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("m.json:1"));
+    }
+
+    #[test]
+    fn files_outside_the_manifest_folder_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("m.json");
+        for bad in ["../secret.png", "/etc/passwd.png", "sub/../../x.png"] {
+            fs::write(&path, MANIFEST.replace("\"b.png\"", &format!("{bad:?}"))).unwrap();
+            let err = Dataset::open(&path, &IndexOptions::default())
+                .unwrap_err()
+                .to_string();
+            assert!(
+                err.contains("m.json") && err.contains("outside the manifest"),
+                "{err}"
+            );
+        }
+        assert!(
+            super::inside(std::path::Path::new("./a/b.png"))
+                && !super::inside(std::path::Path::new("a/../../b.png"))
+        );
     }
 }
