@@ -7,7 +7,7 @@ import numpy as np
 import numpy.typing as npt
 
 __version__: str
-__all__ = ["ClipLoader", "Dataset", "__version__", "decode_file", "load_frame", "synth_render", "synth_write_frames"]
+__all__ = ["ClipLoader", "Dataset", "__version__", "decode_file", "load_frame", "probe_file", "synth_render", "synth_write_frames"]
 
 _Path = str | PathLike[str]
 
@@ -22,9 +22,13 @@ class Dataset:
         trajectories: list[str] | None = None,
         modalities: list[str] | None = None,
         rate: float = 10.0,
+        exclude: list[str] | None = None,
+        on_error: str = "raise",
     ) -> Dataset: ...
     @property
     def root(self) -> str: ...
+    @property
+    def skipped(self) -> list[tuple[str, str]]: ...
     @property
     def layout(self) -> str: ...
     @property
@@ -93,6 +97,7 @@ class ClipLoader:
     def close(self) -> None: ...
 
 def decode_file(path: _Path) -> npt.NDArray[Any]: ...
+def probe_file(path: _Path) -> dict[str, Any]: ...
 def load_frame(
     path: _Path,
     kind: str,

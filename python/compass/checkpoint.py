@@ -9,8 +9,8 @@ Each is written to a temporary file and renamed: a crash never leaves half a che
 
 from __future__ import annotations
 
+import csv
 import json
-import os
 import re
 from pathlib import Path
 from typing import Any
@@ -18,7 +18,15 @@ from typing import Any
 import torch
 from safetensors.torch import load_file, save_file
 
-__all__ = ["import_reference", "latest_step", "load_state", "load_weights", "restore", "save_checkpoint"]
+from compass.utils.files import atomic_write, write_csv_atomic
+
+__all__ = ["CheckpointError", "checkpoint_steps", "cut_csv", "import_reference", "latest_step", "load_state",
+           "load_weights", "restore", "resume_latest", "save_checkpoint"]
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that cannot be read (truncated, empty, not what its name says); the
+    message names the file."""
 
 # Reference key prefixes (SPEC.md 3.4) -> ours.
 REFERENCE_PREFIXES = {
@@ -32,56 +40,125 @@ REFERENCE_PREFIXES = {
 }
 
 
-def _atomic(path: Path, write: Any) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    write(tmp)
-    os.replace(tmp, path)
+def _files(folder: Path, step: int) -> tuple[Path, Path, Path]:
+    base = folder / f"step_{step:07d}"
+    return base.with_suffix(".safetensors"), base.with_suffix(".json"), folder / f"step_{step:07d}.state.pt"
 
 
 def save_checkpoint(folder: Path, step: int, model: torch.nn.Module, sidecar: dict[str, Any], state: dict[str, Any]) -> Path:
-    """Writes the three files of `step`; returns the weights' path."""
+    """Writes the three files of `step` (the training state last, so that a step counts only
+    once all are there); returns the weights' path. On a write error none of them is left."""
     folder.mkdir(parents=True, exist_ok=True)
     weights = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     # The reference registers each ConvGRU cell twice; safetensors refuses shared storage.
     weights = {k: v.clone() for k, v in weights.items()}
-    base = folder / f"step_{step:07d}"
-    _atomic(base.with_suffix(".safetensors"), lambda p: save_file(weights, str(p)))
+    weights_path, sidecar_path, state_path = _files(folder, step)
     meta = {**sidecar, "step": step, "keys": {k: list(v.shape) for k, v in weights.items()}}
-    _atomic(base.with_suffix(".json"), lambda p: p.write_text(json.dumps(meta, indent=1)))
-    _atomic(folder / f"step_{step:07d}.state.pt", lambda p: torch.save(state, p))
-    return base.with_suffix(".safetensors")
+    try:
+        atomic_write(weights_path, lambda p: save_file(weights, str(p)))
+        atomic_write(sidecar_path, lambda p: p.write_text(json.dumps(meta, indent=1)))
+        atomic_write(state_path, lambda p: torch.save(state, p))
+    except BaseException:
+        for p in (weights_path, sidecar_path, state_path):
+            p.unlink(missing_ok=True)
+        raise
+    return weights_path
+
+
+def checkpoint_steps(folder: Path) -> list[int]:
+    """Steps with all three files, newest first."""
+    steps = []
+    for p in folder.glob("step_*.state.pt"):
+        m = re.fullmatch(r"step_(\d+)\.state\.pt", p.name)
+        if m and all(f.is_file() for f in _files(folder, int(m.group(1)))):
+            steps.append(int(m.group(1)))
+    return sorted(steps, reverse=True)
 
 
 def latest_step(folder: Path) -> int | None:
     """The newest step with all three files, or None."""
-    steps = []
-    for p in folder.glob("step_*.state.pt"):
-        m = re.fullmatch(r"step_(\d+)\.state\.pt", p.name)
-        if m and (folder / f"step_{m.group(1)}.safetensors").is_file():
-            steps.append(int(m.group(1)))
-    return max(steps) if steps else None
+    steps = checkpoint_steps(folder)
+    return steps[0] if steps else None
 
 
 def load_weights(path: Path) -> dict[str, torch.Tensor]:
-    return load_file(str(path))
+    """The tensors of a ``.safetensors`` file.
+
+    Raises:
+        CheckpointError: The file is empty, truncated or not safetensors.
+    """
+    try:
+        return load_file(str(path))
+    except Exception as e:  # safetensors raises its own SafetensorError, and OSError
+        raise CheckpointError(f"{path}: cannot read the weights: {e}") from e
 
 
 def load_state(folder: Path, step: int) -> dict[str, Any]:
-    state: dict[str, Any] = torch.load(folder / f"step_{step:07d}.state.pt", map_location="cpu", weights_only=True)
+    """The training state of `step`, loaded with ``weights_only=True`` (no code runs).
+
+    Raises:
+        CheckpointError: The file is empty, truncated, or holds anything but tensors and plain
+            values.
+    """
+    path = _files(folder, step)[2]
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # EOFError, RuntimeError, pickle.UnpicklingError
+        raise CheckpointError(f"{path}: cannot read the training state: {e}") from e
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{path}: the training state is a {type(state).__name__}, not a dict")
     return state
 
 
 def restore(folder: Path, step: int, model: torch.nn.Module, optimizer: torch.optim.Optimizer,
-            loader: Any = None) -> dict[str, Any]:
+            loader: Any = None, check: Any = None) -> dict[str, Any]:
     """Puts a run back where checkpoint `step` left it: weights, optimiser, torch's RNG and, if
-    given, the loader's position. Returns the training state."""
-    model.load_state_dict(load_weights(folder / f"step_{step:07d}.safetensors"))
+    given, the loader's position. Returns the training state. Both files are read before
+    anything is changed, so a file that cannot be read leaves the model as it was; `check`, if
+    given, is called with the step and the training state in between (to refuse a checkpoint
+    this run cannot continue; what it raises is not caught).
+
+    Raises:
+        CheckpointError: A file of the checkpoint cannot be read.
+    """
+    weights = load_weights(_files(folder, step)[0])
     state = load_state(folder, step)
+    if check is not None:
+        check(step, state)
+    model.load_state_dict(weights)
     optimizer.load_state_dict(state["optimizer"])
     torch.set_rng_state(state["torch_rng"])
     if loader is not None:
         loader.load_state_dict(state["loader"])
     return state
+
+
+def resume_latest(folder: Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer, loader: Any = None,
+                  log: Any = print, check: Any = None) -> dict[str, Any] | None:
+    """Restores the newest checkpoint in `folder` that can be read, saying which newer ones were
+    skipped and why; returns its training state, or None when there is none.
+
+    Args:
+        check: As for :func:`restore`.
+    """
+    for step in checkpoint_steps(folder):
+        try:
+            return restore(folder, step, model, optimizer, loader, check)
+        except CheckpointError as e:
+            log(f"skipping checkpoint step {step}: {e}")
+    return None
+
+
+def cut_csv(path: Path, column: str, last: int) -> None:
+    """Drops the rows of a metrics CSV whose `column` is beyond `last` (steps logged after the
+    checkpoint a run resumes from, which it will log again), atomically."""
+    if not path.is_file():
+        return
+    with path.open(newline="") as f:
+        reader = csv.DictReader(f)
+        fields = reader.fieldnames or []
+        rows = [r for r in reader if r.get(column, "").strip() and float(r[column]) <= last]
+    write_csv_atomic(path, rows, fields)
 
 
 def import_reference(path: Path) -> dict[str, torch.Tensor]:
@@ -97,7 +174,10 @@ def import_reference(path: Path) -> dict[str, torch.Tensor]:
     Raises:
         ValueError: No known key in the file.
     """
-    raw = torch.load(path, map_location="cpu", weights_only=True)
+    try:
+        raw = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # EOFError, RuntimeError, pickle.UnpicklingError (code it refused to run)
+        raise CheckpointError(f"{path}: cannot read the reference checkpoint: {e}") from e
     state = raw.get("state_dict", raw) if isinstance(raw, dict) else raw
     out: dict[str, torch.Tensor] = {}
     for key, value in state.items():

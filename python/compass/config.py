@@ -27,6 +27,7 @@ class DataConfig:
     depth_max: float = 100.0
     depth_scale: float = 0.1
     flow_scale: float = 0.1
+    on_error: str = "raise"  # or "skip": leave damaged trajectories and broken clips out, counted
 
 
 @dataclass(frozen=True)
@@ -64,10 +65,9 @@ class PretrainConfig:
 
     def save(self, path: Path, graph: dict[str, Any] | None = None) -> None:
         """Writes the run's settings (and, if given, the resolved graph as ``graph``) atomically."""
-        record = {**asdict(self), **({"graph": graph} if graph is not None else {})}
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(json.dumps(record, indent=1) + "\n")
-        tmp.replace(path)
+        from compass.utils.files import write_json_atomic
+
+        write_json_atomic(path, {**asdict(self), **({"graph": graph} if graph is not None else {})})
 
     @staticmethod
     def from_dict(d: dict[str, Any]) -> PretrainConfig:

@@ -9,6 +9,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from compass.utils.files import atomic_write
+
 __all__ = ["export_onnx"]
 
 
@@ -21,12 +23,11 @@ def export_onnx(model: nn.Module, example: torch.Tensor, path: str | Path, atol:
     """
     model = model.eval()
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
     with torch.no_grad():
         expected = model(example).numpy()
-        torch.onnx.export(model, (example,), str(tmp), input_names=["input"], output_names=["output"], dynamo=False,
-                          dynamic_axes={"input": {0: "batch"}, "output": {0: "batch"}})
-    tmp.replace(path)
+        atomic_write(path, lambda p: torch.onnx.export(
+            model, (example,), str(p), input_names=["input"], output_names=["output"], dynamo=False,
+            dynamic_axes={"input": {0: "batch"}, "output": {0: "batch"}}))
     try:
         import onnxruntime
     except ImportError:

@@ -3,12 +3,13 @@ written to a temporary file and renamed."""
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from compass.utils.files import atomic_write
 
 __all__ = ["plot_curves", "plot_trajectory"]
 
@@ -23,9 +24,7 @@ def _figure() -> Any:
 
 
 def _save(fig: Any, png: Path) -> None:
-    tmp = png.with_name(png.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=100)
-    os.replace(tmp, png)
+    atomic_write(png, lambda p: fig.savefig(p, dpi=100, format="png"))
 
 
 def plot_curves(rows: Sequence[dict[str, Any]], x: str, keys: Sequence[str], png: Path, ylabel: str = "") -> None:

@@ -24,7 +24,7 @@ from typing import Any
 import torch
 
 from compass import checkpoint as ckpt
-from compass.config import PRESET_CONFIGS, DataConfig, OptimConfig, PretrainConfig
+from compass.config import PRESET_CONFIGS, PretrainConfig
 from compass.data.loader import LoaderConfig, TorchClipLoader
 from compass.methods import METHODS, config_from_sidecar, method_config
 from compass.models.graph import GRAPH_OPTIONS, GRAPH_VARIANTS, GraphConfig, MultimodalGraph
@@ -101,6 +101,36 @@ def check_resumable(folder: Path, step: int, graph: GraphConfig) -> None:
                          "pass the same settings (e.g. --graph-variant legacy), another --out, or --resume none")
 
 
+def resume_run(folder: Path, resume: str, model: torch.nn.Module, optimizer: torch.optim.Optimizer, loader: Any,
+               graph: GraphConfig, schedule: dict[str, int], log: Any = print) -> dict[str, Any] | None:
+    """Restores the checkpoint `resume` names (``auto``: the newest that can be read, skipping
+    damaged ones; ``none``; a step number) and returns its training state, or None.
+
+    Raises:
+        ValueError: The checkpoint was trained with another graph, or with a schedule (steps per
+            epoch, processes, batch size) that this run would not continue; or `resume` is not
+            auto, none or a step.
+    """
+    def check(step: int, state: dict[str, Any]) -> None:
+        check_resumable(folder, step, graph)
+        recorded = state.get("schedule")
+        if recorded is not None and recorded != schedule:
+            diff = ", ".join(f"{k} {recorded.get(k)} -> {v}" for k, v in schedule.items() if recorded.get(k) != v)
+            raise ValueError(f"{folder}: step {step} was trained with another schedule ({diff}); the loader's "
+                             "position would not carry over: use the same --batch-size, --blocks, --data and processes, "
+                             "or another --out")
+
+    if resume == "none":
+        return None
+    if resume == "auto":
+        return ckpt.resume_latest(folder, model, optimizer, loader, log=log, check=check)
+    try:
+        step = int(resume)
+    except ValueError:
+        raise ValueError(f"--resume must be auto, none or a step number, got {resume!r}") from None
+    return ckpt.restore(folder, step, model, optimizer, loader, check)
+
+
 def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool = True) -> Path:
     """Runs pretraining; returns the path of the final weights."""
     device = pick_device(cfg.device)
@@ -144,18 +174,19 @@ def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool =
             modalities=graph_cfg.modalities, batch_size=d.batch_size, num_blocks=d.num_blocks, size=d.size,
             seed=cfg.seed, rank=rank, world_size=world, num_threads=d.threads, prefetch=d.prefetch,
             cache_bytes=d.cache_bytes, hflip=d.hflip, crop_scale=d.crop_scale, color_jitter=d.color_jitter,
-            depth_max=d.depth_max, depth_scale=d.depth_scale, flow_scale=d.flow_scale,
+            depth_max=d.depth_max, depth_scale=d.depth_scale, flow_scale=d.flow_scale, on_error=d.on_error,
         ),
     )
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
     step = 0
-    start = ckpt.latest_step(folder) if resume == "auto" else (None if resume == "none" else int(resume))
-    if start is not None:
-        check_resumable(folder, start, graph_cfg)
-        state = ckpt.restore(folder, start, model, optimizer, loader)
+    schedule = {"steps_per_epoch": len(loader), "world_size": world, "batch_size": cfg.data.batch_size}
+    state = resume_run(folder, resume, model, optimizer, loader, graph_cfg, schedule, log=print if main_rank else (lambda _: None))
+    if state is not None:
         step = int(state["step"])
         if main_rank:
             print(f"resumed from step {step} ({folder})")
+            # Steps logged after that checkpoint are trained (and logged) again.
+            ckpt.cut_csv(out / "metrics.csv", "step", step)
     if main_rank:  # only once the run is known to start (a refused resume leaves the folder as it was)
         cfg.save(out / "config.json", graph=asdict(graph_cfg))
     net: torch.nn.Module = model
@@ -188,9 +219,11 @@ def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool =
         if not main_rank:
             return None
         state = {"optimizer": optimizer.state_dict(), "step": step, "torch_rng": torch.get_rng_state(),
-                 "loader": loader.state_dict()}
+                 "loader": loader.state_dict(), "schedule": schedule}
         return ckpt.save_checkpoint(folder, step, model, sidecar, state)
 
+    if step >= total and main_rank:
+        print(f"nothing to train: the run is at step {step} of {total} (raise --epochs or --max-steps to go on)")
     model.train()
     while step < total:
         waited = 0.0
@@ -198,6 +231,11 @@ def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool =
         for batch in loader:
             t0 = time.perf_counter()
             waited = t0 - t_wait
+            if batch["same_moment"].shape[0] == 0:  # on_error="skip" left no clip of this batch
+                if distributed:  # the other ranks would wait for this one's gradients forever
+                    raise ValueError(f"rank {rank}: every clip of batch {batch['index']} was skipped as broken")
+                t_wait = time.perf_counter()
+                continue
             batch = {k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
             with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=amp):
                 losses = net(batch)
@@ -283,6 +321,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=None, help="Adam learning rate (default 1e-3)")
     p.add_argument("--threads", type=int, default=None, help="loader threads (default: every core)")
     p.add_argument("--cache-mb", type=int, default=None, help="decoded-frame cache in MB (0: off); epochs after the first skip decoding")
+    p.add_argument("--on-error", default=None, choices=["raise", "skip"],
+                   help="a damaged trajectory or a broken frame: raise (stop with the file named; default) or skip "
+                   "(leave it out, count it in the log; python -m compass.data.verify finds them before a long run)")
     p.add_argument("--seed", type=int, default=None, help="seed of initialisation, sampling and augmentation")
     p.add_argument("--device", default=None, choices=["auto", "cpu", "cuda"], help="auto picks CUDA when available")
     p.add_argument("--no-amp", action="store_true", help="disable bfloat16 mixed precision on CUDA")
@@ -313,6 +354,8 @@ def main(argv: list[str] | None = None) -> int:
         data["threads"] = args.threads
     if args.cache_mb is not None:
         data["cache_bytes"] = args.cache_mb << 20
+    if args.on_error is not None:
+        data["on_error"] = args.on_error
     optim: dict[str, Any] = {}
     if args.epochs is not None:
         optim["epochs"] = args.epochs

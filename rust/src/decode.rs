@@ -307,34 +307,137 @@ fn decode_slice<'a>(path: &Path, bytes: &'a [u8], out: &'a mut Samples) -> Resul
     }
 }
 
+/// What a file's header says it holds, as the decoder would return it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Probe {
+    pub height: usize,
+    pub width: usize,
+    pub channels: usize,
+    pub dtype: &'static str,
+}
+
 /// The (height, width) of an image or array file, from its header alone.
 ///
 /// # Errors
-/// As `decode_file`.
+/// As [`probe`].
 pub fn probe_size(path: &Path) -> Result<(usize, usize)> {
-    let mut bytes = Vec::new();
-    read_into(path, &mut bytes)?;
+    probe(path).map(|p| (p.height, p.width))
+}
+
+/// Reads only a file's header (PNG up to its first image data, a `.npy` header; a JPEG is read
+/// whole) and checks it as decoding would: a regular file, a frame within the limits, a `.npy`
+/// long enough for its shape.
+///
+/// # Errors
+/// `NotFound`/`Io` when it cannot be read, `Decode` for a bad header, `Content` for an
+/// unsupported dtype or layout, or a frame over the limits.
+pub fn probe(path: &Path) -> Result<Probe> {
+    use std::io::{BufReader, Read};
+    let limits = Limits::get();
+    let meta = fs::metadata(path).map_err(|e| LoaderError::io(path, e))?;
+    check_regular(path, &meta, &limits)?;
+    let file = fs::File::open(path).map_err(|e| LoaderError::io(path, e))?;
     match extension(path).as_str() {
         "png" => {
-            let reader = png::Decoder::new(Cursor::new(&bytes[..]))
+            let mut decoder = png::Decoder::new(BufReader::new(file));
+            decoder.set_transformations(png::Transformations::EXPAND);
+            let reader = decoder
                 .read_info()
                 .map_err(|e| LoaderError::decode(path, format!("PNG header: {e}")))?;
-            let info = reader.info();
-            Ok((info.height as usize, info.width as usize))
+            let (w, h) = reader.info().size();
+            let (color, depth) = reader.output_color_type();
+            let sixteen = depth == png::BitDepth::Sixteen;
+            let (h, w, c) = (h as usize, w as usize, color.samples());
+            limits.check_frame(
+                path,
+                "PNG header claims",
+                &[h, w, c],
+                if sixteen { 2 } else { 1 },
+            )?;
+            Ok(Probe {
+                height: h,
+                width: w,
+                channels: c,
+                dtype: if sixteen { "uint16" } else { "uint8" },
+            })
         }
         "npy" => {
-            let header = parse_npy_header(path, &bytes)?;
-            match header.shape.as_slice() {
-                [h, w] | [h, w, _] => Ok((*h, *w)),
-                other => Err(LoaderError::content(
+            // Magic, version and header length (12 bytes at most), then the header text: read
+            // that much and no more (a header is a few hundred bytes; 1 MiB is plenty).
+            let mut bytes = Vec::new();
+            file.take(12)
+                .read_to_end(&mut bytes)
+                .map_err(|e| LoaderError::io(path, e))?;
+            let end = match bytes.get(6) {
+                Some(1) if bytes.len() >= 10 => {
+                    u16::from_le_bytes([bytes[8], bytes[9]]) as u64 + 10
+                }
+                Some(2 | 3) if bytes.len() >= 12 => {
+                    u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as u64 + 12
+                }
+                _ => 0,
+            };
+            if end > 1 << 20 {
+                return Err(LoaderError::decode(
                     path,
-                    format!("expected (H, W[, C]), got {other:?}"),
-                )),
+                    format!(".npy header of {end} bytes (at most 1 MiB)"),
+                ));
             }
+            if end > bytes.len() as u64 {
+                bytes.clear();
+                fs::File::open(path)
+                    .and_then(|f| f.take(end).read_to_end(&mut bytes))
+                    .map_err(|e| LoaderError::io(path, e))?;
+            }
+            let header = parse_npy_header(path, &bytes)?;
+            let (h, w, c) = match header.shape.as_slice() {
+                [h, w] => (*h, *w, 1),
+                [h, w, c] => (*h, *w, *c),
+                other => {
+                    return Err(LoaderError::content(
+                        path,
+                        format!(
+                            "expected a 2-D (H, W) or 3-D (H, W, C) array, got shape {other:?}"
+                        ),
+                    ))
+                }
+            };
+            let need = limits.check_frame(
+                path,
+                ".npy header claims shape",
+                &header.shape,
+                header.dtype.itemsize(),
+            )?;
+            let have = meta.len().saturating_sub(header.data_offset as u64);
+            if have < need as u64 {
+                return Err(LoaderError::decode(
+                    path,
+                    format!(
+                        "truncated: {have} data bytes for shape {:?}, expected {need}",
+                        header.shape
+                    ),
+                ));
+            }
+            let dtype = match header.dtype {
+                NpyDtype::U8 => "uint8",
+                NpyDtype::U16 => "uint16",
+                NpyDtype::F16 | NpyDtype::F32 => "float32",
+            };
+            Ok(Probe {
+                height: h,
+                width: w,
+                channels: c,
+                dtype,
+            })
         }
         _ => {
-            let f = decode_bytes(path, &bytes)?;
-            Ok((f.height, f.width))
+            let f = decode_file(path)?;
+            Ok(Probe {
+                height: f.height,
+                width: f.width,
+                channels: f.channels,
+                dtype: f.pixels.dtype_name(),
+            })
         }
     }
 }
@@ -887,5 +990,28 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn probe_reads_headers_and_agrees_with_decode() {
+        let dir = tempfile::tempdir().unwrap();
+        let png = dir.path().join("a.png");
+        fs::write(&png, encode_png(5, 3, 3, &[7; 45]).unwrap()).unwrap();
+        let p = probe(&png).unwrap();
+        assert_eq!((p.height, p.width, p.channels, p.dtype), (3, 5, 3, "uint8"));
+        let npy = dir.path().join("d.npy");
+        let data = f32_bytes(&[1.0; 12]);
+        fs::write(&npy, encode_npy(&[3, 4], "<f4", &data)).unwrap();
+        let p = probe(&npy).unwrap();
+        let f = decode_file(&npy).unwrap();
+        assert_eq!(
+            (p.height, p.width, p.channels, p.dtype),
+            (f.height, f.width, f.channels, "float32")
+        );
+        let bytes = encode_npy(&[3, 4], "<f4", &data);
+        fs::write(&npy, &bytes[..bytes.len() - 4]).unwrap();
+        assert!(probe(&npy).unwrap_err().to_string().contains("truncated"));
+        fs::write(dir.path().join("big.png"), lying_png(100_000, 100_000)).unwrap();
+        assert!(probe(&dir.path().join("big.png")).is_err());
     }
 }

@@ -132,8 +132,12 @@ def open_dataset(
     trajectories: Sequence[str] | None = None,
     modalities: Sequence[str] | None = None,
     rate: float = 10.0,
+    exclude: Sequence[str] | None = None,
+    on_error: str = "raise",
 ) -> _loader.Dataset:
-    """Indexes a dataset (TartanAir, KITTI odometry or a manifest); see ``compass._loader.Dataset``."""
+    """Indexes a dataset (TartanAir, KITTI odometry or a manifest); see ``compass._loader.Dataset``.
+    ``on_error="skip"`` leaves out trajectories that cannot be indexed (``Dataset.skipped`` says
+    why); ``exclude`` leaves out named ones (e.g. those ``python -m compass.data.verify`` reported)."""
     def as_list(values: Sequence[str] | None) -> list[str] | None:
         return None if values is None else list(values)
 
@@ -145,6 +149,8 @@ def open_dataset(
         trajectories=as_list(trajectories),
         modalities=as_list(modalities),
         rate=rate,
+        exclude=as_list(exclude),
+        on_error=on_error,
     )
 
 
@@ -185,7 +191,8 @@ class TorchClipLoader:
         pin_memory: bool = False,
     ) -> None:
         self.config = config or LoaderConfig()
-        self.dataset = dataset if isinstance(dataset, _loader.Dataset) else open_dataset(dataset)
+        self.dataset = (dataset if isinstance(dataset, _loader.Dataset)
+                        else open_dataset(dataset, on_error=self.config.on_error))
         self._loader = _loader.ClipLoader(
             self.dataset, list(self.config.modalities), **self.config.kwargs()
         )

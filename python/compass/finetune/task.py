@@ -22,6 +22,7 @@ from compass.data.annotations import clips, read_video_annotations
 from compass.finetune.data import ClipDataset
 from compass.models.encoders import create_encoder
 from compass.plots import plot_curves
+from compass.utils.files import write_csv_atomic
 
 __all__ = ["RegressionConfig", "RegressionModel", "load_encoder", "run"]
 
@@ -131,12 +132,13 @@ def run(
     optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.lr)
     loss_fn = nn.L1Loss() if cfg.loss == "l1" else nn.MSELoss()
     folder = out / "checkpoints"
-    start = ckpt.latest_step(folder) if resume else None
+    state = ckpt.resume_latest(folder, model, optimizer, log=log) if resume else None
+    start = int(state["step"]) if state is not None else None
     rows: list[dict[str, Any]] = []
     if start is not None:
-        ckpt.restore(folder, start, model, optimizer)
         rows = list(csv.DictReader((out / "metrics.csv").open())) if (out / "metrics.csv").is_file() else []
         rows = [{k: float(v) for k, v in r.items()} for r in rows]
+        rows = [r for r in rows if r["epoch"] <= start]  # epochs after that checkpoint run again
         log(f"resumed after epoch {start}")
     result: dict[str, float] = {}
     for epoch in range((start or 0) + 1, cfg.epochs + 1):
@@ -166,10 +168,7 @@ def run(
         result = metrics(np.concatenate(preds), np.concatenate(targets))
         row = {"epoch": epoch, f"train_{cfg.loss}": total / max(count, 1), **result}
         rows.append(row)
-        with (out / "metrics.csv").open("w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(row))
-            w.writeheader()
-            w.writerows(rows)
+        write_csv_atomic(out / "metrics.csv", rows, list(row))
         ckpt.save_checkpoint(folder, epoch, model, {"config": asdict(cfg), "task": cfg.task},
                              {"optimizer": optimizer.state_dict(), "step": epoch, "torch_rng": torch.get_rng_state()})
         log(f"epoch {epoch}: " + ", ".join(f"{k} {v:.4f}" for k, v in row.items() if k != "epoch"))

@@ -28,6 +28,7 @@ from compass.finetune.task import load_encoder
 from compass.metrics.kitti import evaluate
 from compass.metrics.trajectory import T, chain, quat_to_matrix
 from compass.plots import plot_trajectory
+from compass.utils.files import write_csv_atomic
 
 __all__ = ["POSE_NORM", "PoseHead", "VOConfig", "dis_flow", "ensure_flow", "run_vo"]
 
@@ -150,12 +151,7 @@ def _bar(total: int, initial: int, enabled: bool) -> Any:
 def _save(folder: Path, step: int, model: nn.Module, optimizer: torch.optim.Optimizer, loader: Any, cfg: "VOConfig",
           rows: list[dict[str, float]], out: Path) -> None:
     """Metrics, training state and weights of `step`, each written atomically."""
-    tmp = out / "metrics.csv.tmp"
-    with tmp.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=["step", "loss"])
-        w.writeheader()
-        w.writerows(rows)
-    tmp.replace(out / "metrics.csv")
+    write_csv_atomic(out / "metrics.csv", rows, ["step", "loss"])
     state = {"optimizer": optimizer.state_dict(), "step": step, "torch_rng": torch.get_rng_state(), "loader": loader.state_dict()}
     ckpt.save_checkpoint(folder, step, model, {"config": asdict(cfg), "task": "vo"}, state)
 
@@ -183,10 +179,9 @@ def run_vo(cfg: VOConfig, out: Path, log: Any = print, resume: bool = True, prog
     folder = out / "checkpoints"
     step = 0
     rows: list[dict[str, float]] = []
-    start = ckpt.latest_step(folder) if resume else None
-    if start is not None:
-        ckpt.restore(folder, start, model, optimizer, loader)
-        step = start
+    state = ckpt.resume_latest(folder, model, optimizer, loader, log=log) if resume else None
+    if state is not None:
+        step = int(state["step"])
         if (out / "metrics.csv").is_file():
             rows = [{k: float(v) for k, v in r.items()} for r in csv.DictReader((out / "metrics.csv").open())][:step]
         log(f"resumed at step {step}")

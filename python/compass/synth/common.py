@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import json
 import math
-import os
 import sys
-from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from compass.utils.files import write_json_atomic, write_text_atomic
 
 __all__ = ["Progress", "dense_loop", "manifest_entry", "rotation_matrix", "seed_of", "write_json_atomic", "write_text_atomic", "wrap"]
 
@@ -22,17 +21,6 @@ def seed_of(*parts: object) -> int:
     for b in "/".join(str(p) for p in parts).encode():
         h = ((h ^ b) * 1099511628211) % (1 << 64)
     return h
-
-
-def write_text_atomic(path: Path, text: str) -> None:
-    """Writes via a temporary file and a rename: a reader never sees half a file."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
-def write_json_atomic(path: Path, value: Any) -> None:
-    write_text_atomic(path, json.dumps(value, indent=1) + "\n")
 
 
 def wrap(angle: np.ndarray | float) -> Any:

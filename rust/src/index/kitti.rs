@@ -8,8 +8,8 @@ use std::sync::Arc;
 
 use super::text::{read_kitti_poses, read_kitti_projection, read_times};
 use super::{
-    list_dirs, numbered_streams, probe_trajectory_size, IndexOptions, Intrinsics, NumberedSpec,
-    StreamKind, Trajectory,
+    list_dirs, numbered_streams, probe_trajectory_size, skipped_note, Found, IndexOptions,
+    Intrinsics, NumberedSpec, StreamKind, Trajectory,
 };
 use crate::error::{LoaderError, Result};
 
@@ -23,7 +23,7 @@ const STREAMS: &[NumberedSpec] = &[
 ];
 
 /// Indexes every KITTI sequence below `root` that the filters keep.
-pub fn index(root: &Path, options: &IndexOptions) -> Result<Vec<Trajectory>> {
+pub fn index(root: &Path, options: &IndexOptions) -> Result<Found> {
     let (sequences, poses_dir) = if root.file_name().is_some_and(|n| n == "sequences") {
         (
             root.to_path_buf(),
@@ -32,20 +32,24 @@ pub fn index(root: &Path, options: &IndexOptions) -> Result<Vec<Trajectory>> {
     } else {
         (root.join("sequences"), root.join("poses"))
     };
-    let mut trajectories = Vec::new();
+    let mut found = Found::default();
     for (name, dir) in list_dirs(&sequences)? {
         if !(options.keeps_env("kitti") && options.keeps_trajectory(&name)) {
             continue;
         }
-        trajectories.push(index_sequence(&dir, &name, &poses_dir, options)?);
+        let result = index_sequence(&dir, &name, &poses_dir, options);
+        found.add(&name, result, options)?;
     }
-    if trajectories.is_empty() {
+    if found.trajectories.is_empty() {
         return Err(LoaderError::layout(
             &sequences,
-            "no KITTI sequence found (or none passed the filters)",
+            format!(
+                "no KITTI sequence found (or none passed the filters){}",
+                skipped_note(&found)
+            ),
         ));
     }
-    Ok(trajectories)
+    Ok(found)
 }
 
 fn index_sequence(

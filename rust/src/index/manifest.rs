@@ -10,7 +10,8 @@ use serde::Deserialize;
 
 use super::text::read_text;
 use super::{
-    probe_trajectory_size, FileList, IndexOptions, Intrinsics, Stream, StreamKind, Trajectory,
+    probe_trajectory_size, skipped_note, FileList, Found, IndexOptions, Intrinsics, Stream,
+    StreamKind, Trajectory,
 };
 use crate::error::{LoaderError, Result};
 use crate::pose::{normalize, Pose};
@@ -83,7 +84,7 @@ fn inside(file: &Path) -> bool {
 }
 
 /// Reads the manifest at `root` (a `.json` file, or a folder holding `manifest.json`).
-pub fn index(root: &Path, options: &IndexOptions) -> Result<Vec<Trajectory>> {
+pub fn index(root: &Path, options: &IndexOptions) -> Result<Found> {
     let path = if root.is_dir() {
         root.join("manifest.json")
     } else {
@@ -102,7 +103,7 @@ pub fn index(root: &Path, options: &IndexOptions) -> Result<Vec<Trajectory>> {
             ),
         ));
     }
-    let mut trajectories = Vec::new();
+    let mut found = Found::default();
     for t in manifest.trajectories {
         if !(options.keeps_env(&t.env)
             && options.keeps_difficulty(&t.difficulty)
@@ -110,15 +111,20 @@ pub fn index(root: &Path, options: &IndexOptions) -> Result<Vec<Trajectory>> {
         {
             continue;
         }
-        trajectories.push(build(&path, &base, t, options)?);
+        let id = t.id.clone();
+        let result = build(&path, &base, t, options);
+        found.add(&id, result, options)?;
     }
-    if trajectories.is_empty() {
+    if found.trajectories.is_empty() {
         return Err(LoaderError::layout(
             &path,
-            "the manifest lists no trajectory (or none passed the filters)",
+            format!(
+                "the manifest lists no trajectory (or none passed the filters){}",
+                skipped_note(&found)
+            ),
         ));
     }
-    Ok(trajectories)
+    Ok(found)
 }
 
 fn check_increasing(path: &Path, what: &str, times: &[f64]) -> Result<()> {

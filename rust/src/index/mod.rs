@@ -5,7 +5,7 @@
 mod kitti;
 mod manifest;
 mod tartanair;
-mod text;
+pub mod text;
 
 use std::collections::BTreeMap;
 use std::fs;
@@ -221,6 +221,63 @@ pub struct IndexOptions {
     pub modalities: Vec<String>,
     /// Nominal frame rate (Hz) for layouts without timestamps (TartanAir).
     pub rate: f64,
+    /// Trajectory ids to leave out (full or the last part, as `trajectories`), e.g. the damaged
+    /// ones a verification found.
+    pub exclude: Vec<String>,
+    /// Leave out a trajectory whose files cannot be indexed (a broken pose file, streams that
+    /// disagree) and record why in `Dataset::skipped`, instead of failing the whole index.
+    pub skip_damaged: bool,
+}
+
+/// A trajectory the index left out (`IndexOptions::skip_damaged`), and why.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Skipped {
+    pub id: String,
+    pub reason: String,
+}
+
+/// ", N left out as damaged: first reason" when trajectories were skipped, else nothing.
+pub fn skipped_note(found: &Found) -> String {
+    match found.skipped.first() {
+        None => String::new(),
+        Some(s) => format!(
+            "; {} left out as damaged, e.g. {}: {}",
+            found.skipped.len(),
+            s.id,
+            s.reason
+        ),
+    }
+}
+
+/// What a layout's index found: the trajectories, and those left out as damaged.
+#[derive(Debug, Default)]
+pub struct Found {
+    pub trajectories: Vec<Trajectory>,
+    pub skipped: Vec<Skipped>,
+}
+
+impl Found {
+    /// Keeps the trajectory `id` just indexed, or, if it failed and damaged trajectories are
+    /// skipped, records the error.
+    ///
+    /// # Errors
+    /// The indexing error, unless `options.skip_damaged`.
+    pub fn add(
+        &mut self,
+        id: &str,
+        result: Result<Trajectory>,
+        options: &IndexOptions,
+    ) -> Result<()> {
+        match result {
+            Ok(t) => self.trajectories.push(t),
+            Err(e) if options.skip_damaged => self.skipped.push(Skipped {
+                id: id.to_string(),
+                reason: e.to_string(),
+            }),
+            Err(e) => return Err(e),
+        }
+        Ok(())
+    }
 }
 
 impl Default for IndexOptions {
@@ -232,6 +289,8 @@ impl Default for IndexOptions {
             trajectories: Vec::new(),
             modalities: Vec::new(),
             rate: 10.0,
+            exclude: Vec::new(),
+            skip_damaged: false,
         }
     }
 }
@@ -250,11 +309,9 @@ impl IndexOptions {
     }
 
     fn keeps_trajectory(&self, id: &str) -> bool {
-        self.trajectories.is_empty()
-            || self
-                .trajectories
-                .iter()
-                .any(|t| t == id || id.ends_with(&format!("/{t}")))
+        let named = |t: &String| t == id || id.ends_with(&format!("/{t}"));
+        (self.trajectories.is_empty() || self.trajectories.iter().any(named))
+            && !self.exclude.iter().any(named)
     }
 
     fn keeps_modality(&self, name: &str) -> bool {
@@ -268,6 +325,8 @@ pub struct Dataset {
     pub root: PathBuf,
     pub layout: Layout,
     pub trajectories: Vec<Trajectory>,
+    /// Trajectories left out as damaged (`IndexOptions::skip_damaged`).
+    pub skipped: Vec<Skipped>,
     /// Seconds spent building the index.
     pub index_seconds: f64,
 }
@@ -296,7 +355,7 @@ impl Dataset {
             Some(layout) => layout,
             None => detect_layout(root)?,
         };
-        let trajectories = match layout {
+        let found = match layout {
             Layout::TartanAir => tartanair::index(root, options)?,
             Layout::Kitti => kitti::index(root, options)?,
             Layout::Manifest => manifest::index(root, options)?,
@@ -304,7 +363,8 @@ impl Dataset {
         Ok(Dataset {
             root: root.to_path_buf(),
             layout,
-            trajectories,
+            trajectories: found.trajectories,
+            skipped: found.skipped,
             index_seconds: started.elapsed().as_secs_f64(),
         })
     }

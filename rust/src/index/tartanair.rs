@@ -9,8 +9,8 @@ use std::sync::Arc;
 
 use super::text::read_tartanair_poses;
 use super::{
-    list_dirs, numbered_streams, probe_trajectory_size, IndexOptions, Intrinsics, NumberedSpec,
-    Stream, StreamKind, Trajectory,
+    list_dirs, numbered_streams, probe_trajectory_size, skipped_note, Found, IndexOptions,
+    Intrinsics, NumberedSpec, Stream, StreamKind, Trajectory,
 };
 use crate::error::{LoaderError, Result};
 
@@ -138,8 +138,8 @@ fn discover(root: &Path) -> Result<Vec<(String, String, String, PathBuf)>> {
 }
 
 /// Indexes every TartanAir trajectory below `root` that the filters keep.
-pub fn index(root: &Path, options: &IndexOptions) -> Result<Vec<Trajectory>> {
-    let mut trajectories = Vec::new();
+pub fn index(root: &Path, options: &IndexOptions) -> Result<Found> {
+    let mut found = Found::default();
     for (env, difficulty, name, dir) in discover(root)? {
         let id = format!("{env}/{difficulty}/{name}");
         if !(options.keeps_env(&env)
@@ -148,15 +148,19 @@ pub fn index(root: &Path, options: &IndexOptions) -> Result<Vec<Trajectory>> {
         {
             continue;
         }
-        trajectories.push(index_trajectory(&dir, id, env, difficulty, options)?);
+        let result = index_trajectory(&dir, id.clone(), env, difficulty, options);
+        found.add(&id, result, options)?;
     }
-    if trajectories.is_empty() {
+    if found.trajectories.is_empty() {
         return Err(LoaderError::layout(
             root,
-            "no TartanAir trajectory found (or none passed the filters)",
+            format!(
+                "no TartanAir trajectory found (or none passed the filters){}",
+                skipped_note(&found)
+            ),
         ));
     }
-    Ok(trajectories)
+    Ok(found)
 }
 
 fn index_trajectory(

@@ -1,14 +1,22 @@
 //! Readers for the small text files of the layouts: pose lists, timestamps, calibration.
 
-use std::fs;
 use std::path::Path;
 
 use crate::error::{LoaderError, Result};
 use crate::pose::{normalize, Pose};
 
-/// Reads a text file, naming it in the error.
+/// Reads a text file, naming it in the error: a regular file only, within the file-size limit
+/// (a pose file that is a FIFO would block the index forever).
 pub fn read_text(path: &Path) -> Result<String> {
-    fs::read_to_string(path).map_err(|e| LoaderError::io(path, e))
+    let mut bytes = Vec::new();
+    crate::decode::read_into(path, &mut bytes)?;
+    String::from_utf8(bytes).map_err(|e| {
+        LoaderError::parse(
+            path,
+            1,
+            format!("not UTF-8 text (byte {})", e.utf8_error().valid_up_to()),
+        )
+    })
 }
 
 /// Non-blank lines with their 1-based line numbers, each split into finite floats.
@@ -136,6 +144,7 @@ pub fn read_kitti_projection(path: &Path, label: &str) -> Result<Option<[f64; 12
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::fs;
 
     #[test]
     fn pose_errors_name_the_line() {

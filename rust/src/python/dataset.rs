@@ -23,6 +23,10 @@ use super::{run_detached, to_pyerr};
 ///         part, "P000").
 ///     modalities: Index only these streams (None indexes every stream found).
 ///     rate: Frame rate (Hz) that turns frame numbers into times where a layout has no clock.
+///     exclude: Leave out these trajectory ids (full or last part), e.g. those that
+///         `python -m compass.data.verify` reported as damaged.
+///     on_error: "raise" (a trajectory that cannot be indexed fails the whole index) or "skip"
+///         (it is left out; `skipped` says which and why).
 ///
 /// Raises:
 ///     MissingFileError: The root does not exist.
@@ -43,6 +47,8 @@ struct IndexArgs {
     trajectories: Option<Vec<String>>,
     modalities: Option<Vec<String>>,
     rate: f64,
+    exclude: Option<Vec<String>>,
+    on_error: String,
 }
 
 impl PyDataset {
@@ -70,7 +76,7 @@ impl PyDataset {
 impl PyDataset {
     #[new]
     #[allow(clippy::too_many_arguments)]
-    #[pyo3(signature = (root, layout=None, envs=None, difficulties=None, trajectories=None, modalities=None, rate=10.0))]
+    #[pyo3(signature = (root, layout=None, envs=None, difficulties=None, trajectories=None, modalities=None, rate=10.0, exclude=None, on_error="raise"))]
     fn py_new(
         py: Python<'_>,
         root: PathBuf,
@@ -80,7 +86,18 @@ impl PyDataset {
         trajectories: Option<Vec<String>>,
         modalities: Option<Vec<String>>,
         rate: f64,
+        exclude: Option<Vec<String>>,
+        on_error: &str,
     ) -> PyResult<Self> {
+        let skip_damaged = match on_error {
+            "raise" => false,
+            "skip" => true,
+            other => {
+                return Err(to_pyerr(LoaderError::config(format!(
+                    "on_error must be \"raise\" or \"skip\", got {other:?}"
+                ))))
+            }
+        };
         let args = IndexArgs {
             root,
             layout,
@@ -89,6 +106,8 @@ impl PyDataset {
             trajectories,
             modalities,
             rate,
+            exclude,
+            on_error: on_error.to_string(),
         };
         let layout = match &args.layout {
             None => None,
@@ -105,6 +124,8 @@ impl PyDataset {
             trajectories: args.trajectories.clone().unwrap_or_default(),
             modalities: args.modalities.clone().unwrap_or_default(),
             rate: args.rate,
+            exclude: args.exclude.clone().unwrap_or_default(),
+            skip_damaged,
         };
         let root = args.root.clone();
         let inner = run_detached(py, move || Dataset::open(&root, &options))?;
@@ -124,6 +145,16 @@ impl PyDataset {
     #[getter]
     fn layout(&self) -> &'static str {
         self.inner.layout.name()
+    }
+
+    /// Trajectories left out as damaged (`on_error="skip"`): a list of (id, reason).
+    #[getter]
+    fn skipped(&self) -> Vec<(String, String)> {
+        self.inner
+            .skipped
+            .iter()
+            .map(|s| (s.id.clone(), s.reason.clone()))
+            .collect()
     }
 
     /// Seconds the index took to build.
@@ -212,6 +243,8 @@ impl PyDataset {
             a.trajectories.clone(),
             a.modalities.clone(),
             a.rate,
+            a.exclude.clone(),
+            a.on_error.clone(),
         )
             .into_pyobject(py)?;
         Ok((slf.get_type().into_any(), args))

@@ -54,6 +54,25 @@ fn decode_file<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyAny
     arrays::pixels_to_numpy(py, &shape, frame.pixels)
 }
 
+/// Reads only a file's header and says what decoding it would return, checked as decoding
+/// would check it (a regular file, within the size limits, a .npy long enough for its shape).
+///
+/// Returns:
+///     A dict with ``height``, ``width``, ``channels`` and ``dtype``.
+///
+/// Raises:
+///     MissingFileError, LoaderIOError, DecodeError, InvalidDataError: naming the file.
+#[pyfunction]
+fn probe_file<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, pyo3::types::PyDict>> {
+    let p = run_detached(py, move || crate::decode::probe(&path))?;
+    let d = pyo3::types::PyDict::new(py);
+    d.set_item("height", p.height)?;
+    d.set_item("width", p.width)?;
+    d.set_item("channels", p.channels)?;
+    d.set_item("dtype", p.dtype)?;
+    Ok(d)
+}
+
 /// Decodes one file and resizes it as the loader does for a stream of `kind` ("image", "gray",
 /// "depth", "flow", "mask", "seg"), without augmentation.
 ///
@@ -109,6 +128,7 @@ fn loader_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<loader::PyClipLoader>()?;
     m.add_function(wrap_pyfunction!(decode_file, m)?)?;
     m.add_function(wrap_pyfunction!(load_frame, m)?)?;
+    m.add_function(wrap_pyfunction!(probe_file, m)?)?;
     m.add_function(wrap_pyfunction!(synth::synth_render, m)?)?;
     m.add_function(wrap_pyfunction!(synth::synth_write_frames, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;

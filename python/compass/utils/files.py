@@ -1,0 +1,51 @@
+"""Writes that must not be lost: every file the package writes for a user goes through here, so
+that a crash, a kill or a full disk never leaves half a file under the real name."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+__all__ = ["atomic_write", "write_csv_atomic", "write_json_atomic", "write_text_atomic"]
+
+
+def atomic_write(path: Path, write: Callable[[Path], Any]) -> None:
+    """Calls ``write(tmp)`` for a temporary file beside `path` (same folder, so the rename is
+    atomic), then renames it over `path`.
+
+    Raises:
+        OSError: The write failed (the temporary file is removed); the message names `path`.
+    """
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException as e:
+        tmp.unlink(missing_ok=True)
+        if isinstance(e, OSError):
+            raise OSError(e.errno, f"{path}: cannot write: {e.strerror or e}") from e
+        raise
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    atomic_write(path, lambda p: p.write_text(text))
+
+
+def write_json_atomic(path: Path, value: Any) -> None:
+    write_text_atomic(path, json.dumps(value, indent=1) + "\n")
+
+
+def write_csv_atomic(path: Path, rows: Iterable[dict[str, Any]], fields: Sequence[str]) -> None:
+    """A CSV with a header row and `rows` (missing keys left empty)."""
+
+    def write(tmp: Path) -> None:
+        with tmp.open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(fields), restval="")
+            w.writeheader()
+            w.writerows(rows)
+
+    atomic_write(path, write)
