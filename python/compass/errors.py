@@ -11,6 +11,7 @@ __all__ = [
     "AlignmentError",
     "DecodeError",
     "ForkError",
+    "InternalError",
     "InvalidDataError",
     "LayoutError",
     "LoaderConfigError",
@@ -59,3 +60,8 @@ class LoaderConfigError(LoaderError, ValueError):
 
 class ForkError(LoaderError, RuntimeError):
     """A loader was used in a process forked after it was created."""
+
+
+class InternalError(LoaderError, RuntimeError):
+    """A failure that is not the input's fault (a panic inside the loader): a bug to report; the
+    message names the files that were being read."""

@@ -13,6 +13,7 @@ from compass.errors import LoaderError
 from compass.metrics.kitti import evaluate
 from compass.metrics.trajectory import FORMATS, read_trajectory, to_kitti_lines, to_tum_lines
 from compass.plots import plot_trajectory
+from compass.utils.cli import nonneg_int
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -31,7 +32,7 @@ def main(argv: list[str] | None = None) -> int:
     k.add_argument("--scale", default="none", choices=["none", "per-frame", "sim3"],
                    help="none; per-frame (each step set to the GT step length, as the reference test path); "
                    "sim3 (one 7-DoF Umeyama alignment; for monocular estimates)")
-    k.add_argument("--first", type=int, default=0, help="GT frame of the estimate's first pose (estimates that start late)")
+    k.add_argument("--first", type=nonneg_int, default=0, help="GT frame of the estimate's first pose (estimates that start late)")
     k.add_argument("--json", action="store_true", help="print one JSON object instead of lines")
     k.add_argument("--write", type=Path, default=None,
                    help="folder for the evaluated estimate (KITTI and TUM formats) and a PNG of GT against it")

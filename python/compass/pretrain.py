@@ -30,6 +30,7 @@ from compass.methods import METHODS, config_from_sidecar, method_config
 from compass.models.graph import GRAPH_OPTIONS, GRAPH_VARIANTS, GraphConfig, MultimodalGraph
 from compass.plots import plot_curves
 from compass.utils import dist
+from compass.utils.cli import nonneg_int, positive_float, positive_int
 
 __all__ = ["main", "train"]
 
@@ -295,12 +296,12 @@ def build_parser() -> argparse.ArgumentParser:
                    "paper (SPEC.md 8: 128x128, full width, batch 16, 600 epochs; for GPUs)")
     p.add_argument("--data", default=None, help="dataset root (TartanAir, KITTI or a manifest); default: the built-in world")
     p.add_argument("--out", type=Path, default=Path("runs/pretrain"), help="where config.json, metrics.csv, checkpoints/ and loss_curves.png go")
-    p.add_argument("--epochs", type=int, default=None, help="epochs (overrides the preset config)")
-    p.add_argument("--max-steps", type=int, default=None, help="stop after this many optimiser steps (short runs, tests)")
-    p.add_argument("--batch-size", type=int, default=None, help="clips per batch per process")
+    p.add_argument("--epochs", type=positive_int, default=None, help="epochs (overrides the preset config)")
+    p.add_argument("--max-steps", type=positive_int, default=None, help="stop after this many optimiser steps (short runs, tests)")
+    p.add_argument("--batch-size", type=positive_int, default=None, help="clips per batch per process")
     p.add_argument("--size", default=None, help="input size HxW, e.g. 128x128 (more pixels: slower, better features)")
-    p.add_argument("--blocks", type=int, default=None, help="time steps per clip (N; one is predicted)")
-    p.add_argument("--width", type=float, default=None, help="encoder width multiplier (1.0 is the paper's network)")
+    p.add_argument("--blocks", type=positive_int, default=None, help="time steps per clip (N; one is predicted)")
+    p.add_argument("--width", type=positive_float, default=None, help="encoder width multiplier (1.0 is the paper's network)")
     p.add_argument("--spatial", default=None,
                    help="spatial modalities, comma-separated (the preset's by default; compass: rgb,depth; add seg for segmentation)")
     p.add_argument("--temporal", default=None, help="temporal modalities, comma-separated (compass: flow)")
@@ -318,17 +319,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="L_s: instance (one instance per clip step, the paper) or dense (one per spatial cell)")
     p.add_argument("--reduction", default=None, choices=GRAPH_OPTIONS["reduction"],
                    help="terms of one objective (modalities, anchors, directions): sum (the paper) or mean")
-    p.add_argument("--lr", type=float, default=None, help="Adam learning rate (default 1e-3)")
-    p.add_argument("--threads", type=int, default=None, help="loader threads (default: every core)")
-    p.add_argument("--cache-mb", type=int, default=None, help="decoded-frame cache in MB (0: off); epochs after the first skip decoding")
+    p.add_argument("--lr", type=positive_float, default=None, help="Adam learning rate (default 1e-3)")
+    p.add_argument("--threads", type=nonneg_int, default=None, help="loader threads (default: every core)")
+    p.add_argument("--cache-mb", type=nonneg_int, default=None, help="decoded-frame cache in MB (0: off); epochs after the first skip decoding")
     p.add_argument("--on-error", default=None, choices=["raise", "skip"],
                    help="a damaged trajectory or a broken frame: raise (stop with the file named; default) or skip "
                    "(leave it out, count it in the log; python -m compass.data.verify finds them before a long run)")
-    p.add_argument("--seed", type=int, default=None, help="seed of initialisation, sampling and augmentation")
+    p.add_argument("--seed", type=nonneg_int, default=None, help="seed of initialisation, sampling and augmentation")
     p.add_argument("--device", default=None, choices=["auto", "cpu", "cuda"], help="auto picks CUDA when available")
     p.add_argument("--no-amp", action="store_true", help="disable bfloat16 mixed precision on CUDA")
     p.add_argument("--compile", action="store_true", help="torch.compile the model (slow first step, faster after)")
-    p.add_argument("--save-every", type=int, default=None, help="steps between checkpoints (default: every epoch)")
+    p.add_argument("--save-every", type=nonneg_int, default=None, help="steps between checkpoints (default: every epoch)")
     p.add_argument("--resume", default="auto", help="auto (the latest checkpoint in --out, if any), none, or a step number")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p

@@ -54,6 +54,11 @@ pub enum LoaderError {
     /// The loader was created in another process and used after `fork()`.
     #[error("{0}")]
     Forked(String),
+
+    /// A failure that is not the input's fault (a panic, a lost worker): a bug to report. `at`
+    /// names what was being worked on (the files of a frame), when known.
+    #[error("internal error (please report it): {reason}{}", if at.is_empty() { String::new() } else { format!(", while reading {at}") })]
+    Internal { at: String, reason: String },
 }
 
 /// The loader's result type.
@@ -104,6 +109,23 @@ impl LoaderError {
         }
     }
 
+    pub fn internal(at: impl fmt::Display, reason: impl fmt::Display) -> Self {
+        LoaderError::Internal {
+            at: at.to_string(),
+            reason: reason.to_string(),
+        }
+    }
+
+    /// The message of a caught panic.
+    pub fn from_panic(at: impl fmt::Display, panic: &(dyn std::any::Any + Send)) -> Self {
+        let what = panic
+            .downcast_ref::<String>()
+            .cloned()
+            .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
+            .unwrap_or_else(|| "unknown panic".into());
+        LoaderError::internal(at, format!("a panic: {what}"))
+    }
+
     pub fn config(reason: impl fmt::Display) -> Self {
         LoaderError::Config(reason.to_string())
     }
@@ -112,6 +134,20 @@ impl LoaderError {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn internal_errors_say_so_and_name_the_files() {
+        let panic: Box<dyn std::any::Any + Send> = Box::new("index out of bounds");
+        let e =
+            LoaderError::from_panic("a/000001_left.png, a/000001_left_depth.npy", panic.as_ref());
+        assert_eq!(
+            e.to_string(),
+            "internal error (please report it): a panic: index out of bounds, while reading a/000001_left.png, a/000001_left_depth.npy"
+        );
+        assert!(!LoaderError::internal("", "lost")
+            .to_string()
+            .contains("while"));
+    }
 
     #[test]
     fn messages_name_the_file_and_the_reason() {

@@ -233,8 +233,9 @@ pub struct ClipLoader {
     shared: Arc<Shared>,
     cursor: Cursor,
     running: Option<Running>,
-    // Declared after `running`: the coordinator stops before the workers are joined.
-    pool: WorkerPool,
+    // Declared after `running`: the coordinator stops before the workers are joined. `None`
+    // after `close()`: the threads are joined, and started again by the next epoch.
+    pool: Option<WorkerPool>,
     threads: usize,
     pid: u32,
 }
@@ -388,7 +389,7 @@ impl ClipLoader {
             }),
             cursor: Cursor::default(),
             running: None,
-            pool,
+            pool: Some(pool),
             threads,
             pid: std::process::id(),
         })
@@ -432,6 +433,13 @@ impl ClipLoader {
         }
     }
 
+    /// Stops the running epoch and joins the worker threads, releasing them; iterating again
+    /// starts new ones where the cursor is.
+    pub fn close(&mut self) {
+        self.stop();
+        self.pool = None;
+    }
+
     pub fn stats(&self) -> LoaderStats {
         let s = &self.shared;
         LoaderStats {
@@ -473,10 +481,14 @@ impl ClipLoader {
             &shared.config.sample,
             cursor.epoch,
         ));
+        if self.pool.is_none() {
+            self.pool = Some(WorkerPool::new(self.threads)?);
+        }
         let tasks = self
             .pool
-            .sender()
-            .ok_or_else(|| LoaderError::config("the loader's workers have stopped"))?;
+            .as_ref()
+            .and_then(WorkerPool::sender)
+            .ok_or_else(|| LoaderError::internal("", "the loader's workers have stopped"))?;
         // The queue holds what `prefetch` leaves beyond the batches in flight.
         let (tx, rx) = bounded(shared.config.prefetch.saturating_sub(1).max(1));
         let stop = Arc::new(AtomicBool::new(false));
@@ -634,6 +646,25 @@ fn load_frame(
     Ok(augment(&base, s.kind, aug, cfg))
 }
 
+/// The files of every stream at `anchor_frame` of a trajectory, for an error message.
+fn frame_files(shared: &Shared, traj_pos: usize, anchor_frame: usize) -> String {
+    let traj = &shared.dataset.trajectories[shared.trajectories[traj_pos]];
+    let files: Vec<String> = shared
+        .streams
+        .iter()
+        .enumerate()
+        .filter_map(|(i, s)| {
+            let sample = shared.aligned[traj_pos].matches[i]
+                .get(anchor_frame)
+                .copied()
+                .flatten()?;
+            let stream = traj.streams.get(&s.name)?;
+            Some(stream.files.path(sample as usize).display().to_string())
+        })
+        .collect();
+    files.join(", ")
+}
+
 /// A batch whose frame tasks are queued: its items and where their results arrive.
 struct PendingBatch {
     index: usize,
@@ -693,9 +724,10 @@ fn submit(
                     .map(|s| load_frame(&shared, item.clip.traj as usize, s, frame, &item.aug))
                     .collect::<Result<Vec<_>>>()
             }))
-            .unwrap_or_else(|_| {
-                Err(LoaderError::config(
-                    "internal error: a loader worker panicked",
+            .unwrap_or_else(|panic| {
+                Err(LoaderError::from_panic(
+                    frame_files(&shared, item.clip.traj as usize, frame),
+                    panic.as_ref(),
                 ))
             });
             let _ = result_tx.send((task, result));
@@ -719,20 +751,12 @@ impl PendingBatch {
         for _ in 0..self.tasks {
             match self.results.recv() {
                 Ok((task, result)) => slots[task] = Some(result),
-                Err(_) => {
-                    return Err(LoaderError::config(
-                        "internal error: a loader worker stopped",
-                    ))
-                }
+                Err(_) => return Err(LoaderError::internal("", "a loader worker stopped")),
             }
         }
         let results: Vec<FrameResult> = slots
             .into_iter()
-            .map(|r| {
-                r.unwrap_or_else(|| {
-                    Err(LoaderError::config("internal error: a frame task was lost"))
-                })
-            })
+            .map(|r| r.unwrap_or_else(|| Err(LoaderError::internal("", "a frame task was lost"))))
             .collect();
         assemble(
             shared,

@@ -132,3 +132,24 @@ def test_hard_negatives_must_be_distinct(tartanair: Path) -> None:
             assert len(set(negs.tolist())) == 3
     with pytest.raises(LoaderError, match="without a hard negative"):
         _loader.ClipLoader(ds, ["rgb"], batch_size=2, num_blocks=2, size=(8, 8), hard_negatives=20)
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("batch_size", 0), ("batch_size", -1), ("num_threads", -2), ("size", (8, -8)), ("crop_scale", (0.0, 1.0)),
+     ("hflip", 2.0), ("depth_scale", float("inf")), ("flow_scale", float("nan")), ("depth_max", -1.0),
+     ("tolerance", -1.0), ("align", "closest"), ("on_error", "ignore"), ("rank", 3), ("modalities", ())],
+)
+def test_loader_config_names_the_bad_field_at_construction(field: str, value: object) -> None:
+    from compass.data import LoaderConfig
+
+    with pytest.raises(LoaderConfigError, match=field):
+        LoaderConfig(**{field: value})  # type: ignore[arg-type]
+
+
+def test_internal_errors_are_their_own_class() -> None:
+    import compass
+    from compass.errors import InternalError
+
+    assert issubclass(InternalError, LoaderError) and issubclass(InternalError, RuntimeError)
+    assert compass.InternalError is InternalError

@@ -215,6 +215,22 @@ def test_dropping_or_breaking_out_stops_the_threads(large_rgb: Path) -> None:
     assert time.perf_counter() - start < 1.0
 
 
+def test_close_releases_every_thread_and_iterating_again_starts_them(tartanair: Path) -> None:
+    import gc
+
+    gc.collect()
+    before = _loader_threads()
+    loader = _loader.ClipLoader(_loader.Dataset(tartanair), ["rgb"], batch_size=2, size=(8, 8), num_threads=16, shuffle=False)
+    first = next(iter(loader))
+    assert _loader_threads() >= before + 16
+    loader.close()
+    assert _loader_threads() == before
+    again = next(iter(loader))  # the cursor stayed after the first batch
+    assert again["index"] == first["index"] + 1
+    loader.close()
+    assert _loader_threads() == before
+
+
 def test_file_backed_cache(tartanair: Path, tmp_path: Path) -> None:
     ds = _loader.Dataset(tartanair)
     kw: dict[str, Any] = dict(batch_size=2, size=(8, 8), hflip=0.5, crop_scale=(0.5, 1.0), seed=2)

@@ -12,6 +12,7 @@ import numpy as np
 
 from compass.errors import LoaderError
 from compass.finetune.task import RegressionConfig, mean_std, run
+from compass.utils.cli import fraction, nonneg_int, positive_float, positive_int
 
 # Reference normalisation ranges of the drone velocities (SPEC.md 4.2): vx, vy, vz, vyaw.
 DRONE_LO = np.array([-1.0, -3.0, -3.0, -1.0], np.float32)
@@ -42,12 +43,12 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", default=None,
                    help="pretrained weights: ours (OUT/checkpoints/step_S.safetensors) or the reference .pth.tar; default: from scratch")
     p.add_argument("--freeze", action="store_true", help="freeze the encoder and train the head only (default: fine-tune all)")
-    p.add_argument("--width", type=float, default=0.25, help="encoder width when training from scratch (a checkpoint brings its own)")
+    p.add_argument("--width", type=positive_float, default=0.25, help="encoder width when training from scratch (a checkpoint brings its own)")
     p.add_argument("--size", default="64x64", help="input HxW (the reference uses 224x224)")
-    p.add_argument("--epochs", type=int, default=5, help="epochs (default 5)")
-    p.add_argument("--batch-size", type=int, default=16, help="clips per batch")
-    p.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate (reference 1e-4)")
-    p.add_argument("--seed", type=int, default=0, help="seed of initialisation and shuffling")
+    p.add_argument("--epochs", type=positive_int, default=5, help="epochs (default 5)")
+    p.add_argument("--batch-size", type=positive_int, default=16, help="clips per batch")
+    p.add_argument("--lr", type=positive_float, default=1e-4, help="Adam learning rate (reference 1e-4)")
+    p.add_argument("--seed", type=nonneg_int, default=0, help="seed of initialisation and shuffling")
     p.add_argument("--no-resume", action="store_true", help="start afresh even if OUT has checkpoints")
 
 
@@ -60,11 +61,11 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--split", default="unseen", choices=["seen", "unseen"],
                    help="seen: test on the training tracks; unseen: on tracks never trained on (default)")
     r.add_argument("--loss", default="l1", choices=["l1", "mse"], help="l1 as the paper (the reference code used MSE)")
-    r.add_argument("--runs", type=int, default=1, help="independent runs (the paper's Table I: 5), reporting mean and std of L1")
+    r.add_argument("--runs", type=positive_int, default=1, help="independent runs (the paper's Table I: 5), reporting mean and std of L1")
     d = sub.add_parser("drone", help="velocity (vx, vy, vz, vyaw) from 3-frame RGB clips, per-axis errors in m/s",
                        description="Drone navigation: RGB encoder + MLP, normalised with the reference ranges.")
     _common(d)
-    d.add_argument("--data-fraction", type=float, default=1.0, help="share of the training clips used (data-efficiency sweeps)")
+    d.add_argument("--data-fraction", type=fraction, default=1.0, help="share of the training clips used (data-efficiency sweeps)")
     d.add_argument("--loss", default="mse", choices=["l1", "mse"], help="on normalised velocities (the reference: MSE)")
     v = sub.add_parser("vo", help="visual odometry on flow: flow encoder + pose head, KITTI metric on test sequences",
                        description="Visual odometry: trains on flow of KITTI-layout sequences (python -m compass.synth kitti "
@@ -76,13 +77,13 @@ def main(argv: list[str] | None = None) -> int:
     v.add_argument("--test", default="09,10", help="test sequences (default 09,10)")
     v.add_argument("--checkpoint", default=None, help="pretrained weights with a flow encoder (ours or the reference .pth.tar)")
     v.add_argument("--freeze", action="store_true", help="freeze the encoder, train the pose head only")
-    v.add_argument("--width", type=float, default=0.25, help="encoder width when training from scratch")
+    v.add_argument("--width", type=positive_float, default=0.25, help="encoder width when training from scratch")
     v.add_argument("--size", default="64x192", help="flow input HxW (the reference: 112x160)")
-    v.add_argument("--steps", type=int, default=200, help="optimiser steps (the reference: 30000)")
-    v.add_argument("--batch-size", type=int, default=16, help="frame pairs per batch (the reference: 64)")
-    v.add_argument("--lr", type=float, default=2e-4, help="Adam learning rate (the reference: 2e-4)")
-    v.add_argument("--seed", type=int, default=0, help="seed")
-    v.add_argument("--save-every", type=int, default=100, help="steps between checkpoints (resume continues from the last)")
+    v.add_argument("--steps", type=positive_int, default=200, help="optimiser steps (the reference: 30000)")
+    v.add_argument("--batch-size", type=positive_int, default=16, help="frame pairs per batch (the reference: 64)")
+    v.add_argument("--lr", type=positive_float, default=2e-4, help="Adam learning rate (the reference: 2e-4)")
+    v.add_argument("--seed", type=nonneg_int, default=0, help="seed")
+    v.add_argument("--save-every", type=positive_int, default=100, help="steps between checkpoints (resume continues from the last)")
     v.add_argument("--no-resume", action="store_true", help="start afresh even if OUT has checkpoints")
     v.add_argument("--quiet", action="store_true", help="no progress bar")
     e = sub.add_parser("export", help="export a trained encoder to ONNX (checked with onnxruntime when installed)",
@@ -90,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("checkpoint", help="a checkpoint (.safetensors with its sidecar, or a reference .pth.tar)")
     e.add_argument("--modality", default="rgb", help="which encoder (rgb, depth, flow, seg)")
     e.add_argument("--size", default="64x64", help="input HxW of the exported graph")
-    e.add_argument("--frames", type=int, default=1, help="frames (T) of the input clip")
+    e.add_argument("--frames", type=positive_int, default=1, help="frames (T) of the input clip")
     e.add_argument("--out", type=Path, required=True, help="the .onnx file to write")
     args = parser.parse_args(argv)
     if args.task == "export":

@@ -13,13 +13,14 @@ from compass.synth.drone import DroneSpec, write_drone
 from compass.synth.kitti import KittiSpec, write_kitti
 from compass.synth.racing import TRACKS, RacingSpec, write_racing
 from compass.synth.tartanair import TartanAirSpec, parse_envs, parse_size, write_tartanair
+from compass.utils.cli import nonneg_int, positive_float, positive_int
 
 
 def _common(p: argparse.ArgumentParser, size: str) -> None:
     p.add_argument("--out", type=Path, required=True, help="root folder to write (created; an interrupted run resumes where it can)")
-    p.add_argument("--seed", type=int, default=0, help="seed of scenes and paths (default 0); the same seed writes byte-identical files")
+    p.add_argument("--seed", type=nonneg_int, default=0, help="seed of scenes and paths (default 0); the same seed writes byte-identical files")
     p.add_argument("--size", default=size, help=f"image size WIDTHxHEIGHT (default {size})")
-    p.add_argument("--threads", type=int, default=0, help="render threads (default 0: every core)")
+    p.add_argument("--threads", type=nonneg_int, default=0, help="render threads (default 0: every core)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -37,8 +38,8 @@ def main(argv: list[str] | None = None) -> int:
         "and seg_left .npy, flow/*_flow.npy and *_mask.npy (frame t -> t+1), pose_left.txt (NED).",
     )
     _common(t, "320x240")
-    t.add_argument("--frames", type=int, default=100, help="frames per trajectory (default 100)")
-    t.add_argument("--trajectories", type=int, default=1, help="trajectories per environment and difficulty (default 1)")
+    t.add_argument("--frames", type=positive_int, default=100, help="frames per trajectory (default 100)")
+    t.add_argument("--trajectories", type=positive_int, default=1, help="trajectories per environment and difficulty (default 1)")
     t.add_argument("--envs", default="all", help=f"comma-separated environments (default all: {', '.join(scenes.ENVIRONMENTS)})")
     t.add_argument("--difficulties", default="Easy,Hard", help="Easy and/or Hard (default both)")
 
@@ -49,9 +50,9 @@ def main(argv: list[str] | None = None) -> int:
         "perturbations; the reference car-racing annotation JSON (img_rel_path, steering) with seen and unseen splits.",
     )
     _common(r, "160x120")
-    r.add_argument("--tracks", type=int, default=TRACKS, help=f"track environments (default {TRACKS}); the last two are the unseen test tracks")
-    r.add_argument("--runs", type=int, default=2, help="runs per track (default 2)")
-    r.add_argument("--frames", type=int, default=200, help="frames per run (default 200, 10 Hz)")
+    r.add_argument("--tracks", type=positive_int, default=TRACKS, help=f"track environments (default {TRACKS}); the last two are the unseen test tracks")
+    r.add_argument("--runs", type=positive_int, default=2, help="runs per track (default 2)")
+    r.add_argument("--frames", type=positive_int, default=200, help="frames per run (default 200, 10 Hz)")
 
     d = sets.add_parser(
         "drone",
@@ -60,8 +61,8 @@ def main(argv: list[str] | None = None) -> int:
         "drone annotation JSON (img_rel_path, vel) split into train and validation runs; poses/ holds ground truth.",
     )
     _common(d, "160x120")
-    d.add_argument("--runs", type=int, default=10, help="flights (default 10; 80 %% train, 20 %% validation)")
-    d.add_argument("--frames", type=int, default=300, help="frames per flight (default 300, 10 Hz)")
+    d.add_argument("--runs", type=positive_int, default=10, help="flights (default 10; 80 %% train, 20 %% validation)")
+    d.add_argument("--frames", type=positive_int, default=300, help="frames per flight (default 300, 10 Hz)")
 
     k = sets.add_parser(
         "kitti",
@@ -71,9 +72,9 @@ def main(argv: list[str] | None = None) -> int:
         "for the 100-800 m KITTI segments.",
     )
     _common(k, "416x128")
-    k.add_argument("--sequences", type=int, default=11, help="sequences 00.. (default 11: 00-10)")
-    k.add_argument("--frames", type=int, default=300, help="frames per sequence (default 300); 09 and 10 get at least --long-m metres")
-    k.add_argument("--long-m", type=float, default=1000.0, help="least length of sequences 09 and 10 in metres (default 1000)")
+    k.add_argument("--sequences", type=positive_int, default=11, help="sequences 00.. (default 11: 00-10)")
+    k.add_argument("--frames", type=positive_int, default=300, help="frames per sequence (default 300); 09 and 10 get at least --long-m metres")
+    k.add_argument("--long-m", type=positive_float, default=1000.0, help="least length of sequences 09 and 10 in metres (default 1000)")
     args = parser.parse_args(argv)
 
     run: Callable[[], Path]

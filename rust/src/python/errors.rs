@@ -15,11 +15,12 @@ mod classes {
     pyo3::import_exception!(compass.errors, AlignmentError);
     pyo3::import_exception!(compass.errors, LoaderConfigError);
     pyo3::import_exception!(compass.errors, ForkError);
+    pyo3::import_exception!(compass.errors, InternalError);
 }
 
 use classes::{
-    AlignmentError, DecodeError, ForkError, InvalidDataError, LayoutError, LoaderConfigError,
-    LoaderIOError, MissingFileError, ParseError,
+    AlignmentError, DecodeError, ForkError, InternalError, InvalidDataError, LayoutError,
+    LoaderConfigError, LoaderIOError, MissingFileError, ParseError,
 };
 
 /// Converts a loader error into the matching `compass.errors` exception; the message is the
@@ -36,5 +37,6 @@ pub fn to_pyerr(err: LoaderError) -> PyErr {
         LoaderError::Alignment { .. } => AlignmentError::new_err(msg),
         LoaderError::Config(_) => LoaderConfigError::new_err(msg),
         LoaderError::Forked(_) => ForkError::new_err(msg),
+        LoaderError::Internal { .. } => InternalError::new_err(msg),
     }
 }

@@ -250,10 +250,10 @@ impl PyClipLoader {
         Ok(d)
     }
 
-    /// Stops the worker thread of the running epoch and drops prefetched batches. Iterating
-    /// again restarts from the current position.
+    /// Stops the running epoch, drops prefetched batches and joins every worker thread (they are
+    /// released). Iterating again starts new ones and restarts from the current position.
     fn close(&mut self, py: Python<'_>) {
         let inner = &mut self.inner;
-        py.detach(|| inner.stop());
+        py.detach(|| inner.close());
     }
 }

@@ -29,16 +29,7 @@ where
     let outcome = py.detach(|| catch_unwind(AssertUnwindSafe(f)));
     match outcome {
         Ok(result) => result.map_err(to_pyerr),
-        Err(panic) => {
-            let what = panic
-                .downcast_ref::<String>()
-                .cloned()
-                .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
-                .unwrap_or_else(|| "unknown panic".into());
-            Err(to_pyerr(LoaderError::config(format!(
-                "internal error (please report): {what}"
-            ))))
-        }
+        Err(panic) => Err(to_pyerr(LoaderError::from_panic("", panic.as_ref()))),
     }
 }
 
