@@ -28,7 +28,7 @@ class CheckpointError(ValueError):
     """A checkpoint file that cannot be read (truncated, empty, not what its name says); the
     message names the file."""
 
-# Reference key prefixes (SPEC.md 3.4) -> ours.
+# Reference key prefixes (docs/reference.md, section 5) -> ours.
 REFERENCE_PREFIXES = {
     "backbone_rgb.": "encoders.rgb.",
     "backbone_flow.": "encoders.flow.",

@@ -32,7 +32,7 @@ class DataConfig:
 
 @dataclass(frozen=True)
 class OptimConfig:
-    """Adam, as DPC/MemDPC (SPEC.md 2.4, 8)."""
+    """Adam, as DPC/MemDPC (docs/reference.md, section 4)."""
 
     lr: float = 1e-3
     weight_decay: float = 1e-5
@@ -79,7 +79,7 @@ class PretrainConfig:
         return PretrainConfig(data=data, optim=optim, **rest)
 
 
-# `--preset-config`: the CPU default, and SPEC.md 8's settings for GPUs.
+# `--preset-config`: the CPU default, and the authors' settings for GPUs (docs/reference.md, section 4).
 PRESET_CONFIGS = {
     "cpu": PretrainConfig(),
     "paper": PretrainConfig(

@@ -1,5 +1,5 @@
 """Contrastive objectives: InfoNCE with dense per-cell positives, as DPC scores them
-(SPEC.md 2.3, 3.2) and COMPASS's three losses use them.
+(docs/reference.md, section 3) and COMPASS's three losses use them.
 
 A query row is one (clip, step, cell); its positive is the key of the same clip, step and cell;
 every other key in the batch is a negative, except pairs of different clips that share a

@@ -293,7 +293,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="method: compass (the paper), or a baseline: cpc, cmc, joint, disjoint, rgb, scratch (default compass)")
     p.add_argument("--preset-config", default="cpu", choices=sorted(PRESET_CONFIGS),
                    help="base settings: cpu (small images, width 0.25, a few epochs: minutes on a laptop) or "
-                   "paper (SPEC.md 8: 128x128, full width, batch 16, 600 epochs; for GPUs)")
+                   "paper (the authors' run: 128x128, full width, batch 16, 600 epochs; for GPUs)")
     p.add_argument("--data", default=None, help="dataset root (TartanAir, KITTI or a manifest); default: the built-in world")
     p.add_argument("--out", type=Path, default=Path("runs/pretrain"), help="where config.json, metrics.csv, checkpoints/ and loss_curves.png go")
     p.add_argument("--epochs", type=positive_int, default=None, help="epochs (overrides the preset config)")

@@ -1,10 +1,11 @@
 """The KITTI odometry metric on hand-built trajectories with known answers, the readers, and
-the authors' published scores on real KITTI 09/10 (when ../shared/data/kitti-real is there)."""
+the authors' published scores on real KITTI 09/10 (from the folder COMPASS_KITTI_REAL names)."""
 
 from __future__ import annotations
 
 import json
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -16,7 +17,8 @@ from compass.errors import ParseError
 from compass.metrics.kitti import evaluate, kitti_errors
 from compass.metrics.trajectory import cam_to_ned, matrix_to_quat, read_trajectory, to_kitti_lines, to_tum_lines
 
-REAL = Path(__file__).resolve().parents[3] / "shared" / "data" / "kitti-real"
+# The authors' KITTI 09/10 trajectories and score files; .ci/run sets it when they are at hand.
+REAL = Path(os.environ.get("COMPASS_KITTI_REAL", "/nonexistent"))
 
 
 def straight(n: int = 1201, step: float = 1.0) -> np.ndarray:
@@ -102,7 +104,7 @@ def test_readers_of_each_format(tmp_path: Path) -> None:
         read_trajectory(tmp_path / "bad.txt", "kitti")
 
 
-@pytest.mark.skipif(not REAL.is_dir(), reason="../shared/data/kitti-real is not beside the checkout")
+@pytest.mark.skipif(not REAL.is_dir(), reason="COMPASS_KITTI_REAL names no folder of real KITTI files")
 @pytest.mark.parametrize(("seq", "ate", "r_deg_per_m", "t_frac"), [("09", 4.4442, 0.0065, 0.0166), ("10", 4.4196, 0.0125, 0.0421)])
 def test_reference_protocol_reproduces_the_authors_scores(seq: str, ate: float, r_deg_per_m: float, t_frac: float) -> None:
     gt, _ = read_trajectory(REAL / f"gt_{seq}.txt", "kitti")

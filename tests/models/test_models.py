@@ -1,4 +1,4 @@
-"""Encoders, aggregator and heads against SPEC.md 1-2: shapes, parameter counts, key names."""
+"""Encoders, aggregator and heads against docs/reference.md, sections 1-2: shapes, parameter counts, key names."""
 
 from __future__ import annotations
 

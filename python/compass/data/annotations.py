@@ -1,4 +1,4 @@
-"""Readers of the reference fine-tuning code's annotation files (SPEC.md 4.1, 4.2).
+"""Readers of the reference fine-tuning code's annotation files (docs/reference.md, sections 6.1 and 6.2).
 
 Both tasks use the same "video" JSON: ``{"type": "video", "ann": {video: [frame, ...]}}``, each
 frame a dict with ``img_rel_path`` (relative to the dataset folder, or ``archive.zip@member``),

@@ -14,7 +14,7 @@ from compass.errors import LoaderError
 from compass.finetune.task import RegressionConfig, mean_std, run
 from compass.utils.cli import fraction, nonneg_int, positive_float, positive_int
 
-# Reference normalisation ranges of the drone velocities (SPEC.md 4.2): vx, vy, vz, vyaw.
+# Reference normalisation ranges of the drone velocities (docs/reference.md, section 6.2): vx, vy, vz, vyaw.
 DRONE_LO = np.array([-1.0, -3.0, -3.0, -1.0], np.float32)
 DRONE_HI = np.array([7.0, 3.0, 3.0, 1.0], np.float32)
 AXES = ("vx_m_s", "vy_m_s", "vz_m_s", "vyaw_rad_s")

@@ -1,4 +1,4 @@
-"""Clips of annotated frames for the regression tasks (SPEC.md 4.1, 4.2): images on disk or
+"""Clips of annotated frames for the regression tasks (docs/reference.md, sections 6.1 and 6.2): images on disk or
 inside a zip (``archive.zip@member``), resized, ImageNet-normalised, as [3, T, H, W]."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Visual odometry on flow (SPEC.md 4.3): a flow encoder + pose head regresses the motion of each
+"""Visual odometry on flow (docs/reference.md, section 6.3): a flow encoder + pose head regresses the motion of each
 frame pair in the NED body frame; at test time the motions are chained into a trajectory and
 scored with the KITTI metric (``compass.metrics``).
 
@@ -108,7 +108,7 @@ def ned_motions(poses_cam: np.ndarray) -> np.ndarray:
 
 
 def vo_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """(L1 of unit translations + L1 of normalised rotations) / 2 (SPEC.md 4.3)."""
+    """(L1 of unit translations + L1 of normalised rotations) / 2 (docs/reference.md, section 6.3)."""
     t_hat = pred[:, :3] / pred[:, :3].norm(dim=1, keepdim=True).clamp_min(1e-6)
     t = target[:, :3] / target[:, :3].norm(dim=1, keepdim=True).clamp_min(1e-6)
     loss: torch.Tensor = 0.5 * ((t_hat - t).abs().mean() + (pred[:, 3:] - target[:, 3:] / POSE_NORM[1]).abs().mean())

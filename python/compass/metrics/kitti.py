@@ -2,7 +2,7 @@
 
 - ``devkit`` (the official KITTI devkit): a segment starts every 10 frames; t_rel and r_rel
   are plain means over all segments.
-- ``reference`` (the COMPASS/TartanVO evaluator, SPEC.md 4.3): a segment starts at every
+- ``reference`` (the COMPASS/TartanVO evaluator, docs/reference.md, section 7): a segment starts at every
   frame; the errors are averaged per length, then over lengths.
 
 Segment lengths come from the ground truth's path; the end frame is the first whose distance

@@ -1,4 +1,4 @@
-"""The aggregator G: a convolutional GRU (SPEC.md 2.1), as DPC/MemDPC define it.
+"""The aggregator G: a convolutional GRU (docs/reference.md, section 2), as DPC/MemDPC define it.
 
 Kernel 1 (a per-cell GRU), hidden 256, one layer, dropout 0.1 on the state carried to the next
 step. "Bidirectional" in COMPASS means two independent GRUs, one on the sequence and one on

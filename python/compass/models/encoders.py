@@ -1,4 +1,4 @@
-"""Modality encoders E_i: the 2D/3D ResNet-18 of DPC/MemDPC that COMPASS uses (SPEC.md 1).
+"""Modality encoders E_i: the 2D/3D ResNet-18 of DPC/MemDPC that COMPASS uses (docs/reference.md, section 1).
 
 Stem and stages 1-2 are 2-D (temporal kernel and stride 1), stages 3-4 are 3-D; the last stage
 is 256 wide (not ResNet's 512); no biases; **no ReLU after the very last block**, so features
@@ -20,7 +20,7 @@ from torch import nn
 
 __all__ = ["MODALITY_CHANNELS", "Resnet2d3dEncoder", "create_encoder", "list_encoders"]
 
-# Input channels per modality (SPEC.md 1.1).
+# Input channels per modality (docs/reference.md, section 1).
 MODALITY_CHANNELS = {"rgb": 3, "depth": 1, "seg": 1, "flow": 2, "gray": 1}
 
 
@@ -80,7 +80,7 @@ class Resnet2d3dEncoder(nn.Module):
         self.layer1 = nn.Sequential(BasicBlock(c[0], c[0], False, 1), BasicBlock(c[0], c[0], False, 1))
         self.layer2 = nn.Sequential(BasicBlock(c[0], c[1], False, 2), BasicBlock(c[1], c[1], False, 1))
         self.layer3 = nn.Sequential(BasicBlock(c[1], c[2], True, 2), BasicBlock(c[2], c[2], True, 1))
-        # The last block keeps its output signed: no ReLU (SPEC.md 1.1).
+        # The last block keeps its output signed: no ReLU (docs/reference.md, section 1).
         self.layer4 = nn.Sequential(BasicBlock(c[2], c[3], True, 2), BasicBlock(c[3], c[3], True, 1, final_relu=False))
         for m in self.modules():
             if isinstance(m, nn.Conv3d):

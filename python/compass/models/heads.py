@@ -1,6 +1,7 @@
-"""Heads: the prediction head P and the projection heads F_s, F_m (SPEC.md 2.2, 3.3).
+"""Heads: the prediction head P (docs/reference.md, section 2) and the projection heads F_s,
+F_m (which neither the paper nor the released code specifies).
 
-All are 1x1 convolutions that keep the spatial grid, so contrasts stay dense (per cell).
+All are 1x1 convolutions that keep the spatial grid, so contrasts can stay per cell.
 """
 
 from __future__ import annotations

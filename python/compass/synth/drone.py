@@ -1,5 +1,5 @@
 """The drone set: a quadrotor flying through gates, in the reference drone annotation format
-(SPEC.md 4.2).
+(docs/reference.md, section 6.2).
 
 Gates vary in shape (square frames, rings), size, colour and texture, on a soccer field. The
 drone follows a spline through the gate centres; the velocity command of frame t is what takes

@@ -26,7 +26,7 @@ from compass.synth.paths import quaternion_from_euler
 __all__ = ["KittiSpec", "ned_to_kitti", "write_kitti"]
 
 CHUNK = 32
-# (x, y, z)_camera -> (z, x, y)_NED, as the reference code's kitti2tartan (SPEC.md 6.1).
+# (x, y, z)_camera -> (z, x, y)_NED, as the reference code's kitti2tartan (docs/reference.md, section 8.2).
 A = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 
 

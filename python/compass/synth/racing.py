@@ -1,5 +1,5 @@
 """The racing set: closed two-lane tracks bordered by coloured cones, in the reference car-racing
-annotation format (SPEC.md 4.1).
+annotation format (docs/reference.md, section 6.1).
 
 Nine track environments. A car camera is driven along one lane by a pure-pursuit controller
 while a random steering perturbation pushes it off its line, so recoveries are in the data; the
