@@ -1,4 +1,11 @@
-"""``python -m compass.eval kitti GT EST``: evaluate a trajectory with the KITTI odometry metric."""
+"""``python -m compass.eval kitti GT EST``: evaluate a trajectory with the KITTI odometry metric.
+
+RPE is the mean over frame pairs (i, j) of the translation (m) and rotation (deg) of
+``inv(inv(G_i) G_j) inv(E_i) E_j``: consecutive frames by default (``--rpe-delta``), or 10,000
+random pairs with ``--protocol reference`` (what the authors' score files hold; their rotation is
+in radians). ATE is the RMSE (m) of positions after a rigid alignment, or a sim(3) one with
+``--scale sim3``; the output says which.
+"""
 
 from __future__ import annotations
 
@@ -11,56 +18,109 @@ import numpy as np
 
 from compass.errors import LoaderError
 from compass.metrics.kitti import evaluate
-from compass.metrics.trajectory import FORMATS, read_trajectory, to_kitti_lines, to_tum_lines
+from compass.metrics.trajectory import FORMATS, associate, read_times, read_trajectory, to_kitti_lines, to_tum_lines
 from compass.plots import plot_trajectory
-from compass.utils.cli import nonneg_int
+from compass.utils.cli import nonneg_int, positive_float, positive_int
+from compass.utils.files import write_text_atomic
+
+
+def pair_up(gt: np.ndarray, gt_stamps: np.ndarray | None, est: np.ndarray, est_stamps: np.ndarray | None,
+            first: int, max_diff: float) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, str]:
+    """The ground-truth and estimated poses that belong together: by timestamp when both sides
+    have them, else frame by frame from GT frame `first`. Returns both, the stamps of the pairs
+    (or None) and a sentence saying how they were paired.
+
+    Raises:
+        ValueError: Nothing can be paired, or the lengths disagree; the message says what to pass.
+    """
+    if gt_stamps is not None and len(gt_stamps) != len(gt):
+        raise ValueError(f"{len(gt_stamps)} ground-truth timestamps for {len(gt)} poses")
+    if gt_stamps is not None and est_stamps is not None:
+        if first:
+            raise ValueError("--first is for estimates without timestamps; these are paired by time")
+        gi, ei = associate(gt_stamps, est_stamps, max_diff)
+        if len(gi) < 2:
+            raise ValueError(f"no estimated pose is within {max_diff} s of a ground-truth one (the estimate's "
+                             f"stamps run {est_stamps.min():.3f}..{est_stamps.max():.3f} s, the ground truth's "
+                             f"{gt_stamps.min():.3f}..{gt_stamps.max():.3f} s): check --gt-times or raise --max-diff")
+        how = (f"paired by timestamp: {len(gi)} of {len(est)} estimated poses within {max_diff} s of a ground-truth pose "
+               f"(GT frames {gi.min()}..{gi.max()})")
+        return gt[gi], est[ei], est_stamps[ei], how
+    if not 0 <= first < len(gt):
+        raise ValueError(f"--first {first} is beyond the ground truth's {len(gt)} poses")
+    rest = len(gt) - first
+    if len(est) != rest:
+        hint = ("pass --first N, the GT frame of the estimate's first pose" if len(est) < rest
+                else "the estimate is longer than the ground truth: check that both are the same sequence")
+        stamps = (" or, for a TUM estimate, the ground truth's times (--gt-times times.txt) to pair by timestamp"
+                  if est_stamps is not None and gt_stamps is None else "")
+        raise ValueError(f"the estimate has {len(est)} poses, the ground truth {rest} from frame {first}: {hint}{stamps}")
+    return gt[first:], est, est_stamps, f"paired frame by frame from GT frame {first} ({len(est)} poses)"
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m compass.eval", description="Evaluate trajectories.")
     sub = parser.add_subparsers(dest="metric", required=True, metavar="METRIC")
     k = sub.add_parser("kitti", help="KITTI odometry metric (t_rel %%, r_rel deg/100 m over 100-800 m), ATE, RPE",
-                       description="KITTI odometry metric over 100-800 m segments, ATE and RPE.")
+                       description="KITTI odometry metric over 100-800 m segments, ATE and RPE. Poses are paired by "
+                       "timestamp when both sides have them (a TUM estimate, and a TUM ground truth or --gt-times), "
+                       "else frame by frame from --first.",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     k.add_argument("gt", type=Path, help="ground-truth poses")
     k.add_argument("est", type=Path, help="estimated poses or motions")
-    k.add_argument("--gt-format", default="kitti", choices=FORMATS, help="format of GT (default kitti: 3x4 per line)")
+    k.add_argument("--gt-format", default="kitti", choices=FORMATS, help="format of GT (kitti: 3x4 per line)")
     k.add_argument("--est-format", default="kitti", choices=FORMATS,
                    help="format of EST: kitti, tum (stamp t q), tartanair (NED t q), motion (NED t rotvec per frame pair)")
+    k.add_argument("--gt-times", type=Path, default=None,
+                   help="timestamps of the ground truth (KITTI times.txt), to pair a TUM estimate by time")
+    k.add_argument("--max-diff", type=positive_float, default=0.01,
+                   help="largest time difference (s) of a pair when pairing by timestamp")
     k.add_argument("--protocol", default="devkit", choices=["devkit", "reference"],
                    help="devkit: a start every 10 frames, mean over segments (official); reference: a start at every "
                    "frame, mean over lengths of per-length means (the COMPASS/TartanVO evaluator)")
     k.add_argument("--scale", default="none", choices=["none", "per-frame", "sim3"],
                    help="none; per-frame (each step set to the GT step length, as the reference test path); "
                    "sim3 (one 7-DoF Umeyama alignment; for monocular estimates)")
-    k.add_argument("--first", type=nonneg_int, default=0, help="GT frame of the estimate's first pose (estimates that start late)")
+    k.add_argument("--first", type=nonneg_int, default=0,
+                   help="GT frame of the estimate's first pose (an estimate without timestamps that starts late)")
+    k.add_argument("--rpe-delta", type=positive_int, default=None,
+                   help="RPE over pairs of frames this far apart (default: 1 with --protocol devkit)")
+    k.add_argument("--rpe-pairs", type=positive_int, default=None,
+                   help="RPE over this many random frame pairs instead (default: 10000 with --protocol reference, as "
+                   "the authors' score files)")
     k.add_argument("--json", action="store_true", help="print one JSON object instead of lines")
-    k.add_argument("--write", type=Path, default=None,
+    k.add_argument("--out", "--write", dest="out", type=Path, default=None,
                    help="folder for the evaluated estimate (KITTI and TUM formats) and a PNG of GT against it")
     args = parser.parse_args(argv)
     try:
         gt, stamps = read_trajectory(args.gt, args.gt_format)
+        if args.gt_times is not None:
+            stamps = read_times(args.gt_times)
         est, est_stamps = read_trajectory(args.est, args.est_format)
-        gt = gt[args.first : args.first + len(est)]
-        result = evaluate(gt, est, args.protocol, args.scale)
+        gt, est, est_stamps, paired = pair_up(gt, stamps, est, est_stamps, args.first, args.max_diff)
+        result = evaluate(gt, est, args.protocol, args.scale, args.rpe_delta, args.rpe_pairs)
     except (LoaderError, ValueError) as e:
         print(f"compass.eval: error: {e}", file=sys.stderr)
         return 2
+    result["paired"] = paired
     estimate = result.pop("estimate")
-    if args.write is not None:
-        args.write.mkdir(parents=True, exist_ok=True)
-        (args.write / "estimate_kitti.txt").write_text(to_kitti_lines(estimate))
+    if args.out is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(args.out / "estimate_kitti.txt", to_kitti_lines(estimate))
         times = est_stamps if est_stamps is not None else np.arange(len(estimate), dtype=float)
-        (args.write / "estimate_tum.txt").write_text(to_tum_lines(estimate, times))
-        plot_trajectory(np.linalg.inv(gt[0]) @ gt, estimate, args.write / "trajectory.png",
+        write_text_atomic(args.out / "estimate_tum.txt", to_tum_lines(estimate, times))
+        plot_trajectory(np.linalg.inv(gt[0]) @ gt, estimate, args.out / "trajectory.png",
                         f"{args.est.name} [{args.protocol}, {args.scale}]", f"estimate ({args.scale})")
     if args.json:
         print(json.dumps(result))
     else:
         tag = f"[protocol={result['protocol']} scale={result['scale']}]"
+        print(paired)
         print(f"t_rel {result['t_rel']:.3f} % {tag}")
         print(f"r_rel {result['r_rel']:.3f} deg/100m {tag}")
         print(f"segments {result['segments']}")
-        print(f"ATE {result['ate']:.4f} m, RPE-t {result['rpe_t']:.4f} m, RPE-R {result['rpe_r']:.4f} deg")
+        print(f"ATE {result['ate']:.4f} m (RMSE of positions after a {result['ate_alignment']} alignment)")
+        print(f"RPE-t {result['rpe_t']:.4f} m, RPE-R {result['rpe_r']:.4f} deg (mean over {result['rpe_pairs']})")
     return 0
 
 

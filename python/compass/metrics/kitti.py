@@ -18,9 +18,9 @@ from typing import Any
 
 import numpy as np
 
-from compass.metrics.trajectory import align_sim3, motions, per_frame_scale
+from compass.metrics.trajectory import align_sim3, per_frame_scale
 
-__all__ = ["LENGTHS", "evaluate", "kitti_errors"]
+__all__ = ["LENGTHS", "evaluate", "kitti_errors", "rpe"]
 
 LENGTHS = (100, 200, 300, 400, 500, 600, 700, 800)
 
@@ -67,30 +67,75 @@ def kitti_errors(gt: np.ndarray, est: np.ndarray, protocol: str = "devkit") -> d
     return {"t_rel": 100 * t, "r_rel": math.degrees(r) * 100, "segments": int(sum(len(p[0]) for p in per_length))}
 
 
-def evaluate(gt: np.ndarray, est: np.ndarray, protocol: str = "devkit", scale: str = "none") -> dict[str, Any]:
-    """Scale handling, then the KITTI metric, ATE (m, RMSE after a rigid or sim(3) alignment)
-    and RPE over consecutive frames (translation m, rotation deg).
+def rpe(gt: np.ndarray, est: np.ndarray, delta: int | None = 1, pairs: int | None = None, seed: int = 0) -> tuple[float, float, str]:
+    """Relative pose error: the mean over frame pairs (i, j) of the translation (m) and the
+    rotation angle (deg) of ``inv(inv(G_i) G_j) inv(E_i) E_j``.
 
     Args:
-        gt, est: (N, 4, 4) poses, the same frame convention.
+        delta: Pairs (i, i + delta) for every i: the drift over `delta` frames.
+        pairs: Instead, this many ordered pairs (i, j) drawn uniformly from all frames (i = j and
+            i > j included), as the COMPASS/TartanVO evaluator does with 10,000 (unseeded there,
+            seeded here).
+
+    Returns:
+        (translation error in m, rotation error in deg, what the pairs were).
+    """
+    n = len(gt)
+    if pairs is not None:
+        rng = np.random.default_rng(seed)
+        i, j = rng.integers(0, n, pairs), rng.integers(0, n, pairs)
+        what = f"{pairs} random frame pairs (seed {seed})"
+    else:
+        step = int(delta or 1)
+        if not 1 <= step < n:
+            raise ValueError(f"RPE delta must be between 1 and {n - 1} frames, got {step}")
+        i = np.arange(n - step)
+        j = i + step
+        what = f"every pair {step} frame{'s' if step > 1 else ''} apart"
+    err = np.linalg.inv(np.linalg.inv(gt[i]) @ gt[j]) @ (np.linalg.inv(est[i]) @ est[j])
+    t = float(np.linalg.norm(err[:, :3, 3], axis=1).mean())
+    r = float(np.degrees(_rotation_angle(err[:, :3, :3])).mean())
+    return t, r, what
+
+
+def evaluate(gt: np.ndarray, est: np.ndarray, protocol: str = "devkit", scale: str = "none",
+             rpe_delta: int | None = None, rpe_pairs: int | None = None) -> dict[str, Any]:
+    """Scale handling, then the KITTI metric, ATE and RPE.
+
+    Args:
+        gt, est: (N, 4, 4) poses, the same frame convention, paired frame by frame.
         protocol: ``devkit`` or ``reference``.
         scale: ``none``, ``per-frame`` (each step to the ground-truth step length) or ``sim3``
             (one 7-DoF Umeyama alignment).
+        rpe_delta, rpe_pairs: The RPE's pairs (see :func:`rpe`); by default consecutive frames
+            for ``devkit`` and 10,000 random pairs for ``reference`` (as the authors' score files).
+
+    Returns:
+        ``t_rel`` (%), ``r_rel`` (deg/100 m), ``segments``, ``ate`` (m, RMSE of positions after
+        the alignment ``ate_alignment`` names), ``rpe_t`` (m), ``rpe_r`` (deg), ``rpe_pairs``
+        (what they were), ``protocol``, ``scale``, ``frames`` and ``estimate`` (the poses scored).
     """
+    if len(gt) != len(est):
+        raise ValueError(f"ground truth has {len(gt)} poses, the estimate {len(est)}: pair them first")
     if scale not in ("none", "per-frame", "sim3"):
         raise ValueError(f"unknown scale mode {scale!r} (none, per-frame, sim3)")
     # Both re-anchored at the identity, as the reference evaluator does.
     gt = np.linalg.inv(gt[0]) @ gt
     est = np.linalg.inv(est[0]) @ est
+    fitted = 1.0
     if scale == "per-frame":
         est = per_frame_scale(est, gt)
     elif scale == "sim3":
-        est, _ = align_sim3(est, gt, with_scale=True)
-    out = {"protocol": protocol, "scale": scale, **kitti_errors(gt, est, protocol)}
-    aligned, s = align_sim3(est, gt, with_scale=scale == "sim3")
+        est, fitted = align_sim3(est, gt, with_scale=True)
+    out = {"protocol": protocol, "scale": scale, "frames": len(gt), **kitti_errors(gt, est, protocol)}
+    with_scale = scale == "sim3"
+    aligned, s = align_sim3(est, gt, with_scale=with_scale)
     out["ate"] = float(np.sqrt(((aligned[:, :3, 3] - gt[:, :3, 3]) ** 2).sum(1).mean()))
-    err = np.linalg.inv(motions(est)) @ motions(gt)
-    out["rpe_t"] = float(np.linalg.norm(err[:, :3, 3], axis=1).mean())
-    out["rpe_r"] = float(np.degrees(_rotation_angle(err[:, :3, :3])).mean())
+    # (Under sim3 the estimate is already aligned; the scale that alignment found is reported.)
+    out["ate_alignment"] = (f"sim(3), 7-DoF Umeyama (scale {fitted * s:.4f})" if with_scale
+                            else "rigid, 6-DoF Umeyama (no scale)")
+    if rpe_pairs is None and rpe_delta is None and protocol == "reference":
+        rpe_pairs = 10_000
+    out["rpe_t"], out["rpe_r"], out["rpe_pairs"] = rpe(gt, est, rpe_delta, rpe_pairs)
     out["estimate"] = est
     return out

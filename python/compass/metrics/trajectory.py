@@ -9,7 +9,7 @@ import numpy as np
 
 from compass.errors import MissingFileError, ParseError
 
-__all__ = ["FORMATS", "align_sim3", "cam_to_ned", "chain", "motions", "ned_to_cam", "per_frame_scale",
+__all__ = ["FORMATS", "align_sim3", "associate", "read_times", "cam_to_ned", "chain", "motions", "ned_to_cam", "per_frame_scale",
            "quat_to_matrix", "read_trajectory", "to_tum_lines", "to_kitti_lines"]
 
 FORMATS = ("kitti", "tum", "tartanair", "motion")
@@ -134,6 +134,32 @@ def read_trajectory(path: str | Path, fmt: str) -> tuple[np.ndarray, np.ndarray 
         rows = _rows(path, 6)
         return ned_to_cam(chain(_poses(rows[:, :3], rotvec_to_matrix(rows[:, 3:6])))), None
     raise ValueError(f"unknown trajectory format {fmt!r} (known: {', '.join(FORMATS)})")
+
+
+def read_times(path: str | Path) -> np.ndarray:
+    """One timestamp (s) per line, as KITTI's ``times.txt``.
+
+    Raises:
+        MissingFileError, ParseError: naming the file (and the line).
+    """
+    return np.asarray(_rows(Path(path), 1)[:, 0])
+
+
+def associate(gt_stamps: np.ndarray, est_stamps: np.ndarray, max_diff: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs each estimated pose with the ground-truth pose nearest in time, as evo and the TUM
+    tools do: pairs further apart than `max_diff` seconds are dropped, and each ground-truth pose
+    is used once. Returns the (ground truth, estimate) indices, in time order."""
+    order = np.argsort(gt_stamps)
+    sorted_gt = gt_stamps[order]
+    pos = np.clip(np.searchsorted(sorted_gt, est_stamps), 1, len(sorted_gt) - 1)
+    left, right = sorted_gt[pos - 1], sorted_gt[pos]
+    nearest = np.where(np.abs(est_stamps - left) <= np.abs(right - est_stamps), pos - 1, pos)
+    diff = np.abs(sorted_gt[nearest] - est_stamps)
+    keep = np.flatnonzero(diff <= max_diff)
+    gi, ei = order[nearest[keep]], keep
+    _, first = np.unique(gi, return_index=True)  # one estimate per ground-truth pose
+    first.sort()
+    return gi[first], ei[first]
 
 
 def per_frame_scale(est: np.ndarray, gt: np.ndarray) -> np.ndarray:
