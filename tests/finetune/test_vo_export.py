@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import io
 import json
 from pathlib import Path
 
@@ -11,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 
+from compass.eval import main as evaluate_cli
 from compass.finetune.__main__ import main
 from compass.finetune.vo import dis_flow, ensure_flow, ned_motions
 from compass.synth.kitti import KittiSpec, ned_to_kitti, write_kitti
@@ -31,10 +34,28 @@ def test_vo_trains_and_scores_the_test_sequence(kitti: Path, tmp_path: Path) -> 
     assert len(losses) == 60 and np.mean(losses[-10:]) < np.mean(losses[:10])
     assert (out / "trajectory_09.png").is_file()
     results = json.loads((out / "results.json").read_text())
+    assert results["checkpoint"].startswith("scratch") and Path(results["weights"]).is_file()
+    assert "per-frame" in results["scale"]
     for protocol in ("devkit", "reference"):
         r = results["09"][protocol]
         assert r["protocol"] == protocol and r["scale"] == "per-frame" and r["segments"] > 0
         assert np.isfinite(r["t_rel"]) and np.isfinite(r["r_rel"])
+        # The written motions, scored by compass.eval, give the numbers of results.json.
+        buf = io.StringIO()
+        with contextlib.redirect_stdout(buf):
+            code = evaluate_cli(["kitti", str(kitti / "poses/09.txt"), str(out / results["09"]["motions"]), "--est-format",
+                                 "motion", "--protocol", protocol, "--scale", "per-frame", "--json"])
+        assert code == 0
+        again = json.loads(buf.getvalue())
+        for key in ("t_rel", "r_rel", "ate", "segments"):
+            assert again[key] == pytest.approx(r[key], rel=1e-4, abs=1e-6), key
+    # The scored trajectory in KITTI and TUM formats: what compass.eval reads back.
+    from compass.metrics.trajectory import read_trajectory
+
+    kitti_poses, _ = read_trajectory(out / "estimate_09_kitti.txt", "kitti")
+    tum_poses, stamps = read_trajectory(out / "estimate_09_tum.txt", "tum")
+    assert stamps is not None and len(stamps) == len(kitti_poses) == results["09"]["frames"]
+    np.testing.assert_allclose(kitti_poses, tum_poses, atol=1e-4)
 
 
 def test_vo_resume_continues_the_run(kitti: Path, tmp_path: Path) -> None:

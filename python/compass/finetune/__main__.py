@@ -145,9 +145,11 @@ def _vo(args: argparse.Namespace) -> int:
         print(f"compass.finetune: error: {e}", file=sys.stderr)
         return 2
     for seq in cfg.test:
-        for protocol, r in results[seq].items():
+        for protocol in ("devkit", "reference"):
+            r = results[seq][protocol]
             if "t_rel" in r:
                 print(f"{seq}: t_rel {r['t_rel']:.2f} % r_rel {r['r_rel']:.2f} deg/100m [protocol={protocol} scale=per-frame]")
+    print(f"estimates in {args.out} (estimate_SEQ_motion.txt, _kitti.txt, _tum.txt); scores in {args.out / 'results.json'}")
     return 0
 
 

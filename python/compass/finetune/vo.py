@@ -26,9 +26,9 @@ from compass import checkpoint as ckpt
 from compass.errors import DecodeError
 from compass.finetune.task import load_encoder
 from compass.metrics.kitti import evaluate
-from compass.metrics.trajectory import T, chain, quat_to_matrix
+from compass.metrics.trajectory import T, chain, quat_to_matrix, to_kitti_lines, to_tum_lines
 from compass.plots import plot_trajectory
-from compass.utils.files import write_csv_atomic
+from compass.utils.files import write_csv_atomic, write_text_atomic
 
 __all__ = ["POSE_NORM", "PoseHead", "VOConfig", "dis_flow", "ensure_flow", "run_vo"]
 
@@ -211,33 +211,61 @@ def run_vo(cfg: VOConfig, out: Path, log: Any = print, resume: bool = True, prog
     if bar is not None:
         bar.close()
     _save(folder, step, model, optimizer, loader, cfg, rows, out)
-    results: dict[str, Any] = {"train_loss_first": rows[0]["loss"], "train_loss_last": rows[-1]["loss"]}
+    results: dict[str, Any] = {
+        "checkpoint": cfg.checkpoint or "scratch (random initialisation)",
+        "weights": str(folder / f"step_{step:07d}.safetensors"),
+        "scale": "per-frame (each step rescaled to the ground truth's step length)",
+        "train_loss_first": rows[0]["loss"], "train_loss_last": rows[-1]["loss"],
+    }
     model.eval()
     for seq in cfg.test:
-        ds = _loader.Dataset(root, trajectories=[seq], modalities=["flow"])
-        gt = _poses(ds, 0)
-        test = _loader.ClipLoader(ds, ["flow"], batch_size=1, num_blocks=1, start_step=1, size=cfg.size,
-                                  flow_scale=0.05, shuffle=False, allow_overlap=True)
-        preds = []
-        with torch.no_grad():
-            for batch in test:
-                preds.append(model(torch.from_numpy(batch["flow"][:, 0]))[0].numpy())
-        pred = np.array(preds)
-        m = np.tile(np.eye(4), (len(pred), 1, 1))
-        m[:, :3, 3] = pred[:, :3] * POSE_NORM[0]
-        m[:, :3, :3] = _from_rotvec(pred[:, 3:] * POSE_NORM[1])
-        est_cam = np.linalg.inv(T) @ chain(m) @ T  # NED motions -> camera-frame poses
-        n = len(est_cam)
-        seq_result = {}
-        for protocol in ("devkit", "reference"):
-            try:
-                r = evaluate(gt[:n], est_cam, protocol, "per-frame")
-                r.pop("estimate")
-                seq_result[protocol] = r
-            except ValueError as e:  # a test sequence shorter than 100 m
-                seq_result[protocol] = {"error": str(e)}
-        results[seq] = seq_result
-        plot_trajectory(gt[:n], est_cam, out / f"trajectory_{seq}.png", f"sequence {seq}", "estimate (per-frame scale)")
-        log(f"sequence {seq}: " + json.dumps(seq_result))
-    (out / "results.json").write_text(json.dumps(results, indent=1))
+        results[seq] = _score_sequence(model, root, seq, cfg, out, log)
+    write_text_atomic(out / "results.json", json.dumps(results, indent=1) + "\n")
     return results
+
+
+def _score_sequence(model: nn.Module, root: Path, seq: str, cfg: VOConfig, out: Path, log: Any) -> dict[str, Any]:
+    """Predicts the motions of test sequence `seq`, writes them (``estimate_SEQ_motion.txt``, NED
+    ``tx ty tz rx ry rz`` per frame pair, up to scale) and the scored trajectory (per-frame scale,
+    KITTI camera frame: ``estimate_SEQ_kitti.txt`` and ``estimate_SEQ_tum.txt``), plots it, and
+    scores it in both protocols. ``python -m compass.eval kitti GT estimate_SEQ_motion.txt
+    --est-format motion --scale per-frame --protocol P`` gives the same numbers."""
+    ds = _loader.Dataset(root, trajectories=[seq], modalities=["flow"])
+    gt = _poses(ds, 0)
+    test = _loader.ClipLoader(ds, ["flow"], batch_size=1, num_blocks=1, start_step=1, size=cfg.size,
+                              flow_scale=0.05, shuffle=False, allow_overlap=True)
+    preds = []
+    with torch.no_grad():
+        for batch in test:
+            preds.append(model(torch.from_numpy(batch["flow"][:, 0]))[0].numpy())
+    pred = np.array(preds)
+    motion = np.concatenate([pred[:, :3] * POSE_NORM[0], pred[:, 3:] * POSE_NORM[1]], axis=1)
+    write_text_atomic(out / f"estimate_{seq}_motion.txt", "".join(" ".join(f"{v:.9e}" for v in row) + "\n" for row in motion))
+    m = np.tile(np.eye(4), (len(motion), 1, 1))
+    m[:, :3, 3] = motion[:, :3]
+    m[:, :3, :3] = _from_rotvec(motion[:, 3:])
+    est_cam = np.linalg.inv(T) @ chain(m) @ T  # NED motions -> camera-frame poses
+    n = len(est_cam)
+    starts = np.asarray(ds.stream_times(0, "flow"))[: n - 1]  # frame i's time, for the flow i -> i+1
+    period = float(np.median(np.diff(starts))) if len(starts) > 1 else 0.1
+    times = np.append(starts, starts[-1] + period)
+    seq_result: dict[str, Any] = {"frames": n, "motions": f"estimate_{seq}_motion.txt",
+                                  "estimate": f"estimate_{seq}_kitti.txt", "estimate_tum": f"estimate_{seq}_tum.txt"}
+    scored = None
+    for protocol in ("devkit", "reference"):
+        try:
+            r = evaluate(gt[:n], est_cam, protocol, "per-frame")
+            scored = r.pop("estimate")
+            seq_result[protocol] = r
+        except ValueError as e:  # a test sequence shorter than 100 m
+            seq_result[protocol] = {"error": str(e)}
+    if scored is None:  # too short to score: still write the scaled trajectory
+        from compass.metrics.trajectory import per_frame_scale
+
+        scored = per_frame_scale(np.linalg.inv(est_cam[0]) @ est_cam, np.linalg.inv(gt[0]) @ gt[:n])
+    write_text_atomic(out / f"estimate_{seq}_kitti.txt", to_kitti_lines(scored))
+    write_text_atomic(out / f"estimate_{seq}_tum.txt", to_tum_lines(scored, times))
+    plot_trajectory(np.linalg.inv(gt[0]) @ gt[:n], scored, out / f"trajectory_{seq}.png", f"sequence {seq}",
+                    "estimate (per-frame scale)")
+    log(f"sequence {seq}: " + json.dumps({k: v for k, v in seq_result.items() if k in ("devkit", "reference")}))
+    return seq_result
