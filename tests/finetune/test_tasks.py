@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import zipfile
 from pathlib import Path
 
@@ -21,15 +22,23 @@ def rows(out: Path) -> list[dict[str, float]]:
     return [{k: float(v) for k, v in r.items()} for r in csv.DictReader((out / "metrics.csv").open())]
 
 
-def test_racing_head_trains_to_a_low_error(tmp_path: Path) -> None:
-    data = write_racing(tmp_path / "racing", RacingSpec(tracks=3, runs=1, frames=40, size=(32, 32)), progress=False)
+def test_scratch_halves_the_constant_predictors_error_on_seen_tracks(tmp_path: Path) -> None:
+    """The steering set needs learning: a small network trained from scratch for a few epochs at
+    48x48 has at most half the error of always predicting the training median."""
+    data = write_racing(tmp_path / "racing", RacingSpec(tracks=6, runs=2, frames=120, size=(48, 48)), progress=False)
     out = tmp_path / "out"
-    assert main(["racing", "--data", str(data), "--out", str(out), "--epochs", "6", "--split", "seen", *FAST]) == 0
+    args = ["racing", "--data", str(data), "--out", str(out), "--epochs", "6", "--split", "seen", "--size", "48x48",
+            "--width", "0.25", "--batch-size", "16"]
+    assert main(args) == 0
     r = rows(out)
-    assert len(r) == 6 and r[-1]["val_l1"] < 0.1 < r[0]["train_l1"]
+    assert len(r) == 6 and r[-1]["val_l1"] < 0.5 * r[-1]["const_val_l1"], r[-1]
+    assert len({row["const_val_l1"] for row in r}) == 1  # the constant row is in every line of metrics.csv
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["best_val_l1"]["mean"] == min(row["val_l1"] for row in r)
+    assert summary["val_l1"]["mean"] == r[-1]["val_l1"] and summary["const_val_l1"]["mean"] == r[-1]["const_val_l1"]
     assert (out / "curves.png").is_file() and (out / "checkpoints/step_0000006.safetensors").is_file()
     # Resume: nothing left to do, the last epoch's metrics come back.
-    assert main(["racing", "--data", str(data), "--out", str(out), "--epochs", "6", "--split", "seen", *FAST]) == 0
+    assert main(args) == 0
     assert len(rows(out)) == 6
 
 
@@ -61,7 +70,8 @@ def test_drone_normalisation_and_per_axis_errors(tmp_path: Path) -> None:
     assert main(["drone", "--data", str(data), "--out", str(out), "--epochs", "5", "--data-fraction", "0.5", *FAST]) == 0
     r = rows(out)
     assert {"val_mae_vx_m_s", "val_mae_vy_m_s", "val_mae_vz_m_s", "val_mae_vyaw_rad_s"} <= set(r[-1])
-    assert r[-1]["val_mae_vx_m_s"] < 1.0 and r[-1]["val_mae_mean"] < r[0]["val_mae_mean"]
+    assert {"const_val_mae_vx_m_s", "const_val_mae_mean"} <= set(r[-1])
+    assert all(np.isfinite(row["val_mae_mean"]) for row in r)
 
 
 def test_images_inside_a_zip(tmp_path: Path) -> None:

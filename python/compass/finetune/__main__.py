@@ -7,12 +7,14 @@ import argparse
 import sys
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from compass.errors import LoaderError
 from compass.finetune.task import RegressionConfig, mean_std, run
 from compass.utils.cli import fraction, nonneg_int, positive_float, positive_int
+from compass.utils.files import write_json_atomic
 
 # Reference normalisation ranges of the drone velocities (docs/reference.md, section 6.2): vx, vy, vz, vyaw.
 DRONE_LO = np.array([-1.0, -3.0, -3.0, -1.0], np.float32)
@@ -47,7 +49,9 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--size", default="64x64", help="input HxW (the reference uses 224x224)")
     p.add_argument("--epochs", type=positive_int, default=5, help="epochs (default 5)")
     p.add_argument("--batch-size", type=positive_int, default=16, help="clips per batch")
-    p.add_argument("--lr", type=positive_float, default=1e-4, help="Adam learning rate (reference 1e-4)")
+    p.add_argument("--lr", type=positive_float, default=1e-3,
+                   help="Adam learning rate (default 1e-3 for the CPU-sized default; the reference, at 224x224 "
+                   "with a full-width encoder: 1e-4)")
     p.add_argument("--seed", type=nonneg_int, default=0, help="seed of initialisation and shuffling")
     p.add_argument("--no-resume", action="store_true", help="start afresh even if OUT has checkpoints")
 
@@ -123,8 +127,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"compass.finetune: error: {e}", file=sys.stderr)
         return 2
     key = "val_l1" if args.task == "racing" else "val_mae_mean"
-    m, s = mean_std([r[key] for r in results])
-    print(f"{args.task} ({'frozen encoder' if args.freeze else 'fine-tuned'}, {len(results)} run(s)): {key} {m:.4f} +- {s:.4f}")
+    mode = "frozen encoder" if args.freeze else "fine-tuned"
+    summary: dict[str, Any] = {"task": args.task, "mode": mode, "checkpoint": args.checkpoint or "scratch",
+                               "metric": key, "runs": results}
+    for label, name in (("last epoch", key), ("best epoch", f"best_{key}"), ("constant predictor", f"const_{key}")):
+        m, s = mean_std([r[name] for r in results])
+        summary[name] = {"mean": m, "std": s}
+        print(f"{args.task} ({mode}, {len(results)} run(s)), {label}: {key} {m:.4f} +- {s:.4f}")
+    write_json_atomic(args.out / "summary.json", summary)
     return 0
 
 

@@ -103,7 +103,10 @@ def run(
     log: Callable[[str], None] = print,
     progress: bool = False,
 ) -> dict[str, float]:
-    """Trains and validates; returns the last epoch's validation metrics."""
+    """Trains and validates; returns the last epoch's validation metrics, the best epoch's by the
+    last metric (``best_<metric>``, ``best_epoch``), and those of the constant predictor
+    (``const_<metric>``: the training targets' median under L1, their mean under MSE, the best
+    constant for each loss), which needs no learning and says what the numbers mean."""
     torch.manual_seed(cfg.seed)
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
@@ -117,6 +120,8 @@ def run(
         train_clips = train_clips[: cfg.max_train_clips]
     if not train_clips or not val_clips:
         raise ValueError(f"{root}: no clips of {cfg.clip_len} valid frames in {cfg.train_ann} or {cfg.val_ann}")
+    baseline = constant_baseline(train_clips, val_clips, metrics, normalize, cfg.loss)
+    log("constant predictor (no learning): " + ", ".join(f"{k[6:]} {v:.4f}" for k, v in baseline.items()))
     encoder, width = load_encoder(cfg.checkpoint, "rgb", cfg.width)
     model = RegressionModel(encoder, cfg.outputs)
     if cfg.freeze:
@@ -166,17 +171,34 @@ def run(
                 preds.append(model(x).numpy())
                 targets.append(y.numpy())
         result = metrics(np.concatenate(preds), np.concatenate(targets))
-        row = {"epoch": epoch, f"train_{cfg.loss}": total / max(count, 1), **result}
+        row = {"epoch": epoch, f"train_{cfg.loss}": total / max(count, 1), **result, **baseline}
         rows.append(row)
         write_csv_atomic(out / "metrics.csv", rows, list(row))
         ckpt.save_checkpoint(folder, epoch, model, {"config": asdict(cfg), "task": cfg.task},
                              {"optimizer": optimizer.state_dict(), "step": epoch, "torch_rng": torch.get_rng_state()})
-        log(f"epoch {epoch}: " + ", ".join(f"{k} {v:.4f}" for k, v in row.items() if k != "epoch"))
-    if rows:
-        plot_curves(rows, "epoch", [k for k in rows[0] if k != "epoch"], out / "curves.png")
-    if not result and rows:
-        result = {k: float(v) for k, v in rows[-1].items() if k not in ("epoch",) and not k.startswith("train_")}
-    return result
+        log(f"epoch {epoch}: " + ", ".join(f"{k} {v:.4f}" for k, v in row.items() if k != "epoch" and k not in baseline))
+    if not rows:
+        raise ValueError(f"{out}: no epoch was trained (epochs {cfg.epochs})")
+    plot_curves(rows, "epoch", [k for k in rows[0] if k != "epoch"], out / "curves.png")
+    metric_names = [k for k in rows[-1] if k.startswith("val_")]
+    primary = metric_names[-1]  # racing: val_l1; drone: val_mae_mean
+    best = min(rows, key=lambda r: float(r[primary]))
+    last = {k: float(rows[-1][k]) for k in metric_names}
+    return {**last, **baseline, f"best_{primary}": float(best[primary]), "best_epoch": float(best["epoch"]),
+            "last_epoch": float(rows[-1]["epoch"])}
+
+
+def constant_baseline(train_clips: list[Any], val_clips: list[Any], metrics: Callable[[np.ndarray, np.ndarray], dict[str, float]],
+                      normalize: Callable[[np.ndarray], np.ndarray] | None, loss: str) -> dict[str, float]:
+    """The validation metrics of always predicting one value: the training targets' median (the
+    best constant under L1) or mean (under MSE), as ``const_<metric>``."""
+    def targets(cs: list[Any]) -> np.ndarray:
+        y = np.array([c[-1].target for c in cs], np.float32)
+        return normalize(y) if normalize is not None else y
+
+    y_train, y_val = targets(train_clips), targets(val_clips)
+    constant = np.median(y_train, axis=0) if loss == "l1" else y_train.mean(axis=0)
+    return {f"const_{k}": v for k, v in metrics(np.tile(constant, (len(y_val), 1)), y_val).items()}
 
 
 def mean_std(values: list[float]) -> tuple[float, float]:

@@ -1,9 +1,10 @@
 """The drone set: a quadrotor flying through gates, in the reference drone annotation format
 (docs/reference.md, section 6.2).
 
-Gates vary in shape (square frames, rings), size, colour and texture, on a soccer field. The
-drone follows a spline through the gate centres; the velocity command of frame t is what takes
-it to frame t+1: body-frame (NED: x forward, y right, z down) linear velocity in m/s and yaw
+Gates vary in shape (square frames, rings), size, colour and texture, on a soccer field. A
+pilot flies a spline through the gate centres, pursuing a point ahead on it at a varying speed,
+with a smooth disturbance of its commands; the velocity command of frame t is what takes it to
+frame t+1: body-frame (NED: x forward, y right, z down) linear velocity in m/s and yaw
 rate in rad/s, ``vel = [vx, vy, vz, vyaw]`` at 10 Hz, inside the reference normalisation
 ranges (vx [-1, 7], vy and vz [-3, 3], vyaw [-1, 1]). Written: ``images/<run>/NNNNNN.png``,
 ``poses/<run>.txt`` (TartanAir pose lines, the ground truth) and
@@ -39,7 +40,7 @@ class DroneSpec:
     frames: int = 300
     size: tuple[int, int] = (120, 160)
     seed: int = 0
-    version: int = 1
+    version: int = 2
 
 
 def gate_objects(centre: np.ndarray, heading: float, rng: np.random.Generator) -> list[dict[str, Any]]:
@@ -98,26 +99,55 @@ def course(seed: int, run: int) -> tuple[dict[str, Any], np.ndarray]:
     return {"objects": objects, "lighting": scenes.lighting("day", rng)}, centres
 
 
+# The pilot: a pursuit controller towards a point LOOKAHEAD m ahead on the path through the
+# gates, at a cruise speed that varies along the course, plus a smooth disturbance of each
+# command (an Ornstein-Uhlenbeck process: per-frame decay, step sigma for vx, vy, vz, vyaw). The
+# drone flies exactly the command, so the labels integrate to the poses; the command depends on
+# what the camera sees (where the path and the next gate are) and on the recent motion (the
+# disturbance is smooth, and three frames show it).
+LOOKAHEAD = 3.0  # m
+GAINS = (1.2, 1.2, 1.5)  # lateral (1/s), vertical (1/s), heading (1/s)
+DISTURB_DECAY = 0.9
+DISTURB_SIGMA = (0.25, 0.2, 0.12, 0.06)
+LIMITS = ((0.5, 6.5), (-2.5, 2.5), (-2.5, 2.5), (-0.9, 0.9))  # inside the reference ranges
+
+
 def fly(centres: np.ndarray, frames: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Poses (frames x 7, NED) and velocity commands (frames x 4) of a flight through the gates."""
+    """Poses (frames x 7, NED) and velocity commands (frames x 4) of a flight through the gates:
+    command t, flown for DT from pose t, gives pose t+1 exactly."""
     dense = _catmull_rom(centres, closed=True, samples_per_segment=200)
+    if rng.random() < 0.5:  # either way round the course
+        dense = dense[::-1].copy()
     arc = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))])
-    speed = rng.uniform(3.0, 5.0) * DT  # m per frame
-    s = (rng.uniform(0, arc[-1]) + speed * np.arange(frames + 1)) % arc[-1]
-    pos = np.stack([np.interp(s, arc, dense[:, k]) for k in range(3)], axis=1)
-    ahead = np.stack([np.interp((s + 1.0) % arc[-1], arc, dense[:, k]) for k in range(3)], axis=1)
-    heading = np.unwrap(np.arctan2(ahead[:, 1] - pos[:, 1], ahead[:, 0] - pos[:, 0]))
-    yaw_rate = np.gradient(heading) / DT
-    roll = np.clip(0.15 * yaw_rate, -0.3, 0.3)  # banking into turns
-    pitch = np.full(frames + 1, -0.08)  # nose slightly down in forward flight
-    q = quaternion_from_euler(heading, pitch, roll)
-    poses = np.concatenate([pos, q], axis=1)
-    vel = np.zeros((frames, 4))
-    for t in range(frames):
-        r = rotation_matrix(q[t])
-        vel[t, :3] = r.T @ (pos[t + 1] - pos[t]) / DT
-        vel[t, 3] = (heading[t + 1] - heading[t]) / DT
-    return poses[:frames], vel
+    total = arc[-1]
+    cruise = rng.uniform(2.5, 5.0)
+    waves, phase = int(rng.integers(2, 5)), rng.uniform(0, 2 * math.pi)
+    i = int(rng.integers(len(dense)))
+    pos = dense[i].copy()
+    nxt = dense[(i + 5) % len(dense)]
+    heading = math.atan2(nxt[1] - pos[1], nxt[0] - pos[0])
+    disturb = np.zeros(4)
+    poses, vel = [], []
+    for _ in range(frames):
+        # The nearest path point, searched near the last one (the path may come close to itself).
+        window = (i + np.arange(-40, 200)) % len(dense)
+        i = int(window[np.argmin(((dense[window] - pos) ** 2).sum(1))])
+        s = arc[i]
+        look = dense[int(np.searchsorted(arc, (s + LOOKAHEAD) % total)) % len(dense)]
+        c, sn = math.cos(heading), math.sin(heading)
+        d = look - pos
+        body = np.array([c * d[0] + sn * d[1], -sn * d[0] + c * d[1], d[2]])  # yaw-only body frame
+        speed = cruise * (1 + 0.3 * math.sin(2 * math.pi * waves * s / total + phase))
+        command = np.array([speed, GAINS[0] * body[1], GAINS[1] * body[2], GAINS[2] * math.atan2(body[1], body[0])])
+        disturb = DISTURB_DECAY * disturb + rng.normal(0, DISTURB_SIGMA)
+        command = np.array([np.clip(v, lo, hi) for v, (lo, hi) in zip(command + disturb, LIMITS)])
+        roll = float(np.clip(0.15 * command[3] * command[0], -0.3, 0.3))  # banking into turns
+        q = quaternion_from_euler(np.array(heading), np.array(-0.08), np.array(roll))
+        poses.append([*pos, *q])
+        vel.append(command)
+        pos = pos + rotation_matrix(np.asarray(q)) @ command[:3] * DT
+        heading += command[3] * DT
+    return np.array(poses), np.array(vel)
 
 
 def write_drone(out: Path, spec: DroneSpec, *, num_threads: int = 0, progress: bool = True) -> Path:

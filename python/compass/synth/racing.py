@@ -29,7 +29,12 @@ __all__ = ["MAX_STEER", "RacingSpec", "write_racing"]
 
 MAX_STEER = 0.6  # rad, steering that maps to 0 or 1
 WHEELBASE = 2.5  # m
-LOOKAHEAD = 5.0  # m
+LOOKAHEAD = 4.0  # m
+# The steering perturbation: an Ornstein-Uhlenbeck process (per-frame decay, step sigma in rad),
+# strong enough that the car often leaves its line and the corrective command it needs is
+# written in the image (its heading and offset against the cones).
+PERTURB_DECAY = 0.9
+PERTURB_SIGMA = 0.05
 HALF_WIDTH = 3.2  # m, centre to the border cones; lanes are centred at +-HALF_WIDTH/2
 TRACKS = 9
 CHUNK = 32
@@ -44,7 +49,7 @@ class RacingSpec:
     frames: int = 200
     size: tuple[int, int] = (120, 160)
     seed: int = 0
-    version: int = 1
+    version: int = 2
 
 
 def track(k: int, seed: int) -> tuple[dict[str, Any], np.ndarray]:
@@ -101,7 +106,10 @@ def track(k: int, seed: int) -> tuple[dict[str, Any], np.ndarray]:
 
 
 def drive(centre: np.ndarray, frames: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Drives one lane: camera poses (frames x 7, NED) and normalised steering labels."""
+    """Drives one lane, in either direction round the track: camera poses (frames x 7, NED) and
+    normalised steering labels."""
+    if rng.random() < 0.5:  # clockwise or anticlockwise: left and right turns both occur
+        centre = centre[::-1].copy()
     tang = tangents(centre)
     normal = np.stack([-tang[:, 1], tang[:, 0]], axis=1)
     lane = centre + rng.choice([-1.0, 1.0]) * HALF_WIDTH / 2 * normal
@@ -123,7 +131,7 @@ def drive(centre: np.ndarray, frames: int, rng: np.random.Generator) -> tuple[np
         pursuit = math.atan2(2 * WHEELBASE * math.sin(alpha), LOOKAHEAD)
         # The perturbation (an Ornstein-Uhlenbeck process) is what the car does on top of the
         # controller; the label is the controller's corrective command.
-        noise = 0.85 * noise + rng.normal(0, 0.025)
+        noise = PERTURB_DECAY * noise + rng.normal(0, PERTURB_SIGMA)
         applied = float(np.clip(pursuit + noise, -MAX_STEER, MAX_STEER))
         q = quaternion_from_euler(np.array(yaw), np.array(-0.04), np.array(0.0))
         poses.append([x, y, -1.1, *q])
