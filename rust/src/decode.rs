@@ -228,6 +228,64 @@ pub fn read_into_limited(path: &Path, buf: &mut Vec<u8>, limits: &Limits) -> Res
     Ok(())
 }
 
+/// Reads a `.npy` file's magic, version, header length and header text into `buf` (a header is a
+/// few hundred bytes; more than 1 MiB is refused), and nothing of its data.
+fn read_npy_head(path: &Path, file: &mut fs::File, buf: &mut Vec<u8>) -> Result<()> {
+    use std::io::Read;
+    buf.clear();
+    file.take(12)
+        .read_to_end(buf)
+        .map_err(|e| LoaderError::io(path, e))?;
+    let end = match buf.get(6) {
+        Some(1) if buf.len() >= 10 => u16::from_le_bytes([buf[8], buf[9]]) as u64 + 10,
+        Some(2 | 3) if buf.len() >= 12 => {
+            u32::from_le_bytes([buf[8], buf[9], buf[10], buf[11]]) as u64 + 12
+        }
+        _ => return Ok(()), // too short or no version: parse_npy_header says why
+    };
+    if end > 1 << 20 {
+        return Err(LoaderError::decode(
+            path,
+            format!(".npy header of {end} bytes (at most 1 MiB)"),
+        ));
+    }
+    let have = buf.len() as u64;
+    if end > have {
+        file.take(end - have)
+            .read_to_end(buf)
+            .map_err(|e| LoaderError::io(path, e))?;
+    } else {
+        buf.truncate(end as usize);
+    }
+    Ok(())
+}
+
+/// Reads a `.npy` file: its header, then only the data bytes its shape needs (a file longer
+/// than its header says is not read to the end), within `limits`.
+fn read_npy_into(path: &Path, buf: &mut Vec<u8>, limits: &Limits) -> Result<()> {
+    use std::io::Read;
+    let meta = fs::metadata(path).map_err(|e| LoaderError::io(path, e))?;
+    check_regular(path, &meta, limits)?;
+    let mut file = fs::File::open(path).map_err(|e| LoaderError::io(path, e))?;
+    check_regular(
+        path,
+        &file.metadata().map_err(|e| LoaderError::io(path, e))?,
+        limits,
+    )?;
+    read_npy_head(path, &mut file, buf)?;
+    let header = parse_npy_header(path, buf)?;
+    let need = limits.check_frame(
+        path,
+        ".npy header claims shape",
+        &header.shape,
+        header.dtype.itemsize(),
+    )?;
+    file.take(need as u64)
+        .read_to_end(buf)
+        .map_err(|e| LoaderError::io(path, e))?;
+    Ok(())
+}
+
 fn check_regular(path: &Path, meta: &fs::Metadata, limits: &Limits) -> Result<()> {
     if !meta.is_file() {
         let kind = if meta.is_dir() {
@@ -266,8 +324,18 @@ fn too_large(path: &Path, len: u64, limits: &Limits) -> LoaderError {
 /// As [`decode_file`].
 pub fn decode_file_into<'a>(path: &Path, scratch: &'a mut Scratch) -> Result<FrameRef<'a>> {
     let Scratch { bytes, samples } = scratch;
-    read_into(path, bytes)?;
+    read_file(path, bytes)?;
     decode_slice(path, bytes, samples)
+}
+
+/// Reads what decoding `path` needs: a `.npy` up to the end of the data its header describes,
+/// any other file whole (within the limits).
+fn read_file(path: &Path, buf: &mut Vec<u8>) -> Result<()> {
+    if extension(path) == "npy" {
+        read_npy_into(path, buf, &Limits::get())
+    } else {
+        read_into(path, buf)
+    }
 }
 
 /// Reads and decodes a file, choosing the decoder by its extension (`.png`, `.jpg`/`.jpeg`,
@@ -278,7 +346,7 @@ pub fn decode_file_into<'a>(path: &Path, scratch: &'a mut Scratch) -> Result<Fra
 /// format, `Content` for a `.npy` of an unsupported dtype or layout.
 pub fn decode_file(path: &Path) -> Result<Frame> {
     let mut bytes = Vec::new();
-    read_into(path, &mut bytes)?;
+    read_file(path, &mut bytes)?;
     decode_bytes(path, &bytes)
 }
 
@@ -332,7 +400,7 @@ pub fn probe_size(path: &Path) -> Result<(usize, usize)> {
 /// `NotFound`/`Io` when it cannot be read, `Decode` for a bad header, `Content` for an
 /// unsupported dtype or layout, or a frame over the limits.
 pub fn probe(path: &Path) -> Result<Probe> {
-    use std::io::{BufReader, Read};
+    use std::io::BufReader;
     let limits = Limits::get();
     let meta = fs::metadata(path).map_err(|e| LoaderError::io(path, e))?;
     check_regular(path, &meta, &limits)?;
@@ -362,46 +430,11 @@ pub fn probe(path: &Path) -> Result<Probe> {
             })
         }
         "npy" => {
-            // Magic, version and header length (12 bytes at most), then the header text: read
-            // that much and no more (a header is a few hundred bytes; 1 MiB is plenty).
+            let mut file = file;
             let mut bytes = Vec::new();
-            file.take(12)
-                .read_to_end(&mut bytes)
-                .map_err(|e| LoaderError::io(path, e))?;
-            let end = match bytes.get(6) {
-                Some(1) if bytes.len() >= 10 => {
-                    u16::from_le_bytes([bytes[8], bytes[9]]) as u64 + 10
-                }
-                Some(2 | 3) if bytes.len() >= 12 => {
-                    u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as u64 + 12
-                }
-                _ => 0,
-            };
-            if end > 1 << 20 {
-                return Err(LoaderError::decode(
-                    path,
-                    format!(".npy header of {end} bytes (at most 1 MiB)"),
-                ));
-            }
-            if end > bytes.len() as u64 {
-                bytes.clear();
-                fs::File::open(path)
-                    .and_then(|f| f.take(end).read_to_end(&mut bytes))
-                    .map_err(|e| LoaderError::io(path, e))?;
-            }
+            read_npy_head(path, &mut file, &mut bytes)?;
             let header = parse_npy_header(path, &bytes)?;
-            let (h, w, c) = match header.shape.as_slice() {
-                [h, w] => (*h, *w, 1),
-                [h, w, c] => (*h, *w, *c),
-                other => {
-                    return Err(LoaderError::content(
-                        path,
-                        format!(
-                            "expected a 2-D (H, W) or 3-D (H, W, C) array, got shape {other:?}"
-                        ),
-                    ))
-                }
-            };
+            let (h, w, c) = header.hwc(path)?;
             let need = limits.check_frame(
                 path,
                 ".npy header claims shape",
@@ -574,22 +607,27 @@ struct NpyHeader {
     data_offset: usize,
 }
 
+impl NpyHeader {
+    /// (height, width, channels) of an `(H, W)` or `(H, W, C)` array.
+    fn hwc(&self, path: &Path) -> Result<(usize, usize, usize)> {
+        match self.shape.as_slice() {
+            [h, w] => Ok((*h, *w, 1)),
+            [h, w, c] => Ok((*h, *w, *c)),
+            other => Err(LoaderError::content(
+                path,
+                format!("expected a 2-D (H, W) or 3-D (H, W, C) array, got shape {other:?}"),
+            )),
+        }
+    }
+}
+
 /// Decodes a `.npy` array of shape `(H, W)` or `(H, W, C)`: float32 and float16 become `F32`,
 /// uint8 `U8`, uint16 `U16`. Big-endian, Fortran-ordered, object and other dtypes are refused.
 /// float32, uint16 and uint8 data is borrowed in place when aligned (numpy pads its headers to
 /// 64 bytes).
 fn decode_npy<'a>(path: &Path, bytes: &'a [u8], out: &'a mut Samples) -> Result<FrameRef<'a>> {
     let header = parse_npy_header(path, bytes)?;
-    let (height, width, channels) = match header.shape.as_slice() {
-        [h, w] => (*h, *w, 1),
-        [h, w, c] => (*h, *w, *c),
-        other => {
-            return Err(LoaderError::content(
-                path,
-                format!("expected a 2-D (H, W) or 3-D (H, W, C) array, got shape {other:?}"),
-            ))
-        }
-    };
+    let (height, width, channels) = header.hwc(path)?;
     // Checked: a header may claim a shape whose product overflows.
     let need = Limits::get().check_frame(
         path,
@@ -1013,5 +1051,28 @@ mod tests {
         assert!(probe(&npy).unwrap_err().to_string().contains("truncated"));
         fs::write(dir.path().join("big.png"), lying_png(100_000, 100_000)).unwrap();
         assert!(probe(&dir.path().join("big.png")).is_err());
+    }
+
+    #[test]
+    fn an_npy_is_read_only_as_far_as_its_header_says() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("long.npy");
+        let mut bytes = encode_npy(&[2, 2], "<f4", &f32_bytes(&[1.0, 2.0, 3.0, 4.0]));
+        let header_and_data = bytes.len();
+        bytes.extend(std::iter::repeat_n(7u8, 4096)); // trailing bytes no decoder needs
+        fs::write(&path, &bytes).unwrap();
+        let mut buf = Vec::new();
+        read_npy_into(&path, &mut buf, &Limits::default()).unwrap();
+        assert_eq!(buf.len(), header_and_data);
+        assert_eq!(
+            decode_file(&path).unwrap().pixels,
+            Pixels::F32(vec![1.0, 2.0, 3.0, 4.0])
+        );
+        // Truncated data is still an error naming the file.
+        fs::write(&path, &bytes[..header_and_data - 4]).unwrap();
+        assert!(decode_file(&path)
+            .unwrap_err()
+            .to_string()
+            .contains("long.npy"));
     }
 }
