@@ -86,3 +86,18 @@ def test_images_inside_a_zip(tmp_path: Path) -> None:
     assert rgb.shape == (8, 8, 3) and rgb[0, 0, 0] == 200
     with pytest.raises(FileNotFoundError, match="missing.png"):
         read_image(tmp_path, "set.zip@frames/missing.png")
+
+
+def test_a_fine_tuned_checkpoint_is_reused_and_exported(tmp_path: Path) -> None:
+    data = write_racing(tmp_path / "racing", RacingSpec(tracks=3, runs=1, frames=12, size=(32, 32)), progress=False)
+    first = tmp_path / "first"
+    assert main(["racing", "--data", str(data), "--out", str(first), "--epochs", "1", *FAST]) == 0
+    tuned = first / "checkpoints/step_0000001.safetensors"
+    # As the starting point of another fine-tuning ...
+    again = tmp_path / "again"
+    assert main(["racing", "--data", str(data), "--out", str(again), "--epochs", "1", "--checkpoint", str(tuned), *FAST]) == 0
+    # ... and exported (the README's command), with a clear error for the wrong modality.
+    onnx = tmp_path / "rgb.onnx"
+    assert main(["export", str(tuned), "--out", str(onnx), "--size", "32x32", "--frames", "2"]) == 0
+    assert onnx.is_file() and onnx.stat().st_size > 0
+    assert main(["export", str(tuned), "--out", str(tmp_path / "flow.onnx"), "--modality", "flow"]) == 2

@@ -72,20 +72,27 @@ class RegressionModel(nn.Module):
 
 
 def load_encoder(path: str | None, modality: str, width: float) -> tuple[nn.Module, float]:
-    """An encoder with the weights of `path` (our checkpoint, whose sidecar gives the width, or a
-    reference ``.pth.tar``), or a random one; returns it and its width."""
+    """An encoder with the weights of `path` (a pretraining checkpoint, a fine-tuned one, both
+    with a sidecar that gives the width, or a reference ``.pth.tar``), or a random one; returns it
+    and its width."""
     if path is None:
         return create_encoder("resnet18_2d3d", modality, width=width), width
     p = Path(path)
+    prefix = f"encoders.{modality}."
     if p.suffix == ".safetensors":
         sidecar = p.with_suffix(".json")
         if sidecar.is_file():
-            width = float(json.loads(sidecar.read_text())["config"].get("width", width))
+            meta = json.loads(sidecar.read_text())
+            width = float(meta.get("width", meta.get("config", {}).get("width", width)))
+            if "task" in meta:  # a fine-tuned model: one encoder (and a head)
+                prefix = "encoder."
+                held = meta.get("modality", modality)
+                if held != modality:
+                    raise ValueError(f"{p}: a fine-tuned {meta['task']} model holds a {held} encoder, not {modality}")
         state = ckpt.load_weights(p)
     else:
         state = ckpt.import_reference(p)
         width = 1.0
-    prefix = f"encoders.{modality}."
     sub = {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
     if not sub:
         raise ValueError(f"{p}: no {modality} encoder in the checkpoint")
@@ -174,7 +181,7 @@ def run(
         row = {"epoch": epoch, f"train_{cfg.loss}": total / max(count, 1), **result, **baseline}
         rows.append(row)
         write_csv_atomic(out / "metrics.csv", rows, list(row))
-        ckpt.save_checkpoint(folder, epoch, model, {"config": asdict(cfg), "task": cfg.task},
+        ckpt.save_checkpoint(folder, epoch, model, {"config": asdict(cfg), "task": cfg.task, "modality": "rgb", "width": width},
                              {"optimizer": optimizer.state_dict(), "step": epoch, "torch_rng": torch.get_rng_state()})
         log(f"epoch {epoch}: " + ", ".join(f"{k} {v:.4f}" for k, v in row.items() if k != "epoch" and k not in baseline))
     if not rows:

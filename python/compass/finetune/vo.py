@@ -149,11 +149,11 @@ def _bar(total: int, initial: int, enabled: bool) -> Any:
 
 
 def _save(folder: Path, step: int, model: nn.Module, optimizer: torch.optim.Optimizer, loader: Any, cfg: "VOConfig",
-          rows: list[dict[str, float]], out: Path) -> None:
+          rows: list[dict[str, float]], out: Path, width: float) -> None:
     """Metrics, training state and weights of `step`, each written atomically."""
     write_csv_atomic(out / "metrics.csv", rows, ["step", "loss"])
     state = {"optimizer": optimizer.state_dict(), "step": step, "torch_rng": torch.get_rng_state(), "loader": loader.state_dict()}
-    ckpt.save_checkpoint(folder, step, model, {"config": asdict(cfg), "task": "vo"}, state)
+    ckpt.save_checkpoint(folder, step, model, {"config": asdict(cfg), "task": "vo", "modality": "flow", "width": width}, state)
 
 
 def run_vo(cfg: VOConfig, out: Path, log: Any = print, resume: bool = True, progress: bool = False) -> dict[str, Any]:
@@ -205,12 +205,12 @@ def run_vo(cfg: VOConfig, out: Path, log: Any = print, resume: bool = True, prog
                 bar.set_postfix(loss=f"{rows[-1]['loss']:.3f}")
                 bar.update(1)
             if cfg.save_every and step % cfg.save_every == 0 and step < cfg.steps:
-                _save(folder, step, model, optimizer, loader, cfg, rows, out)
+                _save(folder, step, model, optimizer, loader, cfg, rows, out, width)
             if step >= cfg.steps:
                 break
     if bar is not None:
         bar.close()
-    _save(folder, step, model, optimizer, loader, cfg, rows, out)
+    _save(folder, step, model, optimizer, loader, cfg, rows, out, width)
     results: dict[str, Any] = {
         "checkpoint": cfg.checkpoint or "scratch (random initialisation)",
         "weights": str(folder / f"step_{step:07d}.safetensors"),
