@@ -4,9 +4,11 @@ Writes (or reuses) a TartanAir-format set of 640x480 frames (RGB PNG, float32 de
 .npy), then measures, interleaved over ``--rounds`` rounds, clips/s for clips of 8 time steps x
 {RGB, depth, flow} resized to 128x128 in batches of 8:
 
-- ``compass._loader`` with 1 and 2 threads;
+- ``compass._loader`` with each thread count of ``--threads`` (default 1 and 2; up to the
+  machine's cores, e.g. ``--threads 1,2,4,8,16``: the scaling line shows clips/s per count);
 - ``torch.utils.data.DataLoader`` over a plain ``Dataset`` that reads with ``cv2.imread`` and
-  ``np.load`` and resizes with ``cv2.resize``, with num_workers 0, 1 and 2 (the best is the peer).
+  ``np.load`` and resizes with ``cv2.resize``, with num_workers 0, 1, 2 and the largest thread
+  count (the best is the peer).
 
 Also: time to first batch, the hand-over time of a ready batch, peak memory above the
 post-import baseline (each in a fresh process), CPU seconds per clip, and the rate of an epoch
@@ -263,6 +265,9 @@ def main() -> None:
     parser.add_argument("--batches", type=int, default=5, help="batches timed per configuration and round")
     parser.add_argument("--data", type=Path, default=Path("bench-data/loader_vs_torch"), help="where the set is written (reused if complete)")
     parser.add_argument("--json", type=Path, default=None, help="also write all figures to this JSON file")
+    parser.add_argument("--threads", default="1,2",
+                        help="loader thread counts to time, comma-separated, e.g. 1,2,4,8,16 (each at most the machine's "
+                        "cores); the largest is compared with the DataLoader, and each with its count times the 1-thread rate")
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--child-batches", type=int, default=4, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -279,13 +284,22 @@ def main() -> None:
     ds = _loader.Dataset(root)
     print(f"index: {len(ds)} trajectories, {ds.num_frames} frames in {ds.index_seconds * 1e3:.2f} ms")
 
-    configs: dict[str, Callable[[], Any]] = {
-        "compass 1 thread": lambda: make_rust(root, 1),
-        "compass 2 threads": lambda: make_rust(root, 2),
-        "DataLoader workers=0": lambda: make_dataloader(root, 0),
-        "DataLoader workers=1": lambda: make_dataloader(root, 1),
-        "DataLoader workers=2": lambda: make_dataloader(root, 2),
-    }
+    try:
+        counts = sorted({int(t) for t in args.threads.split(",") if t.strip()} | {1})
+    except ValueError:
+        parser.error(f"--threads must be comma-separated integers, got {args.threads!r}")
+    cores = os.cpu_count() or 1
+    if counts[0] < 1 or counts[-1] > cores:
+        parser.error(f"--threads must be between 1 and the machine's {cores} cores, got {args.threads!r}")
+
+    def name(n: int) -> str:
+        return f"compass {n} thread{'s' if n > 1 else ''}"
+
+    top = name(counts[-1])
+    configs: dict[str, Callable[[], Any]] = {name(n): (lambda n=n: make_rust(root, n)) for n in counts}  # type: ignore[misc]
+    # DataLoader peers: no worker, 1, 2, and as many workers as the most loader threads.
+    for w in sorted({0, 1, min(2, cores), counts[-1]}):
+        configs[f"DataLoader workers={w}"] = lambda w=w: make_dataloader(root, w)  # type: ignore[misc]
     rates: dict[str, list[float]] = {name: [] for name in configs}
     cpus: dict[str, list[float]] = {name: [] for name in configs}
     for r in range(args.rounds):
@@ -303,7 +317,7 @@ def main() -> None:
         print(f"round {r + 1}/{args.rounds}: " + ", ".join(f"{n} {rates[n][-1]:.1f}" for n in configs), flush=True)
 
     # Cached epochs: warm the cache with one epoch, then time epochs served from it.
-    cached = make_rust(root, 2, cache_bytes=4 << 30)
+    cached = make_rust(root, counts[-1], cache_bytes=4 << 30)
     list(cached)
     cached_rates = []
     for _ in range(max(args.rounds, 3)):
@@ -313,9 +327,9 @@ def main() -> None:
     stats = cached.stats()
     del cached
 
-    mem_rust = measure_in_child("rust2", root, args.batches)
+    mem_rust = measure_in_child(f"rust{min(counts[-1], 2)}", root, args.batches)
     best_dl = max((n for n in configs if n.startswith("DataLoader")), key=lambda n: statistics.median(rates[n]))
-    mem_dl = measure_in_child(f"dataloader{best_dl[-1]}", root, args.batches)
+    mem_dl = measure_in_child(f"dataloader{min(int(best_dl.split('=')[1]), 2)}", root, args.batches)
 
     med = {n: statistics.median(v) for n, v in rates.items()}
     print()
@@ -323,26 +337,28 @@ def main() -> None:
     for n in configs:
         print(f"{n:<24} {med[n]:>17.1f} {min(rates[n]):>7.1f} {max(rates[n]):>7.1f} {statistics.median(cpus[n]):>11.4f}")
     cached_rate = statistics.median(cached_rates)
-    print(f"{'compass 2 threads cached':<24} {cached_rate:>17.1f} {min(cached_rates):>7.1f} {max(cached_rates):>7.1f}"
+    print(f"{top + ' cached':<24} {cached_rate:>17.1f} {min(cached_rates):>7.1f} {max(cached_rates):>7.1f}"
           f"   (cache {stats['cache_bytes'] / 2**20:.0f} MB, {stats['cache_hits']} hits)")
-    ratio = med["compass 2 threads"] / med[best_dl]
-    efficiency = med["compass 2 threads"] / (2 * med["compass 1 thread"])
+    ratio = med[top] / med[best_dl]
+    efficiency = med[top] / (counts[-1] * med[name(1)])
     bound = (2 + 2) * mem_rust["batch_mb"] + 64
     print()
-    print(f"best DataLoader: {best_dl}; compass 2 threads / best = {ratio:.2f}x")
-    print(f"parallel efficiency (2 threads / twice 1 thread) = {efficiency:.2f}")
+    print("scaling: " + ", ".join(f"{n} thread(s) {med[name(n)]:.1f} clips/s (efficiency {med[name(n)] / (n * med[name(1)]):.2f})"
+                                  for n in counts))
+    print(f"best DataLoader: {best_dl}; {top} / best = {ratio:.2f}x")
+    print(f"parallel efficiency ({counts[-1]} threads / {counts[-1]} x 1 thread) = {efficiency:.2f}")
     print(f"first batch: compass {mem_rust['first_batch_s']:.3f} s, {best_dl} {mem_dl['first_batch_s']:.3f} s")
     print(f"hand-over of a ready batch: {mem_rust['handoff_ms']:.3f} ms")
     print(f"peak memory above baseline: compass {mem_rust['peak_extra_mb']:.0f} MB (bound {bound:.0f} MB for prefetch 2, "
           f"batch {mem_rust['batch_mb']:.1f} MB), {best_dl} {mem_dl['peak_extra_mb']:.0f} MB")
-    print(f"cached epoch: {cached_rate / med['compass 2 threads']:.1f}x the uncached 2-thread rate")
+    print(f"cached epoch: {cached_rate / med[top]:.1f}x the uncached {counts[-1]}-thread rate")
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}")
     result = {
         "ratio_vs_best_dataloader": ratio,
         "parallel_efficiency": efficiency,
         "peak_extra_mb": mem_rust["peak_extra_mb"],
         "first_batch_s": mem_rust["first_batch_s"],
-        "cached_speedup": cached_rate / med["compass 2 threads"],
+        "cached_speedup": cached_rate / med[top],
     }
     if args.json:
         args.json.write_text(json.dumps({"median_clips_per_s": med, "rates": rates, "memory": [mem_rust, mem_dl], **result}, indent=2))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import math
 import os
 import re
 import subprocess
@@ -145,6 +146,21 @@ def test_a_checkpoint_of_the_first_release_rebuilds_its_graph(tmp_path: Path) ->
     with pytest.raises(FileNotFoundError, match="sidecar"):
         path.with_suffix(".json").unlink()
         load_graph(path)
+
+
+def test_bf16_autocast_and_compile_on_the_cpu(tartanair: Path, tmp_path: Path) -> None:
+    # aot_eager: dynamo and AOT autograd trace the graph as inductor would, without the minutes of
+    # C++ code generation a CPU's first inductor step takes (benches/RESULTS.md).
+    out = tmp_path / "fast"
+    args = ["--data", str(tartanair), "--out", str(out), "--max-steps", "2", "--device", "cpu", "--amp-cpu", "--compile",
+            "--compile-backend", "aot_eager", *TINY]
+    assert main(args) == 0
+    got = losses(out)
+    assert sorted(got) == [1, 2] and all(math.isfinite(v) for v in got.values())
+    import json
+
+    recorded = json.loads((out / "config.json").read_text())
+    assert recorded["amp_cpu"] and recorded["compile"] and recorded["compile_backend"] == "aot_eager"
 
 
 def test_help_explains_every_flag(capsys: pytest.CaptureFixture[str]) -> None:

@@ -56,8 +56,10 @@ class PretrainConfig:
     optim: OptimConfig = field(default_factory=OptimConfig)
     seed: int = 0
     device: str = "auto"
-    amp: bool = True
+    amp: bool = True  # bfloat16 autocast on CUDA
+    amp_cpu: bool = False  # ... and on the CPU too
     compile: bool = False
+    compile_backend: str = "inductor"  # torch.compile's backend ("aot_eager": traced, not code-generated)
     save_every: int = 0  # steps between checkpoints; 0: at the end of every epoch
 
     def to_json(self) -> str:

@@ -178,7 +178,9 @@ def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool =
             depth_max=d.depth_max, depth_scale=d.depth_scale, flow_scale=d.flow_scale, on_error=d.on_error,
         ),
     )
-    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
+    # The fused Adam updates every parameter in one kernel: on the CPU-sized default it takes
+    # 6-7 ms a step instead of 27-35 (about 7 % of the step; benches/RESULTS.md).
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay, fused=True)
     step = 0
     schedule = {"steps_per_epoch": len(loader), "world_size": world, "batch_size": cfg.data.batch_size}
     state = resume_run(folder, resume, model, optimizer, loader, graph_cfg, schedule, log=print if main_rank else (lambda _: None))
@@ -194,7 +196,7 @@ def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool =
     if distributed:
         net = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
     if cfg.compile:
-        net = torch.compile(net)  # type: ignore[assignment]
+        net = torch.compile(net, backend=cfg.compile_backend)  # type: ignore[assignment]
     steps_per_epoch = len(loader)
     total = cfg.optim.epochs * steps_per_epoch
     if cfg.optim.max_steps is not None:
@@ -213,7 +215,7 @@ def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool =
         from tqdm import tqdm
 
         bar = tqdm(total=total, initial=step, desc="pretrain", unit="step", file=sys.stderr)
-    amp = cfg.amp and device.type == "cuda"
+    amp = cfg.amp and (device.type == "cuda" or cfg.amp_cpu)
     last_path: Path | None = None
 
     def save() -> Path | None:
@@ -328,7 +330,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=nonneg_int, default=None, help="seed of initialisation, sampling and augmentation")
     p.add_argument("--device", default=None, choices=["auto", "cpu", "cuda"], help="auto picks CUDA when available")
     p.add_argument("--no-amp", action="store_true", help="disable bfloat16 mixed precision on CUDA")
+    p.add_argument("--amp-cpu", action="store_true",
+                   help="bfloat16 autocast on the CPU as well (CPUs with AVX-512 BF16 or AMX run it faster; others slower)")
     p.add_argument("--compile", action="store_true", help="torch.compile the model (slow first step, faster after)")
+    p.add_argument("--compile-backend", default=None, choices=["inductor", "aot_eager", "eager"],
+                   help="torch.compile's backend: inductor (generated kernels; a CPU's first step takes minutes) or "
+                   "aot_eager (traced only: checks the graph compiles, quickly)")
     p.add_argument("--save-every", type=nonneg_int, default=None, help="steps between checkpoints (default: every epoch)")
     p.add_argument("--resume", default="auto", help="auto (the latest checkpoint in --out, if any), none, or a step number")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -386,6 +393,10 @@ def main(argv: list[str] | None = None) -> int:
         top["amp"] = False
     if args.compile:
         top["compile"] = True
+    if args.compile_backend is not None:
+        top["compile_backend"] = args.compile_backend
+    if args.amp_cpu:
+        top["amp_cpu"] = True
     cfg = replace(cfg, data=replace(cfg.data, **data), optim=replace(cfg.optim, **optim), **top)
     try:
         train(cfg, args.out, resume=args.resume, progress=not args.quiet)
