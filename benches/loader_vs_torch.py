@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import os
 import platform
 import resource
@@ -63,6 +64,8 @@ def write_dataset(root: Path, frames: int) -> Path:
     marker = root / f".complete-{frames}"
     if marker.exists():
         return root
+    if root.exists():  # another --frames (or an interrupted write): start again, not on top of it
+        shutil.rmtree(root)
     per_traj = frames // 2
     for t in range(2):
         d = root / "bench" / "Easy" / f"P{t:03d}"
@@ -292,11 +295,11 @@ def main() -> None:
     if counts[0] < 1 or counts[-1] > cores:
         parser.error(f"--threads must be between 1 and the machine's {cores} cores, got {args.threads!r}")
 
-    def name(n: int) -> str:
+    def label(n: int) -> str:
         return f"compass {n} thread{'s' if n > 1 else ''}"
 
-    top = name(counts[-1])
-    configs: dict[str, Callable[[], Any]] = {name(n): (lambda n=n: make_rust(root, n)) for n in counts}  # type: ignore[misc]
+    top = label(counts[-1])
+    configs: dict[str, Callable[[], Any]] = {label(n): (lambda n=n: make_rust(root, n)) for n in counts}  # type: ignore[misc]
     # DataLoader peers: no worker, 1, 2, and as many workers as the most loader threads.
     for w in sorted({0, 1, min(2, cores), counts[-1]}):
         configs[f"DataLoader workers={w}"] = lambda w=w: make_dataloader(root, w)  # type: ignore[misc]
@@ -340,10 +343,10 @@ def main() -> None:
     print(f"{top + ' cached':<24} {cached_rate:>17.1f} {min(cached_rates):>7.1f} {max(cached_rates):>7.1f}"
           f"   (cache {stats['cache_bytes'] / 2**20:.0f} MB, {stats['cache_hits']} hits)")
     ratio = med[top] / med[best_dl]
-    efficiency = med[top] / (counts[-1] * med[name(1)])
+    efficiency = med[top] / (counts[-1] * med[label(1)])
     bound = (2 + 2) * mem_rust["batch_mb"] + 64
     print()
-    print("scaling: " + ", ".join(f"{n} thread(s) {med[name(n)]:.1f} clips/s (efficiency {med[name(n)] / (n * med[name(1)]):.2f})"
+    print("scaling: " + ", ".join(f"{n} thread(s) {med[label(n)]:.1f} clips/s (efficiency {med[label(n)] / (n * med[label(1)]):.2f})"
                                   for n in counts))
     print(f"best DataLoader: {best_dl}; {top} / best = {ratio:.2f}x")
     print(f"parallel efficiency ({counts[-1]} threads / {counts[-1]} x 1 thread) = {efficiency:.2f}")

@@ -250,6 +250,8 @@ def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool =
             clips = batch["rgb"].shape[0] * world if "rgb" in batch else 0
             row = {"step": step, "epoch": loader.epoch, **{k: round(float(v.detach()), 6) for k, v in losses.items()},
                    "clips_per_s": round(clips / max(t1 - t_wait, 1e-9), 2), "wait_share": round(waited / max(t1 - t_wait, 1e-9), 4)}
+            if device.type == "cuda":  # the most GPU memory the run has held so far
+                row["gpu_mem_gib"] = round(torch.cuda.max_memory_allocated() / 2**30, 3)
             if main_rank:
                 new = not metrics_path.exists()
                 with metrics_path.open("a", newline="") as f:

@@ -1,0 +1,36 @@
+#!/usr/bin/env bash
+# The training step on a GPU, as one script a person with a CUDA machine runs:
+#   benches/gpu_check.sh          # the paper-sized configuration on CUDA (a few minutes on one H100)
+#   benches/gpu_check.sh --cpu    # the same steps, tiny and on the CPU (checks the script itself)
+# It pretrains `--preset-config paper` (128x128, full-width encoders, batch 16) for STEPS steps in
+# bfloat16, without and with torch.compile, prints clips/s of the step, the share of time spent
+# waiting for the loader and the peak GPU memory of each (benches/gpu_summary.py), then times
+# the loader alone at 1..16 threads (benches/loader_vs_torch.py --threads) to show how many
+# threads keep that step fed. Record what it prints in benches/RESULTS.md with the machine.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PY:-.venv/bin/python}
+OUT=${OUT:-runs/gpu_check}
+if [ "${1:-}" = "--cpu" ]; then
+  device=cpu steps=${STEPS:-4} threads=2 thread_list=1,2
+  shape=(--size 32x32 --width 0.125 --batch-size 2 --blocks 3 --amp-cpu)
+  compile=(--compile --compile-backend aot_eager)
+  bench=(--rounds 1 --batches 2)
+else
+  "$PY" -c "import torch, sys; sys.exit(0 if torch.cuda.is_available() else 'no CUDA device: run with --cpu to check the script')"
+  device=cuda steps=${STEPS:-300} threads=${THREADS:-16}
+  thread_list=$("$PY" -c "import os; n = os.cpu_count() or 1; print(','.join(str(t) for t in (1, 2, 4, 8, 16) if t <= n))")
+  shape=()
+  compile=(--compile)
+  bench=(--rounds 3)
+fi
+rm -rf "$OUT"
+common=(--preset-config paper --device "$device" --max-steps "$steps" --threads "$threads" --save-every 0 --quiet)
+echo "== pretrain, bf16, eager ($steps steps on $device)"
+"$PY" -m compass.pretrain "${common[@]}" "${shape[@]}" --out "$OUT/bf16"
+echo "== pretrain, bf16, torch.compile"
+"$PY" -m compass.pretrain "${common[@]}" "${shape[@]}" "${compile[@]}" --out "$OUT/bf16_compile"
+echo "== summary"
+"$PY" benches/gpu_summary.py "$OUT/bf16" "$OUT/bf16_compile"
+echo "== the loader alone at threads $thread_list"
+"$PY" benches/loader_vs_torch.py --threads "$thread_list" "${bench[@]}" | grep -E "^(scaling|best DataLoader|RESULT|compass)"
