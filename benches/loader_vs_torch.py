@@ -23,10 +23,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import os
 import platform
 import resource
+import shutil
 import statistics
 import subprocess
 import sys
