@@ -207,13 +207,7 @@ pub fn read_into(path: &Path, buf: &mut Vec<u8>) -> Result<()> {
 /// limit.
 pub fn read_into_limited(path: &Path, buf: &mut Vec<u8>, limits: &Limits) -> Result<()> {
     use std::io::Read;
-    // stat (following links) before open: opening a FIFO for reading blocks until a writer comes.
-    let meta = fs::metadata(path).map_err(|e| LoaderError::io(path, e))?;
-    check_regular(path, &meta, limits)?;
-    let file = fs::File::open(path).map_err(|e| LoaderError::io(path, e))?;
-    // And again on the open file, in case the path changed in between.
-    let meta = file.metadata().map_err(|e| LoaderError::io(path, e))?;
-    check_regular(path, &meta, limits)?;
+    let (file, meta) = open_regular(path, limits)?;
     let len = usize::try_from(meta.len()).unwrap_or(usize::MAX);
     buf.clear();
     buf.reserve(len.saturating_add(1));
@@ -226,6 +220,40 @@ pub fn read_into_limited(path: &Path, buf: &mut Vec<u8>, limits: &Limits) -> Res
         return Err(too_large(path, read as u64, limits));
     }
     Ok(())
+}
+
+/// Opens `path` if it is a regular file within the file-size limit: checked before opening
+/// (following links; opening a FIFO for reading blocks until a writer comes) and again on the
+/// open file, in case the path changed in between.
+fn open_regular(path: &Path, limits: &Limits) -> Result<(fs::File, fs::Metadata)> {
+    check_regular(
+        path,
+        &fs::metadata(path).map_err(|e| LoaderError::io(path, e))?,
+        limits,
+    )?;
+    let file = fs::File::open(path).map_err(|e| LoaderError::io(path, e))?;
+    let meta = file.metadata().map_err(|e| LoaderError::io(path, e))?;
+    check_regular(path, &meta, limits)?;
+    Ok((file, meta))
+}
+
+/// Reads the header of the open `.npy` `file` into `buf`, parses it and checks its frame against
+/// `limits`; returns the header and the data bytes its shape needs.
+fn npy_header_and_size(
+    path: &Path,
+    file: &mut fs::File,
+    buf: &mut Vec<u8>,
+    limits: &Limits,
+) -> Result<(NpyHeader, usize)> {
+    read_npy_head(path, file, buf)?;
+    let header = parse_npy_header(path, buf)?;
+    let need = limits.check_frame(
+        path,
+        ".npy header claims shape",
+        &header.shape,
+        header.dtype.itemsize(),
+    )?;
+    Ok((header, need))
 }
 
 /// Reads a `.npy` file's magic, version, header length and header text into `buf` (a header is a
@@ -264,22 +292,8 @@ fn read_npy_head(path: &Path, file: &mut fs::File, buf: &mut Vec<u8>) -> Result<
 /// than its header says is not read to the end), within `limits`.
 fn read_npy_into(path: &Path, buf: &mut Vec<u8>, limits: &Limits) -> Result<()> {
     use std::io::Read;
-    let meta = fs::metadata(path).map_err(|e| LoaderError::io(path, e))?;
-    check_regular(path, &meta, limits)?;
-    let mut file = fs::File::open(path).map_err(|e| LoaderError::io(path, e))?;
-    check_regular(
-        path,
-        &file.metadata().map_err(|e| LoaderError::io(path, e))?,
-        limits,
-    )?;
-    read_npy_head(path, &mut file, buf)?;
-    let header = parse_npy_header(path, buf)?;
-    let need = limits.check_frame(
-        path,
-        ".npy header claims shape",
-        &header.shape,
-        header.dtype.itemsize(),
-    )?;
+    let (mut file, _) = open_regular(path, limits)?;
+    let (_, need) = npy_header_and_size(path, &mut file, buf, limits)?;
     file.take(need as u64)
         .read_to_end(buf)
         .map_err(|e| LoaderError::io(path, e))?;
@@ -402,9 +416,7 @@ pub fn probe_size(path: &Path) -> Result<(usize, usize)> {
 pub fn probe(path: &Path) -> Result<Probe> {
     use std::io::BufReader;
     let limits = Limits::get();
-    let meta = fs::metadata(path).map_err(|e| LoaderError::io(path, e))?;
-    check_regular(path, &meta, &limits)?;
-    let file = fs::File::open(path).map_err(|e| LoaderError::io(path, e))?;
+    let (file, meta) = open_regular(path, &limits)?;
     match extension(path).as_str() {
         "png" => {
             let mut decoder = png::Decoder::new(BufReader::new(file));
@@ -432,15 +444,8 @@ pub fn probe(path: &Path) -> Result<Probe> {
         "npy" => {
             let mut file = file;
             let mut bytes = Vec::new();
-            read_npy_head(path, &mut file, &mut bytes)?;
-            let header = parse_npy_header(path, &bytes)?;
+            let (header, need) = npy_header_and_size(path, &mut file, &mut bytes, &limits)?;
             let (h, w, c) = header.hwc(path)?;
-            let need = limits.check_frame(
-                path,
-                ".npy header claims shape",
-                &header.shape,
-                header.dtype.itemsize(),
-            )?;
             let have = meta.len().saturating_sub(header.data_offset as u64);
             if have < need as u64 {
                 return Err(LoaderError::decode(
