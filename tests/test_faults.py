@@ -67,6 +67,14 @@ def test_a_kill_between_checkpoints_leaves_metrics_without_duplicates(tartanair:
     assert metrics(out) == metrics(reference_run)
 
 
+def test_a_kill_before_the_first_checkpoint_leaves_no_stale_rows(tartanair: Path, reference_run: Path, tmp_path: Path) -> None:
+    out = tmp_path / "early"
+    shutil.copytree(reference_run, out)
+    shutil.rmtree(out / "checkpoints")  # killed after logging, before any checkpoint
+    assert main(["--data", str(tartanair), "--out", str(out), "--max-steps", "6", "--save-every", "2", *TINY]) == 0
+    assert metrics(out) == metrics(reference_run)
+
+
 def test_a_resume_that_changes_the_schedule_is_refused(
         tartanair: Path, reference_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "other"

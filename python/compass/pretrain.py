@@ -188,9 +188,10 @@ def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool =
         step = int(state["step"])
         if main_rank:
             print(f"resumed from step {step} ({folder})")
-            # Steps logged after that checkpoint are trained (and logged) again.
-            ckpt.cut_csv(out / "metrics.csv", "step", step)
     if main_rank:  # only once the run is known to start (a refused resume leaves the folder as it was)
+        # Steps logged after the checkpoint it starts from (all, for a run from step 0) are
+        # trained, and logged, again.
+        ckpt.cut_csv(out / "metrics.csv", "step", step)
         cfg.save(out / "config.json", graph=asdict(graph_cfg))
     net: torch.nn.Module = model
     if distributed:
