@@ -35,7 +35,7 @@ def reference_run(tartanair: Path, tmp_path_factory: pytest.TempPathFactory) -> 
     return out
 
 
-@pytest.mark.parametrize("damage", ["empty weights", "truncated state"])
+@pytest.mark.parametrize("damage", ["empty weights", "truncated state", "broken sidecar"])
 def test_resume_skips_a_damaged_newest_checkpoint_and_metrics_stay_single(
         tartanair: Path, reference_run: Path, tmp_path: Path, damage: str, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "run"
@@ -44,10 +44,13 @@ def test_resume_skips_a_damaged_newest_checkpoint_and_metrics_stay_single(
     if damage == "empty weights":
         (folder / "step_0000006.safetensors").write_bytes(b"")
         bad = "step_0000006.safetensors"
-    else:
+    elif damage == "truncated state":
         state = folder / "step_0000006.state.pt"
         state.write_bytes(state.read_bytes()[:100])
         bad = "step_0000006.state.pt"
+    else:
+        (folder / "step_0000006.json").write_text('{"config": ')
+        bad = "step_0000006.json"
     capsys.readouterr()
     assert main(["--data", str(tartanair), "--out", str(out), "--max-steps", "6", "--save-every", "2", *TINY]) == 0
     printed = capsys.readouterr().out

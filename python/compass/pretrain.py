@@ -94,7 +94,11 @@ def check_resumable(folder: Path, step: int, graph: GraphConfig) -> None:
         ValueError: The graphs differ; the message names each differing setting.
     """
     sidecar = folder / f"step_{step:07d}.json"
-    trained = config_from_sidecar(json.loads(sidecar.read_text()))
+    try:
+        recorded = json.loads(sidecar.read_text())
+    except (OSError, ValueError) as e:  # a damaged sidecar: --resume auto skips this checkpoint
+        raise ckpt.CheckpointError(f"{sidecar}: cannot read the sidecar: {e}") from e
+    trained = config_from_sidecar(recorded)
     if trained != graph:
         diff = [f"{k}: {getattr(trained, k)!r} in the checkpoint, {getattr(graph, k)!r} now"
                 for k in asdict(graph) if getattr(trained, k) != getattr(graph, k)]
