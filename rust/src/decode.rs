@@ -424,16 +424,7 @@ pub fn probe(path: &Path) -> Result<Probe> {
             let reader = decoder
                 .read_info()
                 .map_err(|e| LoaderError::decode(path, format!("PNG header: {e}")))?;
-            let (w, h) = reader.info().size();
-            let (color, depth) = reader.output_color_type();
-            let sixteen = depth == png::BitDepth::Sixteen;
-            let (h, w, c) = (h as usize, w as usize, color.samples());
-            limits.check_frame(
-                path,
-                "PNG header claims",
-                &[h, w, c],
-                if sixteen { 2 } else { 1 },
-            )?;
+            let (h, w, c, sixteen) = png_frame(path, &reader, &limits)?;
             Ok(Probe {
                 height: h,
                 width: w,
@@ -480,6 +471,26 @@ pub fn probe(path: &Path) -> Result<Probe> {
     }
 }
 
+/// (height, width, channels, 16-bit) of the frame a PNG reader (with `EXPAND`) will output,
+/// checked against `limits` before any pixel buffer is allocated.
+fn png_frame<R: std::io::BufRead + std::io::Seek>(
+    path: &Path,
+    reader: &png::Reader<R>,
+    limits: &Limits,
+) -> Result<(usize, usize, usize, bool)> {
+    let (w, h) = reader.info().size();
+    let (color, depth) = reader.output_color_type();
+    let sixteen = depth == png::BitDepth::Sixteen;
+    let (h, w, c) = (h as usize, w as usize, color.samples());
+    limits.check_frame(
+        path,
+        "PNG header claims",
+        &[h, w, c],
+        if sixteen { 2 } else { 1 },
+    )?;
+    Ok((h, w, c, sixteen))
+}
+
 /// Decodes a PNG of 1-16 bits, gray, gray+alpha, RGB, RGBA or palette. Palette and sub-byte
 /// images are expanded to 8 bits; 16-bit samples are kept (as `U16`).
 fn decode_png<'a>(path: &Path, bytes: &[u8], out: &'a mut Samples) -> Result<FrameRef<'a>> {
@@ -488,19 +499,7 @@ fn decode_png<'a>(path: &Path, bytes: &[u8], out: &'a mut Samples) -> Result<Fra
     let mut reader = decoder
         .read_info()
         .map_err(|e| LoaderError::decode(path, format!("PNG header: {e}")))?;
-    let (w, h) = reader.info().size();
-    let (color, depth) = reader.output_color_type();
-    let itemsize = if depth == png::BitDepth::Sixteen {
-        2
-    } else {
-        1
-    };
-    Limits::get().check_frame(
-        path,
-        "PNG header claims",
-        &[h as usize, w as usize, color.samples()],
-        itemsize,
-    )?;
+    png_frame(path, &reader, &Limits::get())?;
     let size = reader
         .output_buffer_size()
         .ok_or_else(|| LoaderError::decode(path, "PNG too large"))?;
@@ -640,8 +639,10 @@ fn decode_npy<'a>(path: &Path, bytes: &'a [u8], out: &'a mut Samples) -> Result<
         &header.shape,
         header.dtype.itemsize(),
     )?;
-    // float16 is widened to float32: that buffer must fit too.
-    Limits::get().check_frame(path, ".npy header claims shape", &header.shape, 4)?;
+    if header.dtype == NpyDtype::F16 {
+        // float16 is widened to float32: that buffer must fit too.
+        Limits::get().check_frame(path, ".npy header claims shape", &header.shape, 4)?;
+    }
     let data = &bytes[header.data_offset..];
     if data.len() < need {
         return Err(LoaderError::decode(
@@ -995,42 +996,27 @@ mod tests {
             max_file_bytes: 100,
             max_frame_bytes: 1 << 20,
         };
-        let mut buf = Vec::new();
-        let err = read_into_limited(dir.path(), &mut buf, &limits)
-            .unwrap_err()
-            .to_string();
-        assert!(err.contains("directory"), "{err}");
+        // The error of reading `path`, which must contain every one of `words`.
+        let refused = |path: &Path, words: &[&str]| {
+            let err = read_into_limited(path, &mut Vec::new(), &limits)
+                .unwrap_err()
+                .to_string();
+            assert!(words.iter().all(|w| err.contains(w)), "{err}");
+        };
+        refused(dir.path(), &["directory"]);
         let big = dir.path().join("big.npy");
         fs::write(&big, vec![0u8; 101]).unwrap();
-        let err = read_into_limited(&big, &mut buf, &limits)
-            .unwrap_err()
-            .to_string();
-        assert!(
-            err.contains("big.npy") && err.contains("COMPASS_MAX_FILE_BYTES"),
-            "{err}"
-        );
+        refused(&big, &["big.npy", "COMPASS_MAX_FILE_BYTES"]);
         #[cfg(unix)]
         {
             // A link to a device that never ends, and a FIFO that would block forever.
             let zero = dir.path().join("zero.npy");
             std::os::unix::fs::symlink("/dev/zero", &zero).unwrap();
-            let err = read_into_limited(&zero, &mut buf, &limits)
-                .unwrap_err()
-                .to_string();
-            assert!(
-                err.contains("zero.npy") && err.contains("not a regular file"),
-                "{err}"
-            );
+            refused(&zero, &["zero.npy", "not a regular file"]);
             let fifo = dir.path().join("pipe.png");
             let made = std::process::Command::new("mkfifo").arg(&fifo).status();
             if made.is_ok_and(|s| s.success()) {
-                let err = read_into_limited(&fifo, &mut buf, &limits)
-                    .unwrap_err()
-                    .to_string();
-                assert!(
-                    err.contains("pipe.png") && err.contains("not a regular file"),
-                    "{err}"
-                );
+                refused(&fifo, &["pipe.png", "not a regular file"]);
             }
         }
     }

@@ -244,8 +244,8 @@ pub struct ClipLoader {
 /// 1000 would start a thread each).
 pub const MAX_THREADS: usize = 256;
 
-/// Checks the settings that are the pipeline's own (threads, prefetch, tolerance, batch size in
-/// bytes) before anything is started or allocated.
+/// Checks the settings that are the pipeline's own (threads, tolerance, batch size in bytes)
+/// before anything is started or allocated.
 fn validate_runtime(config: &LoaderConfig) -> Result<()> {
     if config.num_threads > MAX_THREADS {
         return Err(LoaderError::config(format!(

@@ -105,15 +105,15 @@ impl TransformConfig {
                 "color_jitter strengths must be in [0, 1]",
             ));
         }
-        // The largest output frame (and its stage-1 base, bigger when cropping) is 4 float channels.
+        // The largest frame is the stage-1 base (the output size, enlarged when cropping) with 4
+        // float channels.
         let (bh, bw) = self.base_size();
         let limit = crate::decode::Limits::get().max_frame_bytes;
-        let fits = |h: usize, w: usize| {
-            h.checked_mul(w)
-                .and_then(|p| p.checked_mul(16))
-                .is_some_and(|b| b <= limit)
-        };
-        if !fits(h, w) || !fits(bh, bw) {
+        let fits = bh
+            .checked_mul(bw)
+            .and_then(|p| p.checked_mul(16))
+            .is_some_and(|b| b <= limit);
+        if !fits {
             return Err(LoaderError::config(format!(
                 "size ({h}, {w}) needs frames over the limit of {limit} bytes (4 float channels of {bh}x{bw} \
                  before cropping); raise COMPASS_MAX_FRAME_BYTES to allow it"
