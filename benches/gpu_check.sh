@@ -4,7 +4,7 @@
 #   benches/gpu_check.sh --cpu    # the same steps, tiny and on the CPU (checks the script itself)
 # It pretrains `--preset-config paper` (128x128, full-width encoders, batch 16) for STEPS steps in
 # bfloat16, without and with torch.compile, prints clips/s of the step, the share of time spent
-# waiting for the loader and the peak GPU memory of each (benches/gpu_summary.py), then times
+# waiting for the loader and the peak GPU memory of each (benches/summarise_run.py), then times
 # the loader alone at 1..16 threads (benches/loader_vs_torch.py --threads) to show how many
 # threads keep that step fed. Record what it prints in benches/RESULTS.md with the machine.
 set -euo pipefail
@@ -31,6 +31,6 @@ echo "== pretrain, bf16, eager ($steps steps on $device)"
 echo "== pretrain, bf16, torch.compile"
 "$PY" -m compass.pretrain "${common[@]}" "${shape[@]}" "${compile[@]}" --out "$OUT/bf16_compile"
 echo "== summary"
-"$PY" benches/gpu_summary.py "$OUT/bf16" "$OUT/bf16_compile"
+"$PY" benches/summarise_run.py "$OUT/bf16" "$OUT/bf16_compile"
 echo "== the loader alone at threads $thread_list"
 "$PY" benches/loader_vs_torch.py --threads "$thread_list" "${bench[@]}" | grep -E "^(scaling|best DataLoader|RESULT|compass)"

@@ -182,8 +182,8 @@ def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool =
             depth_max=d.depth_max, depth_scale=d.depth_scale, flow_scale=d.flow_scale, on_error=d.on_error,
         ),
     )
-    # The fused Adam updates every parameter in one kernel: on the CPU-sized default it takes
-    # 6-7 ms a step instead of 27-35 (about 7 % of the step; benches/RESULTS.md).
+    # The fused Adam updates every parameter in one kernel: on the CPU-sized default it takes a
+    # quarter of the per-tensor loop's time (benches/train_step.py, benches/RESULTS.md).
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay, fused=True)
     step = 0
     schedule = {"steps_per_epoch": len(loader), "world_size": world, "batch_size": cfg.data.batch_size}

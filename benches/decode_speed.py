@@ -1,0 +1,39 @@
+"""Time to read and decode one file through ``compass._loader.decode_file``: the best of
+``--passes`` passes over the first ``--files`` PNGs and flow ``.npy`` files of the loader
+benchmark's data (``python benches/loader_vs_torch.py`` writes it). To compare two builds, run it
+with each build's ``python/`` first on ``PYTHONPATH``, alternating.
+
+    python benches/decode_speed.py --files 40 --passes 5
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from compass import _loader
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", type=Path, default=Path("bench-data/loader_vs_torch"), help="the loader benchmark's data")
+    p.add_argument("--files", type=int, default=40, help="files of each kind")
+    p.add_argument("--passes", type=int, default=5, help="passes; the best is reported")
+    args = p.parse_args()
+    kinds = {"png": sorted(args.data.glob("**/image_left/*.png"))[: args.files],
+             "npy": sorted(args.data.glob("**/flow/*_flow.npy"))[: args.files]}
+    if not all(kinds.values()):
+        raise SystemExit(f"{args.data}: no benchmark data (run benches/loader_vs_torch.py first)")
+    best = {k: float("inf") for k in kinds}
+    for _ in range(args.passes):
+        for k, files in kinds.items():
+            t = time.perf_counter()
+            for f in files:
+                _loader.decode_file(f)
+            best[k] = min(best[k], (time.perf_counter() - t) / len(files) * 1e3)
+    print(f"{_loader.__file__}: " + ", ".join(f"{k} {v:.3f} ms per file" for k, v in best.items()))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,92 @@
+"""The default pretraining step on the CPU, on a synthetic batch (no loader): wall time per step
+and per optimizer update with Adam's three implementations (per-tensor loop, ``foreach``,
+``fused``), interleaved over rounds; optionally the first and second step under
+``torch.compile`` of a tiny model; optionally a ``torch.profiler`` table. Figures in
+benches/RESULTS.md ("The training step on the CPU").
+
+    python benches/train_step.py --rounds 3
+    python benches/train_step.py --profile
+    python benches/train_step.py --compile-backend aot_eager    # or inductor (minutes on a CPU)
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from typing import Any
+
+import torch
+
+from compass.methods import method_config
+from compass.models.graph import MultimodalGraph
+
+
+def batch(b: int, n: int, size: int) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(0)
+    return {"rgb": torch.randint(0, 255, (b, n, 3, 1, size, size), dtype=torch.uint8, generator=g),
+            "depth": torch.rand(b, n, 1, 1, size, size, generator=g), "flow": torch.randn(b, n, 2, 1, size, size, generator=g),
+            "same_moment": torch.eye(b, dtype=torch.bool)}
+
+
+def stepper(width: float, optimizer: str, data: dict[str, torch.Tensor]) -> tuple[Any, Any]:
+    torch.manual_seed(0)
+    model = MultimodalGraph(method_config("compass", width=width)).train()
+    kw = {} if optimizer == "default" else {optimizer: True}
+    opt = torch.optim.Adam(model.parameters(), 1e-3, weight_decay=1e-5, **kw)
+
+    def step() -> None:
+        out = model(data)
+        opt.zero_grad()
+        out["loss"].backward()
+        opt.step()
+
+    return step, opt
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--rounds", type=int, default=3, help="interleaved rounds of each optimizer")
+    p.add_argument("--steps", type=int, default=8, help="steps timed per round")
+    p.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
+    p.add_argument("--profile", action="store_true", help="print a torch.profiler table of 5 default steps")
+    p.add_argument("--compile-backend", default=None, help="also time a tiny model's first steps under torch.compile")
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    data = batch(8, 4, 64)  # the CPU-sized default: batch 8, 4 steps, 64x64, width 0.25
+    times: dict[str, list[float]] = {}
+    for _ in range(args.rounds):
+        for kind in ("default", "foreach", "fused"):
+            step, opt = stepper(0.25, kind, data)
+            for _ in range(2):
+                step()
+            t = time.perf_counter()
+            for _ in range(args.steps):
+                step()
+            times.setdefault(f"{kind} step", []).append((time.perf_counter() - t) / args.steps * 1e3)
+            t = time.perf_counter()
+            for _ in range(20):
+                opt.step()
+            times.setdefault(f"{kind} update", []).append((time.perf_counter() - t) / 20 * 1e3)
+    for k, v in times.items():
+        print(f"{k:<16} {' '.join(f'{x:6.1f}' for x in v)} ms")
+    if args.profile:
+        from torch.profiler import ProfilerActivity, profile
+
+        step, _ = stepper(0.25, "default", data)
+        step()
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            for _ in range(5):
+                step()
+        print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=12))
+    if args.compile_backend:
+        tiny = batch(2, 3, 32)
+        torch.manual_seed(0)
+        model = torch.compile(MultimodalGraph(method_config("compass", width=0.125)), backend=args.compile_backend)
+        for i in (1, 2):
+            t = time.perf_counter()
+            model(tiny)["loss"].backward()
+            print(f"torch.compile ({args.compile_backend}) step {i}: {time.perf_counter() - t:.2f} s")
+
+
+if __name__ == "__main__":
+    main()
