@@ -12,7 +12,7 @@ CASES = [
     ("compass.pretrain", ["--width", "nan"], "--width"),
     ("compass.pretrain", ["--threads", "-1"], "--threads"),
     ("compass.finetune.__main__", ["drone", "--data", "d", "--out", "o", "--data-fraction", "1.5"], "--data-fraction"),
-    ("compass.finetune.__main__", ["racing", "--data", "d", "--out", "o", "--runs", "0"], "--runs"),
+    ("compass.finetune.__main__", ["racing", "--data", "d", "--out", "o", "--repeats", "0"], "--repeats"),
     ("compass.finetune.__main__", ["vo", "--data", "d", "--out", "o", "--steps", "x"], "--steps"),
     ("compass.synth.__main__", ["tartanair", "--out", "o", "--frames", "-5"], "--frames"),
     ("compass.eval", ["kitti", "a.txt", "b.txt", "--first", "-1"], "--first"),

@@ -24,6 +24,7 @@ class Dataset:
         rate: float = 10.0,
         exclude: list[str] | None = None,
         on_error: str = "raise",
+        manifest: str | None = None,
     ) -> Dataset: ...
     @property
     def root(self) -> str: ...

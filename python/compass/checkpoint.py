@@ -21,7 +21,7 @@ from safetensors.torch import load_file, save_file
 from compass.utils.files import atomic_write, write_csv_atomic
 
 __all__ = ["CheckpointError", "checkpoint_steps", "cut_csv", "import_reference", "latest_step", "load_state",
-           "load_weights", "restore", "resume_latest", "save_checkpoint"]
+           "load_weights", "prune_checkpoints", "restore", "resume_latest", "save_checkpoint", "weights_path"]
 
 
 class CheckpointError(ValueError):
@@ -65,6 +65,11 @@ def save_checkpoint(folder: Path, step: int, model: torch.nn.Module, sidecar: di
     return weights_path
 
 
+def weights_path(folder: Path, step: int) -> Path:
+    """The ``.safetensors`` file of checkpoint `step` in `folder`."""
+    return _files(folder, step)[0]
+
+
 def checkpoint_steps(folder: Path) -> list[int]:
     """Steps with all three files, newest first."""
     steps = []
@@ -73,6 +78,21 @@ def checkpoint_steps(folder: Path) -> list[int]:
         if m and all(f.is_file() for f in _files(folder, int(m.group(1)))):
             steps.append(int(m.group(1)))
     return sorted(steps, reverse=True)
+
+
+def prune_checkpoints(folder: Path, keep_last: int, keep: tuple[int, ...] = (), drop_all: bool = False) -> list[int]:
+    """Deletes every checkpoint of `folder` but the newest `keep_last` and the steps in `keep`
+    (e.g. the best epoch); `keep_last` 0 keeps all, unless `drop_all`. Returns the steps
+    deleted. The training state goes first, so that a deletion cut short leaves no step that
+    looks complete."""
+    if keep_last <= 0 and not drop_all:
+        return []
+    doomed = [s for s in checkpoint_steps(folder)[max(keep_last, 0):] if s not in keep]
+    for step in doomed:
+        weights, sidecar, state = _files(folder, step)
+        for p in (state, weights, sidecar):
+            p.unlink(missing_ok=True)
+    return doomed
 
 
 def latest_step(folder: Path) -> int | None:

@@ -1,4 +1,6 @@
-"""The racing and drone fine-tuning tasks on tiny generated sets."""
+"""The racing and drone fine-tuning tasks on tiny generated sets: learnability against the
+constant predictor, the native loader's batches, fine-tuned models as artefacts (evaluate,
+predict, export, reuse), retention and resume."""
 
 from __future__ import annotations
 
@@ -9,17 +11,25 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
-from compass.finetune.__main__ import drone_denormalize, drone_normalize, main
-from compass.finetune.data import read_image
+from compass.data.annotations import Frame
+from compass.finetune.__main__ import build_parser, main, regression_config
+from compass.finetune.data import ClipBatches, read_image
+from compass.finetune.drone import drone_denormalize, drone_normalize
 from compass.synth.drone import DroneSpec, write_drone
 from compass.synth.racing import RacingSpec, write_racing
 
-FAST = ["--size", "32x32", "--width", "0.125", "--batch-size", "8", "--lr", "3e-3"]
+FAST = ["--size", "32x32", "--width", "0.125", "--batch-size", "8", "--lr", "3e-3", "--quiet"]
 
 
 def rows(out: Path) -> list[dict[str, float]]:
     return [{k: float(v) for k, v in r.items()} for r in csv.DictReader((out / "metrics.csv").open())]
+
+
+@pytest.fixture(scope="module")
+def tiny_racing(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return write_racing(tmp_path_factory.mktemp("racing"), RacingSpec(tracks=3, runs=1, frames=12, size=(32, 32)), progress=False)
 
 
 def test_scratch_halves_the_constant_predictors_error_on_seen_tracks(tmp_path: Path) -> None:
@@ -28,7 +38,7 @@ def test_scratch_halves_the_constant_predictors_error_on_seen_tracks(tmp_path: P
     data = write_racing(tmp_path / "racing", RacingSpec(tracks=6, runs=2, frames=120, size=(48, 48)), progress=False)
     out = tmp_path / "out"
     args = ["racing", "--data", str(data), "--out", str(out), "--epochs", "6", "--split", "seen", "--size", "48x48",
-            "--width", "0.25", "--batch-size", "16"]
+            "--width", "0.25", "--batch-size", "16", "--quiet"]
     assert main(args) == 0
     r = rows(out)
     assert len(r) == 6 and r[-1]["val_l1"] < 0.5 * r[-1]["const_val_l1"], r[-1]
@@ -36,24 +46,33 @@ def test_scratch_halves_the_constant_predictors_error_on_seen_tracks(tmp_path: P
     summary = json.loads((out / "summary.json").read_text())
     assert summary["best_val_l1"]["mean"] == min(row["val_l1"] for row in r)
     assert summary["val_l1"]["mean"] == r[-1]["val_l1"] and summary["const_val_l1"]["mean"] == r[-1]["const_val_l1"]
-    assert (out / "curves.png").is_file() and (out / "checkpoints/step_0000006.safetensors").is_file()
+    best = json.loads((out / "best.json").read_text())
+    assert best["value"] == min(row["val_l1"] for row in r) and (out / best["weights"]).is_file()
+    # Retention: the last 3 and the best epoch's.
+    kept = sorted(p.name for p in (out / "checkpoints").glob("*.safetensors"))
+    assert len(kept) <= 4 and "step_0000006.safetensors" in kept and Path(best["weights"]).name in kept
+    assert (out / "curves.png").is_file()
     # Resume: nothing left to do, the last epoch's metrics come back.
     assert main(args) == 0
     assert len(rows(out)) == 6
+    # Unseen tracks: a clear margin too (the same network and schedule).
+    unseen = tmp_path / "unseen"
+    assert main([*args[:4], str(unseen), *args[5:8], "unseen", *args[9:]]) == 0
+    u = json.loads((unseen / "summary.json").read_text())
+    assert u["best_val_l1"]["mean"] < 0.75 * u["const_val_l1"]["mean"], u
 
 
-def test_racing_from_a_pretrained_checkpoint_and_frozen(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    import torch
-
+def test_racing_from_a_pretrained_checkpoint_and_frozen(tmp_path: Path, tiny_racing: Path,
+                                                        capsys: pytest.CaptureFixture[str]) -> None:
     from compass import checkpoint as ckpt
     from compass.methods import method_config
     from compass.models.graph import MultimodalGraph
 
     model = MultimodalGraph(method_config("rgb", width=0.125))
     path = ckpt.save_checkpoint(tmp_path / "pre", 1, model, {"config": {"width": 0.125}}, {"step": 1})
-    data = write_racing(tmp_path / "racing", RacingSpec(tracks=3, runs=1, frames=12, size=(32, 32)), progress=False)
     out = tmp_path / "frozen"
-    assert main(["racing", "--data", str(data), "--out", str(out), "--epochs", "1", "--checkpoint", str(path), "--freeze", *FAST]) == 0
+    assert main(["racing", "--data", str(tiny_racing), "--out", str(out), "--epochs", "1", "--checkpoint", str(path),
+                 "--freeze", *FAST]) == 0
     text = capsys.readouterr().out
     assert "frozen encoder" in text and str(path) in text
     tuned = ckpt.load_weights(out / "checkpoints/step_0000001.safetensors")
@@ -61,17 +80,59 @@ def test_racing_from_a_pretrained_checkpoint_and_frozen(tmp_path: Path, capsys: 
     assert torch.equal(tuned["encoder.layer1.0.conv1.weight"], original["encoders.rgb.layer1.0.conv1.weight"])
 
 
-def test_drone_normalisation_and_per_axis_errors(tmp_path: Path) -> None:
+def test_drone_normalisation_and_scratch_against_the_constant_predictor(tmp_path: Path) -> None:
     v = np.array([[3.0, 0.0, -1.5, 0.25]], np.float32)
     np.testing.assert_allclose(drone_denormalize(drone_normalize(v)), v, rtol=1e-6)
     np.testing.assert_allclose(drone_normalize(np.array([[-1, -3, -3, -1], [7, 3, 3, 1]], np.float32)), [[-1] * 4, [1] * 4])
-    data = write_drone(tmp_path / "drone", DroneSpec(runs=3, frames=30, size=(32, 32)), progress=False)
+    data = write_drone(tmp_path / "drone", DroneSpec(runs=6, frames=100, size=(48, 64)), progress=False)
     out = tmp_path / "out"
-    assert main(["drone", "--data", str(data), "--out", str(out), "--epochs", "5", "--data-fraction", "0.5", *FAST]) == 0
+    assert main(["drone", "--data", str(data), "--out", str(out), "--epochs", "6", "--size", "64x48", "--quiet"]) == 0
     r = rows(out)
     assert {"val_mae_vx_m_s", "val_mae_vy_m_s", "val_mae_vz_m_s", "val_mae_vyaw_rad_s"} <= set(r[-1])
     assert {"const_val_mae_vx_m_s", "const_val_mae_mean"} <= set(r[-1])
-    assert all(np.isfinite(row["val_mae_mean"]) for row in r)
+    best = min(row["val_mae_mean"] for row in r)
+    assert best < 0.75 * r[-1]["const_val_mae_mean"], r
+
+
+def test_the_loader_and_the_zip_reader_give_the_same_batches(tmp_path: Path, tiny_racing: Path) -> None:
+    """Frames on disk go through the native loader; frames in a zip through OpenCV: both give
+    the same ImageNet-normalised clips (the area filters agree within rounding)."""
+    ann = json.loads((tiny_racing / "racing_seen_train_ann.json").read_text())
+    video, frames = next(iter(ann["ann"].items()))
+    with zipfile.ZipFile(tmp_path / "set.zip", "w") as z:
+        for f in frames[:4]:
+            z.write(tiny_racing / f["img_rel_path"], f["img_rel_path"])
+    disk = [[Frame(video, f["img_rel_path"], 0.0, (f["steering"],)) for f in frames[i:i + 2]] for i in range(3)]
+    zipped = [[Frame(video, f"set.zip@{fr.image}", 0.0, fr.target) for fr in clip] for clip in disk]
+    native = ClipBatches(tiny_racing, disk, (24, 20), 8)
+    inproc = ClipBatches(tmp_path, zipped, (24, 20), 8)
+    assert native.native and not inproc.native
+    (xa, ya, ia), (xb, yb, ib) = next(iter(native)), next(iter(inproc))
+    native.close()
+    order = np.argsort(ia)
+    assert xa.shape == xb.shape == (3, 3, 2, 24, 20)
+    assert list(ia[order]) == list(ib) == [0, 1, 2]
+    torch.testing.assert_close(ya[order], yb)
+    # One grey level (1/255 over ImageNet's std) apart at most.
+    assert (xa[order] - xb).abs().max() <= 1.01 / 255 / 0.224
+
+
+def test_random_crops_change_training_batches_only(tiny_racing: Path) -> None:
+    ann = json.loads((tiny_racing / "racing_seen_train_ann.json").read_text())
+    video, frames = next(iter(ann["ann"].items()))
+    clips = [[Frame(video, f["img_rel_path"], 0.0, (0.5,)) for f in frames[i:i + 2]] for i in range(4)]
+
+    def epoch(batches: ClipBatches, e: int) -> torch.Tensor:
+        batches.set_epoch(e)
+        x, _, index = next(iter(batches))
+        return x[np.argsort(index)]
+
+    crops = ClipBatches(tiny_racing, clips, (16, 16), 8, shuffle=True, crop_scale=(0.3, 1.0))
+    plain = ClipBatches(tiny_racing, clips, (16, 16), 8)
+    assert not torch.equal(epoch(crops, 0), epoch(crops, 1))
+    assert torch.equal(epoch(plain, 0), epoch(plain, 1))
+    crops.close()
+    plain.close()
 
 
 def test_images_inside_a_zip(tmp_path: Path) -> None:
@@ -88,16 +149,68 @@ def test_images_inside_a_zip(tmp_path: Path) -> None:
         read_image(tmp_path, "set.zip@frames/missing.png")
 
 
-def test_a_fine_tuned_checkpoint_is_reused_and_exported(tmp_path: Path) -> None:
-    data = write_racing(tmp_path / "racing", RacingSpec(tracks=3, runs=1, frames=12, size=(32, 32)), progress=False)
+def test_a_fine_tuned_model_is_an_artefact(tmp_path: Path, tiny_racing: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """evaluate gives the numbers of metrics.csv, predict the same errors row by row; the model
+    is reused as --checkpoint and exported (encoder, or encoder and head)."""
     first = tmp_path / "first"
-    assert main(["racing", "--data", str(data), "--out", str(first), "--epochs", "1", *FAST]) == 0
-    tuned = first / "checkpoints/step_0000001.safetensors"
-    # As the starting point of another fine-tuning ...
+    assert main(["racing", "--data", str(tiny_racing), "--out", str(first), "--epochs", "2", "--split", "seen", *FAST]) == 0
+    best = json.loads((first / "best.json").read_text())
+    scored = tmp_path / "score.json"
+    assert main(["evaluate", str(first), str(tiny_racing), "--out", str(scored)]) == 0
+    result = json.loads(scored.read_text())
+    assert result["val_l1"] == pytest.approx(best["value"], abs=1e-6)
+    assert Path(result["checkpoint"]).name == Path(best["weights"]).name
+    preds = tmp_path / "preds.csv"
+    assert main(["predict", str(first), str(tiny_racing), "--out", str(preds)]) == 0
+    table = list(csv.DictReader(preds.open()))
+    assert len(table) == result["clips"]
+    errors = [abs(float(r["pred_steering"]) - float(r["true_steering"])) for r in table]
+    assert np.mean(errors) == pytest.approx(result["val_l1"], abs=1e-5)
+    # New frames without labels: predictions only.
+    ann = json.loads((tiny_racing / "racing_seen_test_ann.json").read_text())
+    for frames in ann["ann"].values():
+        for f in frames:
+            f.pop("steering")
+    (tiny_racing / "unlabelled.json").write_text(json.dumps(ann))
+    capsys.readouterr()
+    assert main(["predict", str(first), str(tiny_racing), "--ann", "unlabelled.json"]) == 0
+    printed = list(csv.DictReader(capsys.readouterr().out.splitlines()))
+    assert len(printed) == len(table) and "true_steering" not in printed[0]
+    assert [r["pred_steering"] for r in printed] == [r["pred_steering"] for r in table]
+    # Reused as the starting point of another fine-tuning ...
     again = tmp_path / "again"
-    assert main(["racing", "--data", str(data), "--out", str(again), "--epochs", "1", "--checkpoint", str(tuned), *FAST]) == 0
-    # ... and exported (the README's command), with a clear error for the wrong modality.
-    onnx = tmp_path / "rgb.onnx"
-    assert main(["export", str(tuned), "--out", str(onnx), "--size", "32x32", "--frames", "2"]) == 0
-    assert onnx.is_file() and onnx.stat().st_size > 0
-    assert main(["export", str(tuned), "--out", str(tmp_path / "flow.onnx"), "--modality", "flow"]) == 2
+    assert main(["racing", "--data", str(tiny_racing), "--out", str(again), "--epochs", "1", "--checkpoint", str(first), *FAST]) == 0
+    # ... and exported: the encoder, and the whole model at its own input size.
+    assert main(["export", str(first), "--out", str(tmp_path / "rgb.onnx"), "--size", "32x32", "--frames", "2"]) == 0
+    assert main(["export", str(first), "--whole", "--out", str(tmp_path / "model.onnx")]) == 0
+    assert (tmp_path / "model.onnx").stat().st_size > 10_000
+    assert main(["export", str(first), "--out", str(tmp_path / "flow.onnx"), "--modality", "flow"]) == 2
+    assert main(["evaluate", str(tmp_path / "nothing"), str(tiny_racing)]) == 2
+    assert "no such checkpoint" in capsys.readouterr().err
+
+
+def test_a_folder_of_another_run_is_not_resumed(tmp_path: Path, tiny_racing: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "run"
+    assert main(["racing", "--data", str(tiny_racing), "--out", str(out), "--epochs", "1", *FAST]) == 0
+    config = (out / "config.json").read_text()
+    capsys.readouterr()
+    assert main(["racing", "--data", str(tiny_racing), "--out", str(out), "--epochs", "2", *FAST, "--width", "0.25"]) == 2
+    assert "width 0.125 there, 0.25 here" in capsys.readouterr().err
+    assert (out / "config.json").read_text() == config  # a refused run leaves the folder as it was
+    # --no-resume starts afresh there, dropping the other run's checkpoints.
+    assert main(["racing", "--data", str(tiny_racing), "--out", str(out), "--epochs", "1", *FAST, "--width", "0.25",
+                 "--no-resume"]) == 0
+    assert json.loads((out / "config.json").read_text())["width"] == 0.25
+
+
+def test_paper_settings_and_their_overrides(tmp_path: Path) -> None:
+    data = write_drone(tmp_path / "drone", DroneSpec(runs=2, frames=4, size=(30, 40)), progress=False)
+    parser = build_parser()
+    cfg = regression_config(parser.parse_args(["racing", "--data", "d", "--out", "o", "--paper"]))
+    assert (cfg.size, cfg.width, cfg.batch_size, cfg.epochs, cfg.lr, cfg.lr_milestones) == ((224, 224), 1.0, 32, 16, 1e-4, (8,))
+    cfg = regression_config(parser.parse_args(["racing", "--data", "d", "--out", "o", "--paper", "--size", "96x64"]))
+    assert cfg.size == (64, 96) and cfg.width == 1.0
+    cfg = regression_config(parser.parse_args(["drone", "--data", str(data), "--out", "o", "--paper"]))
+    assert cfg.size == (224, 299) and cfg.crop_scale == (0.08, 1.0) and cfg.loss == "mse"  # short side 224, 4:3 kept
+    cfg = regression_config(parser.parse_args(["drone", "--data", str(data), "--out", "o"]))
+    assert cfg.size == (64, 64) and cfg.crop_scale == (1.0, 1.0) and cfg.lr_milestones == ()

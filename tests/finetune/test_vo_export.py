@@ -28,7 +28,7 @@ def kitti(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_vo_trains_and_scores_the_test_sequence(kitti: Path, tmp_path: Path) -> None:
     out = tmp_path / "vo"
     args = ["vo", "--data", str(kitti), "--out", str(out), "--train", "00,01,02,03", "--test", "09",
-            "--size", "32x96", "--steps", "60", "--width", "0.125", "--batch-size", "8", "--lr", "1e-3"]
+            "--size", "96x32", "--steps", "60", "--width", "0.125", "--batch-size", "8", "--lr", "1e-3"]
     assert main(args) == 0
     losses = [float(r["loss"]) for r in csv.DictReader((out / "metrics.csv").open())]
     assert len(losses) == 60 and np.mean(losses[-10:]) < np.mean(losses[:10])
@@ -59,7 +59,7 @@ def test_vo_trains_and_scores_the_test_sequence(kitti: Path, tmp_path: Path) -> 
 
 
 def test_vo_resume_continues_the_run(kitti: Path, tmp_path: Path) -> None:
-    base = ["vo", "--data", str(kitti), "--train", "00,01", "--test", "09", "--size", "32x96", "--width", "0.125",
+    base = ["vo", "--data", str(kitti), "--train", "00,01", "--test", "09", "--size", "96x32", "--width", "0.125",
             "--batch-size", "4", "--save-every", "3", "--quiet"]
     assert main([*base, "--out", str(tmp_path / "full"), "--steps", "6"]) == 0
     assert main([*base, "--out", str(tmp_path / "cut"), "--steps", "3"]) == 0

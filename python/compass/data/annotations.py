@@ -36,12 +36,14 @@ def _number(path: Path, where: str, value: Any) -> float:
     return float(value)
 
 
-def read_video_annotations(path: str | Path, target: str) -> dict[str, list[Frame | None]]:
+def read_video_annotations(path: str | Path, target: str, require_target: bool = True) -> dict[str, list[Frame | None]]:
     """Reads a video annotation JSON.
 
     Args:
         path: The ``*_ann.json`` file.
         target: ``"steering"`` (one number) or ``"vel"`` (four numbers).
+        require_target: A frame without the target is invalid (training, scoring); False keeps
+            it with an empty target (prediction on new frames).
 
     Returns:
         Per video, its frames in order; ``None`` where a frame lacks ``img_rel_path`` or the
@@ -69,8 +71,12 @@ def read_video_annotations(path: str | Path, target: str) -> dict[str, list[Fram
             where = f"video {video!r} frame {i}"
             if not isinstance(f, dict):
                 raise ParseError(f"{path}: {where}: expected an object")
-            if "img_rel_path" not in f or target not in f:
+            if "img_rel_path" not in f or (require_target and target not in f):
                 parsed.append(None)
+                continue
+            if target not in f:
+                parsed.append(Frame(video=video, image=str(f["img_rel_path"]),
+                                    timestamp=_number(path, where, f.get("timestamp", float(i))), target=()))
                 continue
             raw = f[target]
             values = raw if isinstance(raw, list) else [raw]

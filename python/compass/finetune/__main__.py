@@ -1,76 +1,133 @@
 """``python -m compass.finetune TASK``: fine-tune a pretrained encoder for vehicle steering
-(``racing``) or drone velocity (``drone``)."""
+(``racing``), drone velocity (``drone``) or visual odometry (``vo``); score (``evaluate``) or run
+(``predict``) a fine-tuned model; ``export`` an encoder to ONNX."""
 
 from __future__ import annotations
 
 import argparse
+import csv
+import io
 import sys
+import warnings
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
+from compass.checkpoint import CheckpointError
 from compass.errors import LoaderError
-from compass.finetune.task import RegressionConfig, mean_std, run
-from compass.utils.cli import fraction, nonneg_int, positive_float, positive_int
-from compass.utils.files import write_json_atomic
+from compass.finetune.data import image_size as first_image_size
+from compass.finetune.task import RegressionConfig, annotated_clips, evaluate, mean_std, predict, run
+from compass.finetune.tasks import RegressionTask, TrainingSettings, get_task
+from compass.utils.cli import fraction, image_size, nonneg_int, positive_float, positive_int
+from compass.utils.files import write_json_atomic, write_text_atomic
 
-# Reference normalisation ranges of the drone velocities (docs/reference.md, section 6.2): vx, vy, vz, vyaw.
-DRONE_LO = np.array([-1.0, -3.0, -3.0, -1.0], np.float32)
-DRONE_HI = np.array([7.0, 3.0, 3.0, 1.0], np.float32)
-AXES = ("vx_m_s", "vy_m_s", "vz_m_s", "vyaw_rad_s")
-
-
-def drone_normalize(v: np.ndarray) -> np.ndarray:
-    return np.asarray(2 * (v - DRONE_LO) / (DRONE_HI - DRONE_LO) - 1, np.float32)
+ERRORS = (LoaderError, CheckpointError, ValueError, FileNotFoundError)
 
 
-def drone_denormalize(v: np.ndarray) -> np.ndarray:
-    return np.asarray((v + 1) / 2 * (DRONE_HI - DRONE_LO) + DRONE_LO)
+def _wxh(size: tuple[int, int] | None, short_side: int) -> str:
+    return f"{size[1]}x{size[0]}" if size is not None else f"short side {short_side}, aspect kept"
 
 
-def racing_metrics(pred: np.ndarray, target: np.ndarray) -> dict[str, float]:
-    return {"val_l1": float(np.abs(pred[:, 0] - target[:, 0]).mean())}
+def _milestones(text: str) -> tuple[int, ...]:
+    if text.strip().lower() in ("", "none"):
+        return ()
+    try:
+        values = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be epochs separated by commas (e.g. 8 or 8,12), got {text!r}") from None
+    if any(v < 1 for v in values) or list(values) != sorted(set(values)):
+        raise argparse.ArgumentTypeError(f"must be increasing epochs >= 1, got {text!r}")
+    return values
 
 
-def drone_metrics(pred: np.ndarray, target: np.ndarray) -> dict[str, float]:
-    err = np.abs(drone_denormalize(pred) - drone_denormalize(target)).mean(axis=0)
-    return {f"val_mae_{a}": float(e) for a, e in zip(AXES, err)} | {"val_mae_mean": float(err.mean())}
+def _scale(text: str) -> tuple[float, float]:
+    try:
+        low = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not 0 < low <= 1:
+        raise argparse.ArgumentTypeError(f"must be in (0, 1], got {text!r}")
+    return low, 1.0
 
 
-def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--data", type=Path, required=True, help="the set's folder (python -m compass.synth racing/drone writes one)")
-    p.add_argument("--out", type=Path, required=True, help="where config.json, metrics.csv, checkpoints/ and curves.png go")
+def _runtime(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"],
+                   help="auto (default) picks CUDA when available")
+    p.add_argument("--threads", type=nonneg_int, default=0, help="loader threads decoding frames (default 0: every core)")
+
+
+def _regression(sub: Any, task: RegressionTask, summary: str, description: str) -> argparse.ArgumentParser:
+    d, paper = task.defaults, task.paper
+    p: argparse.ArgumentParser = sub.add_parser(task.name, help=summary, description=description)
+    p.add_argument("--data", type=Path, required=True, help=f"the set's folder (python -m compass.synth {task.name} writes one)")
+    p.add_argument("--out", type=Path, required=True, help="where config.json, metrics.csv, best.json, checkpoints/ and curves.png go")
     p.add_argument("--checkpoint", default=None,
-                   help="pretrained weights: ours (OUT/checkpoints/step_S.safetensors) or the reference .pth.tar; default: from scratch")
+                   help="starting weights: a pretraining checkpoint (OUT/checkpoints/step_S.safetensors), a fine-tuned "
+                   "model or its run folder, or the reference .pth.tar (default: from scratch)")
     p.add_argument("--freeze", action="store_true", help="freeze the encoder and train the head only (default: fine-tune all)")
-    p.add_argument("--width", type=positive_float, default=0.25, help="encoder width when training from scratch (a checkpoint brings its own)")
-    p.add_argument("--size", default="64x64", help="input HxW (the reference uses 224x224)")
-    p.add_argument("--epochs", type=positive_int, default=5, help="epochs (default 5)")
-    p.add_argument("--batch-size", type=positive_int, default=16, help="clips per batch")
-    p.add_argument("--lr", type=positive_float, default=1e-3,
-                   help="Adam learning rate (default 1e-3 for the CPU-sized default; the reference, at 224x224 "
-                   "with a full-width encoder: 1e-4)")
-    p.add_argument("--seed", type=nonneg_int, default=0, help="seed of initialisation and shuffling")
-    p.add_argument("--no-resume", action="store_true", help="start afresh even if OUT has checkpoints")
+    p.add_argument("--paper", action="store_true",
+                   help=f"the reference code's settings: {_wxh(paper.size, paper.short_side)}, width {paper.width}, batch "
+                   f"{paper.batch_size}, {paper.epochs} epochs, lr {paper.lr:g} / 10 after epoch "
+                   f"{','.join(map(str, paper.lr_milestones))}, loss {paper.loss}"
+                   + (f", random-resized crops of {paper.crop_scale[0]:g}-1 of the area" if paper.crop_scale[0] < 1 else "")
+                   + "; the flags below override single settings")
+    p.add_argument("--size", type=image_size, default=None,
+                   help=f"input WIDTHxHEIGHT (default {_wxh(d.size, d.short_side)}; --paper: {_wxh(paper.size, paper.short_side)})")
+    p.add_argument("--width", type=positive_float, default=None,
+                   help=f"encoder width from scratch, a checkpoint brings its own (default {d.width}; --paper: {paper.width})")
+    p.add_argument("--epochs", type=positive_int, default=None, help=f"epochs (default {d.epochs}; --paper: {paper.epochs})")
+    p.add_argument("--batch-size", type=positive_int, default=None,
+                   help=f"clips per batch (default {d.batch_size}; --paper: {paper.batch_size})")
+    p.add_argument("--lr", type=positive_float, default=None, help=f"Adam learning rate (default {d.lr:g}; --paper: {paper.lr:g})")
+    p.add_argument("--lr-milestones", type=_milestones, default=None,
+                   help="epochs after which the learning rate drops by 10, comma-separated, or none (default none; "
+                   f"--paper: {','.join(map(str, paper.lr_milestones))})")
+    p.add_argument("--loss", default=None, choices=["l1", "mse"],
+                   help=f"training loss (default {d.loss}; --paper: {paper.loss})")
+    p.add_argument("--crop-scale", type=_scale, default=None,
+                   help="random-resized crops for training covering this share of the area up to all of it, one crop "
+                   f"per clip (default {d.crop_scale[0]:g}: none; --paper: {paper.crop_scale[0]:g})")
+    p.add_argument("--repeats", type=positive_int, default=1,
+                   help="independent runs with seeds SEED, SEED+1, ... in OUT/run0, run1, ...; summary.json has their "
+                   "mean, std and each run (the paper's tables: 5)")
+    p.add_argument("--runs", type=positive_int, default=None, help=argparse.SUPPRESS)  # the old name of --repeats
+    p.add_argument("--data-fraction", type=fraction, default=1.0,
+                   help="share of the training clips used, a seeded random subset (data-efficiency sweeps; default 1)")
+    p.add_argument("--seed", type=nonneg_int, default=0, help="seed of initialisation, shuffling and crops (default 0)")
+    p.add_argument("--keep-last", type=nonneg_int, default=3,
+                   help="checkpoints kept besides the best epoch's (default 3; 0 keeps all)")
+    p.add_argument("--no-amp", action="store_true", help="no bfloat16 autocast on CUDA")
+    p.add_argument("--no-resume", action="store_true", help="start afresh even if OUT holds checkpoints of this run")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    _runtime(p)
+    return p
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m compass.finetune", description=__doc__)
     sub = parser.add_subparsers(dest="task", required=True, metavar="TASK")
-    r = sub.add_parser("racing", help="steering in [0, 1] from 2-frame RGB clips (L1 by default)",
-                       description="Vehicle steering: RGB encoder + MLP, the last frame's steering of 2-frame clips.")
-    _common(r)
+    r = _regression(sub, get_task("racing"), "steering in [0, 1] from 2-frame RGB clips (L1)",
+                    "Vehicle steering: RGB encoder + MLP, the last frame's steering of 2-frame clips; L1 against the "
+                    "constant predictor, best and last epoch.")
     r.add_argument("--split", default="unseen", choices=["seen", "unseen"],
                    help="seen: test on the training tracks; unseen: on tracks never trained on (default)")
-    r.add_argument("--loss", default="l1", choices=["l1", "mse"], help="l1 as the paper (the reference code used MSE)")
-    r.add_argument("--runs", type=positive_int, default=1, help="independent runs (the paper's Table I: 5), reporting mean and std of L1")
-    d = sub.add_parser("drone", help="velocity (vx, vy, vz, vyaw) from 3-frame RGB clips, per-axis errors in m/s",
-                       description="Drone navigation: RGB encoder + MLP, normalised with the reference ranges.")
-    _common(d)
-    d.add_argument("--data-fraction", type=fraction, default=1.0, help="share of the training clips used (data-efficiency sweeps)")
-    d.add_argument("--loss", default="mse", choices=["l1", "mse"], help="on normalised velocities (the reference: MSE)")
+    _regression(sub, get_task("drone"), "velocity (vx, vy, vz, vyaw) from 3-frame RGB clips, per-axis errors",
+                "Drone navigation: RGB encoder + MLP, velocities normalised with the reference ranges; errors per "
+                "axis in m/s and rad/s against the constant predictor.")
+    for name, verb in (("evaluate", "scores"), ("predict", "runs")):
+        e = sub.add_parser(name, help=f"{verb} a fine-tuned racing or drone model on a set",
+                           description=f"{verb.capitalize()} a fine-tuned model (a checkpoint, or a run folder: its best "
+                           "epoch) on the clips of an annotation file.")
+        e.add_argument("checkpoint", help="a fine-tuned checkpoint (.safetensors with its sidecar) or its run folder")
+        e.add_argument("data", type=Path, help="the set's folder (the annotations' image paths are relative to it)")
+        e.add_argument("--ann", default=None,
+                       help="annotation file in DATA (default: the validation file of the split the model was trained on)"
+                       + ("; frames need no target" if name == "predict" else ""))
+        e.add_argument("--split", default=None, help="take the validation file of this split instead (racing: seen, unseen)")
+        e.add_argument("--batch-size", type=positive_int, default=16, help="clips per batch (default 16)")
+        e.add_argument("--out", type=Path, default=None,
+                       help="write the result there: .json, or .csv (predict); default: predict prints CSV, evaluate a line")
+        _runtime(e)
     v = sub.add_parser("vo", help="visual odometry on flow: flow encoder + pose head, KITTI metric on test sequences",
                        description="Visual odometry: trains on flow of KITTI-layout sequences (python -m compass.synth kitti "
                        "writes them; image-only sequences get DIS flow), chains the predicted motions of the test sequences "
@@ -81,79 +138,121 @@ def main(argv: list[str] | None = None) -> int:
     v.add_argument("--test", default="09,10", help="test sequences (default 09,10)")
     v.add_argument("--checkpoint", default=None, help="pretrained weights with a flow encoder (ours or the reference .pth.tar)")
     v.add_argument("--freeze", action="store_true", help="freeze the encoder, train the pose head only")
-    v.add_argument("--width", type=positive_float, default=0.25, help="encoder width when training from scratch")
-    v.add_argument("--size", default="64x192", help="flow input HxW (the reference: 112x160)")
-    v.add_argument("--steps", type=positive_int, default=200, help="optimiser steps (the reference: 30000)")
-    v.add_argument("--batch-size", type=positive_int, default=16, help="frame pairs per batch (the reference: 64)")
-    v.add_argument("--lr", type=positive_float, default=2e-4, help="Adam learning rate (the reference: 2e-4)")
-    v.add_argument("--seed", type=nonneg_int, default=0, help="seed")
-    v.add_argument("--save-every", type=positive_int, default=100, help="steps between checkpoints (resume continues from the last)")
+    v.add_argument("--width", type=positive_float, default=0.25, help="encoder width when training from scratch (default 0.25)")
+    v.add_argument("--size", type=image_size, default=(64, 192), help="flow input WIDTHxHEIGHT (default 192x64; the reference: 160x112)")
+    v.add_argument("--steps", type=positive_int, default=200, help="optimiser steps (default 200; the reference: 30000)")
+    v.add_argument("--batch-size", type=positive_int, default=16, help="frame pairs per batch (default 16; the reference: 64)")
+    v.add_argument("--lr", type=positive_float, default=2e-4, help="Adam learning rate (default 2e-4, the reference's)")
+    v.add_argument("--seed", type=nonneg_int, default=0, help="seed (default 0)")
+    v.add_argument("--save-every", type=positive_int, default=100, help="steps between checkpoints (default 100)")
+    v.add_argument("--keep-last", type=nonneg_int, default=3, help="checkpoints kept (default 3; 0 keeps all)")
     v.add_argument("--no-resume", action="store_true", help="start afresh even if OUT has checkpoints")
     v.add_argument("--quiet", action="store_true", help="no progress bar")
     e = sub.add_parser("export", help="export a trained encoder to ONNX (checked with onnxruntime when installed)",
                        description="Export the encoder of a checkpoint to ONNX and check it against torch.")
-    e.add_argument("checkpoint", help="a checkpoint (.safetensors with its sidecar, or a reference .pth.tar)")
-    e.add_argument("--modality", default="rgb", help="which encoder (rgb, depth, flow, seg)")
-    e.add_argument("--size", default="64x64", help="input HxW of the exported graph")
-    e.add_argument("--frames", type=positive_int, default=1, help="frames (T) of the input clip")
+    e.add_argument("checkpoint", help="a checkpoint (.safetensors with its sidecar, a fine-tuned run folder, or a reference .pth.tar)")
+    e.add_argument("--modality", default="rgb", help="which encoder (rgb, depth, flow, seg; default rgb)")
+    e.add_argument("--whole", action="store_true",
+                   help="a fine-tuned racing or drone model: export encoder and head (clip in, prediction out), at its "
+                   "own input size and clip length unless --size / --frames say otherwise")
+    e.add_argument("--size", type=image_size, default=None, help="input WIDTHxHEIGHT of the exported graph (default 64x64)")
+    e.add_argument("--frames", type=positive_int, default=None, help="frames (T) of the input clip (default 1)")
     e.add_argument("--out", type=Path, required=True, help="the .onnx file to write")
-    args = parser.parse_args(argv)
-    if args.task == "export":
-        return _export(args)
-    if args.task == "vo":
-        return _vo(args)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    handlers = {"export": _export, "vo": _vo, "evaluate": _evaluate, "predict": _predict}
     try:
-        h, w = (int(v) for v in args.size.lower().split("x"))
-    except ValueError:
-        parser.error(f"--size must look like 64x64, got {args.size!r}")
-    if args.task == "racing":
-        cfg = RegressionConfig(task="racing", data=str(args.data), train_ann=f"racing_{args.split}_train_ann.json",
-                               val_ann=f"racing_{args.split}_test_ann.json", target="steering", outputs=1,
-                               clip_len=2, loss=args.loss)
-        metrics, normalize, runs = racing_metrics, None, args.runs
-    else:
-        cfg = RegressionConfig(task="drone", data=str(args.data), train_ann="drone_train_ann.json",
-                               val_ann="drone_val_ann.json", target="vel", outputs=4, clip_len=3, loss=args.loss,
-                               data_fraction=args.data_fraction)
-        metrics, normalize, runs = drone_metrics, drone_normalize, 1
-    cfg = replace(cfg, checkpoint=args.checkpoint, freeze=args.freeze, width=args.width, size=(h, w),
-                  epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed)
-    try:
-        results = []
-        for k in range(runs):
-            out = args.out if runs == 1 else args.out / f"run{k}"
-            results.append(run(replace(cfg, seed=cfg.seed + k), out, metrics, normalize, resume=not args.no_resume, progress=True))
-    except (LoaderError, ValueError) as e:
+        return handlers.get(args.task, _fine_tune)(args)
+    except ERRORS as e:
         print(f"compass.finetune: error: {e}", file=sys.stderr)
         return 2
-    key = "val_l1" if args.task == "racing" else "val_mae_mean"
-    mode = "frozen encoder" if args.freeze else "fine-tuned"
-    summary: dict[str, Any] = {"task": args.task, "mode": mode, "checkpoint": args.checkpoint or "scratch",
+
+
+def regression_config(args: argparse.Namespace) -> RegressionConfig:
+    """The run's configuration: the task's defaults (or, with --paper, the reference's), then
+    each flag given."""
+    task = get_task(args.task)
+    s: TrainingSettings = task.paper if args.paper else task.defaults
+
+    def pick(value: Any, default: Any) -> Any:
+        return default if value is None else value
+
+    size = pick(args.size, s.size)
+    if size is None:  # the short side set to s.short_side, the aspect of the set's images kept
+        first = annotated_clips(args.data, task.annotations[getattr(args, "split", task.default_split)][0], task)
+        if not first:
+            raise ValueError(f"{args.data}: no training clips to take the image size from")
+        h, w = first_image_size(args.data, first[0])
+        size = (s.short_side, round(s.short_side * w / h)) if h <= w else (round(s.short_side * h / w), s.short_side)
+    return RegressionConfig(
+        task=task.name, data=str(args.data), split=getattr(args, "split", task.default_split), checkpoint=args.checkpoint,
+        freeze=args.freeze, width=pick(args.width, s.width), size=size, batch_size=pick(args.batch_size, s.batch_size),
+        epochs=pick(args.epochs, s.epochs), lr=pick(args.lr, s.lr), lr_milestones=pick(args.lr_milestones, s.lr_milestones),
+        loss=pick(args.loss, s.loss), crop_scale=pick(args.crop_scale, s.crop_scale), data_fraction=args.data_fraction,
+        seed=args.seed, device=args.device, amp=not args.no_amp, threads=args.threads, keep_last=args.keep_last)
+
+
+def _fine_tune(args: argparse.Namespace) -> int:
+    if args.runs is not None:
+        warnings.warn("--runs is now --repeats (--runs will go)", FutureWarning, stacklevel=1)
+        args.repeats = args.runs
+    cfg = regression_config(args)
+    task = get_task(cfg.task)
+    results = []
+    for k in range(args.repeats):
+        out = args.out if args.repeats == 1 else args.out / f"run{k}"
+        results.append(run(replace(cfg, seed=cfg.seed + k), out, resume=not args.no_resume, progress=not args.quiet))
+    key = task.primary_metric
+    mode = "frozen encoder" if cfg.freeze else "fine-tuned"
+    summary: dict[str, Any] = {"task": cfg.task, "split": cfg.split, "mode": mode, "checkpoint": cfg.checkpoint or "scratch",
                                "metric": key, "runs": results}
     for label, name in (("last epoch", key), ("best epoch", f"best_{key}"), ("constant predictor", f"const_{key}")):
         m, s = mean_std([r[name] for r in results])
         summary[name] = {"mean": m, "std": s}
-        print(f"{args.task} ({mode}, {len(results)} run(s)), {label}: {key} {m:.4f} +- {s:.4f}")
+        print(f"{cfg.task} ({mode}, {len(results)} run(s)), {label}: {key} {m:.4f} +- {s:.4f}")
     write_json_atomic(args.out / "summary.json", summary)
     return 0
 
 
-def _size(text: str) -> tuple[int, int]:
-    h, w = (int(v) for v in text.lower().split("x"))
-    return h, w
+def _evaluate(args: argparse.Namespace) -> int:
+    result = evaluate(args.checkpoint, args.data, args.ann, args.split, args.device, args.threads, args.batch_size)
+    if args.out is not None:
+        write_json_atomic(args.out, result)
+    print(f"{result['task']} on {result['clips']} clips of {args.data} ({result['checkpoint']}): "
+          + ", ".join(f"{k} {v:.4f}" for k, v in result.items() if k.startswith("val_")))
+    return 0
+
+
+def _predict(args: argparse.Namespace) -> int:
+    rows, weights = predict(args.checkpoint, args.data, args.ann, args.split, args.device, args.threads, args.batch_size)
+    if args.out is not None and args.out.suffix == ".json":
+        write_json_atomic(args.out, {"checkpoint": str(weights), "predictions": rows})
+    else:
+        text = io.StringIO()
+        fields = list(dict.fromkeys(k for r in rows for k in r))
+        writer = csv.DictWriter(text, fields, lineterminator="\n")
+        writer.writeheader()
+        writer.writerows(rows)
+        if args.out is None:
+            sys.stdout.write(text.getvalue())
+        else:
+            write_text_atomic(args.out, text.getvalue())
+    if args.out is not None:
+        print(f"wrote {len(rows)} predictions of {weights} to {args.out}")
+    return 0
 
 
 def _vo(args: argparse.Namespace) -> int:
     from compass.finetune.vo import VOConfig, run_vo
 
     cfg = VOConfig(data=str(args.data), train=tuple(args.train.split(",")), test=tuple(args.test.split(",")),
-                   checkpoint=args.checkpoint, freeze=args.freeze, width=args.width, size=_size(args.size),
-                   steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed, save_every=args.save_every)
-    try:
-        results = run_vo(cfg, args.out, resume=not args.no_resume, progress=not args.quiet)
-    except (LoaderError, ValueError) as e:
-        print(f"compass.finetune: error: {e}", file=sys.stderr)
-        return 2
+                   checkpoint=args.checkpoint, freeze=args.freeze, width=args.width, size=args.size,
+                   steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed, save_every=args.save_every,
+                   keep_last=args.keep_last)
+    results = run_vo(cfg, args.out, resume=not args.no_resume, progress=not args.quiet)
     for seq in cfg.test:
         for protocol in ("devkit", "reference"):
             r = results[seq][protocol]
@@ -167,18 +266,19 @@ def _export(args: argparse.Namespace) -> int:
     import torch
 
     from compass.export import export_onnx
-    from compass.finetune.task import load_encoder
-
-    try:
-        encoder, _ = load_encoder(args.checkpoint, args.modality, 1.0)
-    except (LoaderError, ValueError) as e:
-        print(f"compass.finetune: error: {e}", file=sys.stderr)
-        return 2
+    from compass.finetune.task import load_encoder, load_finetuned
     from compass.models.encoders import MODALITY_CHANNELS
 
-    h, w = _size(args.size)
-    example = torch.randn(1, MODALITY_CHANNELS[args.modality], args.frames, h, w)
-    diff = export_onnx(encoder, example, args.out)
+    if args.whole:
+        model, task, config, _ = load_finetuned(args.checkpoint)
+        h, w = args.size or tuple(config.get("size", (64, 64)))
+        example = torch.randn(1, 3, args.frames or task.clip_len, h, w)
+        diff = export_onnx(model, example, args.out)
+    else:
+        encoder, _ = load_encoder(args.checkpoint, args.modality, 1.0)
+        h, w = args.size or (64, 64)
+        example = torch.randn(1, MODALITY_CHANNELS[args.modality], args.frames or 1, h, w)
+        diff = export_onnx(encoder, example, args.out)
     check = "onnxruntime not installed: not checked" if diff is None else f"onnxruntime matches torch within {diff:.1e}"
     print(f"wrote {args.out} ({check})")
     return 0

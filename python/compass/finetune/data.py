@@ -1,23 +1,35 @@
-"""Clips of annotated frames for the regression tasks (docs/reference.md, sections 6.1 and 6.2): images on disk or
-inside a zip (``archive.zip@member``), resized, ImageNet-normalised, as [3, T, H, W]."""
+"""Batches of annotated clips for the regression tasks (docs/reference.md, sections 6.1 and 6.2).
+
+Frames on disk go through the native loader: the clips are handed to ``compass._loader`` as an
+in-memory manifest (one trajectory per clip), and Rust decodes, resizes and augments them in its
+own threads, the same code path as pretraining. Images inside a zip (``archive.zip@member``, as
+the reference car-racing set ships) are read with OpenCV in the main process instead, without
+augmentation. Either way a batch is ``(x, y, index)``: x float32 [B, 3, T, H, W] ImageNet-
+normalised, y the last frames' targets [B, outputs] as the model regresses them, index the
+clips' positions in the list given.
+"""
 
 from __future__ import annotations
 
+import json
 import zipfile
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 import torch
 
 from compass.data.annotations import Frame
-from compass.data.loader import IMAGENET_MEAN, IMAGENET_STD
+from compass import _loader
+from compass.data.loader import IMAGENET_MEAN, IMAGENET_STD, LoaderConfig, TorchClipLoader, rgb_to_float
 from compass.errors import DecodeError, MissingFileError
 
-__all__ = ["ClipDataset", "read_image"]
+__all__ = ["ClipBatches", "clip_manifest", "image_size", "read_image"]
 
 _ZIPS: dict[str, zipfile.ZipFile] = {}
+Batch = tuple[torch.Tensor, torch.Tensor, np.ndarray]
 
 
 def read_image(root: Path, rel: str) -> np.ndarray:
@@ -50,32 +62,109 @@ def read_image(root: Path, rel: str) -> np.ndarray:
     return np.asarray(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
 
 
-class ClipDataset(torch.utils.data.Dataset[tuple[torch.Tensor, torch.Tensor]]):
-    """(clip [3, T, H, W] float, target of the last frame) pairs.
+def image_size(root: Path, clip: Sequence[Frame]) -> tuple[int, int]:
+    """(H, W) of the first frame of `clip`."""
+    h, w = read_image(Path(root), clip[0].image).shape[:2]
+    return int(h), int(w)
+
+
+def clip_manifest(clips: Sequence[Sequence[Frame]]) -> str:
+    """A loader manifest with one trajectory per clip (id = its position), its frames as the
+    ``rgb`` stream; the loader then samples exactly these clips, each once per epoch."""
+    trajectories = [
+        {"id": f"{k:07d}", "streams": {"rgb": {"kind": "image", "files": [f.image for f in clip],
+                                               "timestamps": [0.1 * i for i in range(len(clip))]}}}
+        for k, clip in enumerate(clips)
+    ]
+    return json.dumps({"version": 1, "trajectories": trajectories})
+
+
+def _targets(clips: Sequence[Sequence[Frame]], outputs: int, to_model: Any) -> np.ndarray:
+    """The last frames' targets (N, outputs) as the model regresses them; NaN where a clip has
+    none (prediction on unlabelled frames)."""
+    y = np.full((len(clips), outputs), np.nan, np.float32)
+    for k, c in enumerate(clips):
+        if c[-1].target:
+            y[k] = c[-1].target
+    return np.asarray(to_model(y), np.float32) if to_model is not None else y
+
+
+class ClipBatches:
+    """The batches of a list of clips, one pass an epoch.
 
     Args:
-        root: Folder the annotations' image paths are relative to.
-        clips: Clips of frames (``compass.data.annotations.clips``).
-        size: (H, W) the images are resized to.
-        normalize_target: Maps a raw target to what the model regresses.
+        root: Folder the frames' paths are relative to.
+        clips: The clips (``compass.data.annotations.clips``).
+        size: (H, W) of the model's input.
+        batch_size: Clips per batch (the last batch may be smaller).
+        shuffle: Shuffle each epoch (seeded by `seed` and the epoch).
+        seed: Seed of shuffling and augmentation.
+        crop_scale: Random-resized-crop area range, the same crop for every frame of a clip;
+            (1, 1) is none.
+        threads: Loader threads (0: every core).
+        outputs: Components of a target.
+        to_model: Maps raw targets to what the model regresses.
     """
 
-    def __init__(self, root: Path, clips: Sequence[Sequence[Frame]], size: tuple[int, int],
-                 normalize_target: object = None) -> None:
-        self.root, self.clips, self.size = Path(root), list(clips), size
-        self.normalize_target = normalize_target
-        self.mean = torch.tensor(IMAGENET_MEAN).view(3, 1, 1, 1)
-        self.std = torch.tensor(IMAGENET_STD).view(3, 1, 1, 1)
+    def __init__(self, root: Path, clips: Sequence[Sequence[Frame]], size: tuple[int, int], batch_size: int,
+                 *, shuffle: bool = False, seed: int = 0, crop_scale: tuple[float, float] = (1.0, 1.0),
+                 threads: int = 0, outputs: int = 1, to_model: Any = None) -> None:
+        if not clips:
+            raise ValueError(f"{root}: no clips to read")
+        self.root, self.clips, self.size, self.batch_size = Path(root), list(clips), size, batch_size
+        self.targets = _targets(self.clips, outputs, to_model)
+        self.native = not any(".zip@" in f.image for c in self.clips for f in c)
+        self._epoch = 0
+        self.shuffle, self.seed = shuffle, seed
+        if self.native:
+            dataset = _loader.Dataset(self.root, modalities=["rgb"], manifest=clip_manifest(self.clips))
+            # Trajectory k of the index is clip int(id); the index keeps the manifest's order,
+            # but the ids say so without relying on it.
+            self._clip_of = np.array([int(t["id"]) for t in dataset.trajectories()], np.int64)
+            config = LoaderConfig(modalities=("rgb",), batch_size=batch_size, num_blocks=1,
+                                  block_len=len(self.clips[0]), start_step=0, size=size, shuffle=shuffle, seed=seed,
+                                  drop_last=False, allow_overlap=True, crop_scale=crop_scale, num_threads=threads)
+            self._loader: TorchClipLoader | None = TorchClipLoader(dataset, config)
+        else:
+            self._loader = None
+            self._mean = torch.tensor(IMAGENET_MEAN).view(3, 1, 1, 1)
+            self._std = torch.tensor(IMAGENET_STD).view(3, 1, 1, 1)
 
     def __len__(self) -> int:
-        return len(self.clips)
+        return -(-len(self.clips) // self.batch_size)
 
-    def __getitem__(self, i: int) -> tuple[torch.Tensor, torch.Tensor]:
-        clip = self.clips[i]
+    def set_epoch(self, epoch: int) -> None:
+        """The next pass is epoch `epoch` (its shuffle and augmentation)."""
+        self._epoch = epoch
+        if self._loader is not None:
+            self._loader.set_epoch(epoch)
+
+    def __iter__(self) -> Iterator[Batch]:
+        if self._loader is not None:
+            for batch in self._loader:
+                index = self._clip_of[batch["traj_index"].numpy()]
+                x = rgb_to_float(batch["rgb"][:, 0])  # (B, 3, T, H, W)
+                yield x, torch.from_numpy(self.targets[index]), index
+        else:
+            yield from self._read_in_process()
+        self._epoch += 1
+
+    def _read_in_process(self) -> Iterator[Batch]:
+        order = np.arange(len(self.clips))
+        if self.shuffle:
+            order = np.random.default_rng([self.seed, self._epoch]).permutation(order)
         h, w = self.size
-        frames = [cv2.resize(read_image(self.root, f.image), (w, h), interpolation=cv2.INTER_AREA) for f in clip]
-        x = torch.from_numpy(np.stack(frames)).permute(3, 0, 1, 2).float() / 255  # (3, T, H, W)
-        target = np.asarray(clip[-1].target, np.float32)
-        if callable(self.normalize_target):
-            target = self.normalize_target(target)
-        return (x - self.mean) / self.std, torch.from_numpy(np.asarray(target, np.float32))
+        for start in range(0, len(order), self.batch_size):
+            index = order[start:start + self.batch_size]
+            xs = []
+            for k in index:
+                frames = [cv2.resize(read_image(self.root, f.image), (w, h), interpolation=cv2.INTER_AREA)
+                          for f in self.clips[k]]
+                xs.append(torch.from_numpy(np.stack(frames)).permute(3, 0, 1, 2))  # (3, T, H, W)
+            x = (torch.stack(xs).float() / 255 - self._mean) / self._std
+            yield x, torch.from_numpy(self.targets[index]), index
+
+    def close(self) -> None:
+        """Stops the loader's threads."""
+        if self._loader is not None:
+            self._loader.close()

@@ -1,14 +1,18 @@
-"""The regression tasks' model and training loop: an encoder from a checkpoint (ours or the
-reference layout) or from scratch, a two-layer MLP head on the pooled features, L1 (default) or
-MSE, per-epoch validation, CSV metrics, atomic checkpoints, resume, and train/validation curves.
+"""Fine-tuning of a regression task (``racing``, ``drone``): an encoder from a checkpoint (ours,
+a fine-tuned one, or the reference layout) or from scratch, a two-layer MLP head on the pooled
+features, L1 or MSE, per-epoch validation against the constant predictor, the best and the last
+epoch, CSV metrics, atomic checkpoints with retention, resume, curves; and the scoring of a
+saved model (:func:`evaluate`, :func:`predict`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
-from collections.abc import Callable
+import sys
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -18,37 +22,63 @@ import torch
 from torch import nn
 
 from compass import checkpoint as ckpt
-from compass.data.annotations import clips, read_video_annotations
-from compass.finetune.data import ClipDataset
+from compass.data.annotations import Frame, clips, read_video_annotations
+from compass.finetune.data import ClipBatches
+from compass.finetune.tasks import RegressionTask, get_task
 from compass.models.encoders import create_encoder
 from compass.plots import plot_curves
-from compass.utils.files import write_csv_atomic
+from compass.utils.files import write_csv_atomic, write_json_atomic
 
-__all__ = ["RegressionConfig", "RegressionModel", "load_encoder", "run"]
+__all__ = ["RegressionConfig", "RegressionModel", "evaluate", "load_encoder", "load_finetuned", "pick_device",
+           "annotated_clips", "predict", "resolve_checkpoint", "run"]
 
 
 @dataclass(frozen=True)
 class RegressionConfig:
-    """One fine-tuning run (saved as config.json)."""
+    """One fine-tuning run (saved as config.json and in every checkpoint's sidecar).
+
+    Attributes:
+        task: ``racing`` or ``drone``.
+        data: The set's folder.
+        split: Which of the task's annotation pairs (racing: ``seen``/``unseen``).
+        checkpoint: Starting weights (ours, a fine-tuned model, or a reference ``.pth.tar``);
+            None trains from scratch.
+        freeze: Train the head only.
+        width: Encoder width from scratch (a checkpoint brings its own).
+        size: Input (H, W).
+        crop_scale: Random-resized-crop area range for training; (1, 1) is none.
+        lr_milestones: Epochs after which the learning rate drops by 10.
+        data_fraction: Share of the training clips used (a seeded random subset).
+        max_train_clips: Keep the first N training clips (the reference racing code: 6500).
+        device, amp, threads: Where and how it runs; they do not change the result's meaning.
+        keep_last: Checkpoints kept besides the best epoch's (0: all).
+    """
 
     task: str
     data: str
-    train_ann: str
-    val_ann: str
-    target: str  # annotation key: "steering" or "vel"
-    outputs: int
-    checkpoint: str | None = None  # ours (.safetensors) or the reference .pth.tar; None: scratch
+    split: str
+    checkpoint: str | None = None
     freeze: bool = False
     width: float = 0.25
     size: tuple[int, int] = (64, 64)
-    clip_len: int = 2
     batch_size: int = 16
     epochs: int = 5
-    lr: float = 1e-4
+    lr: float = 1e-3
+    lr_milestones: tuple[int, ...] = ()
     loss: str = "l1"
+    crop_scale: tuple[float, float] = (1.0, 1.0)
     data_fraction: float = 1.0
     max_train_clips: int | None = None
     seed: int = 0
+    device: str = "auto"
+    amp: bool = True
+    threads: int = 0
+    keep_last: int = 3
+
+
+# Settings that may change between a run and its resumption (they do not shape the model, the
+# data or the schedule).
+RUNTIME_FIELDS = ("device", "amp", "threads", "keep_last")
 
 
 class RegressionModel(nn.Module):
@@ -71,24 +101,44 @@ class RegressionModel(nn.Module):
         return out
 
 
+def pick_device(name: str) -> torch.device:
+    """``auto`` (CUDA when available), ``cpu`` or ``cuda``."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda: no CUDA device is available")
+    return torch.device(name)
+
+
+def _sidecar(path: Path) -> dict[str, Any]:
+    sidecar = path.with_suffix(".json")
+    if not sidecar.is_file():
+        return {}
+    try:
+        meta = json.loads(sidecar.read_text())
+    except json.JSONDecodeError as e:
+        raise ckpt.CheckpointError(f"{sidecar}: not JSON: {e.msg}") from None
+    if not isinstance(meta, dict):
+        raise ckpt.CheckpointError(f"{sidecar}: expected an object")
+    return meta
+
+
 def load_encoder(path: str | None, modality: str, width: float) -> tuple[nn.Module, float]:
     """An encoder with the weights of `path` (a pretraining checkpoint, a fine-tuned one, both
     with a sidecar that gives the width, or a reference ``.pth.tar``), or a random one; returns it
     and its width."""
     if path is None:
         return create_encoder("resnet18_2d3d", modality, width=width), width
-    p = Path(path)
+    p = resolve_checkpoint(path)
     prefix = f"encoders.{modality}."
     if p.suffix == ".safetensors":
-        sidecar = p.with_suffix(".json")
-        if sidecar.is_file():
-            meta = json.loads(sidecar.read_text())
-            width = float(meta.get("width", meta.get("config", {}).get("width", width)))
-            if "task" in meta:  # a fine-tuned model: one encoder (and a head)
-                prefix = "encoder."
-                held = meta.get("modality", modality)
-                if held != modality:
-                    raise ValueError(f"{p}: a fine-tuned {meta['task']} model holds a {held} encoder, not {modality}")
+        meta = _sidecar(p)
+        width = float(meta.get("width", meta.get("config", {}).get("width", width)))
+        if "task" in meta:  # a fine-tuned model: one encoder (and a head)
+            prefix = "encoder."
+            held = meta.get("modality", modality)
+            if held != modality:
+                raise ValueError(f"{p}: a fine-tuned {meta['task']} model holds a {held} encoder, not {modality}")
         state = ckpt.load_weights(p)
     else:
         state = ckpt.import_reference(p)
@@ -101,111 +151,273 @@ def load_encoder(path: str | None, modality: str, width: float) -> tuple[nn.Modu
     return encoder, width
 
 
-def run(
-    cfg: RegressionConfig,
-    out: Path,
-    metrics: Callable[[np.ndarray, np.ndarray], dict[str, float]],
-    normalize: Callable[[np.ndarray], np.ndarray] | None = None,
-    resume: bool = True,
-    log: Callable[[str], None] = print,
-    progress: bool = False,
-) -> dict[str, float]:
+def resolve_checkpoint(path: str | Path) -> Path:
+    """A checkpoint file; a run folder gives its best epoch's (by ``best.json``), else its latest.
+
+    Raises:
+        FileNotFoundError: Nothing there, or a folder without checkpoints.
+    """
+    p = Path(path)
+    if p.is_file():
+        return p
+    if not p.is_dir():
+        raise FileNotFoundError(f"{p}: no such checkpoint file or run folder")
+    best = p / "best.json"
+    if best.is_file():
+        weights = p / str(json.loads(best.read_text()).get("weights", ""))
+        if weights.is_file():
+            return weights
+    folder = p / "checkpoints" if (p / "checkpoints").is_dir() else p
+    step = ckpt.latest_step(folder)
+    if step is None:
+        raise FileNotFoundError(f"{p}: no checkpoint in this folder (expected checkpoints/step_N.safetensors)")
+    return ckpt.weights_path(folder, step)
+
+
+def load_finetuned(path: str | Path) -> tuple[RegressionModel, RegressionTask, dict[str, Any], Path]:
+    """A fine-tuned model (encoder and head) from its checkpoint or run folder; returns it (in
+    eval mode), its task, its run's configuration and the file read.
+
+    Raises:
+        ValueError: Not a fine-tuned racing or drone model.
+    """
+    p = resolve_checkpoint(path)
+    meta = _sidecar(p) if p.suffix == ".safetensors" else {}
+    if meta.get("task") not in ("racing", "drone"):
+        raise ValueError(f"{p}: not a fine-tuned racing or drone model (its sidecar names no such task)")
+    task = get_task(str(meta["task"]))
+    encoder = create_encoder("resnet18_2d3d", "rgb", width=float(meta.get("width", 1.0)))
+    model = RegressionModel(encoder, task.outputs)
+    model.load_state_dict(ckpt.load_weights(p))
+    return model.eval(), task, dict(meta.get("config", {})), p
+
+
+def _autocast(device: torch.device, amp: bool) -> contextlib.AbstractContextManager[Any]:
+    """bfloat16 autocast on CUDA (unless `amp` is off); nothing on the CPU."""
+    if device.type == "cuda" and amp:
+        return torch.autocast(device_type="cuda", dtype=torch.bfloat16)
+    return contextlib.nullcontext()
+
+
+def predictions(model: nn.Module, batches: ClipBatches, device: torch.device, amp: bool) -> np.ndarray:
+    """The model's outputs for every clip of `batches`, in the clips' order."""
+    out = np.full((len(batches.clips), int(batches.targets.shape[1])), np.nan, np.float32)
+    model.eval()
+    with torch.no_grad():
+        for x, _, index in batches:
+            with _autocast(device, amp):
+                y = model(x.to(device, non_blocking=True))
+            out[index] = y.float().cpu().numpy()
+    return out
+
+
+def annotated_clips(root: Path, ann: str, task: RegressionTask, require_target: bool = True) -> list[Sequence[Frame]]:
+    """The task's clips of the annotation file `ann` in `root`."""
+    return clips(read_video_annotations(root / ann, task.target, require_target=require_target), task.clip_len)
+
+
+def _progress(batches: ClipBatches, desc: str, enabled: bool) -> Iterator[Any]:
+    if not enabled:
+        return iter(batches)
+    from tqdm import tqdm
+
+    return iter(tqdm(batches, desc=desc, unit="batch", leave=False, file=sys.stderr))
+
+
+def run(cfg: RegressionConfig, out: Path, resume: bool = True, log: Callable[[str], None] = print,
+        progress: bool = False) -> dict[str, float]:
     """Trains and validates; returns the last epoch's validation metrics, the best epoch's by the
-    last metric (``best_<metric>``, ``best_epoch``), and those of the constant predictor
+    task's primary metric (``best_<metric>``, ``best_epoch``), and those of the constant predictor
     (``const_<metric>``: the training targets' median under L1, their mean under MSE, the best
     constant for each loss), which needs no learning and says what the numbers mean."""
+    task = get_task(cfg.task)
+    if cfg.split not in task.annotations:
+        raise ValueError(f"{cfg.task}: unknown split {cfg.split!r} (expected {', '.join(task.annotations)})")
     torch.manual_seed(cfg.seed)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
+    device = pick_device(cfg.device)
     root = Path(cfg.data)
-    train_clips = clips(read_video_annotations(root / cfg.train_ann, cfg.target), cfg.clip_len)
-    val_clips = clips(read_video_annotations(root / cfg.val_ann, cfg.target), cfg.clip_len)
+    train_ann, val_ann = task.annotations[cfg.split]
+    train_clips, val_clips = annotated_clips(root, train_ann, task), annotated_clips(root, val_ann, task)
     if cfg.data_fraction < 1.0:
         keep = np.random.default_rng(cfg.seed).permutation(len(train_clips))[: max(1, round(cfg.data_fraction * len(train_clips)))]
         train_clips = [train_clips[i] for i in sorted(keep)]
     if cfg.max_train_clips is not None:
         train_clips = train_clips[: cfg.max_train_clips]
     if not train_clips or not val_clips:
-        raise ValueError(f"{root}: no clips of {cfg.clip_len} valid frames in {cfg.train_ann} or {cfg.val_ann}")
-    baseline = constant_baseline(train_clips, val_clips, metrics, normalize, cfg.loss)
+        raise ValueError(f"{root}: no clips of {task.clip_len} valid frames in {train_ann} or {val_ann}")
+    baseline = constant_baseline(train_clips, val_clips, task, cfg.loss)
     log("constant predictor (no learning): " + ", ".join(f"{k[6:]} {v:.4f}" for k, v in baseline.items()))
     encoder, width = load_encoder(cfg.checkpoint, "rgb", cfg.width)
-    model = RegressionModel(encoder, cfg.outputs)
+    model = RegressionModel(encoder, task.outputs).to(device)
     if cfg.freeze:
         for p in model.encoder.parameters():
             p.requires_grad_(False)
     mode = "frozen encoder, head trained" if cfg.freeze else "full fine-tuning"
-    source = cfg.checkpoint or "scratch (random initialisation)"
-    log(f"compass.finetune {cfg.task}: {mode}; encoder from {source} (width {width}); "
-        f"{len(train_clips)} training clips, {len(val_clips)} validation clips")
-    train = torch.utils.data.DataLoader(ClipDataset(root, train_clips, cfg.size, normalize), batch_size=cfg.batch_size,
-                                        shuffle=True, generator=torch.Generator().manual_seed(cfg.seed))
-    val = torch.utils.data.DataLoader(ClipDataset(root, val_clips, cfg.size, normalize), batch_size=cfg.batch_size)
+    log(f"compass.finetune {cfg.task}: {mode}; encoder from {cfg.checkpoint or 'scratch (random initialisation)'} "
+        f"(width {width}); {len(train_clips)} training clips, {len(val_clips)} validation clips; "
+        f"{cfg.size[1]}x{cfg.size[0]} on {device}")
+    to_model = task.to_model
+    train = ClipBatches(root, train_clips, cfg.size, cfg.batch_size, shuffle=True, seed=cfg.seed,
+                        crop_scale=cfg.crop_scale, threads=cfg.threads, outputs=task.outputs, to_model=to_model)
+    val = ClipBatches(root, val_clips, cfg.size, cfg.batch_size, threads=cfg.threads, outputs=task.outputs,
+                      to_model=to_model)
     optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.lr)
+    scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, list(cfg.lr_milestones), gamma=0.1)
     loss_fn = nn.L1Loss() if cfg.loss == "l1" else nn.MSELoss()
     folder = out / "checkpoints"
-    state = ckpt.resume_latest(folder, model, optimizer, log=log) if resume else None
-    start = int(state["step"]) if state is not None else None
+    sidecar = {"config": asdict(cfg), "task": cfg.task, "modality": "rgb", "width": width}
     rows: list[dict[str, Any]] = []
-    if start is not None:
-        rows = list(csv.DictReader((out / "metrics.csv").open())) if (out / "metrics.csv").is_file() else []
-        rows = [{k: float(v) for k, v in r.items()} for r in rows]
-        rows = [r for r in rows if r["epoch"] <= start]  # epochs after that checkpoint run again
+    start = 0
+    state = ckpt.resume_latest(folder, model, optimizer, log=log, check=_resumable(cfg, folder)) if resume else None
+    if state is not None:
+        start = int(state["step"])
+        if "scheduler" in state:
+            scheduler.load_state_dict(state["scheduler"])
+        rows = [r for r in _read_rows(out / "metrics.csv") if r["epoch"] <= start]  # later epochs run again
         log(f"resumed after epoch {start}")
-    result: dict[str, float] = {}
-    for epoch in range((start or 0) + 1, cfg.epochs + 1):
-        model.train()
-        if cfg.freeze:
-            model.encoder.eval()  # frozen: batch statistics stay those of pretraining
-        total, count = 0.0, 0
-        batches: Any = train
-        if progress:
-            import sys
-
-            from tqdm import tqdm
-
-            batches = tqdm(train, desc=f"{cfg.task} epoch {epoch}/{cfg.epochs}", unit="batch", leave=False, file=sys.stderr)
-        for x, y in batches:
-            loss = loss_fn(model(x), y)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            total, count = total + loss.item() * len(x), count + len(x)
-        model.eval()
-        preds, targets = [], []
-        with torch.no_grad():
-            for x, y in val:
-                preds.append(model(x).numpy())
-                targets.append(y.numpy())
-        result = metrics(np.concatenate(preds), np.concatenate(targets))
-        row = {"epoch": epoch, f"train_{cfg.loss}": total / max(count, 1), **result, **baseline}
-        rows.append(row)
-        write_csv_atomic(out / "metrics.csv", rows, list(row))
-        ckpt.save_checkpoint(folder, epoch, model, {"config": asdict(cfg), "task": cfg.task, "modality": "rgb", "width": width},
-                             {"optimizer": optimizer.state_dict(), "step": epoch, "torch_rng": torch.get_rng_state()})
-        log(f"epoch {epoch}: " + ", ".join(f"{k} {v:.4f}" for k, v in row.items() if k != "epoch" and k not in baseline))
+    elif not resume and ckpt.checkpoint_steps(folder):
+        dropped = ckpt.prune_checkpoints(folder, 0, drop_all=True)
+        (out / "best.json").unlink(missing_ok=True)
+        log(f"--no-resume: removed the {len(dropped)} checkpoint(s) of the run that was in {folder}")
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out / "config.json", asdict(cfg))  # only once this run owns the folder
+    try:
+        for epoch in range(start + 1, cfg.epochs + 1):
+            lr = optimizer.param_groups[0]["lr"]
+            train_loss = _train_epoch(model, train, optimizer, loss_fn, device, cfg, epoch, progress)
+            scheduler.step()
+            pred = predictions(model, val, device, cfg.amp)
+            result = task.metrics(pred, val.targets)
+            row = {"epoch": epoch, "lr": lr, f"train_{cfg.loss}": train_loss, **result, **baseline}
+            rows.append(row)
+            write_csv_atomic(out / "metrics.csv", rows, list(row))
+            ckpt.save_checkpoint(folder, epoch, model, {**sidecar, "epoch": epoch, **result},
+                                 {"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "step": epoch,
+                                  "torch_rng": torch.get_rng_state()})
+            best = _write_best(out, rows, task.primary_metric)
+            ckpt.prune_checkpoints(folder, cfg.keep_last, keep=(best,))
+            log(f"epoch {epoch}: " + ", ".join(f"{k} {v:.4f}" for k, v in row.items() if k != "epoch" and k not in baseline))
+    finally:
+        train.close()
+        val.close()
     if not rows:
         raise ValueError(f"{out}: no epoch was trained (epochs {cfg.epochs})")
-    plot_curves(rows, "epoch", [k for k in rows[0] if k != "epoch"], out / "curves.png")
-    metric_names = [k for k in rows[-1] if k.startswith("val_")]
-    primary = metric_names[-1]  # racing: val_l1; drone: val_mae_mean
-    best = min(rows, key=lambda r: float(r[primary]))
-    last = {k: float(rows[-1][k]) for k in metric_names}
-    return {**last, **baseline, f"best_{primary}": float(best[primary]), "best_epoch": float(best["epoch"]),
+    plot_curves(rows, "epoch", [k for k in rows[0] if k not in ("epoch", "lr")], out / "curves.png")
+    primary = task.primary_metric
+    best_row = min(rows, key=lambda r: float(r[primary]))
+    last = {k: float(v) for k, v in rows[-1].items() if k.startswith("val_")}
+    return {**last, **baseline, f"best_{primary}": float(best_row[primary]), "best_epoch": float(best_row["epoch"]),
             "last_epoch": float(rows[-1]["epoch"])}
 
 
-def constant_baseline(train_clips: list[Any], val_clips: list[Any], metrics: Callable[[np.ndarray, np.ndarray], dict[str, float]],
-                      normalize: Callable[[np.ndarray], np.ndarray] | None, loss: str) -> dict[str, float]:
+def _train_epoch(model: RegressionModel, batches: ClipBatches, optimizer: torch.optim.Optimizer, loss_fn: nn.Module,
+                 device: torch.device, cfg: RegressionConfig, epoch: int, progress: bool) -> float:
+    """One pass over the training clips; returns the mean loss."""
+    model.train()
+    if cfg.freeze:
+        model.encoder.eval()  # frozen: batch statistics stay those of pretraining
+    batches.set_epoch(epoch - 1)
+    total, count = 0.0, 0
+    for x, y, _ in _progress(batches, f"{cfg.task} epoch {epoch}/{cfg.epochs}", progress):
+        x, y = x.to(device, non_blocking=True), y.to(device, non_blocking=True)
+        with _autocast(device, cfg.amp):
+            loss = loss_fn(model(x).float(), y)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        total, count = total + loss.item() * len(x), count + len(x)
+    return total / max(count, 1)
+
+
+def _read_rows(path: Path) -> list[dict[str, float]]:
+    if not path.is_file():
+        return []
+    with path.open(newline="") as f:
+        return [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+
+
+def _write_best(out: Path, rows: list[dict[str, Any]], metric: str) -> int:
+    """Records the best epoch so far in ``best.json`` (what a run folder means to ``predict``,
+    ``evaluate`` and ``--checkpoint``); returns it."""
+    best = min(rows, key=lambda r: float(r[metric]))
+    epoch = int(best["epoch"])
+    weights = ckpt.weights_path(out / "checkpoints", epoch).relative_to(out)
+    write_json_atomic(out / "best.json", {"epoch": epoch, "metric": metric, "value": float(best[metric]),
+                                          "weights": str(weights)})
+    return epoch
+
+
+def _resumable(cfg: RegressionConfig, folder: Path) -> Callable[[int, dict[str, Any]], None]:
+    """Refuses a checkpoint of another run: one whose sidecar's settings (other than where and
+    how it runs) differ from `cfg`."""
+    def check(step: int, state: dict[str, Any]) -> None:
+        meta = _sidecar(ckpt.weights_path(folder, step))
+        held = meta.get("config", {})
+        ours = json.loads(json.dumps(asdict(cfg)))  # tuples as lists, as the sidecar holds them
+        differ = [k for k in ours if k not in RUNTIME_FIELDS and k != "epochs" and held.get(k) != ours[k]]
+        if differ:
+            what = ", ".join(f"{k} {held.get(k)!r} there, {ours[k]!r} here" for k in differ)
+            raise ValueError(f"{folder}: holds another run ({what}); pass another --out, or --no-resume to start "
+                             "afresh there")
+    return check
+
+
+def constant_baseline(train_clips: Sequence[Sequence[Frame]], val_clips: Sequence[Sequence[Frame]], task: RegressionTask,
+                      loss: str) -> dict[str, float]:
     """The validation metrics of always predicting one value: the training targets' median (the
     best constant under L1) or mean (under MSE), as ``const_<metric>``."""
-    def targets(cs: list[Any]) -> np.ndarray:
-        y = np.array([c[-1].target for c in cs], np.float32)
-        return normalize(y) if normalize is not None else y
+    def targets(cs: Sequence[Sequence[Frame]]) -> np.ndarray:
+        return task.to_model(np.array([c[-1].target for c in cs], np.float32))
 
     y_train, y_val = targets(train_clips), targets(val_clips)
     constant = np.median(y_train, axis=0) if loss == "l1" else y_train.mean(axis=0)
-    return {f"const_{k}": v for k, v in metrics(np.tile(constant, (len(y_val), 1)), y_val).items()}
+    return {f"const_{k}": v for k, v in task.metrics(np.tile(constant, (len(y_val), 1)), y_val).items()}
+
+
+def _score_clips(path: str | Path, data: Path, ann: str | None, split: str | None, device: str, threads: int,
+                 batch_size: int, require_target: bool) -> tuple[RegressionTask, list[Sequence[Frame]], ClipBatches,
+                                                                 np.ndarray, Path]:
+    model, task, config, weights = load_finetuned(path)
+    size = tuple(config.get("size", (64, 64)))
+    if ann is None:
+        ann = task.annotations[split or str(config.get("split", task.default_split))][1]
+    clip_list = annotated_clips(Path(data), ann, task, require_target)
+    if not clip_list:
+        raise ValueError(f"{Path(data) / ann}: no clips of {task.clip_len} frames")
+    dev = pick_device(device)
+    batches = ClipBatches(Path(data), clip_list, (int(size[0]), int(size[1])), batch_size, threads=threads,
+                          outputs=task.outputs, to_model=task.to_model)
+    try:
+        pred = predictions(model.to(dev), batches, dev, amp=True)
+    finally:
+        batches.close()
+    return task, clip_list, batches, pred, weights
+
+
+def evaluate(path: str | Path, data: Path, ann: str | None = None, split: str | None = None, device: str = "auto",
+             threads: int = 0, batch_size: int = 16) -> dict[str, Any]:
+    """Scores a fine-tuned model on an annotated set: the task's validation metrics (by default
+    on the validation annotations of the split it was trained on)."""
+    task, clip_list, batches, pred, weights = _score_clips(path, data, ann, split, device, threads, batch_size, True)
+    return {"checkpoint": str(weights), "task": task.name, "clips": len(clip_list), **task.metrics(pred, batches.targets)}
+
+
+def predict(path: str | Path, data: Path, ann: str | None = None, split: str | None = None, device: str = "auto",
+            threads: int = 0, batch_size: int = 16) -> tuple[list[dict[str, Any]], Path]:
+    """A fine-tuned model's predictions for every clip of an annotation file (frames need no
+    target); one row per clip: video, the last frame's image and timestamp, each output in the
+    target's own units (and the annotated target, where there is one)."""
+    task, clip_list, batches, pred, weights = _score_clips(path, data, ann, split, device, threads, batch_size, False)
+    raw = task.to_raw(pred)
+    rows: list[dict[str, Any]] = []
+    for k, clip in enumerate(clip_list):
+        last = clip[-1]
+        row: dict[str, Any] = {"video": last.video, "image": last.image, "timestamp": last.timestamp}
+        row |= {f"pred_{c}": float(v) for c, v in zip(task.columns, raw[k])}
+        if last.target:
+            row |= {f"true_{c}": float(v) for c, v in zip(task.columns, last.target)}
+        rows.append(row)
+    return rows, weights
 
 
 def mean_std(values: list[float]) -> tuple[float, float]:

@@ -129,6 +129,7 @@ class VOConfig:
     lr: float = 2e-4
     seed: int = 0
     save_every: int = 100
+    keep_last: int = 3  # checkpoints kept (0: all)
 
 
 def _poses(ds: _loader.Dataset, index: int) -> np.ndarray:
@@ -154,6 +155,7 @@ def _save(folder: Path, step: int, model: nn.Module, optimizer: torch.optim.Opti
     write_csv_atomic(out / "metrics.csv", rows, ["step", "loss"])
     state = {"optimizer": optimizer.state_dict(), "step": step, "torch_rng": torch.get_rng_state(), "loader": loader.state_dict()}
     ckpt.save_checkpoint(folder, step, model, {"config": asdict(cfg), "task": "vo", "modality": "flow", "width": width}, state)
+    ckpt.prune_checkpoints(folder, cfg.keep_last)
 
 
 def run_vo(cfg: VOConfig, out: Path, log: Any = print, resume: bool = True, progress: bool = False) -> dict[str, Any]:

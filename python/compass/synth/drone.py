@@ -2,8 +2,8 @@
 (docs/reference.md, section 6.2).
 
 Gates vary in shape (square frames, rings), size, colour and texture, on a soccer field. A
-pilot flies a spline through the gate centres, pursuing a point ahead on it at a varying speed,
-with a smooth disturbance of its commands; the velocity command of frame t is what takes it to
+pilot flies a spline through the gate centres, pursuing a point ahead on it and slowing down for
+the turns it sees coming, with a smooth disturbance of its commands; the velocity command of frame t is what takes it to
 frame t+1: body-frame (NED: x forward, y right, z down) linear velocity in m/s and yaw
 rate in rad/s, ``vel = [vx, vy, vz, vyaw]`` at 10 Hz, inside the reference normalisation
 ranges (vx [-1, 7], vy and vz [-3, 3], vyaw [-1, 1]). Written: ``images/<run>/NNNNNN.png``,
@@ -40,7 +40,7 @@ class DroneSpec:
     frames: int = 300
     size: tuple[int, int] = (120, 160)
     seed: int = 0
-    version: int = 2
+    version: int = 3
 
 
 def gate_objects(centre: np.ndarray, heading: float, rng: np.random.Generator) -> list[dict[str, Any]]:
@@ -100,15 +100,20 @@ def course(seed: int, run: int) -> tuple[dict[str, Any], np.ndarray]:
 
 
 # The pilot: a pursuit controller towards a point LOOKAHEAD m ahead on the path through the
-# gates, at a cruise speed that varies along the course, plus a smooth disturbance of each
-# command (an Ornstein-Uhlenbeck process: per-frame decay, step sigma for vx, vy, vz, vyaw). The
-# drone flies exactly the command, so the labels integrate to the poses; the command depends on
-# what the camera sees (where the path and the next gate are) and on the recent motion (the
-# disturbance is smooth, and three frames show it).
+# gates, slowing down for the turn it sees coming (the bearing of the path SLOW_AHEAD m ahead),
+# plus a smooth disturbance of each command (an Ornstein-Uhlenbeck process: per-frame decay,
+# step sigma for vx, vy, vz, vyaw). The drone flies exactly the command, so the labels integrate
+# to the poses; the command depends on what the camera sees (where the path and the next gates
+# are) and on the recent motion (the disturbance is smooth, and three frames show it), not on
+# hidden per-flight settings.
 LOOKAHEAD = 3.0  # m
+SLOW_AHEAD = 8.0  # m
+TOP_SPEED = (4.8, 5.4)  # m/s on a straight, per flight
+TURN_SLOWDOWN = 0.55  # share of the top speed given up for a turn of TURN_FULL or more
+TURN_FULL = 0.8  # rad
 GAINS = (1.2, 1.2, 1.5)  # lateral (1/s), vertical (1/s), heading (1/s)
 DISTURB_DECAY = 0.9
-DISTURB_SIGMA = (0.25, 0.2, 0.12, 0.06)
+DISTURB_SIGMA = (0.12, 0.1, 0.06, 0.03)
 LIMITS = ((0.5, 6.5), (-2.5, 2.5), (-2.5, 2.5), (-0.9, 0.9))  # inside the reference ranges
 
 
@@ -120,8 +125,7 @@ def fly(centres: np.ndarray, frames: int, rng: np.random.Generator) -> tuple[np.
         dense = dense[::-1].copy()
     arc = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))])
     total = arc[-1]
-    cruise = rng.uniform(2.5, 5.0)
-    waves, phase = int(rng.integers(2, 5)), rng.uniform(0, 2 * math.pi)
+    top = rng.uniform(*TOP_SPEED)
     i = int(rng.integers(len(dense)))
     pos = dense[i].copy()
     nxt = dense[(i + 5) % len(dense)]
@@ -133,11 +137,15 @@ def fly(centres: np.ndarray, frames: int, rng: np.random.Generator) -> tuple[np.
         window = (i + np.arange(-40, 200)) % len(dense)
         i = int(window[np.argmin(((dense[window] - pos) ** 2).sum(1))])
         s = arc[i]
-        look = dense[int(np.searchsorted(arc, (s + LOOKAHEAD) % total)) % len(dense)]
         c, sn = math.cos(heading), math.sin(heading)
-        d = look - pos
-        body = np.array([c * d[0] + sn * d[1], -sn * d[0] + c * d[1], d[2]])  # yaw-only body frame
-        speed = cruise * (1 + 0.3 * math.sin(2 * math.pi * waves * s / total + phase))
+
+        def ahead(metres: float) -> np.ndarray:  # the path point `metres` ahead, yaw-only body frame
+            d = dense[int(np.searchsorted(arc, (s + metres) % total)) % len(dense)] - pos
+            return np.array([c * d[0] + sn * d[1], -sn * d[0] + c * d[1], d[2]])
+
+        body, far = ahead(LOOKAHEAD), ahead(SLOW_AHEAD)
+        turn = min(abs(math.atan2(far[1], far[0])) / TURN_FULL, 1.0)
+        speed = top * (1 - TURN_SLOWDOWN * turn)
         command = np.array([speed, GAINS[0] * body[1], GAINS[1] * body[2], GAINS[2] * math.atan2(body[1], body[0])])
         disturb = DISTURB_DECAY * disturb + rng.normal(0, DISTURB_SIGMA)
         command = np.array([np.clip(v, lo, hi) for v, (lo, hi) in zip(command + disturb, LIMITS)])

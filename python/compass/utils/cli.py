@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 import math
 
-__all__ = ["fraction", "nonneg_int", "positive_float", "positive_int"]
+__all__ = ["fraction", "image_size", "nonneg_int", "positive_float", "positive_int"]
 
 
 def _number(text: str, kind: type[int] | type[float]) -> float:
@@ -45,3 +45,15 @@ def fraction(text: str) -> float:
     if not 0 < value <= 1:
         raise argparse.ArgumentTypeError(f"must be in (0, 1], got {value}")
     return value
+
+
+def image_size(text: str) -> tuple[int, int]:
+    """``WIDTHxHEIGHT`` (as image tools write it, e.g. ``320x240``) -> (height, width), the order
+    of tensors and of the code's ``size`` fields."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must look like 320x240 (width x height), got {text!r}") from None
+    if w < 1 or h < 1:
+        raise argparse.ArgumentTypeError(f"width and height must be at least 1, got {text!r}")
+    return h, w

@@ -92,7 +92,15 @@ pub fn index(root: &Path, options: &IndexOptions) -> Result<Found> {
     };
     let base = path.parent().unwrap_or(Path::new(".")).to_path_buf();
     let text = read_text(&path)?;
-    let manifest: ManifestFile = serde_json::from_str(&text)
+    index_text(&path, &base, &text, options)
+}
+
+/// Indexes the manifest `text`, whose files are relative to `base`; `path` names it in errors.
+/// Lets a caller index a subset of a dataset (a split, a sample of clips) without writing a
+/// manifest into the dataset's folder.
+pub fn index_text(path: &Path, base: &Path, text: &str, options: &IndexOptions) -> Result<Found> {
+    let path = path.to_path_buf();
+    let manifest: ManifestFile = serde_json::from_str(text)
         .map_err(|e| LoaderError::parse(&path, e.line(), e.to_string()))?;
     if manifest.version != 1 {
         return Err(LoaderError::layout(
@@ -112,7 +120,7 @@ pub fn index(root: &Path, options: &IndexOptions) -> Result<Found> {
             continue;
         }
         let id = t.id.clone();
-        let result = build(&path, &base, t, options);
+        let result = build(&path, base, t, options);
         found.add(&id, result, options)?;
     }
     if found.trajectories.is_empty() {
@@ -309,6 +317,25 @@ mod tests {
         assert_eq!(t.streams["rgb"].files.path(1), dir.path().join("b.png"));
         assert_eq!(t.poses[1].t, [1.0, 0.0, 0.0]);
         assert_eq!(t.intrinsics.unwrap().cx, 50.0);
+    }
+
+    #[test]
+    fn an_in_memory_manifest_is_relative_to_its_root_and_stays_inside() {
+        let dir = tempfile::tempdir().unwrap();
+        super::super::testutil::write_png(&dir.path().join("a.png"), 100, 80, 0);
+        let ds = Dataset::from_manifest(dir.path(), MANIFEST, &IndexOptions::default()).unwrap();
+        assert_eq!(ds.layout, Layout::Manifest);
+        assert_eq!(
+            ds.trajectories[0].streams["rgb"].files.path(0),
+            dir.path().join("a.png")
+        );
+        let escaping = MANIFEST.replace("\"b.png\"", "\"../b.png\"");
+        let err =
+            Dataset::from_manifest(dir.path(), &escaping, &IndexOptions::default()).unwrap_err();
+        assert!(err.to_string().contains("outside"), "{err}");
+        let missing = dir.path().join("nope");
+        let err = Dataset::from_manifest(&missing, MANIFEST, &IndexOptions::default()).unwrap_err();
+        assert!(err.to_string().contains("nope"), "{err}");
     }
 
     #[test]

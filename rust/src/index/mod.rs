@@ -369,6 +369,30 @@ impl Dataset {
         })
     }
 
+    /// Indexes a manifest given as JSON `text` whose paths are relative to the folder `root`
+    /// (they must stay inside it, as in a manifest file).
+    ///
+    /// # Errors
+    /// `NotFound` if `root` is not a folder; otherwise as [`Dataset::open`] for a manifest.
+    pub fn from_manifest(root: &Path, text: &str, options: &IndexOptions) -> Result<Dataset> {
+        let started = Instant::now();
+        if !root.is_dir() {
+            return Err(LoaderError::NotFound {
+                path: root.to_path_buf(),
+                reason: "the root of an in-memory manifest must be an existing folder".into(),
+            });
+        }
+        let label = root.join("<in-memory manifest>");
+        let found = manifest::index_text(&label, root, text, options)?;
+        Ok(Dataset {
+            root: root.to_path_buf(),
+            layout: Layout::Manifest,
+            trajectories: found.trajectories,
+            skipped: found.skipped,
+            index_seconds: started.elapsed().as_secs_f64(),
+        })
+    }
+
     /// Total frames over all trajectories (of their longest stream).
     pub fn num_frames(&self) -> usize {
         self.trajectories

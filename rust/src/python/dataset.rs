@@ -27,6 +27,9 @@ use super::{run_detached, to_pyerr};
 ///         `python -m compass.data.verify` reported as damaged.
 ///     on_error: "raise" (a trajectory that cannot be indexed fails the whole index) or "skip"
 ///         (it is left out; `skipped` says which and why).
+///     manifest: The JSON text of a manifest whose paths are relative to the folder `root`;
+///         indexes a subset of a dataset (a split, a sample of clips) without writing a file.
+///         The layout is then "manifest".
 ///
 /// Raises:
 ///     MissingFileError: The root does not exist.
@@ -49,6 +52,7 @@ struct IndexArgs {
     rate: f64,
     exclude: Option<Vec<String>>,
     on_error: String,
+    manifest: Option<String>,
 }
 
 impl PyDataset {
@@ -76,7 +80,7 @@ impl PyDataset {
 impl PyDataset {
     #[new]
     #[allow(clippy::too_many_arguments)]
-    #[pyo3(signature = (root, layout=None, envs=None, difficulties=None, trajectories=None, modalities=None, rate=10.0, exclude=None, on_error="raise"))]
+    #[pyo3(signature = (root, layout=None, envs=None, difficulties=None, trajectories=None, modalities=None, rate=10.0, exclude=None, on_error="raise", manifest=None))]
     fn py_new(
         py: Python<'_>,
         root: PathBuf,
@@ -88,6 +92,7 @@ impl PyDataset {
         rate: f64,
         exclude: Option<Vec<String>>,
         on_error: &str,
+        manifest: Option<String>,
     ) -> PyResult<Self> {
         let skip_damaged = match on_error {
             "raise" => false,
@@ -108,6 +113,7 @@ impl PyDataset {
             rate,
             exclude,
             on_error: on_error.to_string(),
+            manifest,
         };
         let layout = match &args.layout {
             None => None,
@@ -127,8 +133,17 @@ impl PyDataset {
             exclude: args.exclude.clone().unwrap_or_default(),
             skip_damaged,
         };
+        if args.manifest.is_some() && !matches!(layout, None | Some(Layout::Manifest)) {
+            return Err(to_pyerr(LoaderError::config(
+                "manifest= indexes a manifest: layout must be None or \"manifest\"",
+            )));
+        }
         let root = args.root.clone();
-        let inner = run_detached(py, move || Dataset::open(&root, &options))?;
+        let text = args.manifest.clone();
+        let inner = run_detached(py, move || match text {
+            Some(text) => Dataset::from_manifest(&root, &text, &options),
+            None => Dataset::open(&root, &options),
+        })?;
         Ok(PyDataset {
             inner: Arc::new(inner),
             args,
@@ -245,6 +260,7 @@ impl PyDataset {
             a.rate,
             a.exclude.clone(),
             a.on_error.clone(),
+            a.manifest.clone(),
         )
             .into_pyobject(py)?;
         Ok((slf.get_type().into_any(), args))
