@@ -7,7 +7,8 @@ import numpy as np
 import numpy.typing as npt
 
 __version__: str
-__all__ = ["ClipLoader", "Dataset", "__version__", "decode_file", "load_frame", "probe_file", "synth_render", "synth_write_frames"]
+__all__ = ["ClipLoader", "Dataset", "__version__", "decode_file", "load_frame", "loader_defaults", "probe_file", "synth_render",
+           "synth_write_frames"]
 
 _Path = str | PathLike[str]
 
@@ -55,7 +56,7 @@ class ClipLoader:
         block_len: int = 1,
         frame_stride: int = 1,
         start_step: int = 0,
-        size: tuple[int, int] = ...,
+        size: tuple[int, int] = (128, 128),
         shuffle: bool = True,
         seed: int = 0,
         rank: int = 0,
@@ -67,10 +68,10 @@ class ClipLoader:
         anchor: str | None = None,
         align: str = "nearest",
         tolerance: float | None = None,
-        crop_scale: tuple[float, float] = ...,
-        crop_ratio: tuple[float, float] = ...,
+        crop_scale: tuple[float, float] = (1.0, 1.0),
+        crop_ratio: tuple[float, float] = (0.75, 1.3333333333333333),
         hflip: float = 0.0,
-        color_jitter: tuple[float, float, float] = ...,
+        color_jitter: tuple[float, float, float] = (0.0, 0.0, 0.0),
         depth_mode: str = "nearest",
         depth_scale: float = 1.0,
         depth_max: float | None = None,
@@ -98,6 +99,7 @@ class ClipLoader:
     def close(self) -> None: ...
 
 def decode_file(path: _Path) -> npt.NDArray[Any]: ...
+def loader_defaults() -> dict[str, Any]: ...
 def probe_file(path: _Path) -> dict[str, Any]: ...
 def load_frame(
     path: _Path,

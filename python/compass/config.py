@@ -3,31 +3,42 @@
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-__all__ = ["DataConfig", "OptimConfig", "PRESET_CONFIGS", "PretrainConfig"]
+from compass.data.loader import LoaderConfig
+
+__all__ = ["DataConfig", "OptimConfig", "PRESET_CONFIGS", "PRETRAIN_LOADER", "PretrainConfig"]
+
+
+# The loader settings of pretraining where they differ from the loader's own defaults: a
+# CPU-sized input, the augmentations of DPC/MemDPC's recipe (flips, crops, colour jitter),
+# depth and flow scaled to about unit range, a decoded-frame cache so that epochs after the
+# first skip decoding. Modalities, seed, rank and world size are set by the run (the graph's
+# modalities, the run's seed, torchrun's rank).
+PRETRAIN_LOADER = LoaderConfig(size=(64, 64), prefetch=3, cache_bytes=2 << 30, hflip=0.5, crop_scale=(0.6, 1.0),
+                               color_jitter=(0.3, 0.3, 0.3), depth_max=100.0, depth_scale=0.1, flow_scale=0.1)
+
+# Names of the first release's flat DataConfig fields that are not LoaderConfig's.
+_OLD_NAMES = {"threads": "num_threads"}
 
 
 @dataclass(frozen=True)
 class DataConfig:
-    """What the loader feeds (see ``compass.data.LoaderConfig`` for the meaning)."""
+    """What the loader feeds: the dataset and the loader's settings."""
 
     root: str | None = None  # None: the built-in default set (compass.synth.default_dataset)
-    size: tuple[int, int] = (64, 64)
-    num_blocks: int = 4
-    batch_size: int = 8
-    threads: int = 0
-    prefetch: int = 3
-    cache_bytes: int = 2 << 30
-    hflip: float = 0.5
-    crop_scale: tuple[float, float] = (0.6, 1.0)
-    color_jitter: tuple[float, float, float] = (0.3, 0.3, 0.3)
-    depth_max: float = 100.0
-    depth_scale: float = 0.1
-    flow_scale: float = 0.1
-    on_error: str = "raise"  # or "skip": leave damaged trajectories and broken clips out, counted
+    loader: LoaderConfig = PRETRAIN_LOADER
+
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> DataConfig:
+        """Reads ``config.json``'s ``data``; the first release's flat fields (``size``,
+        ``threads``, ...) are read into the loader settings."""
+        values = dict(d.get("loader", {}))
+        values |= {_OLD_NAMES.get(k, k): v for k, v in d.items() if k not in ("root", "loader")}
+        fields = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
+        return DataConfig(root=d.get("root"), loader=replace(PRETRAIN_LOADER, **fields))
 
 
 @dataclass(frozen=True)
@@ -61,6 +72,7 @@ class PretrainConfig:
     compile: bool = False
     compile_backend: str = "inductor"  # torch.compile's backend ("aot_eager": traced, not code-generated)
     save_every: int = 0  # steps between checkpoints; 0: at the end of every epoch
+    keep_last: int = 0  # checkpoints kept, the newest (0: all)
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), indent=1)
@@ -73,8 +85,7 @@ class PretrainConfig:
 
     @staticmethod
     def from_dict(d: dict[str, Any]) -> PretrainConfig:
-        fields: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in d.get("data", {}).items()}
-        data = DataConfig(**fields)
+        data = DataConfig.from_dict(d.get("data", {}))
         optim = OptimConfig(**d.get("optim", {}))
         rest: dict[str, Any] = {k: tuple(v) if k in ("spatial", "temporal") and v is not None else v
                                 for k, v in d.items() if k not in ("data", "optim", "graph")}
@@ -86,7 +97,7 @@ PRESET_CONFIGS = {
     "cpu": PretrainConfig(),
     "paper": PretrainConfig(
         width=1.0,
-        data=DataConfig(size=(128, 128), num_blocks=4, batch_size=16, cache_bytes=0),
+        data=DataConfig(loader=replace(PRETRAIN_LOADER, size=(128, 128), num_blocks=4, batch_size=16, cache_bytes=0)),
         optim=OptimConfig(lr=1e-3, weight_decay=1e-5, epochs=600),
     ),
 }

@@ -25,12 +25,12 @@ import torch
 
 from compass import checkpoint as ckpt
 from compass.config import PRESET_CONFIGS, PretrainConfig
-from compass.data.loader import LoaderConfig, TorchClipLoader
+from compass.data.loader import TorchClipLoader
 from compass.methods import METHODS, config_from_sidecar, method_config
 from compass.models.graph import GRAPH_OPTIONS, GRAPH_VARIANTS, GraphConfig, MultimodalGraph
 from compass.plots import plot_curves
 from compass.utils import dist
-from compass.utils.cli import nonneg_int, positive_float, positive_int
+from compass.utils.cli import image_size, nonneg_int, positive_float, positive_int
 
 __all__ = ["main", "train"]
 
@@ -172,21 +172,13 @@ def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool =
             torch.distributed.barrier()
         root = str(default_dataset(progress=False)) if not main_rank else root
     assert root is not None
-    d = cfg.data
-    loader = TorchClipLoader(
-        root,
-        LoaderConfig(
-            modalities=graph_cfg.modalities, batch_size=d.batch_size, num_blocks=d.num_blocks, size=d.size,
-            seed=cfg.seed, rank=rank, world_size=world, num_threads=d.threads, prefetch=d.prefetch,
-            cache_bytes=d.cache_bytes, hflip=d.hflip, crop_scale=d.crop_scale, color_jitter=d.color_jitter,
-            depth_max=d.depth_max, depth_scale=d.depth_scale, flow_scale=d.flow_scale, on_error=d.on_error,
-        ),
-    )
+    loader = TorchClipLoader(root, replace(cfg.data.loader, modalities=graph_cfg.modalities, seed=cfg.seed, rank=rank,
+                                           world_size=world))
     # The fused Adam updates every parameter in one kernel: on the CPU-sized default it takes a
     # quarter of the per-tensor loop's time (benches/train_step.py, benches/RESULTS.md).
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay, fused=True)
     step = 0
-    schedule = {"steps_per_epoch": len(loader), "world_size": world, "batch_size": cfg.data.batch_size}
+    schedule = {"steps_per_epoch": len(loader), "world_size": world, "batch_size": cfg.data.loader.batch_size}
     state = resume_run(folder, resume, model, optimizer, loader, graph_cfg, schedule, log=print if main_rank else (lambda _: None))
     if state is not None:
         step = int(state["step"])
@@ -228,7 +220,9 @@ def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool =
             return None
         state = {"optimizer": optimizer.state_dict(), "step": step, "torch_rng": torch.get_rng_state(),
                  "loader": loader.state_dict(), "schedule": schedule}
-        return ckpt.save_checkpoint(folder, step, model, sidecar, state)
+        path = ckpt.save_checkpoint(folder, step, model, sidecar, state)
+        ckpt.prune_checkpoints(folder, cfg.keep_last)
+        return path
 
     if step >= total and main_rank:
         print(f"nothing to train: the run is at step {step} of {total} (raise --epochs or --max-steps to go on)")
@@ -308,7 +302,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--epochs", type=positive_int, default=None, help="epochs (overrides the preset config)")
     p.add_argument("--max-steps", type=positive_int, default=None, help="stop after this many optimiser steps (short runs, tests)")
     p.add_argument("--batch-size", type=positive_int, default=None, help="clips per batch per process")
-    p.add_argument("--size", default=None, help="input size HxW, e.g. 128x128 (more pixels: slower, better features)")
+    p.add_argument("--size", type=image_size, default=None, help="input WIDTHxHEIGHT, e.g. 128x128 (more pixels: slower, better features; default 64x64)")
     p.add_argument("--blocks", type=positive_int, default=None, help="time steps per clip (N; one is predicted)")
     p.add_argument("--width", type=positive_float, default=None, help="encoder width multiplier (1.0 is the paper's network)")
     p.add_argument("--spatial", default=None,
@@ -344,6 +338,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="torch.compile's backend: inductor (generated kernels; a CPU's first step takes minutes) or "
                    "aot_eager (traced only: checks the graph compiles, quickly)")
     p.add_argument("--save-every", type=nonneg_int, default=None, help="steps between checkpoints (default: every epoch)")
+    p.add_argument("--keep-last", type=nonneg_int, default=None, help="checkpoints kept, the newest (default 0: all)")
     p.add_argument("--resume", default="auto", help="auto (the latest checkpoint in --out, if any), none, or a step number")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
@@ -352,25 +347,16 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     cfg = PRESET_CONFIGS[args.preset_config]
-    data: dict[str, Any] = {}
+    loader: dict[str, Any] = {}
+    for flag, name in (("batch_size", "batch_size"), ("size", "size"), ("blocks", "num_blocks"), ("threads", "num_threads"),
+                       ("on_error", "on_error")):
+        if getattr(args, flag) is not None:
+            loader[name] = getattr(args, flag)
+    if args.cache_mb is not None:
+        loader["cache_bytes"] = args.cache_mb << 20
+    data: dict[str, Any] = {"loader": replace(cfg.data.loader, **loader)}
     if args.data is not None:
         data["root"] = str(args.data)
-    if args.batch_size is not None:
-        data["batch_size"] = args.batch_size
-    if args.size is not None:
-        try:
-            h, w = (int(v) for v in args.size.lower().split("x"))
-        except ValueError:
-            build_parser().error(f"--size must look like 128x128, got {args.size!r}")
-        data["size"] = (h, w)
-    if args.blocks is not None:
-        data["num_blocks"] = args.blocks
-    if args.threads is not None:
-        data["threads"] = args.threads
-    if args.cache_mb is not None:
-        data["cache_bytes"] = args.cache_mb << 20
-    if args.on_error is not None:
-        data["on_error"] = args.on_error
     optim: dict[str, Any] = {}
     if args.epochs is not None:
         optim["epochs"] = args.epochs
@@ -393,7 +379,7 @@ def main(argv: list[str] | None = None) -> int:
     options = {name: getattr(args, name) for name in GRAPH_OPTIONS if getattr(args, name) is not None}
     if options:
         top["graph_options"] = options
-    for name in ("width", "seed", "device", "save_every"):
+    for name in ("width", "seed", "device", "save_every", "keep_last"):
         if getattr(args, name) is not None:
             top[name] = getattr(args, name)
     if args.no_amp:

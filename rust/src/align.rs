@@ -37,6 +37,14 @@ impl AlignPolicy {
             _ => return None,
         })
     }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            AlignPolicy::Exact => "exact",
+            AlignPolicy::Nearest => "nearest",
+            AlignPolicy::Previous => "previous",
+        }
+    }
 }
 
 /// Alignment settings of a loader.

@@ -91,6 +91,23 @@ pub enum OnError {
     Skip,
 }
 
+impl OnError {
+    pub fn parse(name: &str) -> Option<OnError> {
+        match name {
+            "raise" => Some(OnError::Raise),
+            "skip" => Some(OnError::Skip),
+            _ => None,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            OnError::Raise => "raise",
+            OnError::Skip => "skip",
+        }
+    }
+}
+
 /// Everything a loader is configured with.
 #[derive(Debug, Clone)]
 pub struct LoaderConfig {
@@ -111,6 +128,26 @@ pub struct LoaderConfig {
     pub cache_bytes: usize,
     /// Keep the cache in a memory-mapped file in this folder instead of process memory.
     pub cache_dir: Option<PathBuf>,
+}
+
+impl Default for LoaderConfig {
+    /// The defaults of every front end (`compass._loader.ClipLoader`'s keywords, the stub,
+    /// `compass.data.LoaderConfig`), which a test holds to these: RGB, depth and flow; every
+    /// core; two batches ahead; errors raised; no cache.
+    fn default() -> Self {
+        LoaderConfig {
+            modalities: vec!["rgb".into(), "depth".into(), "flow".into()],
+            anchor: None,
+            sample: SampleConfig::default(),
+            transform: TransformConfig::default(),
+            align: AlignOptions::default(),
+            num_threads: 0,
+            prefetch: 2,
+            on_error: OnError::Raise,
+            cache_bytes: 0,
+            cache_dir: None,
+        }
+    }
 }
 
 /// A named array of a batch, row-major.

@@ -65,6 +65,18 @@ pub struct ClipSpec {
     pub start_step: usize,
 }
 
+impl Default for ClipSpec {
+    /// Four time steps of one frame, consecutive anchor frames, clips tiled without overlap.
+    fn default() -> Self {
+        ClipSpec {
+            num_blocks: 4,
+            block_len: 1,
+            frame_stride: 1,
+            start_step: 0,
+        }
+    }
+}
+
 impl ClipSpec {
     pub fn frames_per_clip(&self) -> usize {
         self.num_blocks * self.block_len
@@ -138,6 +150,25 @@ pub struct SampleConfig {
     pub hard_negatives: usize,
     /// Frames that must separate a hard negative from its clip (beyond not overlapping).
     pub min_gap: usize,
+}
+
+impl Default for SampleConfig {
+    /// Batches of 8 shuffled clips, one process, a last smaller batch dropped, no overlap in a
+    /// batch, no hard negatives.
+    fn default() -> Self {
+        SampleConfig {
+            clip: ClipSpec::default(),
+            batch_size: 8,
+            shuffle: true,
+            seed: 0,
+            rank: 0,
+            world_size: 1,
+            drop_last: true,
+            allow_overlap: false,
+            hard_negatives: 0,
+            min_gap: 0,
+        }
+    }
 }
 
 impl SampleConfig {

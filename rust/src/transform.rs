@@ -35,6 +35,13 @@ impl DepthMode {
             _ => None,
         }
     }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            DepthMode::Nearest => "nearest",
+            DepthMode::Min => "min",
+        }
+    }
 }
 
 /// The transform settings of a loader.

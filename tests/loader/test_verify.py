@@ -67,7 +67,7 @@ def test_damaged_trajectories_can_be_left_out(tartanair_copy: Path, tmp_path: Pa
     tiny = ["--size", "32x32", "--width", "0.125", "--batch-size", "2", "--blocks", "3", "--threads", "1", "--quiet"]
     out = tmp_path / "run"
     assert pretrain(["--data", str(tartanair_copy), "--out", str(out), "--max-steps", "1", "--on-error", "skip", *tiny]) == 0
-    assert json.loads((out / "config.json").read_text())["data"]["on_error"] == "skip"
+    assert json.loads((out / "config.json").read_text())["data"]["loader"]["on_error"] == "skip"
 
 
 def test_a_missing_root_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

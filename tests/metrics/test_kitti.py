@@ -15,7 +15,8 @@ import pytest
 
 from compass.errors import ParseError
 from compass.metrics.kitti import evaluate, kitti_errors
-from compass.metrics.trajectory import cam_to_ned, matrix_to_quat, read_trajectory, to_kitti_lines, to_tum_lines
+from compass.geometry import matrix_to_quat
+from compass.metrics.trajectory import cam_to_ned, read_trajectory, to_kitti_lines, to_tum_lines
 
 # The authors' KITTI 09/10 trajectories and score files; .ci/run sets it when they are at hand.
 REAL = Path(os.environ.get("COMPASS_KITTI_REAL", "/nonexistent"))

@@ -113,3 +113,12 @@ def test_heads() -> None:
     assert f(torch.randn(5, 256, 4, 4)).shape == (5, 128, 4, 4)
     assert count(ProjectionHead(256, 256)) == 256 * 256 + 256
     assert math.isfinite(float(f(torch.randn(1, 256, 1, 1)).detach().sum()))
+
+
+def test_the_models_do_not_load_the_data_package_or_the_extension() -> None:
+    import subprocess
+    import sys
+
+    code = "import sys, compass.models.graph, compass.methods; print('compass.data' in sys.modules, 'compass._loader' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out == ["False", "False"]

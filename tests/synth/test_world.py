@@ -14,7 +14,7 @@ import pytest
 
 from compass import _loader
 from compass.synth import TartanAirSpec, scenes, write_tartanair
-from compass.synth.tartanair import parse_size
+from compass.utils.cli import image_size
 
 SIZE = (48, 64)  # (H, W)
 
@@ -204,7 +204,7 @@ def test_cli(tmp_path: Path) -> None:
              "--frames", "2", "--size", "32x24", "--quiet")
     assert ok.returncode == 0, ok.stderr
     assert (tmp_path / "o/rooms/Easy/P000/flow/000000_000001_flow.npy").is_file()
-    assert parse_size("640x480") == (480, 640)
+    assert image_size("640x480") == (480, 640)
 
 
 def test_default_dataset_is_generated_once_and_reused(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

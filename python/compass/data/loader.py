@@ -37,17 +37,20 @@ import torch
 
 from compass import _loader
 from compass.errors import LoaderConfigError
+from compass.utils.images import IMAGENET_MEAN, IMAGENET_STD, rgb_to_float
 
-__all__ = ["LoaderConfig", "TorchClipLoader", "open_dataset", "rgb_to_float"]
+__all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "LoaderConfig", "TorchClipLoader", "open_dataset", "rgb_to_float"]
 
-# ImageNet statistics, as the reference fine-tuning code normalises RGB.
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
+# The defaults are the Rust core's (``LoaderConfig::default()``), read once from the extension,
+# so that this class, ``ClipLoader``'s keywords and the stub cannot drift apart
+# (tests/loader/test_defaults.py holds the other two to them).
+_RUST: dict[str, Any] = _loader.loader_defaults()
 
 
 @dataclass(frozen=True)
 class LoaderConfig:
-    """Settings of a :class:`TorchClipLoader`; the fields are ``ClipLoader``'s arguments.
+    """Settings of a :class:`TorchClipLoader`; the fields are ``ClipLoader``'s arguments, and
+    their defaults are the native loader's.
 
     Attributes:
         modalities: Streams to return (``rgb``, ``depth``, ``flow``, ``flow_mask``, ``seg``,
@@ -85,38 +88,38 @@ class LoaderConfig:
         cache_dir: Keep the cache in a memory-mapped file in this folder (None: in memory).
     """
 
-    modalities: tuple[str, ...] = ("rgb", "depth", "flow")
-    batch_size: int = 8
-    num_blocks: int = 4
-    block_len: int = 1
-    frame_stride: int = 1
-    start_step: int = 0
-    size: tuple[int, int] = (128, 128)
-    shuffle: bool = True
-    seed: int = 0
-    rank: int = 0
-    world_size: int = 1
-    drop_last: bool = True
-    allow_overlap: bool = False
-    hard_negatives: int = 0
-    min_gap: int = 0
-    anchor: str | None = None
-    align: str = "nearest"
-    tolerance: float | None = None
-    crop_scale: tuple[float, float] = (1.0, 1.0)
-    crop_ratio: tuple[float, float] = (3.0 / 4.0, 4.0 / 3.0)
-    hflip: float = 0.0
-    color_jitter: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    depth_mode: str = "nearest"
-    depth_scale: float = 1.0
-    depth_max: float | None = None
-    flow_scale: float = 1.0
-    check_finite: bool = True
-    num_threads: int = 0
-    prefetch: int = 2
-    on_error: str = "raise"
-    cache_bytes: int = 0
-    cache_dir: str | None = None
+    modalities: tuple[str, ...] = tuple(_RUST["modalities"])
+    batch_size: int = _RUST["batch_size"]
+    num_blocks: int = _RUST["num_blocks"]
+    block_len: int = _RUST["block_len"]
+    frame_stride: int = _RUST["frame_stride"]
+    start_step: int = _RUST["start_step"]
+    size: tuple[int, int] = _RUST["size"]
+    shuffle: bool = _RUST["shuffle"]
+    seed: int = _RUST["seed"]
+    rank: int = _RUST["rank"]
+    world_size: int = _RUST["world_size"]
+    drop_last: bool = _RUST["drop_last"]
+    allow_overlap: bool = _RUST["allow_overlap"]
+    hard_negatives: int = _RUST["hard_negatives"]
+    min_gap: int = _RUST["min_gap"]
+    anchor: str | None = _RUST["anchor"]
+    align: str = _RUST["align"]
+    tolerance: float | None = _RUST["tolerance"]
+    crop_scale: tuple[float, float] = _RUST["crop_scale"]
+    crop_ratio: tuple[float, float] = _RUST["crop_ratio"]
+    hflip: float = _RUST["hflip"]
+    color_jitter: tuple[float, float, float] = _RUST["color_jitter"]
+    depth_mode: str = _RUST["depth_mode"]
+    depth_scale: float = _RUST["depth_scale"]
+    depth_max: float | None = _RUST["depth_max"]
+    flow_scale: float = _RUST["flow_scale"]
+    check_finite: bool = _RUST["check_finite"]
+    num_threads: int = _RUST["num_threads"]
+    prefetch: int = _RUST["prefetch"]
+    on_error: str = _RUST["on_error"]
+    cache_bytes: int = _RUST["cache_bytes"]
+    cache_dir: str | None = _RUST["cache_dir"]
 
     def __post_init__(self) -> None:
         """Checks every value as the native loader will, so that a bad one fails here, at
@@ -270,19 +273,3 @@ class TorchClipLoader:
     def close(self) -> None:
         """Stops the worker thread and drops prefetched batches."""
         self._loader.close()
-
-
-def rgb_to_float(
-    rgb: torch.Tensor,
-    mean: Sequence[float] = IMAGENET_MEAN,
-    std: Sequence[float] = IMAGENET_STD,
-) -> torch.Tensor:
-    """uint8 RGB ``[..., 3, SL, H, W]`` to normalised float32 (``(x / 255 - mean) / std``).
-
-    Shape:
-        rgb: (B, N, 3, SL, H, W) or any shape whose channel axis is -4.
-    """
-    view = (3, 1, 1, 1)
-    m = torch.tensor(mean, dtype=torch.float32, device=rgb.device).view(view)
-    s = torch.tensor(std, dtype=torch.float32, device=rgb.device).view(view)
-    return (rgb.float() / 255.0 - m) / s

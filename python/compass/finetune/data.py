@@ -23,7 +23,8 @@ import torch
 
 from compass.data.annotations import Frame
 from compass import _loader
-from compass.data.loader import IMAGENET_MEAN, IMAGENET_STD, LoaderConfig, TorchClipLoader, rgb_to_float
+from compass.data.loader import LoaderConfig, TorchClipLoader
+from compass.utils.images import rgb_to_float
 from compass.errors import DecodeError, MissingFileError
 
 __all__ = ["ClipBatches", "clip_manifest", "image_size", "read_image"]
@@ -127,8 +128,6 @@ class ClipBatches:
             self._loader: TorchClipLoader | None = TorchClipLoader(dataset, config)
         else:
             self._loader = None
-            self._mean = torch.tensor(IMAGENET_MEAN).view(3, 1, 1, 1)
-            self._std = torch.tensor(IMAGENET_STD).view(3, 1, 1, 1)
 
     def __len__(self) -> int:
         return -(-len(self.clips) // self.batch_size)
@@ -161,7 +160,7 @@ class ClipBatches:
                 frames = [cv2.resize(read_image(self.root, f.image), (w, h), interpolation=cv2.INTER_AREA)
                           for f in self.clips[k]]
                 xs.append(torch.from_numpy(np.stack(frames)).permute(3, 0, 1, 2))  # (3, T, H, W)
-            x = (torch.stack(xs).float() / 255 - self._mean) / self._std
+            x = rgb_to_float(torch.stack(xs))
             yield x, torch.from_numpy(self.targets[index]), index
 
     def close(self) -> None:

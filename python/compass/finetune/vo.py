@@ -26,7 +26,8 @@ from compass import checkpoint as ckpt
 from compass.errors import DecodeError
 from compass.finetune.task import load_encoder
 from compass.metrics.kitti import evaluate
-from compass.metrics.trajectory import T, chain, quat_to_matrix, to_kitti_lines, to_tum_lines
+from compass.geometry import matrix_to_rotvec, quat_to_matrix, rotvec_to_matrix
+from compass.metrics.trajectory import T, chain, to_kitti_lines, to_tum_lines
 from compass.plots import plot_trajectory
 from compass.utils.files import write_csv_atomic, write_text_atomic
 
@@ -83,28 +84,11 @@ class PoseHead(nn.Module):
         return torch.cat([self.translation(f), self.rotation(f)], dim=1)
 
 
-def _rotvec(r: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) -> (N, 3) rotation vectors."""
-    out = np.zeros((len(r), 3))
-    for i, m in enumerate(r):
-        angle = np.arccos(np.clip((np.trace(m) - 1) / 2, -1, 1))
-        if angle > 1e-9:
-            axis = np.array([m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]]) / (2 * np.sin(angle))
-            out[i] = axis * angle
-    return out
-
-
-def _from_rotvec(v: np.ndarray) -> np.ndarray:
-    from compass.metrics.trajectory import rotvec_to_matrix
-
-    return rotvec_to_matrix(v)
-
-
 def ned_motions(poses_cam: np.ndarray) -> np.ndarray:
     """Motions P_i^-1 P_{i+1} of camera-frame poses, in the NED body frame, as (N-1, 6) t + rotvec."""
     m = np.linalg.inv(poses_cam[:-1]) @ poses_cam[1:]
     m = T @ m @ np.linalg.inv(T)
-    return np.concatenate([m[:, :3, 3], _rotvec(m[:, :3, :3])], axis=1)
+    return np.concatenate([m[:, :3, 3], matrix_to_rotvec(m[:, :3, :3])], axis=1)
 
 
 def vo_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -245,7 +229,7 @@ def _score_sequence(model: nn.Module, root: Path, seq: str, cfg: VOConfig, out: 
     write_text_atomic(out / f"estimate_{seq}_motion.txt", "".join(" ".join(f"{v:.9e}" for v in row) + "\n" for row in motion))
     m = np.tile(np.eye(4), (len(motion), 1, 1))
     m[:, :3, 3] = motion[:, :3]
-    m[:, :3, :3] = _from_rotvec(motion[:, 3:])
+    m[:, :3, :3] = rotvec_to_matrix(motion[:, 3:])
     est_cam = np.linalg.inv(T) @ chain(m) @ T  # NED motions -> camera-frame poses
     n = len(est_cam)
     starts = np.asarray(ds.stream_times(0, "flow"))[: n - 1]  # frame i's time, for the flow i -> i+1

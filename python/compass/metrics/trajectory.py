@@ -8,60 +8,14 @@ from pathlib import Path
 import numpy as np
 
 from compass.errors import MissingFileError, ParseError
+from compass.geometry import matrix_to_quat, quat_to_matrix, rotvec_to_matrix
 
 __all__ = ["FORMATS", "align_sim3", "associate", "read_times", "cam_to_ned", "chain", "motions", "ned_to_cam", "per_frame_scale",
-           "quat_to_matrix", "read_trajectory", "to_tum_lines", "to_kitti_lines"]
+           "read_trajectory", "to_tum_lines", "to_kitti_lines"]
 
 FORMATS = ("kitti", "tum", "tartanair", "motion")
 # (x, y, z)_camera -> (z, x, y)_NED: P_ned = T P_cam T^-1 (the reference code's kitti2tartan).
 T = np.array([[0.0, 0.0, 1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
-
-
-def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """(..., 4) quaternions (qx, qy, qz, qw) -> (..., 3, 3) rotations."""
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    x, y, z, w = np.moveaxis(q, -1, 0)
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        -2,
-    )
-
-
-def matrix_to_quat(r: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) rotations -> (N, 4) quaternions (qx, qy, qz, qw)."""
-    out = []
-    for m in r:
-        tr = np.trace(m)
-        if tr > 0:
-            s = np.sqrt(tr + 1.0) * 2
-            q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s]
-        elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-            s = np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
-            q = [0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s]
-        elif m[1, 1] > m[2, 2]:
-            s = np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
-            q = [(m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s]
-        else:
-            s = np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
-            q = [(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s]
-        out.append(q)
-    arr = np.array(out)
-    return np.asarray(arr / np.linalg.norm(arr, axis=1, keepdims=True))
-
-
-def rotvec_to_matrix(v: np.ndarray) -> np.ndarray:
-    """(N, 3) rotation vectors -> (N, 3, 3) (Rodrigues)."""
-    theta = np.linalg.norm(v, axis=1)
-    k = np.where(theta[:, None] > 1e-12, v / np.maximum(theta, 1e-12)[:, None], 0.0)
-    kx = np.zeros((len(v), 3, 3))
-    kx[:, 0, 1], kx[:, 0, 2], kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
-    kx[:, 1, 0], kx[:, 2, 0], kx[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
-    s, c = np.sin(theta)[:, None, None], np.cos(theta)[:, None, None]
-    return np.asarray(np.eye(3) + s * kx + (1 - c) * kx @ kx)
 
 
 def _rows(path: Path, width: int) -> np.ndarray:

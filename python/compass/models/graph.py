@@ -75,7 +75,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from compass.data.loader import rgb_to_float
+from compass.utils.images import rgb_to_float
 from compass.losses import dense_info_nce
 from compass.models.aggregator import BidirectionalConvGRU, ConvGRU
 from compass.models.encoders import create_encoder

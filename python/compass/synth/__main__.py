@@ -12,14 +12,14 @@ from compass.synth import scenes
 from compass.synth.drone import DroneSpec, write_drone
 from compass.synth.kitti import KittiSpec, write_kitti
 from compass.synth.racing import TRACKS, RacingSpec, write_racing
-from compass.synth.tartanair import TartanAirSpec, parse_envs, parse_size, write_tartanair
-from compass.utils.cli import nonneg_int, positive_float, positive_int
+from compass.synth.tartanair import TartanAirSpec, parse_envs, write_tartanair
+from compass.utils.cli import image_size, nonneg_int, positive_float, positive_int
 
 
 def _common(p: argparse.ArgumentParser, size: str) -> None:
     p.add_argument("--out", type=Path, required=True, help="root folder to write (created; an interrupted run resumes where it can)")
     p.add_argument("--seed", type=nonneg_int, default=0, help="seed of scenes and paths (default 0); the same seed writes byte-identical files")
-    p.add_argument("--size", default=size, help=f"image size WIDTHxHEIGHT (default {size})")
+    p.add_argument("--size", type=image_size, default=image_size(size), help=f"image size WIDTHxHEIGHT (default {size})")
     p.add_argument("--threads", type=nonneg_int, default=0, help="render threads (default 0: every core)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
 
     run: Callable[[], Path]
     try:
-        size = parse_size(args.size)
+        size = args.size
         if args.set == "tartanair":
             spec_t = TartanAirSpec(
                 envs=tuple(parse_envs(args.envs)),

@@ -10,7 +10,7 @@ import numpy as np
 
 from compass.utils.files import write_json_atomic, write_text_atomic
 
-__all__ = ["Progress", "dense_loop", "manifest_entry", "rotation_matrix", "seed_of", "write_json_atomic", "write_text_atomic", "wrap"]
+__all__ = ["Progress", "dense_loop", "manifest_entry", "seed_of", "write_json_atomic", "write_text_atomic", "wrap"]
 
 MARKER = "synth-complete.json"
 
@@ -72,15 +72,3 @@ def manifest_entry(video: str, images: list[str], poses: np.ndarray, size: tuple
         "poses": {"timestamps": times, "values": [[float(v) for v in p] for p in poses], "frame": "ned"},
         "intrinsics": {"fx": w / 2, "fy": w / 2, "cx": w / 2, "cy": h / 2},
     }
-
-
-def rotation_matrix(q: np.ndarray) -> np.ndarray:
-    """The rotation matrix of a unit quaternion (qx, qy, qz, qw)."""
-    x, y, z, w = q
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )

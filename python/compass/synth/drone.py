@@ -22,9 +22,10 @@ from typing import Any
 import numpy as np
 
 from compass import _loader
+from compass.geometry import quat_to_matrix, quaternion_from_euler
 from compass.synth import scenes
-from compass.synth.common import MARKER, Progress, manifest_entry, rotation_matrix, seed_of, write_json_atomic, write_text_atomic
-from compass.synth.paths import _catmull_rom, quaternion_from_euler
+from compass.synth.common import MARKER, Progress, manifest_entry, seed_of, write_json_atomic, write_text_atomic
+from compass.synth.paths import _catmull_rom
 
 __all__ = ["DT", "DroneSpec", "write_drone"]
 
@@ -153,7 +154,7 @@ def fly(centres: np.ndarray, frames: int, rng: np.random.Generator) -> tuple[np.
         q = quaternion_from_euler(np.array(heading), np.array(-0.08), np.array(roll))
         poses.append([*pos, *q])
         vel.append(command)
-        pos = pos + rotation_matrix(np.asarray(q)) @ command[:3] * DT
+        pos = pos + quat_to_matrix(np.asarray(q)) @ command[:3] * DT
         heading += command[3] * DT
     return np.array(poses), np.array(vel)
 

@@ -19,9 +19,9 @@ from typing import Any
 import numpy as np
 
 from compass import _loader
+from compass.geometry import quat_to_matrix, quaternion_from_euler
 from compass.synth import scenes
-from compass.synth.common import MARKER, Progress, dense_loop, rotation_matrix, seed_of, tangents, write_json_atomic, write_text_atomic
-from compass.synth.paths import quaternion_from_euler
+from compass.synth.common import MARKER, Progress, dense_loop, seed_of, tangents, write_json_atomic, write_text_atomic
 
 __all__ = ["KittiSpec", "ned_to_kitti", "write_kitti"]
 
@@ -99,7 +99,7 @@ def drive(road: np.ndarray, frames: int, speed: float, rng: np.random.Generator)
 
 def _matrix(pose: np.ndarray) -> np.ndarray:
     m = np.eye(4)
-    m[:3, :3], m[:3, 3] = rotation_matrix(pose[3:]), pose[:3]
+    m[:3, :3], m[:3, 3] = quat_to_matrix(pose[3:]), pose[:3]
     return m
 
 

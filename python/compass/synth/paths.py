@@ -14,7 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["PathStyle", "STYLES", "camera_path", "quaternion_from_euler"]
+from compass.geometry import quaternion_from_euler
+
+__all__ = ["PathStyle", "STYLES", "camera_path"]
 
 
 @dataclass(frozen=True)
@@ -33,24 +35,6 @@ STYLES = {
     "Easy": PathStyle(speed=0.2, yaw=0.08, pitch=0.05, roll=0.03, height_wobble=0.1, period_frames=90.0),
     "Hard": PathStyle(speed=0.45, yaw=0.35, pitch=0.15, roll=0.15, height_wobble=0.35, period_frames=40.0),
 }
-
-
-def quaternion_from_euler(yaw: np.ndarray, pitch: np.ndarray, roll: np.ndarray) -> np.ndarray:
-    """Unit quaternions (qx, qy, qz, qw) of R = Rz(yaw) Ry(pitch) Rx(roll) (NED body axes)."""
-    cy, sy = np.cos(yaw / 2), np.sin(yaw / 2)
-    cp, sp = np.cos(pitch / 2), np.sin(pitch / 2)
-    cr, sr = np.cos(roll / 2), np.sin(roll / 2)
-    q = np.stack(
-        [
-            sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy,
-            cr * cp * sy - sr * sp * cy,
-            cr * cp * cy + sr * sp * sy,
-        ],
-        axis=-1,
-    )
-    unit: np.ndarray = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    return unit
 
 
 def _catmull_rom(points: np.ndarray, closed: bool, samples_per_segment: int = 64) -> np.ndarray:

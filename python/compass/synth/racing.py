@@ -21,9 +21,9 @@ from typing import Any
 import numpy as np
 
 from compass import _loader
+from compass.geometry import quaternion_from_euler
 from compass.synth import scenes
 from compass.synth.common import MARKER, Progress, manifest_entry, dense_loop, seed_of, tangents, wrap, write_json_atomic
-from compass.synth.paths import quaternion_from_euler
 
 __all__ = ["MAX_STEER", "RacingSpec", "write_racing"]
 

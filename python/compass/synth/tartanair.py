@@ -126,15 +126,6 @@ def default_dataset(progress: bool = True, spec: TartanAirSpec = DEFAULT_SPEC) -
     return write_tartanair(root, spec, progress=progress)
 
 
-def parse_size(text: str) -> tuple[int, int]:
-    """'WxH' -> (height, width)."""
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise ValueError(f"size must look like 320x240 (width x height), got {text!r}") from None
-    return h, w
-
-
 def parse_envs(text: str | None) -> Sequence[str]:
     if not text or text == "all":
         return tuple(scenes.ENVIRONMENTS)
