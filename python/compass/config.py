@@ -37,7 +37,7 @@ class DataConfig:
         ``threads``, ...) are read into the loader settings."""
         values = dict(d.get("loader", {}))
         values |= {_OLD_NAMES.get(k, k): v for k, v in d.items() if k not in ("root", "loader")}
-        fields = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
+        fields: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
         return DataConfig(root=d.get("root"), loader=replace(PRETRAIN_LOADER, **fields))
 
 
@@ -73,6 +73,7 @@ class PretrainConfig:
     compile_backend: str = "inductor"  # torch.compile's backend ("aot_eager": traced, not code-generated)
     save_every: int = 0  # steps between checkpoints; 0: at the end of every epoch
     keep_last: int = 0  # checkpoints kept, the newest (0: all)
+    probe_every: int = 100  # steps between downstream probes (compass.probe); 0: none
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), indent=1)

@@ -27,19 +27,25 @@ def _save(fig: Any, png: Path) -> None:
     atomic_write(png, lambda p: fig.savefig(p, dpi=100, format="png"))
 
 
-def plot_curves(rows: Sequence[dict[str, Any]], x: str, keys: Sequence[str], png: Path, ylabel: str = "") -> None:
-    """One line per key of `rows` against `x` (e.g. losses against the step)."""
+def plot_curves(rows: Sequence[dict[str, Any]], x: str, keys: Sequence[str], png: Path, ylabel: str = "",
+                extra: Sequence[tuple[Sequence[str], str]] = ()) -> None:
+    """One line per key of `rows` against `x` (e.g. losses against the step); each of `extra`
+    (keys, label) is a panel below, drawn through the rows where its keys have values (e.g.
+    probe errors measured every N steps)."""
     if not rows:
         return
     plt = _figure()
-    fig, ax = plt.subplots(figsize=(7, 4))
-    xs = [float(r[x]) for r in rows]
-    for key in keys:
-        ax.plot(xs, [float(r[key]) for r in rows], marker="o" if len(rows) < 30 else None, label=key)
-    ax.set_xlabel(x)
-    ax.set_ylabel(ylabel)
-    ax.legend()
-    ax.grid(alpha=0.3)
+    panels = [(keys, ylabel), *[(k, label) for k, label in extra if any(r.get(key) not in (None, "") for r in rows for key in k)]]
+    fig, axes = plt.subplots(len(panels), 1, figsize=(7, 4 * len(panels)), squeeze=False)
+    for ax, (names, label) in zip(axes[:, 0], panels):
+        for key in names:
+            pts = [(float(r[x]), float(r[key])) for r in rows if r.get(key) not in (None, "")]
+            if pts:
+                ax.plot(*zip(*pts), marker="o" if len(pts) < 30 else None, label=key)
+        ax.set_xlabel(x)
+        ax.set_ylabel(label)
+        ax.legend()
+        ax.grid(alpha=0.3)
     fig.tight_layout()
     _save(fig, png)
     plt.close(fig)

@@ -29,6 +29,7 @@ from compass.data.loader import TorchClipLoader
 from compass.methods import METHODS, config_from_sidecar, method_config
 from compass.models.graph import GRAPH_OPTIONS, GRAPH_VARIANTS, GraphConfig, MultimodalGraph
 from compass.plots import plot_curves
+from compass.probe import build_probe
 from compass.utils import dist
 from compass.utils.cli import image_size, nonneg_int, positive_float, positive_int
 
@@ -63,10 +64,20 @@ def weights_digest(model: torch.nn.Module) -> str:
 
 
 def plot_losses(csv_path: Path, png: Path) -> None:
-    """Loss curves (PNG) from the metrics CSV."""
+    """Loss curves (PNG) from the metrics CSV, with the downstream probes' errors below."""
     rows = list(csv.DictReader(csv_path.open()))
     if rows:
-        plot_curves(rows, "step", [k for k in rows[0] if k.startswith("loss")], png, "InfoNCE loss")
+        probes = [k for k in rows[0] if k.startswith("probe_") and k != "probe_seconds"]
+        plot_curves(rows, "step", [k for k in rows[0] if k.startswith("loss")], png, "InfoNCE loss",
+                    extra=[(probes, "probe error (lower is better)")])
+
+
+def _csv_header(path: Path) -> list[str] | None:
+    """The columns of an existing metrics CSV (a resumed run appends under them), or None."""
+    if not path.is_file():
+        return None
+    with path.open(newline="") as f:
+        return next(csv.reader(f), None)
 
 
 def graph_config(cfg: PretrainConfig) -> GraphConfig:
@@ -226,6 +237,16 @@ def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool =
 
     if step >= total and main_rank:
         print(f"nothing to train: the run is at step {step} of {total} (raise --epochs or --max-steps to go on)")
+    probe = None
+    if main_rank and cfg.probe_every and step < total:
+        t_probe = time.perf_counter()
+        probe = build_probe(graph_cfg.modalities, root, cfg.data.loader.size, cfg.data.loader.flow_scale)
+        if probe is not None:
+            print(f"downstream probes every {cfg.probe_every} steps: {', '.join(s.name for s in probe.sets)} "
+                  f"(prepared in {time.perf_counter() - t_probe:.1f} s; constant predictor: "
+                  + ", ".join(f"{k} {v:.4f}" for k, v in probe.constants.items()) + ")")
+    probe_keys = [*[f"probe_{s.name}" for s in probe.sets], *probe.constants, "probe_seconds"] if probe else []
+    fields = _csv_header(metrics_path)
     model.train()
     while step < total:
         waited = 0.0
@@ -251,16 +272,22 @@ def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool =
                    "clips_per_s": round(clips / max(t1 - t_wait, 1e-9), 2), "wait_share": round(waited / max(t1 - t_wait, 1e-9), 4)}
             if device.type == "cuda":  # the most GPU memory the run has held so far
                 row["gpu_mem_gib"] = round(torch.cuda.max_memory_allocated() / 2**30, 3)
+            row |= dict.fromkeys(probe_keys, "")
+            if probe is not None and (step == 1 or step % cfg.probe_every == 0 or step == total):
+                t_probe = time.perf_counter()
+                row |= {k: round(v, 6) for k, v in {**probe(model, device), **probe.constants}.items()}
+                row["probe_seconds"] = round(time.perf_counter() - t_probe, 3)
             if main_rank:
-                new = not metrics_path.exists()
+                new = fields is None
+                fields = fields or list(row)
                 with metrics_path.open("a", newline="") as f:
-                    w = csv.DictWriter(f, fieldnames=list(row))
+                    w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
                     if new:
                         w.writeheader()
                     w.writerow(row)
                 if writer is not None:
                     for k, v in row.items():
-                        if k not in ("step", "epoch"):
+                        if k not in ("step", "epoch") and v != "":
                             writer.add_scalar(k, v, step)
                 if bar is not None:
                     bar.set_postfix(loss=f"{row['loss']:.3f}", clips_s=row["clips_per_s"], wait=f"{100 * row['wait_share']:.0f}%")
@@ -338,6 +365,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="torch.compile's backend: inductor (generated kernels; a CPU's first step takes minutes) or "
                    "aot_eager (traced only: checks the graph compiles, quickly)")
     p.add_argument("--save-every", type=nonneg_int, default=None, help="steps between checkpoints (default: every epoch)")
+    p.add_argument("--probe-every", type=nonneg_int, default=None,
+                   help="steps between downstream probes: a ridge head on frozen features, steering (RGB) and ego-motion "
+                   "(flow), logged as probe_* in metrics.csv, TensorBoard and loss_curves.png (default 100; 0: off)")
     p.add_argument("--keep-last", type=nonneg_int, default=None, help="checkpoints kept, the newest (default 0: all)")
     p.add_argument("--resume", default="auto", help="auto (the latest checkpoint in --out, if any), none, or a step number")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -379,7 +409,7 @@ def main(argv: list[str] | None = None) -> int:
     options = {name: getattr(args, name) for name in GRAPH_OPTIONS if getattr(args, name) is not None}
     if options:
         top["graph_options"] = options
-    for name in ("width", "seed", "device", "save_every", "keep_last"):
+    for name in ("width", "seed", "device", "save_every", "keep_last", "probe_every"):
         if getattr(args, name) is not None:
             top[name] = getattr(args, name)
     if args.no_amp:

@@ -1,0 +1,233 @@
+"""The paper's comparisons on the built-in world: each experiment runs its jobs through a
+:class:`~compass.experiments.workspace.Workspace` and returns a :class:`Report` (markdown tables,
+PNG figures). Every table has a row that needs no learning, and the paper's figures beside ours
+where the paper gives them."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from compass.experiments.workspace import Workspace, mean_std, settings_key
+
+__all__ = ["EXPERIMENTS", "Report"]
+
+# Table I of the paper: steering L1, mean +- std over 5 runs (seen, unseen).
+PAPER_STEERING = {"scratch": ("0.085 ± 0.019", "0.120 ± 0.009"), "cpc": ("0.037 ± 0.012", "0.101 ± 0.017"),
+                  "cmc": ("0.039 ± 0.013", "0.102 ± 0.012"), "joint": ("0.055 ± 0.016", "0.388 ± 0.018"),
+                  "disjoint": ("0.039 ± 0.017", "0.131 ± 0.016"), "compass": ("0.041 ± 0.021", "0.071 ± 0.023")}
+# Table II of the paper: COMPASS on KITTI 09 and 10 (t_rel %, r_rel deg/100 m).
+PAPER_VO = {"09": (2.79, 0.98), "10": (2.41, 1.00)}
+
+
+@dataclass
+class Report:
+    """What an experiment found: markdown sections and figures (written by the caller)."""
+
+    title: str
+    sections: list[str] = field(default_factory=list)
+    figures: dict[str, Callable[[Path], None]] = field(default_factory=dict)
+
+    def table(self, header: list[str], rows: list[list[str]], caption: str = "") -> None:
+        lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        lines += ["| " + " | ".join(r) + " |" for r in rows]
+        self.sections.append((caption + "\n\n" if caption else "") + "\n".join(lines))
+
+
+def _pm(values: list[float]) -> str:
+    m, s = mean_std(values)
+    return f"{m:.4f} ± {s:.4f}"
+
+
+# (row label, preset or None for the constant predictor, graph variant, frozen encoder)
+STEERING_ROWS: list[tuple[str, str | None, str, bool]] = [
+    ("Constant predictor (training median)", None, "", False),
+    ("Scratch", "scratch", "paper", False),
+    ("CPC", "cpc", "paper", False),
+    ("CMC", "cmc", "paper", False),
+    ("JOINT", "joint", "paper", False),
+    ("DISJOINT", "disjoint", "paper", False),
+    ("RGB-only COMPASS", "rgb", "paper", False),
+    ("COMPASS", "compass", "paper", False),
+    ("COMPASS, first-release graph (legacy)", "compass", "legacy", False),
+    ("Scratch, frozen random encoder", "scratch", "paper", True),
+    ("COMPASS, frozen encoder", "compass", "paper", True),
+]
+
+
+def _checkpoint(ws: Workspace, preset: str, variant: str) -> Path | None:
+    return None if preset == "scratch" else ws.pretrained(preset, variant)
+
+
+def steering_table(ws: Workspace) -> Report:
+    """Every preset pretrained on the built-in world, its RGB encoder fine-tuned on the racing
+    set; L1 on seen and unseen tracks over ``repeats`` runs."""
+    report = Report("Steering: pretraining methods on seen and unseen tracks (the paper's Table I)")
+    cells: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for label, preset, variant, frozen in STEERING_ROWS:
+        if preset is None:
+            continue
+        checkpoint = _checkpoint(ws, preset, variant)
+        for split in ("seen", "unseen"):
+            cells[(label, split)] = [ws.finetune("steering-table", "racing", checkpoint, split=split, seed=k, freeze=frozen)
+                                     for k in range(ws.scale.repeats)]
+    rows = []
+    for label, preset, variant, frozen in STEERING_ROWS:
+        row = [label]
+        for split in ("seen", "unseen"):
+            runs = cells.get((label, split)) or cells[(STEERING_ROWS[1][0], split)]
+            key = "const_val_l1" if preset is None else "val_l1"
+            row.append(_pm([r[key] for r in runs]))
+            row.append("—" if preset is None else _pm([r["best_val_l1"] for r in runs]))
+        paper = PAPER_STEERING.get(preset or "", ("—", "—")) if variant == "paper" and not frozen else ("—", "—")
+        rows.append([row[0], row[1], row[2], paper[0], row[3], row[4], paper[1]])
+    report.table(["method", "seen L1 (last epoch)", "seen L1 (best epoch)", "paper, seen", "unseen L1 (last epoch)",
+                  "unseen L1 (best epoch)", "paper, unseen"], rows,
+                 f"Mean ± standard deviation over {ws.scale.repeats} fine-tuning runs (seeds 0..{ws.scale.repeats - 1}); "
+                 "the best epoch is chosen on the same test tracks, so it is optimistic; the last epoch is the honest one.")
+    return report
+
+
+def rgb_ablation(ws: Workspace) -> Report:
+    """Training and validation L1 per epoch of COMPASS, RGB-only COMPASS and Scratch (unseen
+    tracks), mean over ``repeats`` runs."""
+    report = Report("Multimodal against RGB-only pretraining: steering curves on unseen tracks")
+    methods = [("COMPASS", "compass"), ("RGB-only COMPASS", "rgb"), ("Scratch", "scratch")]
+    curves: dict[str, tuple[np.ndarray, np.ndarray, float]] = {}
+    for label, preset in methods:
+        checkpoint = _checkpoint(ws, preset, "paper")
+        runs = [ws.finetune("rgb-ablation", "racing", checkpoint, split="unseen", seed=k) for k in range(ws.scale.repeats)]
+        train = np.mean([[r["train_l1"] for r in run["rows"]] for run in runs], axis=0)
+        val = np.mean([[r["val_l1"] for r in run["rows"]] for run in runs], axis=0)
+        curves[label] = (train, val, float(runs[0]["const_val_l1"]))
+    epochs = list(range(1, ws.scale.ft_epochs + 1))
+    rows = [[label, *(f"{t:.4f} / {v:.4f}" for t, v in zip(train, val))] for label, (train, val, _) in curves.items()]
+    const = next(iter(curves.values()))[2]
+    rows.append(["Constant predictor (validation)", *([f"— / {const:.4f}"] * len(epochs))])
+    report.table(["method", *(f"epoch {e} train / val L1" for e in epochs)], rows,
+                 f"Mean over {ws.scale.repeats} runs.")
+
+    def figure(png: Path) -> None:
+        from compass.plots import _figure, _save
+
+        plt = _figure()
+        fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+        for label, (train, val, _) in curves.items():
+            axes[0].plot(epochs, train, marker="o", label=label)
+            axes[1].plot(epochs, val, marker="o", label=label)
+        axes[1].axhline(const, color="grey", linestyle="--", label="constant predictor")
+        for ax, name in zip(axes, ("training L1", "validation L1 (unseen tracks)")):
+            ax.set_xlabel("epoch")
+            ax.set_ylabel(name)
+            ax.grid(alpha=0.3)
+            ax.legend()
+        fig.tight_layout()
+        _save(fig, png)
+        plt.close(fig)
+
+    report.figures["rgb-ablation.png"] = figure
+    return report
+
+
+def drone_efficiency(ws: Workspace) -> Report:
+    """COMPASS and Scratch fine-tuned on shares of the drone training data; per-axis and mean
+    velocity error."""
+    from compass.finetune.drone import AXES
+
+    report = Report("Data efficiency on the drone task")
+    results: dict[tuple[str, float], list[dict[str, Any]]] = {}
+    for label, preset in (("COMPASS", "compass"), ("Scratch", "scratch")):
+        checkpoint = _checkpoint(ws, preset, "paper")
+        for fraction in ws.scale.fractions:
+            results[(label, fraction)] = [ws.finetune("drone-efficiency", "drone", checkpoint, seed=k, data_fraction=fraction)
+                                          for k in range(ws.scale.repeats)]
+    rows = []
+    for (label, fraction), runs in results.items():
+        rows.append([label, f"{100 * fraction:.0f} %", *(_pm([r[f"val_mae_{a}"] for r in runs]) for a in AXES),
+                     _pm([r["val_mae_mean"] for r in runs])])
+    some = next(iter(results.values()))[0]
+    rows.append(["Constant predictor (training mean)", "100 %", *(f"{some[f'const_val_mae_{a}']:.4f}" for a in AXES),
+                 f"{some['const_val_mae_mean']:.4f}"])
+    report.table(["method", "training data", *(f"MAE {a}" for a in AXES), "mean MAE"], rows,
+                 f"Last epoch, mean ± standard deviation over {ws.scale.repeats} runs; m/s and rad/s.")
+
+    def figure(png: Path) -> None:
+        from compass.plots import _figure, _save
+
+        plt = _figure()
+        fig, ax = plt.subplots(figsize=(7, 4))
+        for label in ("COMPASS", "Scratch"):
+            xs = [100 * f for f in ws.scale.fractions]
+            stats = [mean_std([r["val_mae_mean"] for r in results[(label, f)]]) for f in ws.scale.fractions]
+            ax.errorbar(xs, [m for m, _ in stats], yerr=[s for _, s in stats], marker="o", capsize=3, label=label)
+        ax.axhline(some["const_val_mae_mean"], color="grey", linestyle="--", label="constant predictor")
+        ax.set_xlabel("training data (%)")
+        ax.set_ylabel("mean velocity error")
+        ax.grid(alpha=0.3)
+        ax.legend()
+        fig.tight_layout()
+        _save(fig, png)
+        plt.close(fig)
+
+    report.figures["drone-efficiency.png"] = figure
+    return report
+
+
+def visual_odometry(ws: Workspace) -> Report:
+    """The COMPASS-pretrained flow encoder against Scratch on the built-in ``kitti`` sequences 09
+    and 10 after training on 00-08; both KITTI protocols, per-frame and sim(3) scale; zero motion
+    as the row that needs no learning."""
+    from compass.finetune.vo import VOConfig, run_vo
+    from compass.metrics.kitti import evaluate
+    from compass.metrics.trajectory import read_trajectory
+
+    report = Report("Visual odometry on the built-in KITTI-layout sequences 09 and 10 (the paper's Table II)")
+    data = ws.kitti()
+    gt = {seq: read_trajectory(data / "poses" / f"{seq}.txt", "kitti")[0] for seq in ("09", "10")}
+    rows = []
+    for label, preset in (("COMPASS", "compass"), ("Scratch", "scratch")):
+        checkpoint = _checkpoint(ws, preset, "paper")
+        scores: dict[tuple[str, str, str], list[float]] = {}
+        for k in range(ws.scale.repeats):
+            cfg = VOConfig(data=str(data), train=tuple(f"{i:02d}" for i in range(9)), test=("09", "10"),
+                           checkpoint=str(checkpoint) if checkpoint else None, width=ws.scale.pre_width,
+                           size=(ws.scale.kitti.size[0], ws.scale.kitti.size[1]), steps=ws.scale.vo_steps, seed=k,
+                           save_every=max(ws.scale.vo_steps // 2, 1), keep_last=1)
+            out = ws.root / "vo" / f"{preset}-{settings_key(asdict(cfg))}"
+            if not (out / "results.json").is_file():
+                with contextlib.redirect_stdout(io.StringIO()):
+                    run_vo(cfg, out, log=lambda _: None)
+                ws.log(f"vo: {label} seed {k} trained {ws.scale.vo_steps} steps")
+            for seq in ("09", "10"):
+                est, _ = read_trajectory(out / f"estimate_{seq}_motion.txt", "motion")
+                n = min(len(est), len(gt[seq]))
+                for protocol in ("devkit", "reference"):
+                    for scale in ("per-frame", "sim3"):
+                        r = evaluate(gt[seq][:n], est[:n], protocol, scale)
+                        scores.setdefault((seq, protocol, scale), []).extend([r["t_rel"], r["r_rel"]])
+        for (seq, protocol, scale), values in sorted(scores.items()):
+            rows.append([label, seq, protocol, scale, _pm(values[0::2]), _pm(values[1::2])])
+    for seq in ("09", "10"):
+        still = np.tile(np.eye(4), (len(gt[seq]), 1, 1))
+        for protocol in ("devkit", "reference"):
+            r = evaluate(gt[seq], still, protocol, "none")
+            rows.append(["Zero motion (no learning)", seq, protocol, "none", f"{r['t_rel']:.2f}", f"{r['r_rel']:.2f}"])
+        rows.append(["Paper, COMPASS (real KITTI)", seq, "reference", "—", f"{PAPER_VO[seq][0]:.2f}", f"{PAPER_VO[seq][1]:.2f}"])
+    report.table(["method", "sequence", "protocol", "scale", "t_rel (%)", "r_rel (deg/100 m)"], rows,
+                 f"Mean ± standard deviation over {ws.scale.repeats} runs; the paper's row is on real KITTI, "
+                 "ours on the built-in world.")
+    return report
+
+
+EXPERIMENTS: dict[str, Callable[[Workspace], Report]] = {
+    "steering-table": steering_table,
+    "rgb-ablation": rgb_ablation,
+    "drone-efficiency": drone_efficiency,
+    "vo": visual_odometry,
+}

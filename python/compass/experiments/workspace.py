@@ -1,0 +1,138 @@
+"""Where an experiment keeps what it made: the built-in sets, pretrained checkpoints and
+fine-tuning runs, each in a folder named by its settings, so that a second call (or one after an
+interruption) reuses what is there and continues what is not finished. Experiments share the
+pretrained checkpoints (``steering-table`` and ``drone-efficiency`` both need COMPASS's)."""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import io
+import json
+import math
+import sys
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+from typing import Any
+
+from compass.config import PRESET_CONFIGS, PretrainConfig
+from compass.experiments.settings import Scale
+from compass.synth.common import MARKER
+
+__all__ = ["Workspace", "mean_std", "settings_key"]
+
+
+def settings_key(value: Any) -> str:
+    """A short digest of settings, for folder names."""
+    return hashlib.sha256(json.dumps(value, sort_keys=True, default=str).encode()).hexdigest()[:10]
+
+
+def mean_std(values: list[float]) -> tuple[float, float]:
+    """Mean and sample standard deviation (0 for one value)."""
+    m = sum(values) / len(values)
+    return m, math.sqrt(sum((v - m) ** 2 for v in values) / max(len(values) - 1, 1))
+
+
+class Workspace:
+    """The folder `root` of an experiment run at `scale` on `device`.
+
+    Args:
+        log: Where progress lines go (one per job, with its time).
+    """
+
+    def __init__(self, root: Path, scale: Scale, device: str = "auto", log: Any = None) -> None:
+        self.root, self.scale, self.device = Path(root), scale, device
+        self.log = log or (lambda text: print(text, file=sys.stderr, flush=True))
+        self.jobs = 0
+
+    # ------------------------------------------------------------------ data
+
+    def _data(self, name: str, spec: Any, write: Any) -> Path:
+        out = self.root / "data" / f"{name}-{settings_key(asdict(spec))}"
+        if not (out / MARKER).is_file():
+            started = time.perf_counter()
+            write(out, spec, progress=False)
+            self.log(f"wrote the {name} set to {out} ({time.perf_counter() - started:.0f} s)")
+        return out
+
+    def world(self) -> Path:
+        from compass.synth.tartanair import write_tartanair
+
+        return self._data("tartanair", self.scale.world, write_tartanair)
+
+    def racing(self) -> Path:
+        from compass.synth.racing import write_racing
+
+        return self._data("racing", self.scale.racing, write_racing)
+
+    def drone(self) -> Path:
+        from compass.synth.drone import write_drone
+
+        return self._data("drone", self.scale.drone, write_drone)
+
+    def kitti(self) -> Path:
+        from compass.synth.kitti import write_kitti
+
+        return self._data("kitti", self.scale.kitti, write_kitti)
+
+    # ------------------------------------------------------------------ jobs
+
+    def pretrained(self, preset: str, variant: str = "paper") -> Path:
+        """The final checkpoint of `preset` (graph `variant`) pretrained at this scale on the
+        built-in world; trained (or finished) on first use."""
+        from compass.pretrain import train
+
+        s = self.scale
+        base = PRESET_CONFIGS["cpu"]
+        cfg: PretrainConfig = replace(
+            base, preset=preset, graph_variant=variant, width=s.pre_width, device=self.device, probe_every=0,
+            data=replace(base.data, root=str(self.world()),
+                         loader=replace(base.data.loader, size=s.pre_size, batch_size=s.pre_batch, num_blocks=s.pre_blocks,
+                                        cache_bytes=0 if s.pre_steps < 50 else base.data.loader.cache_bytes)),
+            optim=replace(base.optim, epochs=10_000, max_steps=s.pre_steps),
+        )
+        out = self.root / "pretrain" / f"{preset}-{variant}-{settings_key(asdict(cfg))}"
+        final = out / "checkpoints" / f"step_{0 if preset == 'scratch' else s.pre_steps:07d}.safetensors"
+        if final.is_file():
+            return final
+        started = time.perf_counter()
+        with contextlib.redirect_stdout(io.StringIO()):  # the run's own log stays in its folder
+            path = train(cfg, out, resume="auto", progress=False)
+        self.log(f"pretrained {preset} ({variant} graph), {s.pre_steps} steps: {path} ({time.perf_counter() - started:.0f} s)")
+        return path
+
+    def finetune(self, name: str, task: str, checkpoint: Path | None, *, split: str = "default", seed: int = 0,
+                 data_fraction: float = 1.0, freeze: bool = False) -> dict[str, Any]:
+        """One fine-tuning run (resumed or reused when its folder has it); returns its result
+        (``run``'s) and ``rows`` (its metrics.csv)."""
+        from compass.finetune.task import RegressionConfig, run
+        from compass.finetune.tasks import get_task
+
+        s = self.scale
+        t = get_task(task)
+        data = self.racing() if task == "racing" else self.drone()
+        cfg = RegressionConfig(task=task, data=str(data), split=split if split != "default" else t.default_split,
+                               checkpoint=str(checkpoint) if checkpoint is not None else None, freeze=freeze,
+                               width=s.pre_width, size=s.ft_size, batch_size=s.ft_batch, epochs=s.ft_epochs, lr=s.ft_lr,
+                               loss=t.defaults.loss, data_fraction=data_fraction, seed=seed, device=self.device,
+                               keep_last=1)
+        # Named by the settings alone: experiments that need the same run share it.
+        out = self.root / "finetune" / f"{task}-{settings_key(asdict(cfg))}"
+        done = out / "result.json"
+        if done.is_file():
+            return dict(json.loads(done.read_text()))
+        started = time.perf_counter()
+        result: dict[str, Any] = dict(run(cfg, out, log=lambda _: None))
+        import csv
+
+        with (out / "metrics.csv").open(newline="") as f:
+            result["rows"] = [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+        from compass.utils.files import write_json_atomic
+
+        write_json_atomic(done, result)
+        self.jobs += 1
+        key = t.primary_metric
+        self.log(f"{name}: {task} {cfg.split} seed {seed}: best {key} {result[f'best_{key}']:.4f} "
+                 f"(constant {result[f'const_{key}']:.4f}) ({time.perf_counter() - started:.0f} s)")
+        return result

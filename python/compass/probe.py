@@ -1,0 +1,197 @@
+"""Online downstream probes: whether the representation is getting better, not only the loss.
+
+Every ``--probe-every`` steps pretraining encodes two held-out task sets with its frozen
+encoders, fits a linear head by ridge regression (closed form, on standardised features) on one
+part and logs its error on the other:
+
+- ``probe_steering``: the last frame's steering of 2-frame RGB clips of a small built-in racing
+  set (``compass.synth.racing``), fitted on the training tracks and scored on tracks never seen
+  (L1, steering in [0, 1]); ``probe_steering_const`` is the training median's error.
+- ``probe_egomotion``: the camera's motion from frame t to t+1 (body-frame translation and
+  rotation vector) from the flow of t -> t+1 in the pretraining data, fitted on three quarters of
+  its trajectories and scored on the rest; the error is the mean absolute error of the six
+  targets standardised by the fit part (1 is about the constant predictor's).
+
+Each probe's features are computed once per call in eval mode and under ``no_grad``; the
+features' dimension is the encoder's (a few hundred), so a fit is one small linear solve.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+__all__ = ["Probe", "ProbeSet", "build_probe", "default_racing", "egomotion_set", "ridge_error", "steering_set"]
+
+RIDGE = 1.0  # on standardised features: a light penalty, the fit has many more samples than features
+
+
+@dataclass(frozen=True)
+class ProbeSet:
+    """Inputs and targets of one probe, split into the part fitted and the part scored.
+
+    Attributes:
+        name: Metric name (``probe_<name>`` in metrics.csv).
+        modality: The encoder that sees the inputs.
+        fit_x, test_x: Model inputs, (N, C, T, H, W) float32 as the encoder takes them.
+        fit_y, test_y: Targets, (N, K).
+        standardise: Score the error on targets standardised by the fit part.
+    """
+
+    name: str
+    modality: str
+    fit_x: torch.Tensor
+    fit_y: np.ndarray
+    test_x: torch.Tensor
+    test_y: np.ndarray
+    standardise: bool = False
+
+    def constant_error(self) -> float:
+        """The error of the fit part's median (what needs no learning)."""
+        scale = self.fit_y.std(axis=0) + 1e-8 if self.standardise else 1.0
+        return float((np.abs(self.test_y - np.median(self.fit_y, axis=0)) / scale).mean())
+
+
+def ridge_error(fit_f: np.ndarray, fit_y: np.ndarray, test_f: np.ndarray, test_y: np.ndarray, standardise: bool,
+                ridge: float = RIDGE) -> float:
+    """Mean absolute test error of a ridge regression from features to targets."""
+    mu, sd = fit_f.mean(axis=0), fit_f.std(axis=0) + 1e-6
+    a, b = (fit_f - mu) / sd, (test_f - mu) / sd
+    y_mu = fit_y.mean(axis=0)
+    w = np.linalg.solve(a.T @ a + ridge * len(a) / 100 * np.eye(a.shape[1]), a.T @ (fit_y - y_mu))
+    pred = b @ w + y_mu
+    scale = fit_y.std(axis=0) + 1e-8 if standardise else 1.0
+    return float((np.abs(pred - test_y) / scale).mean())
+
+
+def _features(encoder: torch.nn.Module, x: torch.Tensor, device: torch.device, batch: int = 64) -> np.ndarray:
+    out = []
+    for i in range(0, len(x), batch):
+        f = encoder(x[i:i + batch].to(device)).float().mean(dim=(2, 3, 4))
+        out.append(f.cpu().numpy())
+    return np.concatenate(out).astype(np.float64)
+
+
+class Probe:
+    """The probes of a run; calling it with the model returns their errors."""
+
+    def __init__(self, sets: Sequence[ProbeSet]) -> None:
+        self.sets = list(sets)
+        self.constants = {f"probe_{s.name}_const": s.constant_error() for s in self.sets}
+
+    def __call__(self, model: Any, device: torch.device) -> dict[str, float]:
+        was_training = model.training
+        model.eval()
+        out: dict[str, float] = {}
+        try:
+            with torch.no_grad():
+                for s in self.sets:
+                    if s.modality not in model.encoders:
+                        continue
+                    enc = model.encoders[s.modality]
+                    out[f"probe_{s.name}"] = ridge_error(_features(enc, s.fit_x, device), s.fit_y,
+                                                         _features(enc, s.test_x, device), s.test_y, s.standardise)
+        finally:
+            model.train(was_training)
+        return out
+
+
+def steering_set(root: Path, size: tuple[int, int], clips: int = 256) -> ProbeSet:
+    """The steering probe on a racing set (its ``unseen`` split), at most `clips` clips a part,
+    evenly spaced."""
+    from compass.finetune.data import ClipBatches
+    from compass.finetune.task import annotated_clips
+    from compass.finetune.tasks import get_task
+
+    task = get_task("racing")
+    parts = []
+    for ann in task.annotations["unseen"]:
+        all_clips = annotated_clips(root, ann, task)
+        keep = np.linspace(0, len(all_clips) - 1, min(clips, len(all_clips))).round().astype(int)
+        batches = ClipBatches(root, [all_clips[i] for i in keep], size, 64, threads=1, outputs=1)
+        xs, ys = [], []
+        try:
+            for x, y, index in batches:
+                order = np.argsort(index)
+                xs.append(x[order])
+                ys.append(y.numpy()[order])
+        finally:
+            batches.close()
+        parts.append((torch.cat(xs), np.concatenate(ys).astype(np.float64)))
+    (fit_x, fit_y), (test_x, test_y) = parts
+    return ProbeSet("steering", "rgb", fit_x, fit_y, test_x, test_y)
+
+
+def egomotion_set(root: str | Path, size: tuple[int, int], flow_scale: float, clips: int = 384, seed: int = 1234) -> ProbeSet:
+    """The ego-motion probe: flow of frame t -> t+1 and the camera's motion over it, from a
+    posed dataset (TartanAir layout or a manifest with poses)."""
+    from compass.data.loader import LoaderConfig, TorchClipLoader, open_dataset
+    from compass.geometry import matrix_to_rotvec, quat_to_matrix
+
+    dataset = open_dataset(root, modalities=["flow"])
+    config = LoaderConfig(modalities=("flow",), batch_size=64, num_blocks=1, block_len=1, size=size, seed=seed,
+                          flow_scale=flow_scale, drop_last=False, num_threads=1)
+    loader = TorchClipLoader(dataset, config)
+    poses = [np.array(dataset.poses(i)) for i in range(len(dataset))]
+    xs, ys, trajs = [], [], []
+    try:
+        for batch in loader:
+            for b in range(batch["flow"].shape[0]):
+                t, f = int(batch["traj_index"][b]), int(batch["frames"][b, 0, 0])
+                p = poses[t]
+                if f + 1 >= len(p):
+                    continue
+                ra, rb = quat_to_matrix(p[f, 3:]), quat_to_matrix(p[f + 1, 3:])
+                motion = np.concatenate([ra.T @ (p[f + 1, :3] - p[f, :3]), matrix_to_rotvec((ra.T @ rb)[None])[0]])
+                xs.append(batch["flow"][b, 0])
+                ys.append(motion)
+                trajs.append(t)
+            if len(xs) >= clips:
+                break
+    finally:
+        loader.close()
+    if len(set(trajs)) < 2:
+        raise ValueError(f"{root}: the ego-motion probe needs posed flow in at least two trajectories")
+    test = np.array([t % 4 == 3 for t in trajs]) if len(set(trajs)) >= 4 else np.array([t == max(trajs) for t in trajs])
+    x, y = torch.stack(xs), np.array(ys)
+    return ProbeSet("egomotion", "flow", x[torch.from_numpy(~test)], y[~test], x[torch.from_numpy(test)], y[test],
+                    standardise=True)
+
+
+def default_racing(progress: bool = False) -> Path:
+    """The racing set of the steering probe (9 tracks, 60 frames each at 64x64, about 10 s to
+    write), generated on first use beside the built-in world and reused."""
+    import json
+
+    from compass.synth.common import MARKER
+    from compass.synth.racing import RacingSpec, write_racing
+    from compass.synth.tartanair import default_root
+
+    spec = RacingSpec(runs=1, frames=60, size=(64, 64))
+    root = default_root().parent / f"builtin-racing-probe-v{spec.version}"
+    marker = root / MARKER
+    if marker.is_file() and json.loads(marker.read_text()).get("frames") == spec.frames:
+        return root
+    return write_racing(root, spec, progress=progress)
+
+
+def build_probe(modalities: Sequence[str], data_root: str | Path, size: tuple[int, int], flow_scale: float,
+                clips: int = 256, log: Any = print) -> Probe | None:
+    """The probes a run's encoders can take: steering when it has an RGB encoder, ego-motion
+    when it has a flow encoder and its data has poses. None when neither applies."""
+    from compass.errors import LoaderError
+
+    sets = []
+    if "rgb" in modalities:
+        sets.append(steering_set(default_racing(), size, clips))
+    if "flow" in modalities:
+        try:
+            sets.append(egomotion_set(data_root, size, flow_scale, clips))
+        except (LoaderError, ValueError) as e:
+            log(f"no ego-motion probe: {e}")
+    return Probe(sets) if sets else None
