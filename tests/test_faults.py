@@ -20,7 +20,7 @@ from compass.methods import method_config
 from compass.models.graph import MultimodalGraph
 from compass.pretrain import main
 
-TINY = ["--size", "32x32", "--width", "0.125", "--batch-size", "2", "--blocks", "3", "--threads", "1", "--quiet"]
+TINY = ["--size", "32x32", "--width", "0.125", "--batch-size", "2", "--blocks", "3", "--threads", "1", "--quiet", "--probe-every", "0"]
 
 
 def metrics(out: Path) -> list[tuple[int, float]]:

@@ -18,7 +18,7 @@ from compass.methods import METHODS, method_config
 from compass.models.graph import MultimodalGraph
 from compass.pretrain import main
 
-TINY = ["--size", "32x32", "--width", "0.125", "--batch-size", "2", "--blocks", "3", "--threads", "1", "--quiet"]
+TINY = ["--size", "32x32", "--width", "0.125", "--batch-size", "2", "--blocks", "3", "--threads", "1", "--quiet", "--probe-every", "0"]
 
 
 def batch(b: int = 3, n: int = 3, size: int = 32) -> dict[str, torch.Tensor]:

@@ -64,7 +64,7 @@ def test_damaged_trajectories_can_be_left_out(tartanair_copy: Path, tmp_path: Pa
     # Pretraining goes on without the damaged trajectory.
     from compass.pretrain import main as pretrain
 
-    tiny = ["--size", "32x32", "--width", "0.125", "--batch-size", "2", "--blocks", "3", "--threads", "1", "--quiet"]
+    tiny = ["--size", "32x32", "--width", "0.125", "--batch-size", "2", "--blocks", "3", "--threads", "1", "--quiet", "--probe-every", "0"]
     out = tmp_path / "run"
     assert pretrain(["--data", str(tartanair_copy), "--out", str(out), "--max-steps", "1", "--on-error", "skip", *tiny]) == 0
     assert json.loads((out / "config.json").read_text())["data"]["loader"]["on_error"] == "skip"

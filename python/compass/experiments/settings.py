@@ -60,9 +60,9 @@ SCALES = {
     "full": Scale(
         world=DEFAULT_SPEC,
         pre_size=(64, 64), pre_width=0.25, pre_steps=300, pre_batch=8, pre_blocks=4,
-        racing=RacingSpec(runs=1, frames=150, size=(64, 64)), drone=DroneSpec(runs=8, frames=150, size=(48, 64)),
+        racing=RacingSpec(runs=1, frames=120, size=(64, 64)), drone=DroneSpec(runs=8, frames=150, size=(48, 64)),
         kitti=KittiSpec(sequences=11, frames=200, long_m=1000.0, size=(64, 192)),
-        ft_size=(48, 48), ft_epochs=5, ft_batch=16, ft_lr=1e-3, vo_steps=600, repeats=5,
+        ft_size=(48, 48), ft_epochs=4, ft_batch=16, ft_lr=1e-3, vo_steps=600, repeats=5,
     ),
     # The paper's scale for a CUDA machine: 128x128 pretraining at full width, 224x224 fine-tuning.
     "gpu": Scale(
