@@ -8,10 +8,9 @@ use std::hint::black_box;
 use std::path::Path;
 use std::sync::Arc;
 
-use compass_loader::align::AlignOptions;
 use compass_loader::decode::{decode_bytes, decode_file_into, encode_npy, encode_png, Scratch};
 use compass_loader::index::{Dataset, IndexOptions, StreamKind};
-use compass_loader::pipeline::{ClipLoader, LoaderConfig, OnError};
+use compass_loader::pipeline::{ClipLoader, LoaderConfig};
 use compass_loader::sample::{ClipSpec, SampleConfig};
 use compass_loader::transform::{to_base, TransformConfig};
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
@@ -120,35 +119,17 @@ fn resize(c: &mut Criterion) {
 
 fn config(threads: usize) -> LoaderConfig {
     LoaderConfig {
-        modalities: vec!["rgb".into(), "depth".into(), "flow".into()],
-        anchor: None,
         sample: SampleConfig {
             clip: ClipSpec {
                 num_blocks: 8,
-                block_len: 1,
-                frame_stride: 1,
                 start_step: 1,
+                ..Default::default()
             },
-            batch_size: 8,
-            shuffle: true,
-            seed: 0,
-            rank: 0,
-            world_size: 1,
-            drop_last: true,
             allow_overlap: true,
-            hard_negatives: 0,
-            min_gap: 0,
-        },
-        transform: TransformConfig {
-            size: (128, 128),
             ..Default::default()
         },
-        align: AlignOptions::default(),
         num_threads: threads,
-        prefetch: 2,
-        on_error: OnError::Raise,
-        cache_bytes: 0,
-        cache_dir: None,
+        ..Default::default()
     }
 }
 

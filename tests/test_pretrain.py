@@ -128,6 +128,15 @@ def test_graph_options_are_recorded_and_a_resume_into_another_graph_is_refused(
     err = capsys.readouterr().err
     assert "aggregate" in err and "step_0000001.json" in err and "--graph-variant legacy" in err
     assert (out / "config.json").read_text() == before
+    # Other data settings: refused too, naming them (the weights would fit, the run would not).
+    assert main([*common, "--max-steps", "2", "--graph-variant", "legacy", "--spatial-loss", "instance",
+                 "--size", "48x32"]) == 2
+    err = capsys.readouterr().err
+    assert "size: (32, 32) in the checkpoint, (32, 48) now" in err and "--resume none" in err
+    assert (out / "config.json").read_text() == before
+    # Where and how fast it reads may change.
+    assert main([*common, "--max-steps", "2", "--graph-variant", "legacy", "--spatial-loss", "instance",
+                 "--threads", "2"]) == 0
 
 
 def test_a_checkpoint_of_the_first_release_rebuilds_its_graph(tmp_path: Path) -> None:

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from compass.models.encoders import create_encoder
-from compass.probe import Probe, ridge_error, steering_set
+from compass.probe import Probe, ProbeSet, ridge_error, steering_set
 from compass.synth.racing import RacingSpec, write_racing
 
 
@@ -23,35 +23,50 @@ def test_ridge_recovers_a_linear_target_and_fails_on_noise() -> None:
     assert ridge_error(f[:300], noise[:300], f[300:], noise[300:], standardise=True) > 0.7
 
 
-def test_the_steering_probe_falls_when_the_encoder_learns_the_task(tmp_path: Path) -> None:
-    """The probe tells a useful representation from a fixed random one: an encoder trained on
-    steering (a stand-in for a representation that got better) has a lower probe error than the
-    same encoder at random initialisation, which is no better than the constant."""
-    data = write_racing(tmp_path / "racing", RacingSpec(runs=1, frames=40, size=(32, 32)), progress=False)
-    probe_set = steering_set(data, (32, 32), clips=200)
+def test_the_probe_tells_an_encoder_that_sees_the_target_from_one_that_does_not() -> None:
+    """Features that carry the target give a low probe error; features of a fixed random
+    projection that pooling strips of it (the target is where the light is, left or right, and
+    the features are averaged over space) give about the constant's."""
+    gen = torch.Generator().manual_seed(0)
+    x = torch.rand(300, 3, 2, 8, 8, generator=gen)
+    side = torch.rand(300, generator=gen)
+    x[:, :, :, :, :4] *= side.view(-1, 1, 1, 1, 1)  # left half darker as `side` falls
+    x[:, :, :, :, 4:] *= (1 - side).view(-1, 1, 1, 1, 1)
+    y = side.numpy()[:, None].astype(np.float64)
+    probe_set = ProbeSet("side", "rgb", x[:200], y[:200], x[200:], y[200:])
+
+    class Halves(torch.nn.Module):  # sees left and right apart
+        def forward(self, v: torch.Tensor) -> torch.Tensor:
+            return torch.stack([v[..., :4].mean(dim=(1, 2, 3, 4)), v[..., 4:].mean(dim=(1, 2, 3, 4))], 1)[..., None, None, None]
+
     torch.manual_seed(0)
-    encoder = create_encoder("resnet18_2d3d", "rgb", width=0.125)
+    blind = torch.nn.Conv3d(3, 16, 1)  # per-pixel: after pooling, left and right are mixed
+
+    class Holder(torch.nn.Module):
+        def __init__(self, encoder: torch.nn.Module) -> None:
+            super().__init__()
+            self.encoders = torch.nn.ModuleDict({"rgb": encoder})
+
+    probe = Probe([probe_set])
+    seeing = probe(Holder(Halves()), torch.device("cpu"))["probe_side"]
+    random = probe(Holder(blind), torch.device("cpu"))["probe_side"]
+    const = probe.constants["probe_side_const"]
+    assert seeing < 0.2 * const and random > 0.5 * const, (seeing, random, const)
+
+
+def test_the_steering_probe_set_reads_both_parts(tmp_path: Path) -> None:
+    data = write_racing(tmp_path / "racing", RacingSpec(runs=1, frames=20, size=(32, 32)), progress=False)
+    s = steering_set(data, (16, 16), clips=30)
+    assert s.fit_x.shape[1:] == (3, 2, 16, 16) and len(s.fit_x) == len(s.fit_y) == 30
+    assert len(s.test_x) == len(s.test_y) > 0 and 0 <= s.fit_y.min() and s.fit_y.max() <= 1
+    random_encoder = create_encoder("resnet18_2d3d", "rgb", width=0.125)
 
     class Holder(torch.nn.Module):
         def __init__(self) -> None:
             super().__init__()
-            self.encoders = torch.nn.ModuleDict({"rgb": encoder})
+            self.encoders = torch.nn.ModuleDict({"rgb": random_encoder})
 
-    model = Holder()
-    probe = Probe([probe_set])
-    before = probe(model, torch.device("cpu"))["probe_steering"]
-    head = torch.nn.Linear(int(getattr(encoder, "feature_dim")), 1)
-    opt = torch.optim.Adam([*encoder.parameters(), *head.parameters()], lr=3e-3)
-    x, y = probe_set.fit_x, torch.from_numpy(probe_set.fit_y).float()
-    for step in range(60):
-        i = torch.randint(0, len(x), (32,))
-        loss = (head(encoder(x[i]).mean(dim=(2, 3, 4))) - y[i]).abs().mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    after = probe(model, torch.device("cpu"))["probe_steering"]
-    assert after < 0.8 * before, (before, after)
-    assert after < probe.constants["probe_steering_const"]
+    assert np.isfinite(Probe([s])(Holder(), torch.device("cpu"))["probe_steering"])
 
 
 def test_pretraining_logs_the_probes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -6,6 +6,7 @@ it).
 
 from __future__ import annotations
 
+from compass import errors
 from compass.errors import (
     AlignmentError,
     DecodeError,
@@ -22,17 +23,5 @@ from compass.errors import (
 
 __version__ = "0.1.0"
 
-__all__ = [
-    "AlignmentError",
-    "DecodeError",
-    "ForkError",
-    "InternalError",
-    "InvalidDataError",
-    "LayoutError",
-    "LoaderConfigError",
-    "LoaderError",
-    "LoaderIOError",
-    "MissingFileError",
-    "ParseError",
-    "__version__",
-]
+# The errors' names, and the version.
+__all__ = [*errors.__all__, "__version__"]

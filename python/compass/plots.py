@@ -3,7 +3,7 @@ written to a temporary file and renamed."""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -11,7 +11,7 @@ import numpy as np
 
 from compass.utils.files import atomic_write
 
-__all__ = ["plot_curves", "plot_trajectory"]
+__all__ = ["plot_axes", "plot_curves", "plot_trajectory"]
 
 
 def _figure() -> Any:
@@ -46,6 +46,22 @@ def plot_curves(rows: Sequence[dict[str, Any]], x: str, keys: Sequence[str], png
         ax.set_ylabel(label)
         ax.legend()
         ax.grid(alpha=0.3)
+    fig.tight_layout()
+    _save(fig, png)
+    plt.close(fig)
+
+
+def plot_axes(png: Path, labels: Sequence[tuple[str, str]], draw: Callable[[Sequence[Any]], None]) -> None:
+    """A row of panels, one per (x label, y label), drawn by `draw(axes)`, with grids and
+    legends."""
+    plt = _figure()
+    fig, axes = plt.subplots(1, len(labels), figsize=(5.5 * len(labels), 4), squeeze=False)
+    draw(list(axes[0]))
+    for ax, (xlabel, ylabel) in zip(axes[0], labels):
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+        ax.legend()
     fig.tight_layout()
     _save(fig, png)
     plt.close(fig)

@@ -24,7 +24,7 @@ from typing import Any
 import torch
 
 from compass import checkpoint as ckpt
-from compass.config import PRESET_CONFIGS, PretrainConfig
+from compass.config import PRESET_CONFIGS, DataConfig, PretrainConfig
 from compass.data.loader import TorchClipLoader
 from compass.methods import METHODS, config_from_sidecar, method_config
 from compass.models.graph import GRAPH_OPTIONS, GRAPH_VARIANTS, GraphConfig, MultimodalGraph
@@ -43,14 +43,6 @@ def git_commit() -> str:
         return out.stdout.strip() or "unknown"
     except (OSError, subprocess.SubprocessError):
         return "unknown"
-
-
-def pick_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise ValueError("--device cuda: no CUDA device is available")
-    return torch.device(name)
 
 
 def weights_digest(model: torch.nn.Module) -> str:
@@ -98,11 +90,16 @@ def graph_config(cfg: PretrainConfig) -> GraphConfig:
     return method_config(cfg.preset, **overrides)
 
 
-def check_resumable(folder: Path, step: int, graph: GraphConfig) -> None:
-    """Refuses to resume checkpoint `step` into another graph than the one it was trained with.
+# Loader settings that may change when a run resumes: where and how fast it reads, not what.
+LOADER_RUNTIME = ("num_threads", "prefetch", "cache_bytes", "cache_dir", "on_error", "rank", "world_size", "modalities")
+
+
+def check_resumable(folder: Path, step: int, graph: GraphConfig, data: DataConfig | None = None) -> None:
+    """Refuses to resume checkpoint `step` into another graph than the one it was trained with,
+    or (given `data`) with other data settings (input size, clip shape, augmentation).
 
     Raises:
-        ValueError: The graphs differ; the message names each differing setting.
+        ValueError: They differ; the message names each differing setting.
     """
     sidecar = folder / f"step_{step:07d}.json"
     try:
@@ -115,10 +112,20 @@ def check_resumable(folder: Path, step: int, graph: GraphConfig) -> None:
                 for k in asdict(graph) if getattr(trained, k) != getattr(graph, k)]
         raise ValueError(f"{sidecar}: the checkpoint was trained with another graph ({'; '.join(diff)}); "
                          "pass the same settings (e.g. --graph-variant legacy), another --out, or --resume none")
+    if data is not None and "data" in recorded.get("config", {}):
+        was = DataConfig.from_dict(recorded["config"]["data"])
+        diff = [f"{k}: {getattr(was.loader, k)!r} in the checkpoint, {getattr(data.loader, k)!r} now"
+                for k in asdict(data.loader) if k not in LOADER_RUNTIME and getattr(was.loader, k) != getattr(data.loader, k)]
+        if was.root != data.root:
+            diff.append(f"data: {was.root!r} in the checkpoint, {data.root!r} now")
+        if diff:
+            raise ValueError(f"{sidecar}: the checkpoint was trained on other data settings ({'; '.join(diff)}); "
+                             "pass the same settings, another --out, or --resume none")
 
 
 def resume_run(folder: Path, resume: str, model: torch.nn.Module, optimizer: torch.optim.Optimizer, loader: Any,
-               graph: GraphConfig, schedule: dict[str, int], log: Any = print) -> dict[str, Any] | None:
+               graph: GraphConfig, schedule: dict[str, int], log: Any = print,
+               data: DataConfig | None = None) -> dict[str, Any] | None:
     """Restores the checkpoint `resume` names (``auto``: the newest that can be read, skipping
     damaged ones; ``none``; a step number) and returns its training state, or None.
 
@@ -128,7 +135,7 @@ def resume_run(folder: Path, resume: str, model: torch.nn.Module, optimizer: tor
             auto, none or a step.
     """
     def check(step: int, state: dict[str, Any]) -> None:
-        check_resumable(folder, step, graph)
+        check_resumable(folder, step, graph, data)
         recorded = state.get("schedule")
         if recorded is not None and recorded != schedule:
             diff = ", ".join(f"{k} {recorded.get(k)} -> {v}" for k, v in schedule.items() if recorded.get(k) != v)
@@ -149,7 +156,7 @@ def resume_run(folder: Path, resume: str, model: torch.nn.Module, optimizer: tor
 
 def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool = True) -> Path:
     """Runs pretraining; returns the path of the final weights."""
-    device = pick_device(cfg.device)
+    device = dist.pick_device(cfg.device)
     distributed = dist.init_from_env(device)
     rank, world = dist.rank(), dist.world_size()
     main_rank = rank == 0
@@ -190,7 +197,8 @@ def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool =
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay, fused=True)
     step = 0
     schedule = {"steps_per_epoch": len(loader), "world_size": world, "batch_size": cfg.data.loader.batch_size}
-    state = resume_run(folder, resume, model, optimizer, loader, graph_cfg, schedule, log=print if main_rank else (lambda _: None))
+    state = resume_run(folder, resume, model, optimizer, loader, graph_cfg, schedule, log=print if main_rank else (lambda _: None),
+                       data=cfg.data)
     if state is not None:
         step = int(state["step"])
         if main_rank:

@@ -5,7 +5,7 @@ encoders, fits a linear head by ridge regression (closed form, on standardised f
 part and logs its error on the other:
 
 - ``probe_steering``: the last frame's steering of 2-frame RGB clips of a small built-in racing
-  set (``compass.synth.racing``), fitted on the training tracks and scored on tracks never seen
+  set (``compass.synth.racing``), fitted on the first 80 % of each track and scored on the rest
   (L1, steering in [0, 1]); ``probe_steering_const`` is the training median's error.
 - ``probe_egomotion``: the camera's motion from frame t to t+1 (body-frame translation and
   rotation vector) from the flow of t -> t+1 in the pretraining data, fitted on three quarters of
@@ -101,16 +101,18 @@ class Probe:
         return out
 
 
-def steering_set(root: Path, size: tuple[int, int], clips: int = 256) -> ProbeSet:
-    """The steering probe on a racing set (its ``unseen`` split), at most `clips` clips a part,
-    evenly spaced."""
+def steering_set(root: Path, size: tuple[int, int], clips: int = 256, split: str = "seen") -> ProbeSet:
+    """The steering probe on a racing set, at most `clips` clips a part, evenly spaced. The
+    ``seen`` split (fit on the first 80 % of each track, score on the rest) by default: at a
+    probe's size, unseen tracks are beyond what even supervised training reaches, so the probe
+    would not move."""
     from compass.finetune.data import ClipBatches
     from compass.finetune.task import annotated_clips
     from compass.finetune.tasks import get_task
 
     task = get_task("racing")
     parts = []
-    for ann in task.annotations["unseen"]:
+    for ann in task.annotations[split]:
         all_clips = annotated_clips(root, ann, task)
         keep = np.linspace(0, len(all_clips) - 1, min(clips, len(all_clips))).round().astype(int)
         batches = ClipBatches(root, [all_clips[i] for i in keep], size, 64, threads=1, outputs=1)

@@ -414,21 +414,9 @@ mod tests {
 
     fn config(batch: usize) -> SampleConfig {
         SampleConfig {
-            clip: ClipSpec {
-                num_blocks: 4,
-                block_len: 1,
-                frame_stride: 1,
-                start_step: 0,
-            },
             batch_size: batch,
-            shuffle: true,
             seed: 7,
-            rank: 0,
-            world_size: 1,
-            drop_last: true,
-            allow_overlap: false,
-            hard_negatives: 0,
-            min_gap: 0,
+            ..Default::default()
         }
     }
 

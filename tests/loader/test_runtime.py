@@ -222,6 +222,10 @@ def test_close_releases_every_thread_and_iterating_again_starts_them(tartanair: 
     before = _loader_threads()
     loader = _loader.ClipLoader(_loader.Dataset(tartanair), ["rgb"], batch_size=2, size=(8, 8), num_threads=16, shuffle=False)
     first = next(iter(loader))
+    # A new thread names itself once it runs: on a loaded machine, give the last ones a moment.
+    deadline = time.perf_counter() + 10
+    while _loader_threads() < before + 16 and time.perf_counter() < deadline:
+        time.sleep(0.01)
     assert _loader_threads() >= before + 16
     loader.close()
     assert _loader_threads() == before

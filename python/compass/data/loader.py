@@ -12,15 +12,10 @@ Example:
     ...     rgb = batch["rgb"]      # uint8 (B, N, 3, SL, H, W)
     ...     flow = batch["flow"]    # float32 (B, N, 2, SL, H, W)
 
-Batch layout (per modality): ``[B, N, C, SL, H, W]`` with B clips, N blocks (time steps), C
-channels, SL frames per block. RGB, gray, flow masks and segmentation are uint8 (normalise RGB
-on the torch side with :func:`rgb_to_float`); depth is float32 in metres times
-``depth_scale`` (clamped to ``depth_max`` first when set); flow is float32 in output pixels
-times ``flow_scale``. Metadata: ``traj_index`` [B], ``frames`` [B, N, SL], ``timestamps``
-[B, N, SL], ``poses`` [B, N, SL, 7] (tx ty tz qx qy qz qw; NaN where the trajectory has none),
-``intrinsics`` [B, 4] (fx fy cx cy of the output image), ``flipped`` [B], ``same_moment``
-[B, B] (True where two clips overlap in time in one trajectory; the diagonal is True),
-``trajectories`` (ids), ``epoch``, ``index``, ``skipped``.
+A batch is a dict: per modality a tensor ``[B, N, C, SL, H, W]`` (B clips, N time steps, C
+channels, SL frames per step; RGB uint8, normalise it with :func:`rgb_to_float`), and the clips'
+metadata. The README's table "A batch" is the one description of every key, dtype and shape (a
+test holds real batches to it).
 """
 
 from __future__ import annotations

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from compass.experiments.workspace import Workspace, mean_std, settings_key
+from compass.plots import plot_axes
 
 __all__ = ["EXPERIMENTS", "Report"]
 
@@ -113,25 +114,14 @@ def rgb_ablation(ws: Workspace) -> Report:
     report.table(["method", *(f"epoch {e} train / val L1" for e in epochs)], rows,
                  f"Mean over {ws.scale.repeats} runs.")
 
-    def figure(png: Path) -> None:
-        from compass.plots import _figure, _save
-
-        plt = _figure()
-        fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    def draw(axes: Any) -> None:
         for label, (train, val, _) in curves.items():
             axes[0].plot(epochs, train, marker="o", label=label)
             axes[1].plot(epochs, val, marker="o", label=label)
         axes[1].axhline(const, color="grey", linestyle="--", label="constant predictor")
-        for ax, name in zip(axes, ("training L1", "validation L1 (unseen tracks)")):
-            ax.set_xlabel("epoch")
-            ax.set_ylabel(name)
-            ax.grid(alpha=0.3)
-            ax.legend()
-        fig.tight_layout()
-        _save(fig, png)
-        plt.close(fig)
 
-    report.figures["rgb-ablation.png"] = figure
+    report.figures["rgb-ablation.png"] = lambda png: plot_axes(
+        png, [("epoch", "training L1"), ("epoch", "validation L1 (unseen tracks)")], draw)
     return report
 
 
@@ -157,25 +147,14 @@ def drone_efficiency(ws: Workspace) -> Report:
     report.table(["method", "training data", *(f"MAE {a}" for a in AXES), "mean MAE"], rows,
                  f"Last epoch, mean ± standard deviation over {ws.scale.repeats} runs; m/s and rad/s.")
 
-    def figure(png: Path) -> None:
-        from compass.plots import _figure, _save
-
-        plt = _figure()
-        fig, ax = plt.subplots(figsize=(7, 4))
+    def draw(axes: Any) -> None:
+        xs = [100 * f for f in ws.scale.fractions]
         for label in ("COMPASS", "Scratch"):
-            xs = [100 * f for f in ws.scale.fractions]
             stats = [mean_std([r["val_mae_mean"] for r in results[(label, f)]]) for f in ws.scale.fractions]
-            ax.errorbar(xs, [m for m, _ in stats], yerr=[s for _, s in stats], marker="o", capsize=3, label=label)
-        ax.axhline(some["const_val_mae_mean"], color="grey", linestyle="--", label="constant predictor")
-        ax.set_xlabel("training data (%)")
-        ax.set_ylabel("mean velocity error")
-        ax.grid(alpha=0.3)
-        ax.legend()
-        fig.tight_layout()
-        _save(fig, png)
-        plt.close(fig)
+            axes[0].errorbar(xs, [m for m, _ in stats], yerr=[s for _, s in stats], marker="o", capsize=3, label=label)
+        axes[0].axhline(some["const_val_mae_mean"], color="grey", linestyle="--", label="constant predictor")
 
-    report.figures["drone-efficiency.png"] = figure
+    report.figures["drone-efficiency.png"] = lambda png: plot_axes(png, [("training data (%)", "mean velocity error")], draw)
     return report
 
 

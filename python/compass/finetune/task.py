@@ -27,6 +27,7 @@ from compass.finetune.data import ClipBatches
 from compass.finetune.tasks import RegressionTask, get_task
 from compass.models.encoders import create_encoder
 from compass.plots import plot_curves
+from compass.utils.dist import pick_device
 from compass.utils.files import write_csv_atomic, write_json_atomic
 
 __all__ = ["RegressionConfig", "RegressionModel", "evaluate", "load_encoder", "load_finetuned", "pick_device",
@@ -99,15 +100,6 @@ class RegressionModel(nn.Module):
         features = self.encoder(x).mean(dim=(2, 3, 4))  # (B, D)
         out: torch.Tensor = self.head(features)
         return out
-
-
-def pick_device(name: str) -> torch.device:
-    """``auto`` (CUDA when available), ``cpu`` or ``cuda``."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise ValueError("--device cuda: no CUDA device is available")
-    return torch.device(name)
 
 
 def _sidecar(path: Path) -> dict[str, Any]:

@@ -1,4 +1,5 @@
-"""Distributed helpers over PyTorch's own engine (torchrun + DistributedDataParallel)."""
+"""Devices, and distributed helpers over PyTorch's own engine (torchrun +
+DistributedDataParallel)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,20 @@ import os
 import torch
 import torch.distributed as dist
 
-__all__ = ["gather_with_grad", "init_from_env", "is_main", "rank", "world_size"]
+__all__ = ["gather_with_grad", "init_from_env", "is_main", "pick_device", "rank", "world_size"]
+
+
+def pick_device(name: str) -> torch.device:
+    """``auto`` (CUDA when available), ``cpu`` or ``cuda``.
+
+    Raises:
+        ValueError: ``cuda`` without a CUDA device.
+    """
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda: no CUDA device is available")
+    return torch.device(name)
 
 
 def init_from_env(device: torch.device) -> bool:

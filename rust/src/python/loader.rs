@@ -21,13 +21,9 @@ use super::{run_detached, to_pyerr};
 /// is the next epoch. It replaces DataLoader worker processes (use it in the process that
 /// trains).
 ///
-/// Each batch is a dict: per modality an array [B, N, C, SL, H, W] (uint8 RGB, gray, masks and
-/// segmentation; float32 depth and flow), "traj_index" [B], "frames" [B, N, SL] (anchor frame
-/// numbers), "timestamps" [B, N, SL], "poses" [B, N, SL, 7] (tx ty tz qx qy qz qw, NaN where
-/// unknown), "intrinsics" [B, 4] (fx fy cx cy of the output image), "flipped" [B],
-/// "same_moment" [B, B] (clips that share a moment, the diagonal included), "trajectories"
-/// (ids), "epoch", "index", "skipped"; with hard negatives also "neg_<modality>"
-/// [B, K, N, C, SL, H, W] and "neg_frames" [B, K, N, SL].
+/// Each batch is a dict: per modality an array [B, N, C, SL, H, W] and the clips' metadata
+/// (trajectories, frames, times, poses, intrinsics, flips, which clips share a moment, hard
+/// negatives); the README's table "A batch" lists every key with its dtype and shape.
 #[pyclass(name = "ClipLoader", module = "compass._loader")]
 pub struct PyClipLoader {
     inner: ClipLoader,

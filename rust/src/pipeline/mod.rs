@@ -9,78 +9,29 @@
 //! each batch into one contiguous array per modality, `[B, N, C, SL, H, W]`, and queues it. The
 //! consumer takes batches with a timeout so that the Python side can check for Ctrl-C.
 
+mod assemble;
+mod pool;
+
 use std::collections::VecDeque;
-use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::Duration;
 
-use crossbeam_channel::{bounded, unbounded, Receiver, RecvTimeoutError, Sender};
+use crossbeam_channel::{bounded, Receiver, RecvTimeoutError};
 
-use crate::align::{align_trajectory, pose_at, AlignOptions, AlignedTrajectory};
+use crate::align::{align_trajectory, AlignOptions, AlignedTrajectory};
 use crate::cache::FrameCache;
-use crate::decode::{decode_file_into, Scratch};
 use crate::error::{LoaderError, Result};
 use crate::index::{Dataset, StreamKind};
-use crate::sample::{
-    batches_per_epoch, candidates, plan_epoch, same_moment, Candidates, ClipRef, Cursor, Rng,
-    SampleConfig,
-};
-use crate::transform::{
-    augment, draw_augment, output_intrinsics, to_base, Augment, PlanarFrame, Planes,
-    TransformConfig,
-};
+use crate::sample::{batches_per_epoch, candidates, plan_epoch, Candidates, Cursor, SampleConfig};
+use crate::transform::TransformConfig;
+use assemble::{submit, PendingBatch};
+use pool::WorkerPool;
 
 /// Batches whose frame tasks are queued at the same time.
 const BATCHES_IN_FLIGHT: usize = 2;
-
-/// A unit of work for a worker thread.
-type Task = Box<dyn FnOnce() + Send>;
-
-/// Worker threads draining one FIFO queue of tasks. Dropping it closes the queue and joins
-/// the threads once the queued tasks are done.
-struct WorkerPool {
-    tasks: Option<Sender<Task>>,
-    threads: Vec<JoinHandle<()>>,
-}
-
-impl WorkerPool {
-    fn new(count: usize) -> Result<WorkerPool> {
-        let (tx, rx) = unbounded::<Task>();
-        let mut threads = Vec::with_capacity(count);
-        for i in 0..count {
-            let rx = rx.clone();
-            let handle = std::thread::Builder::new()
-                .name(format!("compass-loader-{i}"))
-                .spawn(move || {
-                    while let Ok(task) = rx.recv() {
-                        task();
-                    }
-                })
-                .map_err(|e| LoaderError::config(format!("cannot start worker thread {i}: {e}")))?;
-            threads.push(handle);
-        }
-        Ok(WorkerPool {
-            tasks: Some(tx),
-            threads,
-        })
-    }
-
-    fn sender(&self) -> Option<Sender<Task>> {
-        self.tasks.clone()
-    }
-}
-
-impl Drop for WorkerPool {
-    fn drop(&mut self) {
-        self.tasks = None;
-        for handle in self.threads.drain(..) {
-            let _ = handle.join();
-        }
-    }
-}
 
 /// What to do when a clip's file is missing or broken.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -326,6 +277,64 @@ fn validate_runtime(config: &LoaderConfig) -> Result<()> {
     }
 }
 
+/// The trajectories a loader reads (those with every stream it needs), aligned to the anchor.
+struct UsedTrajectories {
+    streams: Vec<OutStream>,
+    /// Dataset indices, and their alignment in the same order.
+    trajectories: Vec<usize>,
+    aligned: Vec<AlignedTrajectory>,
+    /// Ids of the trajectories left out for a missing stream.
+    skipped: Vec<String>,
+}
+
+impl UsedTrajectories {
+    fn select(dataset: &Dataset, config: &LoaderConfig, anchor: &str) -> Result<UsedTrajectories> {
+        let mut used = UsedTrajectories {
+            streams: Vec::new(),
+            trajectories: Vec::new(),
+            aligned: Vec::new(),
+            skipped: Vec::new(),
+        };
+        let mut needed = config.modalities.clone();
+        if !needed.iter().any(|m| m == anchor) {
+            needed.push(anchor.to_string());
+        }
+        for (ti, traj) in dataset.trajectories.iter().enumerate() {
+            if needed.iter().any(|m| !traj.streams.contains_key(m)) {
+                used.skipped.push(traj.id.clone());
+                continue;
+            }
+            if used.streams.is_empty() {
+                used.streams = config
+                    .modalities
+                    .iter()
+                    .map(|m| OutStream {
+                        name: m.clone(),
+                        kind: traj.streams[m].kind,
+                    })
+                    .collect();
+            }
+            used.aligned.push(align_trajectory(
+                traj,
+                anchor,
+                &config.modalities,
+                &config.align,
+            )?);
+            used.trajectories.push(ti);
+        }
+        if used.trajectories.is_empty() {
+            return Err(LoaderError::Alignment {
+                path: dataset.root.clone(),
+                reason: format!(
+                    "no trajectory has all of the streams {needed:?} (skipped: {})",
+                    used.skipped.join(", ")
+                ),
+            });
+        }
+        Ok(used)
+    }
+}
+
 impl ClipLoader {
     /// Aligns the dataset's trajectories, enumerates clips and builds the worker pool.
     ///
@@ -346,47 +355,8 @@ impl ClipLoader {
             None if config.modalities.iter().any(|m| m == "rgb") => "rgb".into(),
             None => config.modalities[0].clone(),
         };
-        let mut streams: Vec<OutStream> = Vec::new();
-        let mut trajectories = Vec::new();
-        let mut aligned = Vec::new();
-        let mut skipped_trajectories = Vec::new();
-        let mut needed = config.modalities.clone();
-        if !needed.contains(&anchor) {
-            needed.push(anchor.clone());
-        }
-        for (ti, traj) in dataset.trajectories.iter().enumerate() {
-            if needed.iter().any(|m| !traj.streams.contains_key(m)) {
-                skipped_trajectories.push(traj.id.clone());
-                continue;
-            }
-            if streams.is_empty() {
-                streams = config
-                    .modalities
-                    .iter()
-                    .map(|m| OutStream {
-                        name: m.clone(),
-                        kind: traj.streams[m].kind,
-                    })
-                    .collect();
-            }
-            aligned.push(align_trajectory(
-                traj,
-                &anchor,
-                &config.modalities,
-                &config.align,
-            )?);
-            trajectories.push(ti);
-        }
-        if trajectories.is_empty() {
-            return Err(LoaderError::Alignment {
-                path: dataset.root.clone(),
-                reason: format!(
-                    "no trajectory has all of the streams {needed:?} (skipped: {})",
-                    skipped_trajectories.join(", ")
-                ),
-            });
-        }
-        let candidates = candidates(&aligned, &config.sample);
+        let used = UsedTrajectories::select(&dataset, &config, &anchor)?;
+        let candidates = candidates(&used.aligned, &config.sample);
         if batches_per_epoch(candidates.clips.len(), &config.sample) == 0 {
             return Err(LoaderError::config(format!(
                 "{} clips ({} skipped as unaligned, {} without a hard negative) make no batch of {} on each of {} rank(s)",
@@ -397,12 +367,9 @@ impl ClipLoader {
                 config.sample.world_size
             )));
         }
-        let threads = if config.num_threads == 0 {
-            std::thread::available_parallelism()
-                .map(|n| n.get())
-                .unwrap_or(1)
-        } else {
-            config.num_threads
+        let threads = match config.num_threads {
+            0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
+            n => n,
         };
         let pool = WorkerPool::new(threads)?;
         let cache = match config.cache_bytes {
@@ -413,11 +380,11 @@ impl ClipLoader {
             shared: Arc::new(Shared {
                 dataset,
                 config,
-                streams,
-                trajectories,
-                aligned,
+                streams: used.streams,
+                trajectories: used.trajectories,
+                aligned: used.aligned,
                 candidates,
-                skipped_trajectories,
+                skipped_trajectories: used.skipped,
                 cache,
                 batches: AtomicUsize::new(0),
                 clips: AtomicUsize::new(0),
@@ -617,447 +584,6 @@ impl Drop for ClipLoader {
     }
 }
 
-// ------------------------------------------------------------------ batch assembly
-
-thread_local! {
-    /// Each worker thread reuses its read and decode buffers from frame to frame.
-    static SCRATCH: std::cell::RefCell<Scratch> = std::cell::RefCell::new(Scratch::default());
-}
-
-/// A clip to decode: a positive (its position in the batch) or one of its hard negatives.
-struct Item {
-    clip: ClipRef,
-    aug: Augment,
-}
-
-/// The decoded frames of one (item, frame): one planar frame per stream.
-type FrameResult = Result<Vec<PlanarFrame>>;
-
-fn load_frame(
-    shared: &Shared,
-    traj_pos: usize,
-    stream_pos: usize,
-    anchor_frame: usize,
-    aug: &Augment,
-) -> Result<PlanarFrame> {
-    let s = &shared.streams[stream_pos];
-    let traj = &shared.dataset.trajectories[shared.trajectories[traj_pos]];
-    let stream = &traj.streams[&s.name];
-    let sample = shared.aligned[traj_pos].matches[stream_pos][anchor_frame].ok_or_else(|| {
-        LoaderError::Alignment {
-            path: traj.path.clone(),
-            reason: format!("frame {anchor_frame} of stream {} has no sample", s.name),
-        }
-    })? as usize;
-    let key = (traj_pos as u32, stream_pos as u16, sample as u32);
-    let cfg = &shared.config.transform;
-    let base = match shared.cache.as_ref().and_then(|c| c.get(&key)) {
-        Some(hit) => hit,
-        None => {
-            let path: PathBuf = stream.files.path(sample);
-            let base = SCRATCH.with(|scratch| -> Result<PlanarFrame> {
-                let mut scratch = scratch.borrow_mut();
-                let frame = decode_file_into(&path, &mut scratch)?;
-                // The trajectory's intrinsics describe the size of its first RGB frame: an RGB
-                // frame of another size would be resized with the wrong camera.
-                if let (Some((h, w)), "rgb") = (traj.size, s.name.as_str()) {
-                    if (frame.height, frame.width) != (h, w) {
-                        return Err(LoaderError::content(
-                            &path,
-                            format!(
-                                "frame is {}x{}, but the trajectory's first frame is {h}x{w} (one camera size per trajectory)",
-                                frame.height, frame.width
-                            ),
-                        ));
-                    }
-                }
-                to_base(&path, &frame, s.kind, cfg)
-            })?;
-            let base = Arc::new(base);
-            if let Some(c) = &shared.cache {
-                c.insert(key, base.clone());
-            }
-            base
-        }
-    };
-    Ok(augment(&base, s.kind, aug, cfg))
-}
-
-/// The files of every stream at `anchor_frame` of a trajectory, for an error message.
-fn frame_files(shared: &Shared, traj_pos: usize, anchor_frame: usize) -> String {
-    let traj = &shared.dataset.trajectories[shared.trajectories[traj_pos]];
-    let files: Vec<String> = shared
-        .streams
-        .iter()
-        .enumerate()
-        .filter_map(|(i, s)| {
-            let sample = shared.aligned[traj_pos].matches[i]
-                .get(anchor_frame)
-                .copied()
-                .flatten()?;
-            let stream = traj.streams.get(&s.name)?;
-            Some(stream.files.path(sample as usize).display().to_string())
-        })
-        .collect();
-    files.join(", ")
-}
-
-/// A batch whose frame tasks are queued: its items and where their results arrive.
-struct PendingBatch {
-    index: usize,
-    items: Arc<Vec<Item>>,
-    results: Receiver<(usize, FrameResult)>,
-    tasks: usize,
-}
-
-/// Queues the frame tasks of batch `index`: positives first, then the negatives of clip b at
-/// `B + b * K + k`, each frame of each item one task.
-fn submit(
-    shared: &Arc<Shared>,
-    queue: &Sender<Task>,
-    plan: &Arc<crate::sample::EpochPlan>,
-    index: usize,
-    stop: &Arc<AtomicBool>,
-) -> PendingBatch {
-    let cfg = &shared.config;
-    let spec = cfg.sample.clip;
-    let per_item = spec.frames_per_clip();
-    let planned = &plan.batches[index];
-    let k_neg = cfg.sample.hard_negatives;
-    let mut items: Vec<Item> = Vec::with_capacity(planned.len() * (1 + k_neg));
-    for p in planned {
-        let aug = draw_augment(&mut Rng::new(p.key), &cfg.transform);
-        items.push(Item { clip: p.clip, aug });
-    }
-    for p in planned {
-        for (k, neg) in p.negatives.iter().enumerate() {
-            let aug = draw_augment(
-                &mut Rng::new(crate::sample::key(&[p.key, 1 + k as u64])),
-                &cfg.transform,
-            );
-            items.push(Item { clip: *neg, aug });
-        }
-    }
-    let items = Arc::new(items);
-    let tasks = items.len() * per_item;
-    let (result_tx, results) = bounded(tasks);
-    for task in 0..tasks {
-        let (shared, items, result_tx) = (shared.clone(), items.clone(), result_tx.clone());
-        let stop = stop.clone();
-        let job: Task = Box::new(move || {
-            if stop.load(Ordering::Relaxed) {
-                // The epoch was stopped: nobody waits for this frame.
-                return;
-            }
-            let item = &items[task / per_item];
-            let j = task % per_item;
-            let frame = spec.frame(
-                item.clip.start as usize,
-                j / spec.block_len,
-                j % spec.block_len,
-            );
-            let result = catch_unwind(AssertUnwindSafe(|| {
-                (0..shared.streams.len())
-                    .map(|s| load_frame(&shared, item.clip.traj as usize, s, frame, &item.aug))
-                    .collect::<Result<Vec<_>>>()
-            }))
-            .unwrap_or_else(|panic| {
-                Err(LoaderError::from_panic(
-                    frame_files(&shared, item.clip.traj as usize, frame),
-                    panic.as_ref(),
-                ))
-            });
-            let _ = result_tx.send((task, result));
-        });
-        if queue.send(job).is_err() {
-            break;
-        }
-    }
-    PendingBatch {
-        index,
-        items,
-        results,
-        tasks,
-    }
-}
-
-impl PendingBatch {
-    /// Waits for every frame of the batch and assembles it.
-    fn finish(self, shared: &Shared, epoch: u64, plan: &crate::sample::EpochPlan) -> Result<Batch> {
-        let mut slots: Vec<Option<FrameResult>> = (0..self.tasks).map(|_| None).collect();
-        for _ in 0..self.tasks {
-            match self.results.recv() {
-                Ok((task, result)) => slots[task] = Some(result),
-                Err(_) => return Err(LoaderError::internal("", "a loader worker stopped")),
-            }
-        }
-        let results: Vec<FrameResult> = slots
-            .into_iter()
-            .map(|r| r.unwrap_or_else(|| Err(LoaderError::internal("", "a frame task was lost"))))
-            .collect();
-        assemble(
-            shared,
-            epoch,
-            self.index,
-            &plan.batches[self.index],
-            &self.items,
-            results,
-        )
-    }
-}
-
-/// Where the planes of each clip frame go in a `[count, N, C, SL, H, W]` array.
-struct Scatter<'a> {
-    count: usize,
-    per_item: usize,
-    channels: usize,
-    plane: usize,
-    /// Offset of (slot * per_item + frame, channel) in the array.
-    offset: &'a dyn Fn(usize, usize) -> usize,
-}
-
-impl Scatter<'_> {
-    /// The array, with the planes of `frame_of(slot, j)` copied in (zeros where absent).
-    fn gather<'f, T: Copy + Default + 'f>(
-        &self,
-        frame_of: &dyn Fn(usize, usize) -> Option<&'f PlanarFrame>,
-        planes: impl Fn(&'f PlanarFrame) -> Option<&'f Vec<T>>,
-    ) -> Vec<T> {
-        let mut out = vec![T::default(); self.count * self.per_item * self.channels * self.plane];
-        for slot in 0..self.count {
-            for j in 0..self.per_item {
-                let Some(v) = frame_of(slot, j).and_then(&planes) else {
-                    continue;
-                };
-                for ch in 0..self.channels {
-                    let o = (self.offset)(slot * self.per_item + j, ch);
-                    out[o..o + self.plane]
-                        .copy_from_slice(&v[ch * self.plane..(ch + 1) * self.plane]);
-                }
-            }
-        }
-        out
-    }
-}
-
-/// Assembles a batch from the decoded frames of its items (`results[item * per_item + j]`).
-fn assemble(
-    shared: &Shared,
-    epoch: u64,
-    index: usize,
-    planned: &[crate::sample::PlannedClip],
-    items: &[Item],
-    results: Vec<FrameResult>,
-) -> Result<Batch> {
-    let cfg = &shared.config;
-    let spec = cfg.sample.clip;
-    let (n_blocks, sl) = (spec.num_blocks, spec.block_len);
-    let k_neg = cfg.sample.hard_negatives;
-    let per_item = n_blocks * sl;
-
-    // Which positives survive: under `skip`, a clip with any failed frame (its own or one of
-    // its negatives') is left out.
-    let b_in = planned.len();
-    let mut keep = vec![true; b_in];
-    let mut first_error = None;
-    for (task, r) in results.iter().enumerate() {
-        if let Err(e) = r {
-            let item = task / per_item;
-            let owner = if item < b_in {
-                item
-            } else {
-                (item - b_in) / k_neg.max(1)
-            };
-            keep[owner] = false;
-            if first_error.is_none() {
-                first_error = Some((task, e.to_string()));
-            }
-        }
-    }
-    if let Some((task, message)) = first_error {
-        if cfg.on_error == OnError::Raise {
-            // Return the first failure in task order: deterministic whatever the threads.
-            return Err(results
-                .into_iter()
-                .nth(task)
-                .and_then(|r| r.err())
-                .unwrap_or_else(|| LoaderError::config(message)));
-        }
-        let skipped = keep.iter().filter(|k| !**k).count();
-        shared.skipped_errors.fetch_add(skipped, Ordering::Relaxed);
-        if let Ok(mut errors) = shared.errors.lock() {
-            if errors.len() < 32 {
-                errors.push(message);
-            }
-        }
-    }
-    let kept: Vec<usize> = (0..b_in).filter(|&b| keep[b]).collect();
-    let b = kept.len();
-    let (oh, ow) = cfg.transform.size;
-    let plane = oh * ow;
-
-    let mut arrays = Vec::new();
-    // Per stream: [B, N, C, SL, H, W], and [B, K, N, C, SL, H, W] for negatives.
-    for (s, stream) in shared.streams.iter().enumerate() {
-        let c = stream.kind.channels();
-        let shape_pos = vec![b, n_blocks, c, sl, oh, ow];
-        let shape_neg = vec![b, k_neg, n_blocks, c, sl, oh, ow];
-        // Offset of (clip slot, frame j = n * SL + k, channel ch) in [.., N, C, SL, H, W].
-        let offset = move |slot_frame: usize, ch: usize| {
-            let (slot, j) = (slot_frame / per_item, slot_frame % per_item);
-            let (n, k) = (j / sl, j % sl);
-            (((slot * n_blocks + n) * c + ch) * sl + k) * plane
-        };
-        // `count` clip slots, slot i filled from item `source(i)`.
-        let fill = |count: usize, source: &dyn Fn(usize) -> usize| -> ArrayData {
-            let frame_of = |slot: usize, j: usize| {
-                results[source(slot) * per_item + j]
-                    .as_ref()
-                    .ok()
-                    .map(|f| &f[s])
-            };
-            let layout = Scatter {
-                count,
-                per_item,
-                channels: c,
-                plane,
-                offset: &offset,
-            };
-            if stream.kind.is_float() {
-                ArrayData::F32(layout.gather(&frame_of, |f| match &f.data {
-                    Planes::F32(v) => Some(v),
-                    Planes::U8(_) => None,
-                }))
-            } else {
-                ArrayData::U8(layout.gather(&frame_of, |f| match &f.data {
-                    Planes::U8(v) => Some(v),
-                    Planes::F32(_) => None,
-                }))
-            }
-        };
-        let data = fill(b, &|slot| kept[slot]);
-        arrays.push(NamedArray {
-            name: stream.name.clone(),
-            shape: shape_pos,
-            data,
-        });
-        if k_neg > 0 {
-            let data = fill(b * k_neg, &|slot| {
-                b_in + kept[slot / k_neg] * k_neg + slot % k_neg
-            });
-            arrays.push(NamedArray {
-                name: format!("neg_{}", stream.name),
-                shape: shape_neg,
-                data,
-            });
-        }
-    }
-
-    // Metadata.
-    let kept_items: Vec<&Item> = kept.iter().map(|&i| &items[i]).collect();
-    let mut traj_index = Vec::with_capacity(b);
-    let mut frames = Vec::with_capacity(b * per_item);
-    let mut times = Vec::with_capacity(b * per_item);
-    let mut poses = Vec::with_capacity(b * per_item * 7);
-    let mut intrinsics = Vec::with_capacity(b * 4);
-    let mut flipped = Vec::with_capacity(b);
-    let mut ids = Vec::with_capacity(b);
-    for item in &kept_items {
-        let tp = item.clip.traj as usize;
-        let traj = &shared.dataset.trajectories[shared.trajectories[tp]];
-        let al = &shared.aligned[tp];
-        traj_index.push(shared.trajectories[tp] as i64);
-        ids.push(traj.id.clone());
-        flipped.push(item.aug.flip);
-        for j in 0..per_item {
-            let f = spec.frame(item.clip.start as usize, j / sl, j % sl);
-            frames.push(f as i64);
-            let t = al.times[f];
-            times.push(t);
-            match pose_at(&traj.pose_times, &traj.poses, t, al.pose_tolerance) {
-                Some(p) => poses.extend(p.to_array()),
-                None => poses.extend([f64::NAN; 7]),
-            }
-        }
-        let k = traj
-            .intrinsics
-            .zip(traj.size)
-            .map(|(k, size)| output_intrinsics(&k, size, &item.aug, &cfg.transform));
-        match k {
-            Some(k) => intrinsics.extend([k.fx, k.fy, k.cx, k.cy]),
-            None => intrinsics.extend([f64::NAN; 4]),
-        }
-    }
-    let span = spec.span();
-    let mut mask = Vec::with_capacity(b * b);
-    for x in &kept_items {
-        for y in &kept_items {
-            mask.push(same_moment(x.clip, y.clip, span));
-        }
-    }
-    let meta_shape = vec![b, n_blocks, sl];
-    arrays.push(NamedArray {
-        name: "traj_index".into(),
-        shape: vec![b],
-        data: ArrayData::I64(traj_index),
-    });
-    arrays.push(NamedArray {
-        name: "frames".into(),
-        shape: meta_shape.clone(),
-        data: ArrayData::I64(frames),
-    });
-    arrays.push(NamedArray {
-        name: "timestamps".into(),
-        shape: meta_shape.clone(),
-        data: ArrayData::F64(times),
-    });
-    arrays.push(NamedArray {
-        name: "poses".into(),
-        shape: vec![b, n_blocks, sl, 7],
-        data: ArrayData::F64(poses),
-    });
-    arrays.push(NamedArray {
-        name: "intrinsics".into(),
-        shape: vec![b, 4],
-        data: ArrayData::F64(intrinsics),
-    });
-    arrays.push(NamedArray {
-        name: "flipped".into(),
-        shape: vec![b],
-        data: ArrayData::Bool(flipped),
-    });
-    arrays.push(NamedArray {
-        name: "same_moment".into(),
-        shape: vec![b, b],
-        data: ArrayData::Bool(mask),
-    });
-    if k_neg > 0 {
-        let mut neg_frames = Vec::with_capacity(b * k_neg * per_item);
-        for &slot in &kept {
-            for k in 0..k_neg {
-                let item = &items[b_in + slot * k_neg + k];
-                for j in 0..per_item {
-                    neg_frames.push(spec.frame(item.clip.start as usize, j / sl, j % sl) as i64);
-                }
-            }
-        }
-        arrays.push(NamedArray {
-            name: "neg_frames".into(),
-            shape: vec![b, k_neg, n_blocks, sl],
-            data: ArrayData::I64(neg_frames),
-        });
-    }
-    shared.batches.fetch_add(1, Ordering::Relaxed);
-    shared.clips.fetch_add(b, Ordering::Relaxed);
-    Ok(Batch {
-        arrays,
-        trajectories: ids,
-        epoch,
-        index,
-        skipped: b_in - b,
-    })
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1076,24 +602,17 @@ mod tests {
 
     fn config(threads: usize) -> LoaderConfig {
         LoaderConfig {
-            modalities: vec!["rgb".into(), "depth".into(), "flow".into()],
-            anchor: None,
             sample: SampleConfig {
                 clip: ClipSpec {
                     num_blocks: 3,
-                    block_len: 1,
-                    frame_stride: 1,
                     start_step: 1,
+                    ..Default::default()
                 },
                 batch_size: 3,
-                shuffle: true,
                 seed: 11,
-                rank: 0,
-                world_size: 1,
-                drop_last: true,
-                allow_overlap: false,
                 hard_negatives: 1,
                 min_gap: 1,
+                ..Default::default()
             },
             transform: TransformConfig {
                 size: (8, 8),
@@ -1103,12 +622,8 @@ mod tests {
                 depth_mode: DepthMode::Min,
                 ..Default::default()
             },
-            align: AlignOptions::default(),
             num_threads: threads,
-            prefetch: 2,
-            on_error: OnError::Raise,
-            cache_bytes: 0,
-            cache_dir: None,
+            ..Default::default()
         }
     }
 

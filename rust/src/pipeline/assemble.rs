@@ -1,0 +1,485 @@
+//! Batch assembly: the frame tasks of a batch (every stream of one clip frame per task), and the
+//! contiguous arrays `[B, N, C, SL, H, W]` and metadata built from their results.
+
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use crossbeam_channel::{bounded, Receiver, Sender};
+
+use super::pool::Task;
+use super::{ArrayData, Batch, NamedArray, OnError, Shared};
+use crate::align::pose_at;
+use crate::decode::{decode_file_into, Scratch};
+use crate::error::{LoaderError, Result};
+use crate::sample::{same_moment, ClipRef, EpochPlan, PlannedClip, Rng};
+use crate::transform::{
+    augment, draw_augment, output_intrinsics, to_base, Augment, PlanarFrame, Planes,
+};
+
+thread_local! {
+    /// Each worker thread reuses its read and decode buffers from frame to frame.
+    static SCRATCH: std::cell::RefCell<Scratch> = std::cell::RefCell::new(Scratch::default());
+}
+
+/// A clip to decode: a positive (its position in the batch) or one of its hard negatives.
+struct Item {
+    clip: ClipRef,
+    aug: Augment,
+}
+
+/// The decoded frames of one (item, frame): one planar frame per stream.
+type FrameResult = Result<Vec<PlanarFrame>>;
+
+fn load_frame(
+    shared: &Shared,
+    traj_pos: usize,
+    stream_pos: usize,
+    anchor_frame: usize,
+    aug: &Augment,
+) -> Result<PlanarFrame> {
+    let s = &shared.streams[stream_pos];
+    let traj = &shared.dataset.trajectories[shared.trajectories[traj_pos]];
+    let stream = &traj.streams[&s.name];
+    let sample = shared.aligned[traj_pos].matches[stream_pos][anchor_frame].ok_or_else(|| {
+        LoaderError::Alignment {
+            path: traj.path.clone(),
+            reason: format!("frame {anchor_frame} of stream {} has no sample", s.name),
+        }
+    })? as usize;
+    let key = (traj_pos as u32, stream_pos as u16, sample as u32);
+    let cfg = &shared.config.transform;
+    let base = match shared.cache.as_ref().and_then(|c| c.get(&key)) {
+        Some(hit) => hit,
+        None => {
+            let path: PathBuf = stream.files.path(sample);
+            let base = SCRATCH.with(|scratch| -> Result<PlanarFrame> {
+                let mut scratch = scratch.borrow_mut();
+                let frame = decode_file_into(&path, &mut scratch)?;
+                // The trajectory's intrinsics describe the size of its first RGB frame: an RGB
+                // frame of another size would be resized with the wrong camera.
+                if let (Some((h, w)), "rgb") = (traj.size, s.name.as_str()) {
+                    if (frame.height, frame.width) != (h, w) {
+                        return Err(LoaderError::content(
+                            &path,
+                            format!(
+                                "frame is {}x{}, but the trajectory's first frame is {h}x{w} (one camera size per trajectory)",
+                                frame.height, frame.width
+                            ),
+                        ));
+                    }
+                }
+                to_base(&path, &frame, s.kind, cfg)
+            })?;
+            let base = Arc::new(base);
+            if let Some(c) = &shared.cache {
+                c.insert(key, base.clone());
+            }
+            base
+        }
+    };
+    Ok(augment(&base, s.kind, aug, cfg))
+}
+
+/// The files of every stream at `anchor_frame` of a trajectory, for an error message.
+fn frame_files(shared: &Shared, traj_pos: usize, anchor_frame: usize) -> String {
+    let traj = &shared.dataset.trajectories[shared.trajectories[traj_pos]];
+    let files: Vec<String> = shared
+        .streams
+        .iter()
+        .enumerate()
+        .filter_map(|(i, s)| {
+            let sample = shared.aligned[traj_pos].matches[i]
+                .get(anchor_frame)
+                .copied()
+                .flatten()?;
+            let stream = traj.streams.get(&s.name)?;
+            Some(stream.files.path(sample as usize).display().to_string())
+        })
+        .collect();
+    files.join(", ")
+}
+
+/// A batch whose frame tasks are queued: its items and where their results arrive.
+pub(super) struct PendingBatch {
+    index: usize,
+    items: Arc<Vec<Item>>,
+    results: Receiver<(usize, FrameResult)>,
+    tasks: usize,
+}
+
+/// Queues the frame tasks of batch `index`: positives first, then the negatives of clip b at
+/// `B + b * K + k`, each frame of each item one task.
+pub(super) fn submit(
+    shared: &Arc<Shared>,
+    queue: &Sender<Task>,
+    plan: &Arc<EpochPlan>,
+    index: usize,
+    stop: &Arc<AtomicBool>,
+) -> PendingBatch {
+    let cfg = &shared.config;
+    let spec = cfg.sample.clip;
+    let per_item = spec.frames_per_clip();
+    let planned = &plan.batches[index];
+    let k_neg = cfg.sample.hard_negatives;
+    let mut items: Vec<Item> = Vec::with_capacity(planned.len() * (1 + k_neg));
+    for p in planned {
+        let aug = draw_augment(&mut Rng::new(p.key), &cfg.transform);
+        items.push(Item { clip: p.clip, aug });
+    }
+    for p in planned {
+        for (k, neg) in p.negatives.iter().enumerate() {
+            let aug = draw_augment(
+                &mut Rng::new(crate::sample::key(&[p.key, 1 + k as u64])),
+                &cfg.transform,
+            );
+            items.push(Item { clip: *neg, aug });
+        }
+    }
+    let items = Arc::new(items);
+    let tasks = items.len() * per_item;
+    let (result_tx, results) = bounded(tasks);
+    for task in 0..tasks {
+        let (shared, items, result_tx) = (shared.clone(), items.clone(), result_tx.clone());
+        let stop = stop.clone();
+        let job: Task = Box::new(move || {
+            if stop.load(Ordering::Relaxed) {
+                // The epoch was stopped: nobody waits for this frame.
+                return;
+            }
+            let item = &items[task / per_item];
+            let j = task % per_item;
+            let frame = spec.frame(
+                item.clip.start as usize,
+                j / spec.block_len,
+                j % spec.block_len,
+            );
+            let result = catch_unwind(AssertUnwindSafe(|| {
+                (0..shared.streams.len())
+                    .map(|s| load_frame(&shared, item.clip.traj as usize, s, frame, &item.aug))
+                    .collect::<Result<Vec<_>>>()
+            }))
+            .unwrap_or_else(|panic| {
+                Err(LoaderError::from_panic(
+                    frame_files(&shared, item.clip.traj as usize, frame),
+                    panic.as_ref(),
+                ))
+            });
+            let _ = result_tx.send((task, result));
+        });
+        if queue.send(job).is_err() {
+            break;
+        }
+    }
+    PendingBatch {
+        index,
+        items,
+        results,
+        tasks,
+    }
+}
+
+impl PendingBatch {
+    /// Waits for every frame of the batch and assembles it.
+    pub(super) fn finish(self, shared: &Shared, epoch: u64, plan: &EpochPlan) -> Result<Batch> {
+        let mut slots: Vec<Option<FrameResult>> = (0..self.tasks).map(|_| None).collect();
+        for _ in 0..self.tasks {
+            match self.results.recv() {
+                Ok((task, result)) => slots[task] = Some(result),
+                Err(_) => return Err(LoaderError::internal("", "a loader worker stopped")),
+            }
+        }
+        let results: Vec<FrameResult> = slots
+            .into_iter()
+            .map(|r| r.unwrap_or_else(|| Err(LoaderError::internal("", "a frame task was lost"))))
+            .collect();
+        assemble(
+            shared,
+            epoch,
+            self.index,
+            &plan.batches[self.index],
+            &self.items,
+            results,
+        )
+    }
+}
+
+/// Where the planes of each clip frame go in a `[count, N, C, SL, H, W]` array.
+struct Scatter<'a> {
+    count: usize,
+    per_item: usize,
+    channels: usize,
+    plane: usize,
+    /// Offset of (slot * per_item + frame, channel) in the array.
+    offset: &'a dyn Fn(usize, usize) -> usize,
+}
+
+impl Scatter<'_> {
+    /// The array, with the planes of `frame_of(slot, j)` copied in (zeros where absent).
+    fn gather<'f, T: Copy + Default + 'f>(
+        &self,
+        frame_of: &dyn Fn(usize, usize) -> Option<&'f PlanarFrame>,
+        planes: impl Fn(&'f PlanarFrame) -> Option<&'f Vec<T>>,
+    ) -> Vec<T> {
+        let mut out = vec![T::default(); self.count * self.per_item * self.channels * self.plane];
+        for slot in 0..self.count {
+            for j in 0..self.per_item {
+                let Some(v) = frame_of(slot, j).and_then(&planes) else {
+                    continue;
+                };
+                for ch in 0..self.channels {
+                    let o = (self.offset)(slot * self.per_item + j, ch);
+                    out[o..o + self.plane]
+                        .copy_from_slice(&v[ch * self.plane..(ch + 1) * self.plane]);
+                }
+            }
+        }
+        out
+    }
+}
+
+/// An array of a batch.
+fn named(name: &str, shape: Vec<usize>, data: ArrayData) -> NamedArray {
+    NamedArray {
+        name: name.into(),
+        shape,
+        data,
+    }
+}
+
+/// Assembles a batch from the decoded frames of its items (`results[item * per_item + j]`).
+fn assemble(
+    shared: &Shared,
+    epoch: u64,
+    index: usize,
+    planned: &[PlannedClip],
+    items: &[Item],
+    results: Vec<FrameResult>,
+) -> Result<Batch> {
+    let b_in = planned.len();
+    let kept = match surviving_clips(shared, b_in, &results) {
+        Ok(kept) => kept,
+        Err(task) => return Err(first_error(results, task)),
+    };
+    let mut arrays = stream_arrays(shared, b_in, &kept, &results);
+    arrays.extend(metadata_arrays(shared, items, &kept));
+    if shared.config.sample.hard_negatives > 0 {
+        arrays.push(negative_frames(shared, items, b_in, &kept));
+    }
+    let ids = kept
+        .iter()
+        .map(|&i| {
+            let tp = items[i].clip.traj as usize;
+            shared.dataset.trajectories[shared.trajectories[tp]]
+                .id
+                .clone()
+        })
+        .collect();
+    shared.batches.fetch_add(1, Ordering::Relaxed);
+    shared.clips.fetch_add(kept.len(), Ordering::Relaxed);
+    Ok(Batch {
+        arrays,
+        trajectories: ids,
+        epoch,
+        index,
+        skipped: b_in - kept.len(),
+    })
+}
+
+/// The error of task `task`, taken out of the results.
+fn first_error(results: Vec<FrameResult>, task: usize) -> LoaderError {
+    match results.into_iter().nth(task) {
+        Some(Err(e)) => e,
+        _ => LoaderError::internal("", "a failed frame task lost its error"),
+    }
+}
+
+/// The positives that survive, in batch order. Under `skip`, a clip with any failed frame (its
+/// own or one of its negatives') is left out and counted; under `raise`, `Err` gives the first
+/// failed task in task order (deterministic whatever the threads).
+fn surviving_clips(
+    shared: &Shared,
+    b_in: usize,
+    results: &[FrameResult],
+) -> std::result::Result<Vec<usize>, usize> {
+    let cfg = &shared.config;
+    let per_item = cfg.sample.clip.frames_per_clip();
+    let k_neg = cfg.sample.hard_negatives;
+    let mut keep = vec![true; b_in];
+    let mut first = None;
+    for (task, r) in results.iter().enumerate() {
+        if let Err(e) = r {
+            let item = task / per_item;
+            let owner = if item < b_in {
+                item
+            } else {
+                (item - b_in) / k_neg.max(1)
+            };
+            keep[owner] = false;
+            if first.is_none() {
+                first = Some((task, e.to_string()));
+            }
+        }
+    }
+    if let Some((task, message)) = first {
+        if cfg.on_error == OnError::Raise {
+            return Err(task);
+        }
+        let skipped = keep.iter().filter(|k| !**k).count();
+        shared.skipped_errors.fetch_add(skipped, Ordering::Relaxed);
+        if let Ok(mut errors) = shared.errors.lock() {
+            if errors.len() < 32 {
+                errors.push(message);
+            }
+        }
+    }
+    Ok((0..b_in).filter(|&b| keep[b]).collect())
+}
+
+/// Per stream, `[B, N, C, SL, H, W]` of the kept clips, and `[B, K, N, C, SL, H, W]` of their
+/// hard negatives.
+fn stream_arrays(
+    shared: &Shared,
+    b_in: usize,
+    kept: &[usize],
+    results: &[FrameResult],
+) -> Vec<NamedArray> {
+    let cfg = &shared.config;
+    let spec = cfg.sample.clip;
+    let (n_blocks, sl) = (spec.num_blocks, spec.block_len);
+    let k_neg = cfg.sample.hard_negatives;
+    let per_item = n_blocks * sl;
+    let b = kept.len();
+    let (oh, ow) = cfg.transform.size;
+    let plane = oh * ow;
+    let mut arrays = Vec::new();
+    for (s, stream) in shared.streams.iter().enumerate() {
+        let c = stream.kind.channels();
+        // Offset of (clip slot, frame j = n * SL + k, channel ch) in [.., N, C, SL, H, W].
+        let offset = move |slot_frame: usize, ch: usize| {
+            let (slot, j) = (slot_frame / per_item, slot_frame % per_item);
+            let (n, k) = (j / sl, j % sl);
+            (((slot * n_blocks + n) * c + ch) * sl + k) * plane
+        };
+        // `count` clip slots, slot i filled from item `source(i)`.
+        let fill = |count: usize, source: &dyn Fn(usize) -> usize| -> ArrayData {
+            let frame_of = |slot: usize, j: usize| {
+                results[source(slot) * per_item + j]
+                    .as_ref()
+                    .ok()
+                    .map(|f| &f[s])
+            };
+            let layout = Scatter {
+                count,
+                per_item,
+                channels: c,
+                plane,
+                offset: &offset,
+            };
+            if stream.kind.is_float() {
+                ArrayData::F32(layout.gather(&frame_of, |f| match &f.data {
+                    Planes::F32(v) => Some(v),
+                    Planes::U8(_) => None,
+                }))
+            } else {
+                ArrayData::U8(layout.gather(&frame_of, |f| match &f.data {
+                    Planes::U8(v) => Some(v),
+                    Planes::F32(_) => None,
+                }))
+            }
+        };
+        let data = fill(b, &|slot| kept[slot]);
+        arrays.push(named(&stream.name, vec![b, n_blocks, c, sl, oh, ow], data));
+        if k_neg > 0 {
+            let data = fill(b * k_neg, &|slot| {
+                b_in + kept[slot / k_neg] * k_neg + slot % k_neg
+            });
+            let shape = vec![b, k_neg, n_blocks, c, sl, oh, ow];
+            arrays.push(named(&format!("neg_{}", stream.name), shape, data));
+        }
+    }
+    arrays
+}
+
+/// `traj_index`, `frames`, `timestamps`, `poses`, `intrinsics`, `flipped` and `same_moment` of
+/// the kept clips.
+fn metadata_arrays(shared: &Shared, items: &[Item], kept: &[usize]) -> Vec<NamedArray> {
+    let cfg = &shared.config;
+    let spec = cfg.sample.clip;
+    let (n_blocks, sl) = (spec.num_blocks, spec.block_len);
+    let per_item = n_blocks * sl;
+    let b = kept.len();
+    let kept_items: Vec<&Item> = kept.iter().map(|&i| &items[i]).collect();
+    let mut traj_index = Vec::with_capacity(b);
+    let mut frames = Vec::with_capacity(b * per_item);
+    let mut times = Vec::with_capacity(b * per_item);
+    let mut poses = Vec::with_capacity(b * per_item * 7);
+    let mut intrinsics = Vec::with_capacity(b * 4);
+    let mut flipped = Vec::with_capacity(b);
+    for item in &kept_items {
+        let tp = item.clip.traj as usize;
+        let traj = &shared.dataset.trajectories[shared.trajectories[tp]];
+        let al = &shared.aligned[tp];
+        traj_index.push(shared.trajectories[tp] as i64);
+        flipped.push(item.aug.flip);
+        for j in 0..per_item {
+            let f = spec.frame(item.clip.start as usize, j / sl, j % sl);
+            frames.push(f as i64);
+            let t = al.times[f];
+            times.push(t);
+            match pose_at(&traj.pose_times, &traj.poses, t, al.pose_tolerance) {
+                Some(p) => poses.extend(p.to_array()),
+                None => poses.extend([f64::NAN; 7]),
+            }
+        }
+        let k = traj
+            .intrinsics
+            .zip(traj.size)
+            .map(|(k, size)| output_intrinsics(&k, size, &item.aug, &cfg.transform));
+        match k {
+            Some(k) => intrinsics.extend([k.fx, k.fy, k.cx, k.cy]),
+            None => intrinsics.extend([f64::NAN; 4]),
+        }
+    }
+    let span = spec.span();
+    let mask = kept_items
+        .iter()
+        .flat_map(|x| {
+            kept_items
+                .iter()
+                .map(move |y| same_moment(x.clip, y.clip, span))
+        })
+        .collect();
+    vec![
+        named("traj_index", vec![b], ArrayData::I64(traj_index)),
+        named("frames", vec![b, n_blocks, sl], ArrayData::I64(frames)),
+        named("timestamps", vec![b, n_blocks, sl], ArrayData::F64(times)),
+        named("poses", vec![b, n_blocks, sl, 7], ArrayData::F64(poses)),
+        named("intrinsics", vec![b, 4], ArrayData::F64(intrinsics)),
+        named("flipped", vec![b], ArrayData::Bool(flipped)),
+        named("same_moment", vec![b, b], ArrayData::Bool(mask)),
+    ]
+}
+
+/// `neg_frames` `[B, K, N, SL]`: the anchor frames of the kept clips' hard negatives.
+fn negative_frames(shared: &Shared, items: &[Item], b_in: usize, kept: &[usize]) -> NamedArray {
+    let spec = shared.config.sample.clip;
+    let (n_blocks, sl) = (spec.num_blocks, spec.block_len);
+    let per_item = n_blocks * sl;
+    let k_neg = shared.config.sample.hard_negatives;
+    let mut neg_frames = Vec::with_capacity(kept.len() * k_neg * per_item);
+    for &slot in kept {
+        for k in 0..k_neg {
+            let item = &items[b_in + slot * k_neg + k];
+            for j in 0..per_item {
+                neg_frames.push(spec.frame(item.clip.start as usize, j / sl, j % sl) as i64);
+            }
+        }
+    }
+    named(
+        "neg_frames",
+        vec![kept.len(), k_neg, n_blocks, sl],
+        ArrayData::I64(neg_frames),
+    )
+}
