@@ -6,7 +6,6 @@ it).
 
 from __future__ import annotations
 
-from compass import errors
 from compass.errors import (
     AlignmentError,
     DecodeError,
@@ -23,5 +22,17 @@ from compass.errors import (
 
 __version__ = "0.1.0"
 
-# The errors' names, and the version.
-__all__ = [*errors.__all__, "__version__"]
+__all__ = [
+    "AlignmentError",
+    "DecodeError",
+    "ForkError",
+    "InternalError",
+    "InvalidDataError",
+    "LayoutError",
+    "LoaderConfigError",
+    "LoaderError",
+    "LoaderIOError",
+    "MissingFileError",
+    "ParseError",
+    "__version__",
+]

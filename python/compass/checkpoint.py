@@ -21,7 +21,7 @@ from safetensors.torch import load_file, save_file
 from compass.utils.files import atomic_write, write_csv_atomic
 
 __all__ = ["CheckpointError", "checkpoint_steps", "cut_csv", "import_reference", "latest_step", "load_state",
-           "load_weights", "prune_checkpoints", "restore", "resume_latest", "save_checkpoint", "weights_path"]
+           "load_weights", "prune_checkpoints", "read_sidecar", "restore", "resume_latest", "save_checkpoint", "weights_path"]
 
 
 class CheckpointError(ValueError):
@@ -68,6 +68,24 @@ def save_checkpoint(folder: Path, step: int, model: torch.nn.Module, sidecar: di
 def weights_path(folder: Path, step: int) -> Path:
     """The ``.safetensors`` file of checkpoint `step` in `folder`."""
     return _files(folder, step)[0]
+
+
+def read_sidecar(weights: Path) -> dict[str, Any] | None:
+    """The JSON sidecar beside a ``.safetensors`` file, or None when there is none.
+
+    Raises:
+        CheckpointError: The sidecar cannot be read or is not a JSON object.
+    """
+    sidecar = Path(weights).with_suffix(".json")
+    if not sidecar.is_file():
+        return None
+    try:
+        meta = json.loads(sidecar.read_text())
+    except (OSError, ValueError) as e:
+        raise CheckpointError(f"{sidecar}: cannot read the sidecar: {e}") from e
+    if not isinstance(meta, dict):
+        raise CheckpointError(f"{sidecar}: the sidecar is a {type(meta).__name__}, not an object")
+    return meta
 
 
 def checkpoint_steps(folder: Path) -> list[int]:

@@ -33,12 +33,11 @@ every method here. The ``rgb`` preset builds F_s too (unused: L_s needs two spat
 
 from __future__ import annotations
 
-import json
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from compass.checkpoint import load_weights
+from compass.checkpoint import load_weights, read_sidecar
 from compass.models.graph import GRAPH_VARIANTS, GraphConfig, MultimodalGraph
 
 __all__ = ["METHODS", "config_from_sidecar", "legacy_config", "load_graph", "method_config"]
@@ -115,10 +114,11 @@ def load_graph(path: str | Path) -> MultimodalGraph:
     """
     weights = Path(path)
     sidecar = weights.with_suffix(".json")
-    if not sidecar.is_file():
+    recorded = read_sidecar(weights)
+    if recorded is None:
         raise FileNotFoundError(f"{sidecar}: no sidecar beside {weights.name}, so the graph it was trained with is unknown")
     try:
-        config = config_from_sidecar(json.loads(sidecar.read_text()))
+        config = config_from_sidecar(recorded)
     except (ValueError, KeyError) as e:
         raise ValueError(f"{sidecar}: {e}") from e
     model = MultimodalGraph(config)

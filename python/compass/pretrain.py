@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import csv
 import hashlib
-import json
 import os
 import subprocess
 import sys
@@ -102,10 +101,10 @@ def check_resumable(folder: Path, step: int, graph: GraphConfig, data: DataConfi
         ValueError: They differ; the message names each differing setting.
     """
     sidecar = folder / f"step_{step:07d}.json"
-    try:
-        recorded = json.loads(sidecar.read_text())
-    except (OSError, ValueError) as e:  # a damaged sidecar: --resume auto skips this checkpoint
-        raise ckpt.CheckpointError(f"{sidecar}: cannot read the sidecar: {e}") from e
+    # A damaged sidecar is a CheckpointError: --resume auto skips this checkpoint.
+    recorded = ckpt.read_sidecar(ckpt.weights_path(folder, step))
+    if recorded is None:
+        raise ckpt.CheckpointError(f"{sidecar}: no sidecar beside the weights")
     trained = config_from_sidecar(recorded)
     if trained != graph:
         diff = [f"{k}: {getattr(trained, k)!r} in the checkpoint, {getattr(graph, k)!r} now"

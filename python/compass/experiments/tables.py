@@ -176,7 +176,7 @@ def visual_odometry(ws: Workspace) -> Report:
         for k in range(ws.scale.repeats):
             cfg = VOConfig(data=str(data), train=tuple(f"{i:02d}" for i in range(9)), test=("09", "10"),
                            checkpoint=str(checkpoint) if checkpoint else None, width=ws.scale.pre_width,
-                           size=(ws.scale.kitti.size[0], ws.scale.kitti.size[1]), steps=ws.scale.vo_steps, seed=k,
+                           size=ws.scale.kitti.size, steps=ws.scale.vo_steps, seed=k,
                            save_every=max(ws.scale.vo_steps // 2, 1), keep_last=1)
             out = ws.root / "vo" / f"{preset}-{settings_key(asdict(cfg))}"
             if not (out / "results.json").is_file():

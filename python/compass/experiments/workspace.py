@@ -19,6 +19,7 @@ from typing import Any
 from compass.config import PRESET_CONFIGS, PretrainConfig
 from compass.experiments.settings import Scale
 from compass.synth.common import MARKER
+from compass.utils.files import read_csv_numbers, write_json_atomic
 
 __all__ = ["Workspace", "mean_std", "settings_key"]
 
@@ -124,12 +125,7 @@ class Workspace:
             return dict(json.loads(done.read_text()))
         started = time.perf_counter()
         result: dict[str, Any] = dict(run(cfg, out, log=lambda _: None))
-        import csv
-
-        with (out / "metrics.csv").open(newline="") as f:
-            result["rows"] = [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
-        from compass.utils.files import write_json_atomic
-
+        result["rows"] = read_csv_numbers(out / "metrics.csv")
         write_json_atomic(done, result)
         self.jobs += 1
         key = t.primary_metric

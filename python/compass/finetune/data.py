@@ -64,7 +64,10 @@ def read_image(root: Path, rel: str) -> np.ndarray:
 
 
 def image_size(root: Path, clip: Sequence[Frame]) -> tuple[int, int]:
-    """(H, W) of the first frame of `clip`."""
+    """(H, W) of the first frame of `clip`: from the file's header on disk, decoded from a zip."""
+    if ".zip@" not in clip[0].image:
+        info = _loader.probe_file(Path(root) / clip[0].image)
+        return int(info["height"]), int(info["width"])
     h, w = read_image(Path(root), clip[0].image).shape[:2]
     return int(h), int(w)
 

@@ -8,7 +8,6 @@ saved model (:func:`evaluate`, :func:`predict`).
 from __future__ import annotations
 
 import contextlib
-import csv
 import json
 import math
 import sys
@@ -28,7 +27,7 @@ from compass.finetune.tasks import RegressionTask, get_task
 from compass.models.encoders import create_encoder
 from compass.plots import plot_curves
 from compass.utils.dist import pick_device
-from compass.utils.files import write_csv_atomic, write_json_atomic
+from compass.utils.files import read_csv_numbers, write_csv_atomic, write_json_atomic
 
 __all__ = ["RegressionConfig", "RegressionModel", "evaluate", "load_encoder", "load_finetuned", "pick_device",
            "annotated_clips", "predict", "resolve_checkpoint", "run"]
@@ -102,17 +101,8 @@ class RegressionModel(nn.Module):
         return out
 
 
-def _sidecar(path: Path) -> dict[str, Any]:
-    sidecar = path.with_suffix(".json")
-    if not sidecar.is_file():
-        return {}
-    try:
-        meta = json.loads(sidecar.read_text())
-    except json.JSONDecodeError as e:
-        raise ckpt.CheckpointError(f"{sidecar}: not JSON: {e.msg}") from None
-    if not isinstance(meta, dict):
-        raise ckpt.CheckpointError(f"{sidecar}: expected an object")
-    return meta
+def _meta(path: Path) -> dict[str, Any]:
+    return ckpt.read_sidecar(path) or {}
 
 
 def load_encoder(path: str | None, modality: str, width: float) -> tuple[nn.Module, float]:
@@ -124,7 +114,7 @@ def load_encoder(path: str | None, modality: str, width: float) -> tuple[nn.Modu
     p = resolve_checkpoint(path)
     prefix = f"encoders.{modality}."
     if p.suffix == ".safetensors":
-        meta = _sidecar(p)
+        meta = _meta(p)
         width = float(meta.get("width", meta.get("config", {}).get("width", width)))
         if "task" in meta:  # a fine-tuned model: one encoder (and a head)
             prefix = "encoder."
@@ -174,7 +164,7 @@ def load_finetuned(path: str | Path) -> tuple[RegressionModel, RegressionTask, d
         ValueError: Not a fine-tuned racing or drone model.
     """
     p = resolve_checkpoint(path)
-    meta = _sidecar(p) if p.suffix == ".safetensors" else {}
+    meta = _meta(p) if p.suffix == ".safetensors" else {}
     if meta.get("task") not in ("racing", "drone"):
         raise ValueError(f"{p}: not a fine-tuned racing or drone model (its sidecar names no such task)")
     task = get_task(str(meta["task"]))
@@ -265,7 +255,7 @@ def run(cfg: RegressionConfig, out: Path, resume: bool = True, log: Callable[[st
         start = int(state["step"])
         if "scheduler" in state:
             scheduler.load_state_dict(state["scheduler"])
-        rows = [r for r in _read_rows(out / "metrics.csv") if r["epoch"] <= start]  # later epochs run again
+        rows = [r for r in read_csv_numbers(out / "metrics.csv") if r["epoch"] <= start]  # later epochs run again
         log(f"resumed after epoch {start}")
     elif not resume and ckpt.checkpoint_steps(folder):
         dropped = ckpt.prune_checkpoints(folder, 0, drop_all=True)
@@ -321,13 +311,6 @@ def _train_epoch(model: RegressionModel, batches: ClipBatches, optimizer: torch.
     return total / max(count, 1)
 
 
-def _read_rows(path: Path) -> list[dict[str, float]]:
-    if not path.is_file():
-        return []
-    with path.open(newline="") as f:
-        return [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
-
-
 def _write_best(out: Path, rows: list[dict[str, Any]], metric: str) -> int:
     """Records the best epoch so far in ``best.json`` (what a run folder means to ``predict``,
     ``evaluate`` and ``--checkpoint``); returns it."""
@@ -343,7 +326,7 @@ def _resumable(cfg: RegressionConfig, folder: Path) -> Callable[[int, dict[str, 
     """Refuses a checkpoint of another run: one whose sidecar's settings (other than where and
     how it runs) differ from `cfg`."""
     def check(step: int, state: dict[str, Any]) -> None:
-        meta = _sidecar(ckpt.weights_path(folder, step))
+        meta = _meta(ckpt.weights_path(folder, step))
         held = meta.get("config", {})
         ours = json.loads(json.dumps(asdict(cfg)))  # tuples as lists, as the sidecar holds them
         differ = [k for k in ours if k not in RUNTIME_FIELDS and k != "epochs" and held.get(k) != ours[k]]

@@ -10,7 +10,6 @@ resized to the input size (its vectors scaled with the size, unlike the referenc
 
 from __future__ import annotations
 
-import csv
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -29,7 +28,7 @@ from compass.metrics.kitti import evaluate
 from compass.geometry import matrix_to_rotvec, quat_to_matrix, rotvec_to_matrix
 from compass.metrics.trajectory import T, chain, to_kitti_lines, to_tum_lines
 from compass.plots import plot_trajectory
-from compass.utils.files import write_csv_atomic, write_text_atomic
+from compass.utils.files import read_csv_numbers, write_csv_atomic, write_json_atomic, write_text_atomic
 
 __all__ = ["POSE_NORM", "PoseHead", "VOConfig", "dis_flow", "ensure_flow", "run_vo"]
 
@@ -147,7 +146,7 @@ def run_vo(cfg: VOConfig, out: Path, log: Any = print, resume: bool = True, prog
     (per-frame scale, both protocols); returns the results per sequence."""
     torch.manual_seed(cfg.seed)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
+    write_json_atomic(out / "config.json", asdict(cfg))
     root = Path(cfg.data)
     for seq in (*cfg.train, *cfg.test):
         if ensure_flow(root / "sequences" / seq):
@@ -168,8 +167,7 @@ def run_vo(cfg: VOConfig, out: Path, log: Any = print, resume: bool = True, prog
     state = ckpt.resume_latest(folder, model, optimizer, loader, log=log) if resume else None
     if state is not None:
         step = int(state["step"])
-        if (out / "metrics.csv").is_file():
-            rows = [{k: float(v) for k, v in r.items()} for r in csv.DictReader((out / "metrics.csv").open())][:step]
+        rows = read_csv_numbers(out / "metrics.csv")[:step]
         log(f"resumed at step {step}")
     log(f"compass.finetune vo: {'frozen encoder, head trained' if cfg.freeze else 'full fine-tuning'}; "
         f"encoder from {cfg.checkpoint or 'scratch'} (width {width}); {loader.num_clips} training pairs")

@@ -39,6 +39,14 @@ def write_json_atomic(path: Path, value: Any) -> None:
     write_text_atomic(path, json.dumps(value, indent=1) + "\n")
 
 
+def read_csv_numbers(path: Path) -> list[dict[str, float]]:
+    """The rows of a metrics CSV with every value a float ([] when there is no file)."""
+    if not path.is_file():
+        return []
+    with path.open(newline="") as f:
+        return [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+
+
 def write_csv_atomic(path: Path, rows: Iterable[dict[str, Any]], fields: Sequence[str]) -> None:
     """A CSV with a header row and `rows` (missing keys left empty)."""
 
