@@ -9,7 +9,7 @@ import pytest
 
 from compass.experiments.__main__ import main
 
-NAMES = ("steering-table", "rgb-ablation", "drone-efficiency", "vo")
+NAMES = ("steering-table", "rgb-ablation", "drone-efficiency", "vo", "pretraining-study")
 
 
 @pytest.fixture(scope="module")

@@ -25,7 +25,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m compass.experiments", description=__doc__)
     p.add_argument("name", choices=[*EXPERIMENTS, "all"],
                    help="steering-table (methods on seen/unseen tracks), rgb-ablation (train/val curves of COMPASS, "
-                   "RGB-only, Scratch), drone-efficiency (10-100 %% of the drone data), vo (KITTI-layout 09/10), or all")
+                   "RGB-only, Scratch), drone-efficiency (10-100 %% of the drone data), vo (KITTI-layout 09/10), "
+                   "pretraining-study (pretraining length, data, resolution, width and downstream data, one at a time), or all")
     scale = p.add_mutually_exclusive_group()
     scale.add_argument("--quick", action="store_true", help="minutes: tiny sets and runs, every cell filled (the test suite's)")
     scale.add_argument("--gpu", action="store_true", help="the paper's scale, for a CUDA machine (hours)")

@@ -8,7 +8,7 @@ from __future__ import annotations
 import contextlib
 import io
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -204,9 +204,75 @@ def visual_odometry(ws: Workspace) -> Report:
     return report
 
 
+@dataclass(frozen=True)
+class StudyRow:
+    """One row of ``pretraining-study``: a method with one setting changed from the scale's.
+
+    Attributes:
+        label: What the row changes.
+        preset: ``compass`` or ``scratch``.
+        pretrain: Overrides of :meth:`Workspace.pretrained` (steps, width, size, world).
+        finetune: Overrides of :meth:`Workspace.finetune` (data_fraction, width).
+    """
+
+    label: str
+    preset: str
+    pretrain: dict[str, Any] = field(default_factory=dict)
+    finetune: dict[str, Any] = field(default_factory=dict)
+
+
+def study_rows(ws: Workspace) -> list[StudyRow]:
+    """The rows of ``pretraining-study``, from the scale: pretraining length, data, resolution and
+    width, and the share of downstream data, each changed alone."""
+    s = ws.scale
+    h, w = s.pre_size
+    return [
+        StudyRow("Scratch", "scratch"),
+        StudyRow(f"COMPASS ({s.pre_steps} steps, width {s.pre_width}, {w}x{h}: the scale's)", "compass"),
+        StudyRow(f"COMPASS, {max(s.pre_steps // 3, 1)} pretraining steps", "compass", {"steps": max(s.pre_steps // 3, 1)}),
+        StudyRow(f"COMPASS, {4 * s.pre_steps} pretraining steps", "compass", {"steps": 4 * s.pre_steps}),
+        StudyRow(f"COMPASS, a world of {2 * s.world.trajectories} trajectories per environment (twice the data), "
+                 f"{4 * s.pre_steps} steps", "compass",
+                 {"steps": 4 * s.pre_steps, "world": replace(s.world, trajectories=2 * s.world.trajectories)}),
+        StudyRow(f"COMPASS, pretrained at {w // 2}x{h // 2}", "compass", {"size": (h // 2, w // 2)}),
+        StudyRow(f"COMPASS, pretrained at {3 * w // 2}x{3 * h // 2}", "compass", {"size": (3 * h // 2, 3 * w // 2)}),
+        StudyRow(f"Scratch, width {2 * s.pre_width}", "scratch", finetune={"width": 2 * s.pre_width}),
+        StudyRow(f"COMPASS, width {2 * s.pre_width}", "compass", {"width": 2 * s.pre_width}),
+        StudyRow("Scratch, 25 % of the racing training data", "scratch", finetune={"data_fraction": 0.25}),
+        StudyRow("COMPASS, 25 % of the racing training data", "compass", finetune={"data_fraction": 0.25}),
+    ]
+
+
+def pretraining_study(ws: Workspace) -> Report:
+    """What it takes on the built-in world for pretraining to matter: one setting changed at a
+    time (pretraining steps, pretraining data, input resolution, encoder width, downstream data),
+    each fine-tuned and frozen on unseen racing tracks over ``min(repeats, 3)`` runs."""
+    report = Report("What it takes for pretraining to matter: one setting changed at a time (unseen tracks)")
+    repeats = min(ws.scale.repeats, 3)
+    rows = []
+    const: float | None = None
+    for row in study_rows(ws):
+        checkpoint = None if row.preset == "scratch" else ws.pretrained("compass", "paper", **row.pretrain)
+        cells = []
+        for frozen in (False, True):
+            runs = [ws.finetune("pretraining-study", "racing", checkpoint, split="unseen", seed=k, freeze=frozen, **row.finetune)
+                    for k in range(repeats)]
+            const = float(runs[0]["const_val_l1"]) if const is None else const  # all the training data's
+            cells += [_pm([r["val_l1"] for r in runs]), _pm([r["best_val_l1"] for r in runs])]
+        rows.append([row.label, *cells])
+    rows.append(["Constant predictor (training median)", *([f"{const:.4f}", "—"] * 2)])
+    report.table(["method", "fine-tuned L1 (last epoch)", "fine-tuned L1 (best epoch)", "frozen L1 (last epoch)",
+                  "frozen L1 (best epoch)"], rows,
+                 f"Mean ± standard deviation over {repeats} fine-tuning runs (seeds 0..{repeats - 1}); unseen tracks; "
+                 "frozen: the encoder kept as pretrained (for Scratch: random), the head alone trained; each row "
+                 "changes one setting of the scale and keeps the rest.")
+    return report
+
+
 EXPERIMENTS: dict[str, Callable[[Workspace], Report]] = {
     "steering-table": steering_table,
     "rgb-ablation": rgb_ablation,
     "drone-efficiency": drone_efficiency,
     "vo": visual_odometry,
+    "pretraining-study": pretraining_study,
 }

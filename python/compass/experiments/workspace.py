@@ -19,6 +19,7 @@ from typing import Any
 from compass.config import PRESET_CONFIGS, PretrainConfig
 from compass.experiments.settings import Scale
 from compass.synth.common import MARKER
+from compass.synth.tartanair import TartanAirSpec
 from compass.utils.files import read_csv_numbers, write_json_atomic
 
 __all__ = ["Workspace", "mean_std", "settings_key"]
@@ -57,10 +58,11 @@ class Workspace:
             self.log(f"wrote the {name} set to {out} ({time.perf_counter() - started:.0f} s)")
         return out
 
-    def world(self) -> Path:
+    def world(self, spec: TartanAirSpec | None = None) -> Path:
+        """The built-in world of `spec` (default: the scale's)."""
         from compass.synth.tartanair import write_tartanair
 
-        return self._data("tartanair", self.scale.world, write_tartanair)
+        return self._data("tartanair", spec or self.scale.world, write_tartanair)
 
     def racing(self) -> Path:
         from compass.synth.racing import write_racing
@@ -79,34 +81,40 @@ class Workspace:
 
     # ------------------------------------------------------------------ jobs
 
-    def pretrained(self, preset: str, variant: str = "paper") -> Path:
-        """The final checkpoint of `preset` (graph `variant`) pretrained at this scale on the
-        built-in world; trained (or finished) on first use."""
+    def pretrained(self, preset: str, variant: str = "paper", *, steps: int | None = None, width: float | None = None,
+                   size: tuple[int, int] | None = None, world: TartanAirSpec | None = None) -> Path:
+        """The final checkpoint of `preset` (graph `variant`) pretrained on the built-in world;
+        trained (or finished) on first use. `steps`, `width`, input `size` (H, W) and the `world`
+        default to the scale's (``pretraining-study`` changes one at a time)."""
         from compass.pretrain import train
 
         s = self.scale
+        steps = s.pre_steps if steps is None else steps
         base = PRESET_CONFIGS["cpu"]
         cfg: PretrainConfig = replace(
-            base, preset=preset, graph_variant=variant, width=s.pre_width, device=self.device, probe_every=0,
-            data=replace(base.data, root=str(self.world()),
-                         loader=replace(base.data.loader, size=s.pre_size, batch_size=s.pre_batch, num_blocks=s.pre_blocks,
-                                        cache_bytes=0 if s.pre_steps < 50 else base.data.loader.cache_bytes)),
-            optim=replace(base.optim, epochs=10_000, max_steps=s.pre_steps),
+            base, preset=preset, graph_variant=variant, width=s.pre_width if width is None else width, device=self.device,
+            probe_every=0,
+            data=replace(base.data, root=str(self.world(world)),
+                         loader=replace(base.data.loader, size=size or s.pre_size, batch_size=s.pre_batch,
+                                        num_blocks=s.pre_blocks,
+                                        cache_bytes=0 if steps < 50 else base.data.loader.cache_bytes)),
+            optim=replace(base.optim, epochs=10_000, max_steps=steps),
         )
         out = self.root / "pretrain" / f"{preset}-{variant}-{settings_key(asdict(cfg))}"
-        final = out / "checkpoints" / f"step_{0 if preset == 'scratch' else s.pre_steps:07d}.safetensors"
+        final = out / "checkpoints" / f"step_{0 if preset == 'scratch' else steps:07d}.safetensors"
         if final.is_file():
             return final
         started = time.perf_counter()
         with contextlib.redirect_stdout(io.StringIO()):  # the run's own log stays in its folder
             path = train(cfg, out, resume="auto", progress=False)
-        self.log(f"pretrained {preset} ({variant} graph), {s.pre_steps} steps: {path} ({time.perf_counter() - started:.0f} s)")
+        self.log(f"pretrained {preset} ({variant} graph), {steps} steps: {path} ({time.perf_counter() - started:.0f} s)")
         return path
 
     def finetune(self, name: str, task: str, checkpoint: Path | None, *, split: str = "default", seed: int = 0,
-                 data_fraction: float = 1.0, freeze: bool = False) -> dict[str, Any]:
+                 data_fraction: float = 1.0, freeze: bool = False, width: float | None = None) -> dict[str, Any]:
         """One fine-tuning run (resumed or reused when its folder has it); returns its result
-        (``run``'s) and ``rows`` (its metrics.csv)."""
+        (``run``'s) and ``rows`` (its metrics.csv). `width` is a scratch encoder's (default: the
+        scale's pretraining width; a checkpoint brings its own)."""
         from compass.finetune.task import RegressionConfig, run
         from compass.finetune.tasks import get_task
 
@@ -115,7 +123,7 @@ class Workspace:
         data = self.racing() if task == "racing" else self.drone()
         cfg = RegressionConfig(task=task, data=str(data), split=split if split != "default" else t.default_split,
                                checkpoint=str(checkpoint) if checkpoint is not None else None, freeze=freeze,
-                               width=s.pre_width, size=s.ft_size, batch_size=s.ft_batch, epochs=s.ft_epochs, lr=s.ft_lr,
+                               width=s.pre_width if width is None else width, size=s.ft_size, batch_size=s.ft_batch, epochs=s.ft_epochs, lr=s.ft_lr,
                                loss=t.defaults.loss, data_fraction=data_fraction, seed=seed, device=self.device,
                                keep_last=1)
         # Named by the settings alone: experiments that need the same run share it.
