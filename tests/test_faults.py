@@ -85,7 +85,7 @@ def test_a_resume_that_changes_the_schedule_is_refused(
     args = ["--data", str(tartanair), "--out", str(out), "--max-steps", "8", *TINY, "--batch-size", "3"]
     assert main(args) == 2
     err = capsys.readouterr().err
-    assert "batch_size: 2 in the checkpoint, 3 now" in err  # the data settings are checked first
+    assert "data.loader.batch_size: 2 there, 3 here" in err  # the data settings are checked first
     assert len(metrics(out)) == 6
     # A finished run asked for no more steps says so.
     assert main(["--data", str(tartanair), "--out", str(out), "--max-steps", "6", "--save-every", "2", *TINY]) == 0

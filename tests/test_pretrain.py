@@ -132,7 +132,7 @@ def test_graph_options_are_recorded_and_a_resume_into_another_graph_is_refused(
     assert main([*common, "--max-steps", "2", "--graph-variant", "legacy", "--spatial-loss", "instance",
                  "--size", "48x32"]) == 2
     err = capsys.readouterr().err
-    assert "size: (32, 32) in the checkpoint, (32, 48) now" in err and "--resume none" in err
+    assert "data.loader.size: [32, 32] there, [32, 48] here" in err and "--resume none" in err
     assert (out / "config.json").read_text() == before
     # Where and how fast it reads may change.
     assert main([*common, "--max-steps", "2", "--graph-variant", "legacy", "--spatial-loss", "instance",

@@ -1,9 +1,12 @@
 """Checkpoints: weights as safetensors with a JSON sidecar, the training state for exact
 resume, atomic writes, and an importer of the reference COMPASS ``.pth.tar`` layout.
 
-Files of step S under ``OUT/checkpoints/``: ``step_S.safetensors`` (every weight and buffer),
-``step_S.json`` (config, modalities, key schema) and ``step_S.state.pt`` (optimiser, step,
-RNG state, loader cursor; tensors and plain values only, so ``weights_only=True`` loads it).
+A checkpoint is named by what its run counts: ``step_S`` for pretraining and visual odometry
+(optimiser steps), ``epoch_E`` for fine-tuning (epochs); every function here takes that `unit`
+(default ``step``). Files of step S under ``OUT/checkpoints/``: ``step_S.safetensors`` (every
+weight and buffer), ``step_S.json`` (config, modalities, key schema) and ``step_S.state.pt``
+(optimiser, step, RNG state, loader cursor; tensors and plain values only, so
+``weights_only=True`` loads it).
 Each is written to a temporary file and renamed: a crash never leaves half a checkpoint.
 """
 
@@ -40,20 +43,26 @@ REFERENCE_PREFIXES = {
 }
 
 
-def _files(folder: Path, step: int) -> tuple[Path, Path, Path]:
-    base = folder / f"step_{step:07d}"
-    return base.with_suffix(".safetensors"), base.with_suffix(".json"), folder / f"step_{step:07d}.state.pt"
+UNITS = ("step", "epoch")
 
 
-def save_checkpoint(folder: Path, step: int, model: torch.nn.Module, sidecar: dict[str, Any], state: dict[str, Any]) -> Path:
+def _files(folder: Path, step: int, unit: str = "step") -> tuple[Path, Path, Path]:
+    if unit not in UNITS:
+        raise ValueError(f"a checkpoint counts steps or epochs, not {unit!r}")
+    name = f"{unit}_{step:07d}"
+    return folder / f"{name}.safetensors", folder / f"{name}.json", folder / f"{name}.state.pt"
+
+
+def save_checkpoint(folder: Path, step: int, model: torch.nn.Module, sidecar: dict[str, Any], state: dict[str, Any],
+                    unit: str = "step") -> Path:
     """Writes the three files of `step` (the training state last, so that a step counts only
     once all are there); returns the weights' path. On a write error none of them is left."""
     folder.mkdir(parents=True, exist_ok=True)
     weights = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     # The reference registers each ConvGRU cell twice; safetensors refuses shared storage.
     weights = {k: v.clone() for k, v in weights.items()}
-    weights_path, sidecar_path, state_path = _files(folder, step)
-    meta = {**sidecar, "step": step, "keys": {k: list(v.shape) for k, v in weights.items()}}
+    weights_path, sidecar_path, state_path = _files(folder, step, unit)
+    meta = {**sidecar, unit: step, "keys": {k: list(v.shape) for k, v in weights.items()}}
     try:
         atomic_write(weights_path, lambda p: save_file(weights, str(p)))
         atomic_write(sidecar_path, lambda p: p.write_text(json.dumps(meta, indent=1)))
@@ -65,9 +74,9 @@ def save_checkpoint(folder: Path, step: int, model: torch.nn.Module, sidecar: di
     return weights_path
 
 
-def weights_path(folder: Path, step: int) -> Path:
+def weights_path(folder: Path, step: int, unit: str = "step") -> Path:
     """The ``.safetensors`` file of checkpoint `step` in `folder`."""
-    return _files(folder, step)[0]
+    return _files(folder, step, unit)[0]
 
 
 def read_sidecar(weights: Path) -> dict[str, Any] | None:
@@ -88,34 +97,35 @@ def read_sidecar(weights: Path) -> dict[str, Any] | None:
     return meta
 
 
-def checkpoint_steps(folder: Path) -> list[int]:
-    """Steps with all three files, newest first."""
+def checkpoint_steps(folder: Path, unit: str = "step") -> list[int]:
+    """Steps (or epochs) with all three files, newest first."""
     steps = []
-    for p in folder.glob("step_*.state.pt"):
-        m = re.fullmatch(r"step_(\d+)\.state\.pt", p.name)
-        if m and all(f.is_file() for f in _files(folder, int(m.group(1)))):
+    for p in folder.glob(f"{unit}_*.state.pt"):
+        m = re.fullmatch(rf"{unit}_(\d+)\.state\.pt", p.name)
+        if m and all(f.is_file() for f in _files(folder, int(m.group(1)), unit)):
             steps.append(int(m.group(1)))
     return sorted(steps, reverse=True)
 
 
-def prune_checkpoints(folder: Path, keep_last: int, keep: tuple[int, ...] = (), drop_all: bool = False) -> list[int]:
+def prune_checkpoints(folder: Path, keep_last: int, keep: tuple[int, ...] = (), drop_all: bool = False,
+                      unit: str = "step") -> list[int]:
     """Deletes every checkpoint of `folder` but the newest `keep_last` and the steps in `keep`
     (e.g. the best epoch); `keep_last` 0 keeps all, unless `drop_all`. Returns the steps
     deleted. The training state goes first, so that a deletion cut short leaves no step that
     looks complete."""
     if keep_last <= 0 and not drop_all:
         return []
-    doomed = [s for s in checkpoint_steps(folder)[max(keep_last, 0):] if s not in keep]
+    doomed = [s for s in checkpoint_steps(folder, unit)[max(keep_last, 0):] if s not in keep]
     for step in doomed:
-        weights, sidecar, state = _files(folder, step)
+        weights, sidecar, state = _files(folder, step, unit)
         for p in (state, weights, sidecar):
             p.unlink(missing_ok=True)
     return doomed
 
 
-def latest_step(folder: Path) -> int | None:
-    """The newest step with all three files, or None."""
-    steps = checkpoint_steps(folder)
+def latest_step(folder: Path, unit: str = "step") -> int | None:
+    """The newest step (or epoch) with all three files, or None."""
+    steps = checkpoint_steps(folder, unit)
     return steps[0] if steps else None
 
 
@@ -131,14 +141,14 @@ def load_weights(path: Path) -> dict[str, torch.Tensor]:
         raise CheckpointError(f"{path}: cannot read the weights: {e}") from e
 
 
-def load_state(folder: Path, step: int) -> dict[str, Any]:
+def load_state(folder: Path, step: int, unit: str = "step") -> dict[str, Any]:
     """The training state of `step`, loaded with ``weights_only=True`` (no code runs).
 
     Raises:
         CheckpointError: The file is empty, truncated, or holds anything but tensors and plain
             values.
     """
-    path = _files(folder, step)[2]
+    path = _files(folder, step, unit)[2]
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # EOFError, RuntimeError, pickle.UnpicklingError
@@ -149,7 +159,7 @@ def load_state(folder: Path, step: int) -> dict[str, Any]:
 
 
 def restore(folder: Path, step: int, model: torch.nn.Module, optimizer: torch.optim.Optimizer,
-            loader: Any = None, check: Any = None) -> dict[str, Any]:
+            loader: Any = None, check: Any = None, unit: str = "step") -> dict[str, Any]:
     """Puts a run back where checkpoint `step` left it: weights, optimiser, torch's RNG and, if
     given, the loader's position. Returns the training state. Both files are read before
     anything is changed, so a file that cannot be read leaves the model as it was; `check`, if
@@ -159,8 +169,8 @@ def restore(folder: Path, step: int, model: torch.nn.Module, optimizer: torch.op
     Raises:
         CheckpointError: A file of the checkpoint cannot be read.
     """
-    weights = load_weights(_files(folder, step)[0])
-    state = load_state(folder, step)
+    weights = load_weights(_files(folder, step, unit)[0])
+    state = load_state(folder, step, unit)
     if check is not None:
         check(step, state)
     model.load_state_dict(weights)
@@ -172,18 +182,18 @@ def restore(folder: Path, step: int, model: torch.nn.Module, optimizer: torch.op
 
 
 def resume_latest(folder: Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer, loader: Any = None,
-                  log: Any = print, check: Any = None) -> dict[str, Any] | None:
+                  log: Any = print, check: Any = None, unit: str = "step") -> dict[str, Any] | None:
     """Restores the newest checkpoint in `folder` that can be read, saying which newer ones were
     skipped and why; returns its training state, or None when there is none.
 
     Args:
         check: As for :func:`restore`.
     """
-    for step in checkpoint_steps(folder):
+    for step in checkpoint_steps(folder, unit):
         try:
-            return restore(folder, step, model, optimizer, loader, check)
+            return restore(folder, step, model, optimizer, loader, check, unit)
         except CheckpointError as e:
-            log(f"skipping checkpoint step {step}: {e}")
+            log(f"skipping checkpoint {unit} {step}: {e}")
     return None
 
 
@@ -195,7 +205,8 @@ def cut_csv(path: Path, column: str, last: int) -> None:
     with path.open(newline="") as f:
         reader = csv.DictReader(f)
         fields = reader.fieldnames or []
-        rows = [r for r in reader if r.get(column, "").strip() and float(r[column]) <= last]
+        # A row cut short by a crash (a missing value) goes too.
+        rows = [r for r in reader if None not in r.values() and (r.get(column) or "").strip() and float(r[column]) <= last]
     write_csv_atomic(path, rows, fields)
 
 

@@ -23,12 +23,13 @@ from typing import Any
 import torch
 
 from compass import checkpoint as ckpt
-from compass.config import PRESET_CONFIGS, DataConfig, PretrainConfig
+from compass.config import PRESET_CONFIGS, PretrainConfig
 from compass.data.loader import TorchClipLoader
 from compass.methods import METHODS, config_from_sidecar, method_config
 from compass.models.graph import GRAPH_OPTIONS, GRAPH_VARIANTS, GraphConfig, MultimodalGraph
 from compass.plots import plot_curves
 from compass.probe import build_probe
+from compass.runs import RunFolder, parse_resume
 from compass.utils import dist
 from compass.utils.cli import image_size, nonneg_int, positive_float, positive_int
 
@@ -63,14 +64,6 @@ def plot_losses(csv_path: Path, png: Path) -> None:
                     extra=[(probes, "probe error (lower is better)")])
 
 
-def _csv_header(path: Path) -> list[str] | None:
-    """The columns of an existing metrics CSV (a resumed run appends under them), or None."""
-    if not path.is_file():
-        return None
-    with path.open(newline="") as f:
-        return next(csv.reader(f), None)
-
-
 def graph_config(cfg: PretrainConfig) -> GraphConfig:
     """The graph a run trains: its preset, with the run's variant, options and overrides.
 
@@ -89,68 +82,56 @@ def graph_config(cfg: PretrainConfig) -> GraphConfig:
     return method_config(cfg.preset, **overrides)
 
 
-# Loader settings that may change when a run resumes: where and how fast it reads, not what.
-LOADER_RUNTIME = ("num_threads", "prefetch", "cache_bytes", "cache_dir", "on_error", "rank", "world_size", "modalities")
+# Settings a resumed run may change: where and how fast it runs and reads, how long it goes on,
+# what it logs and keeps (compass.runs). Everything else must match the checkpoint's.
+RUNTIME = ("device", "amp", "amp_cpu", "compile", "compile_backend", "save_every", "keep_last", "probe_every",
+           "optim.epochs", "optim.max_steps",
+           *(f"data.loader.{k}" for k in ("num_threads", "prefetch", "cache_bytes", "cache_dir", "on_error", "rank",
+                                          "world_size", "modalities")))
 
 
-def check_resumable(folder: Path, step: int, graph: GraphConfig, data: DataConfig | None = None) -> None:
-    """Refuses to resume checkpoint `step` into another graph than the one it was trained with,
-    or (given `data`) with other data settings (input size, clip shape, augmentation).
+def check_graph(run: RunFolder, step: int, graph: GraphConfig) -> None:
+    """Refuses to resume checkpoint `step` into another graph than the one it was trained with
+    (the settings may match while the code's defaults moved on).
 
     Raises:
         ValueError: They differ; the message names each differing setting.
     """
-    sidecar = folder / f"step_{step:07d}.json"
+    weights = run.weights(step)
     # A damaged sidecar is a CheckpointError: --resume auto skips this checkpoint.
-    recorded = ckpt.read_sidecar(ckpt.weights_path(folder, step))
+    recorded = ckpt.read_sidecar(weights)
     if recorded is None:
-        raise ckpt.CheckpointError(f"{sidecar}: no sidecar beside the weights")
+        raise ckpt.CheckpointError(f"{weights.with_suffix('.json')}: no sidecar beside the weights")
     trained = config_from_sidecar(recorded)
     if trained != graph:
         diff = [f"{k}: {getattr(trained, k)!r} in the checkpoint, {getattr(graph, k)!r} now"
                 for k in asdict(graph) if getattr(trained, k) != getattr(graph, k)]
-        raise ValueError(f"{sidecar}: the checkpoint was trained with another graph ({'; '.join(diff)}); "
-                         "pass the same settings (e.g. --graph-variant legacy), another --out, or --resume none")
-    if data is not None and "data" in recorded.get("config", {}):
-        was = DataConfig.from_dict(recorded["config"]["data"])
-        diff = [f"{k}: {getattr(was.loader, k)!r} in the checkpoint, {getattr(data.loader, k)!r} now"
-                for k in asdict(data.loader) if k not in LOADER_RUNTIME and getattr(was.loader, k) != getattr(data.loader, k)]
-        if was.root != data.root:
-            diff.append(f"data: {was.root!r} in the checkpoint, {data.root!r} now")
-        if diff:
-            raise ValueError(f"{sidecar}: the checkpoint was trained on other data settings ({'; '.join(diff)}); "
-                             "pass the same settings, another --out, or --resume none")
+        raise ValueError(f"{weights.with_suffix('.json')}: the checkpoint was trained with another graph "
+                         f"({'; '.join(diff)}); pass the same settings (e.g. --graph-variant legacy), another --out, "
+                         "or --resume none")
 
 
-def resume_run(folder: Path, resume: str, model: torch.nn.Module, optimizer: torch.optim.Optimizer, loader: Any,
-               graph: GraphConfig, schedule: dict[str, int], log: Any = print,
-               data: DataConfig | None = None) -> dict[str, Any] | None:
+def resume_run(run: RunFolder, resume: str | int, model: torch.nn.Module, optimizer: torch.optim.Optimizer, loader: Any,
+               graph: GraphConfig, schedule: dict[str, int]) -> dict[str, Any] | None:
     """Restores the checkpoint `resume` names (``auto``: the newest that can be read, skipping
     damaged ones; ``none``; a step number) and returns its training state, or None.
 
     Raises:
-        ValueError: The checkpoint was trained with another graph, or with a schedule (steps per
-            epoch, processes, batch size) that this run would not continue; or `resume` is not
-            auto, none or a step.
+        ValueError: The checkpoint was trained with another graph, other settings, or a schedule
+            (steps per epoch, processes, batch size) that this run would not continue; or
+            `resume` is not auto, none or a step.
     """
     def check(step: int, state: dict[str, Any]) -> None:
-        check_resumable(folder, step, graph, data)
+        check_graph(run, step, graph)  # the most specific message first, then the settings, then the schedule
+        run.check_settings(step)
         recorded = state.get("schedule")
         if recorded is not None and recorded != schedule:
             diff = ", ".join(f"{k} {recorded.get(k)} -> {v}" for k, v in schedule.items() if recorded.get(k) != v)
-            raise ValueError(f"{folder}: step {step} was trained with another schedule ({diff}); the loader's "
+            raise ValueError(f"{run.out}: step {step} was trained with another schedule ({diff}); the loader's "
                              "position would not carry over: use the same --batch-size, --blocks, --data and processes, "
                              "or another --out")
 
-    if resume == "none":
-        return None
-    if resume == "auto":
-        return ckpt.resume_latest(folder, model, optimizer, loader, log=log, check=check)
-    try:
-        step = int(resume)
-    except ValueError:
-        raise ValueError(f"--resume must be auto, none or a step number, got {resume!r}") from None
-    return ckpt.restore(folder, step, model, optimizer, loader, check)
+    return run.resume(resume, model, optimizer, loader, check=check)
 
 
 def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool = True) -> Path:
@@ -169,12 +150,12 @@ def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool =
         print(cfg.to_json())
 
     model = MultimodalGraph(graph_cfg).to(device)
-    folder = out / "checkpoints"
-    sidecar = {"config": asdict(cfg), "preset": cfg.preset, "graph": asdict(graph_cfg), "modalities": list(graph_cfg.modalities)}
+    run = RunFolder(out, "step", asdict(cfg), RUNTIME, cfg.keep_last, writer=main_rank,
+                    log=print if main_rank else (lambda _: None), normalise=lambda d: asdict(PretrainConfig.from_dict(d)))
+    sidecar = {"preset": cfg.preset, "graph": asdict(graph_cfg), "modalities": list(graph_cfg.modalities)}
     if not graph_cfg.losses:  # scratch: a random initialisation is the whole method
-        if main_rank:
-            cfg.save(out / "config.json", graph=asdict(graph_cfg))
-        path = ckpt.save_checkpoint(folder, 0, model, sidecar, {"step": 0})
+        run.begin(0, fresh=True, extra={"graph": asdict(graph_cfg)})
+        path = run.save(0, model, sidecar, {"step": 0}) or run.weights(0)
         if main_rank:
             print(f"final checkpoint: {path}")
         return path
@@ -196,17 +177,13 @@ def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool =
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay, fused=True)
     step = 0
     schedule = {"steps_per_epoch": len(loader), "world_size": world, "batch_size": cfg.data.loader.batch_size}
-    state = resume_run(folder, resume, model, optimizer, loader, graph_cfg, schedule, log=print if main_rank else (lambda _: None),
-                       data=cfg.data)
+    state = resume_run(run, parse_resume(resume), model, optimizer, loader, graph_cfg, schedule)
     if state is not None:
         step = int(state["step"])
         if main_rank:
-            print(f"resumed from step {step} ({folder})")
-    if main_rank:  # only once the run is known to start (a refused resume leaves the folder as it was)
-        # Steps logged after the checkpoint it starts from (all, for a run from step 0) are
-        # trained, and logged, again.
-        ckpt.cut_csv(out / "metrics.csv", "step", step)
-        cfg.save(out / "config.json", graph=asdict(graph_cfg))
+            print(f"resumed from step {step} ({run.checkpoints})")
+    # Only once the run is known to start (a refused resume leaves the folder as it was).
+    run.begin(step, fresh=parse_resume(resume) == "none", extra={"graph": asdict(graph_cfg)})
     net: torch.nn.Module = model
     if distributed:
         net = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
@@ -216,7 +193,6 @@ def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool =
     total = cfg.optim.epochs * steps_per_epoch
     if cfg.optim.max_steps is not None:
         total = min(total, cfg.optim.max_steps)
-    metrics_path = out / "metrics.csv"
     writer = None
     if main_rank:
         try:
@@ -225,22 +201,16 @@ def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool =
             writer = SummaryWriter(str(out / "tensorboard"))
         except ImportError:
             pass
-    bar = None
-    if main_rank and progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=total, initial=step, desc="pretrain", unit="step", file=sys.stderr)
+    bar = run.progress(total, step, "pretrain", progress)
     amp = cfg.amp and (device.type == "cuda" or cfg.amp_cpu)
     last_path: Path | None = None
 
     def save() -> Path | None:
         if not main_rank:
             return None
-        state = {"optimizer": optimizer.state_dict(), "step": step, "torch_rng": torch.get_rng_state(),
-                 "loader": loader.state_dict(), "schedule": schedule}
-        path = ckpt.save_checkpoint(folder, step, model, sidecar, state)
-        ckpt.prune_checkpoints(folder, cfg.keep_last)
-        return path
+        return run.save(step, model, sidecar, {"optimizer": optimizer.state_dict(), "step": step,
+                                               "torch_rng": torch.get_rng_state(), "loader": loader.state_dict(),
+                                               "schedule": schedule})
 
     if step >= total and main_rank:
         print(f"nothing to train: the run is at step {step} of {total} (raise --epochs or --max-steps to go on)")
@@ -253,7 +223,6 @@ def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool =
                   f"(prepared in {time.perf_counter() - t_probe:.1f} s; constant predictor: "
                   + ", ".join(f"{k} {v:.4f}" for k, v in probe.constants.items()) + ")")
     probe_keys = [*[f"probe_{s.name}" for s in probe.sets], *probe.constants, "probe_seconds"] if probe else []
-    fields = _csv_header(metrics_path)
     model.train()
     while step < total:
         waited = 0.0
@@ -284,14 +253,8 @@ def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool =
                 t_probe = time.perf_counter()
                 row |= {k: round(v, 6) for k, v in {**probe(model, device), **probe.constants}.items()}
                 row["probe_seconds"] = round(time.perf_counter() - t_probe, 3)
+            run.log_metrics(row)
             if main_rank:
-                new = fields is None
-                fields = fields or list(row)
-                with metrics_path.open("a", newline="") as f:
-                    w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
-                    if new:
-                        w.writeheader()
-                    w.writerow(row)
                 if writer is not None:
                     for k, v in row.items():
                         if k not in ("step", "epoch") and v != "":
@@ -313,11 +276,11 @@ def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool =
         writer.close()
     print(f"rank {rank} weights {weights_digest(model)}", flush=True)
     if main_rank:
-        plot_losses(metrics_path, out / "loss_curves.png")
-        final = last_path or (folder / f"step_{step:07d}.safetensors")
+        plot_losses(run.metrics_path, out / "loss_curves.png")
+        final = last_path or run.weights(step)
         print(f"final checkpoint: {final}")
         return final
-    return folder / f"step_{step:07d}.safetensors"
+    return run.weights(step)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -376,7 +339,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="steps between downstream probes: a ridge head on frozen features, steering (RGB) and ego-motion "
                    "(flow), logged as probe_* in metrics.csv, TensorBoard and loss_curves.png (default 100; 0: off)")
     p.add_argument("--keep-last", type=nonneg_int, default=None, help="checkpoints kept, the newest (default 0: all)")
-    p.add_argument("--resume", default="auto", help="auto (the latest checkpoint in --out, if any), none, or a step number")
+    p.add_argument("--resume", default="auto",
+                   help="auto (default: the latest checkpoint in --out, if any, when it was trained with the same settings; "
+                   "otherwise the run stops naming what differs), none (start afresh; removes the old run's checkpoints), "
+                   "or a step number")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 

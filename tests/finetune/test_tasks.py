@@ -50,7 +50,7 @@ def test_scratch_halves_the_constant_predictors_error_on_seen_tracks(tmp_path: P
     assert best["value"] == min(row["val_l1"] for row in r) and (out / best["weights"]).is_file()
     # Retention: the last 3 and the best epoch's.
     kept = sorted(p.name for p in (out / "checkpoints").glob("*.safetensors"))
-    assert len(kept) <= 4 and "step_0000006.safetensors" in kept and Path(best["weights"]).name in kept
+    assert len(kept) <= 4 and "epoch_0000006.safetensors" in kept and Path(best["weights"]).name in kept
     assert (out / "curves.png").is_file()
     # Resume: nothing left to do, the last epoch's metrics come back.
     assert main(args) == 0
@@ -75,7 +75,7 @@ def test_racing_from_a_pretrained_checkpoint_and_frozen(tmp_path: Path, tiny_rac
                  "--freeze", *FAST]) == 0
     text = capsys.readouterr().out
     assert "frozen encoder" in text and str(path) in text
-    tuned = ckpt.load_weights(out / "checkpoints/step_0000001.safetensors")
+    tuned = ckpt.load_weights(out / "checkpoints/epoch_0000001.safetensors")
     original = model.state_dict()
     assert torch.equal(tuned["encoder.layer1.0.conv1.weight"], original["encoders.rgb.layer1.0.conv1.weight"])
 
@@ -156,12 +156,12 @@ def test_a_fine_tuned_model_is_an_artefact(tmp_path: Path, tiny_racing: Path, ca
     assert main(["racing", "--data", str(tiny_racing), "--out", str(first), "--epochs", "2", "--split", "seen", *FAST]) == 0
     best = json.loads((first / "best.json").read_text())
     scored = tmp_path / "score.json"
-    assert main(["evaluate", str(first), str(tiny_racing), "--out", str(scored)]) == 0
+    assert main(["evaluate", "--checkpoint", str(first), "--data", str(tiny_racing), "--out", str(scored)]) == 0
     result = json.loads(scored.read_text())
     assert result["val_l1"] == pytest.approx(best["value"], abs=1e-6)
     assert Path(result["checkpoint"]).name == Path(best["weights"]).name
     preds = tmp_path / "preds.csv"
-    assert main(["predict", str(first), str(tiny_racing), "--out", str(preds)]) == 0
+    assert main(["predict", "--checkpoint", str(first), "--data", str(tiny_racing), "--out", str(preds)]) == 0
     table = list(csv.DictReader(preds.open()))
     assert len(table) == result["clips"]
     errors = [abs(float(r["pred_steering"]) - float(r["true_steering"])) for r in table]
@@ -173,7 +173,7 @@ def test_a_fine_tuned_model_is_an_artefact(tmp_path: Path, tiny_racing: Path, ca
             f.pop("steering")
     (tiny_racing / "unlabelled.json").write_text(json.dumps(ann))
     capsys.readouterr()
-    assert main(["predict", str(first), str(tiny_racing), "--ann", "unlabelled.json"]) == 0
+    assert main(["predict", "--checkpoint", str(first), "--data", str(tiny_racing), "--ann", "unlabelled.json"]) == 0
     printed = list(csv.DictReader(capsys.readouterr().out.splitlines()))
     assert len(printed) == len(table) and "true_steering" not in printed[0]
     assert [r["pred_steering"] for r in printed] == [r["pred_steering"] for r in table]
@@ -181,12 +181,15 @@ def test_a_fine_tuned_model_is_an_artefact(tmp_path: Path, tiny_racing: Path, ca
     again = tmp_path / "again"
     assert main(["racing", "--data", str(tiny_racing), "--out", str(again), "--epochs", "1", "--checkpoint", str(first), *FAST]) == 0
     # ... and exported: the encoder, and the whole model at its own input size.
-    assert main(["export", str(first), "--out", str(tmp_path / "rgb.onnx"), "--size", "32x32", "--frames", "2"]) == 0
-    assert main(["export", str(first), "--whole", "--out", str(tmp_path / "model.onnx")]) == 0
+    assert main(["export", "--checkpoint", str(first), "--out", str(tmp_path / "rgb.onnx"), "--size", "32x32", "--frames", "2"]) == 0
+    assert main(["export", "--checkpoint", str(first), "--whole", "--out", str(tmp_path / "model.onnx")]) == 0
     assert (tmp_path / "model.onnx").stat().st_size > 10_000
-    assert main(["export", str(first), "--out", str(tmp_path / "flow.onnx"), "--modality", "flow"]) == 2
-    assert main(["evaluate", str(tmp_path / "nothing"), str(tiny_racing)]) == 2
+    assert main(["export", "--checkpoint", str(first), "--out", str(tmp_path / "flow.onnx"), "--modality", "flow"]) == 2
+    assert main(["evaluate", "--checkpoint", str(tmp_path / "nothing"), "--data", str(tiny_racing)]) == 2
     assert "no such checkpoint" in capsys.readouterr().err
+    # The first release's positional spelling still works, with a warning.
+    with pytest.warns(FutureWarning, match="--checkpoint"):
+        assert main(["evaluate", str(first), str(tiny_racing)]) == 0
 
 
 def test_a_folder_of_another_run_is_not_resumed(tmp_path: Path, tiny_racing: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -195,12 +198,17 @@ def test_a_folder_of_another_run_is_not_resumed(tmp_path: Path, tiny_racing: Pat
     config = (out / "config.json").read_text()
     capsys.readouterr()
     assert main(["racing", "--data", str(tiny_racing), "--out", str(out), "--epochs", "2", *FAST, "--width", "0.25"]) == 2
-    assert "width 0.125 there, 0.25 here" in capsys.readouterr().err
+    assert "width: 0.125 there, 0.25 here" in capsys.readouterr().err
     assert (out / "config.json").read_text() == config  # a refused run leaves the folder as it was
-    # --no-resume starts afresh there, dropping the other run's checkpoints.
+    # --resume none starts afresh there, dropping the other run's checkpoints.
     assert main(["racing", "--data", str(tiny_racing), "--out", str(out), "--epochs", "1", *FAST, "--width", "0.25",
-                 "--no-resume"]) == 0
+                 "--resume", "none"]) == 0
     assert json.loads((out / "config.json").read_text())["width"] == 0.25
+    assert "removed the 1 checkpoint(s)" in capsys.readouterr().out
+    # The old spelling: the same, with a warning.
+    with pytest.warns(FutureWarning, match="--resume none"):
+        assert main(["racing", "--data", str(tiny_racing), "--out", str(out), "--epochs", "1", *FAST, "--width", "0.25",
+                     "--no-resume"]) == 0
 
 
 def test_paper_settings_and_their_overrides(tmp_path: Path) -> None:

@@ -58,7 +58,7 @@ def test_vo_trains_and_scores_the_test_sequence(kitti: Path, tmp_path: Path) -> 
     np.testing.assert_allclose(kitti_poses, tum_poses, atol=1e-4)
 
 
-def test_vo_resume_continues_the_run(kitti: Path, tmp_path: Path) -> None:
+def test_vo_resume_continues_the_run(kitti: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     base = ["vo", "--data", str(kitti), "--train", "00,01", "--test", "09", "--size", "96x32", "--width", "0.125",
             "--batch-size", "4", "--save-every", "3", "--quiet"]
     assert main([*base, "--out", str(tmp_path / "full"), "--steps", "6"]) == 0
@@ -67,6 +67,11 @@ def test_vo_resume_continues_the_run(kitti: Path, tmp_path: Path) -> None:
     full = [float(r["loss"]) for r in csv.DictReader((tmp_path / "full/metrics.csv").open())]
     cut = [float(r["loss"]) for r in csv.DictReader((tmp_path / "cut/metrics.csv").open())]
     assert cut == full
+    # Another learning rate is another run: refused, naming it, the folder left as it was.
+    config = (tmp_path / "cut/config.json").read_text()
+    assert main([*base, "--out", str(tmp_path / "cut"), "--steps", "6", "--lr", "0.001"]) == 2
+    assert "lr: 0.0002 there, 0.001 here" in capsys.readouterr().err
+    assert (tmp_path / "cut/config.json").read_text() == config
 
 
 def test_motion_targets_are_in_the_ned_body_frame() -> None:
@@ -116,5 +121,5 @@ def test_onnx_export_matches_torch(tmp_path: Path) -> None:
         assert diff < 1e-4
     model = MultimodalGraph(method_config("compass", width=0.125))
     path = ckpt.save_checkpoint(tmp_path / "c", 1, model, {"config": {"width": 0.125}}, {"step": 1})
-    assert main(["export", str(path), "--modality", "rgb", "--size", "32x32", "--out", str(tmp_path / "rgb.onnx")]) == 0
+    assert main(["export", "--checkpoint", str(path), "--modality", "rgb", "--size", "32x32", "--out", str(tmp_path / "rgb.onnx")]) == 0
     assert (tmp_path / "rgb.onnx").stat().st_size > 10_000

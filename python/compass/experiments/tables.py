@@ -14,7 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from compass.experiments.workspace import Workspace, mean_std, settings_key
+from compass.experiments.workspace import Workspace, settings_key
+from compass.utils.stats import mean_std
 from compass.plots import plot_axes
 
 __all__ = ["EXPERIMENTS", "Report"]

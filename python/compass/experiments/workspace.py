@@ -9,7 +9,6 @@ import contextlib
 import hashlib
 import io
 import json
-import math
 import sys
 import time
 from dataclasses import asdict, replace
@@ -22,18 +21,12 @@ from compass.synth.common import MARKER
 from compass.synth.tartanair import TartanAirSpec
 from compass.utils.files import read_csv_numbers, write_json_atomic
 
-__all__ = ["Workspace", "mean_std", "settings_key"]
+__all__ = ["Workspace", "settings_key"]
 
 
 def settings_key(value: Any) -> str:
     """A short digest of settings, for folder names."""
     return hashlib.sha256(json.dumps(value, sort_keys=True, default=str).encode()).hexdigest()[:10]
-
-
-def mean_std(values: list[float]) -> tuple[float, float]:
-    """Mean and sample standard deviation (0 for one value)."""
-    m = sum(values) / len(values)
-    return m, math.sqrt(sum((v - m) ** 2 for v in values) / max(len(values) - 1, 1))
 
 
 class Workspace:

@@ -16,10 +16,11 @@ from typing import Any
 from compass.checkpoint import CheckpointError
 from compass.errors import LoaderError
 from compass.finetune.data import image_size as first_image_size
-from compass.finetune.task import RegressionConfig, annotated_clips, evaluate, mean_std, predict, run
+from compass.finetune.task import RegressionConfig, annotated_clips, evaluate, predict, run
 from compass.finetune.tasks import RegressionTask, TrainingSettings, get_task
 from compass.utils.cli import fraction, image_size, nonneg_int, positive_float, positive_int
 from compass.utils.files import write_json_atomic, write_text_atomic
+from compass.utils.stats import mean_std
 
 ERRORS = (LoaderError, CheckpointError, ValueError, FileNotFoundError)
 
@@ -54,6 +55,37 @@ def _runtime(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"],
                    help="auto (default) picks CUDA when available")
     p.add_argument("--threads", type=nonneg_int, default=0, help="loader threads decoding frames (default 0: every core)")
+
+
+def _resume(p: argparse.ArgumentParser, unit: str) -> None:
+    p.add_argument("--resume", default="auto",
+                   help=f"auto (default: continue the run in OUT when it was trained with the same settings; otherwise stop "
+                   f"and name what differs), none (start afresh there; removes the old run's checkpoints), or {unit} "
+                   "number")
+    p.add_argument("--no-resume", action="store_true", help=argparse.SUPPRESS)  # the old spelling of --resume none
+
+
+def _resume_mode(args: argparse.Namespace) -> str:
+    if args.no_resume:
+        warnings.warn("--no-resume is now --resume none (--no-resume will go)", FutureWarning, stacklevel=1)
+        return "none"
+    return str(args.resume)
+
+
+def _checkpoint_in(p: argparse.ArgumentParser, what: str) -> None:
+    """``--checkpoint`` (as in training), and the old positional spelling, accepted with a warning."""
+    p.add_argument("--checkpoint", default=None, help=what)
+    p.add_argument("old_checkpoint", nargs="?", default=None, help=argparse.SUPPRESS)
+
+
+def _take_checkpoint(args: argparse.Namespace, parser_error: Any) -> None:
+    if args.old_checkpoint is not None:
+        if args.checkpoint is not None:
+            parser_error("give the checkpoint once, as --checkpoint")
+        warnings.warn("the checkpoint is now --checkpoint CKPT (the positional form will go)", FutureWarning, stacklevel=1)
+        args.checkpoint = args.old_checkpoint
+    if args.checkpoint is None:
+        parser_error("--checkpoint is required")
 
 
 def _regression(sub: Any, task: RegressionTask, summary: str, description: str) -> argparse.ArgumentParser:
@@ -97,7 +129,7 @@ def _regression(sub: Any, task: RegressionTask, summary: str, description: str) 
     p.add_argument("--keep-last", type=nonneg_int, default=3,
                    help="checkpoints kept besides the best epoch's (default 3; 0 keeps all)")
     p.add_argument("--no-amp", action="store_true", help="no bfloat16 autocast on CUDA")
-    p.add_argument("--no-resume", action="store_true", help="start afresh even if OUT holds checkpoints of this run")
+    _resume(p, "an epoch")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     _runtime(p)
     return p
@@ -118,8 +150,10 @@ def build_parser() -> argparse.ArgumentParser:
         e = sub.add_parser(name, help=f"{verb} a fine-tuned racing or drone model on a set",
                            description=f"{verb.capitalize()} a fine-tuned model (a checkpoint, or a run folder: its best "
                            "epoch) on the clips of an annotation file.")
-        e.add_argument("checkpoint", help="a fine-tuned checkpoint (.safetensors with its sidecar) or its run folder")
-        e.add_argument("data", type=Path, help="the set's folder (the annotations' image paths are relative to it)")
+        _checkpoint_in(e, "a fine-tuned checkpoint (.safetensors with its sidecar) or its run folder (its best epoch)")
+        e.add_argument("--data", type=Path, default=None,
+                       help="the set's folder (the annotations' image paths are relative to it)")
+        e.add_argument("old_data", nargs="?", type=Path, default=None, help=argparse.SUPPRESS)
         e.add_argument("--ann", default=None,
                        help="annotation file in DATA (default: the validation file of the split the model was trained on)"
                        + ("; frames need no target" if name == "predict" else ""))
@@ -146,11 +180,11 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--seed", type=nonneg_int, default=0, help="seed (default 0)")
     v.add_argument("--save-every", type=positive_int, default=100, help="steps between checkpoints (default 100)")
     v.add_argument("--keep-last", type=nonneg_int, default=3, help="checkpoints kept (default 3; 0 keeps all)")
-    v.add_argument("--no-resume", action="store_true", help="start afresh even if OUT has checkpoints")
+    _resume(v, "a step")
     v.add_argument("--quiet", action="store_true", help="no progress bar")
     e = sub.add_parser("export", help="export a trained encoder to ONNX (checked with onnxruntime when installed)",
                        description="Export the encoder of a checkpoint to ONNX and check it against torch.")
-    e.add_argument("checkpoint", help="a checkpoint (.safetensors with its sidecar, a fine-tuned run folder, or a reference .pth.tar)")
+    _checkpoint_in(e, "a checkpoint (.safetensors with its sidecar, a fine-tuned run folder, or a reference .pth.tar)")
     e.add_argument("--modality", default="rgb", help="which encoder (rgb, depth, flow, seg; default rgb)")
     e.add_argument("--whole", action="store_true",
                    help="a fine-tuned racing or drone model: export encoder and head (clip in, prediction out), at its "
@@ -162,7 +196,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.task in ("evaluate", "predict", "export"):
+        _take_checkpoint(args, parser.error)
+    if args.task in ("evaluate", "predict"):
+        if args.old_data is not None:
+            args.data = args.data or args.old_data
+        if args.data is None:
+            parser.error("--data is required")
     handlers = {"export": _export, "vo": _vo, "evaluate": _evaluate, "predict": _predict}
     try:
         return handlers.get(args.task, _fine_tune)(args)
@@ -204,7 +246,7 @@ def _fine_tune(args: argparse.Namespace) -> int:
     results = []
     for k in range(args.repeats):
         out = args.out if args.repeats == 1 else args.out / f"run{k}"
-        results.append(run(replace(cfg, seed=cfg.seed + k), out, resume=not args.no_resume, progress=not args.quiet))
+        results.append(run(replace(cfg, seed=cfg.seed + k), out, resume=_resume_mode(args), progress=not args.quiet))
     key = task.primary_metric
     mode = "frozen encoder" if cfg.freeze else "fine-tuned"
     summary: dict[str, Any] = {"task": cfg.task, "split": cfg.split, "mode": mode, "checkpoint": cfg.checkpoint or "scratch",
@@ -252,7 +294,7 @@ def _vo(args: argparse.Namespace) -> int:
                    checkpoint=args.checkpoint, freeze=args.freeze, width=args.width, size=args.size,
                    steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed, save_every=args.save_every,
                    keep_last=args.keep_last)
-    results = run_vo(cfg, args.out, resume=not args.no_resume, progress=not args.quiet)
+    results = run_vo(cfg, args.out, resume=_resume_mode(args), progress=not args.quiet)
     for seq in cfg.test:
         for protocol in ("devkit", "reference"):
             r = results[seq][protocol]

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import math
 import sys
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass
@@ -27,7 +26,8 @@ from compass.finetune.tasks import RegressionTask, get_task
 from compass.models.encoders import create_encoder
 from compass.plots import plot_curves
 from compass.utils.dist import pick_device
-from compass.utils.files import read_csv_numbers, write_csv_atomic, write_json_atomic
+from compass.runs import RunFolder, parse_resume
+from compass.utils.files import write_json_atomic
 
 __all__ = ["RegressionConfig", "RegressionModel", "evaluate", "load_encoder", "load_finetuned", "pick_device",
            "annotated_clips", "predict", "resolve_checkpoint", "run"]
@@ -77,8 +77,8 @@ class RegressionConfig:
 
 
 # Settings that may change between a run and its resumption (they do not shape the model, the
-# data or the schedule).
-RUNTIME_FIELDS = ("device", "amp", "threads", "keep_last")
+# data or the schedule; more epochs continue the run).
+RUNTIME = ("device", "amp", "threads", "keep_last", "epochs")
 
 
 class RegressionModel(nn.Module):
@@ -150,10 +150,12 @@ def resolve_checkpoint(path: str | Path) -> Path:
         if weights.is_file():
             return weights
     folder = p / "checkpoints" if (p / "checkpoints").is_dir() else p
-    step = ckpt.latest_step(folder)
-    if step is None:
-        raise FileNotFoundError(f"{p}: no checkpoint in this folder (expected checkpoints/step_N.safetensors)")
-    return ckpt.weights_path(folder, step)
+    for unit in ckpt.UNITS:
+        count = ckpt.latest_step(folder, unit)
+        if count is not None:
+            return ckpt.weights_path(folder, count, unit)
+    raise FileNotFoundError(f"{p}: no checkpoint in this folder (expected checkpoints/step_N.safetensors or "
+                            "epoch_N.safetensors)")
 
 
 def load_finetuned(path: str | Path) -> tuple[RegressionModel, RegressionTask, dict[str, Any], Path]:
@@ -206,12 +208,14 @@ def _progress(batches: ClipBatches, desc: str, enabled: bool) -> Iterator[Any]:
     return iter(tqdm(batches, desc=desc, unit="batch", leave=False, file=sys.stderr))
 
 
-def run(cfg: RegressionConfig, out: Path, resume: bool = True, log: Callable[[str], None] = print,
+def run(cfg: RegressionConfig, out: Path, resume: str | int | bool = "auto", log: Callable[[str], None] = print,
         progress: bool = False) -> dict[str, float]:
     """Trains and validates; returns the last epoch's validation metrics, the best epoch's by the
     task's primary metric (``best_<metric>``, ``best_epoch``), and those of the constant predictor
     (``const_<metric>``: the training targets' median under L1, their mean under MSE, the best
-    constant for each loss), which needs no learning and says what the numbers mean."""
+    constant for each loss), which needs no learning and says what the numbers mean.
+    `resume`: ``auto`` (continue the run in `out` when its settings are these), ``none`` (start
+    afresh there) or an epoch (see :class:`compass.runs.RunFolder`)."""
     task = get_task(cfg.task)
     if cfg.split not in task.annotations:
         raise ValueError(f"{cfg.task}: unknown split {cfg.split!r} (expected {', '.join(task.annotations)})")
@@ -246,23 +250,21 @@ def run(cfg: RegressionConfig, out: Path, resume: bool = True, log: Callable[[st
     optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.lr)
     scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, list(cfg.lr_milestones), gamma=0.1)
     loss_fn = nn.L1Loss() if cfg.loss == "l1" else nn.MSELoss()
-    folder = out / "checkpoints"
-    sidecar = {"config": asdict(cfg), "task": cfg.task, "modality": "rgb", "width": width}
-    rows: list[dict[str, Any]] = []
+    run = RunFolder(out, "epoch", asdict(cfg), RUNTIME, cfg.keep_last, log=log)
+    sidecar = {"task": cfg.task, "modality": "rgb", "width": width}
     start = 0
-    state = ckpt.resume_latest(folder, model, optimizer, log=log, check=_resumable(cfg, folder)) if resume else None
+    state = run.resume(resume, model, optimizer,
+                       hint="pass another --out, or --resume none to start afresh there")
     if state is not None:
         start = int(state["step"])
         if "scheduler" in state:
             scheduler.load_state_dict(state["scheduler"])
-        rows = [r for r in read_csv_numbers(out / "metrics.csv") if r["epoch"] <= start]  # later epochs run again
         log(f"resumed after epoch {start}")
-    elif not resume and ckpt.checkpoint_steps(folder):
-        dropped = ckpt.prune_checkpoints(folder, 0, drop_all=True)
+    fresh = parse_resume(resume) == "none"
+    run.begin(start, fresh)  # only once this run owns the folder
+    if fresh:
         (out / "best.json").unlink(missing_ok=True)
-        log(f"--no-resume: removed the {len(dropped)} checkpoint(s) of the run that was in {folder}")
-    out.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(out / "config.json", asdict(cfg))  # only once this run owns the folder
+    rows: list[dict[str, Any]] = list(run.metrics())  # the epochs up to `start`; later ones run again
     try:
         for epoch in range(start + 1, cfg.epochs + 1):
             lr = optimizer.param_groups[0]["lr"]
@@ -272,12 +274,12 @@ def run(cfg: RegressionConfig, out: Path, resume: bool = True, log: Callable[[st
             result = task.metrics(pred, val.targets)
             row = {"epoch": epoch, "lr": lr, f"train_{cfg.loss}": train_loss, **result, **baseline}
             rows.append(row)
-            write_csv_atomic(out / "metrics.csv", rows, list(row))
-            ckpt.save_checkpoint(folder, epoch, model, {**sidecar, "epoch": epoch, **result},
-                                 {"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "step": epoch,
-                                  "torch_rng": torch.get_rng_state()})
-            best = _write_best(out, rows, task.primary_metric)
-            ckpt.prune_checkpoints(folder, cfg.keep_last, keep=(best,))
+            run.log_metrics(row)
+            best = _best_epoch(rows, task.primary_metric)
+            run.save(epoch, model, {**sidecar, **result}, {"optimizer": optimizer.state_dict(),
+                                                           "scheduler": scheduler.state_dict(), "step": epoch,
+                                                           "torch_rng": torch.get_rng_state()}, keep=(best,))
+            _write_best(run, rows, task.primary_metric)
             log(f"epoch {epoch}: " + ", ".join(f"{k} {v:.4f}" for k, v in row.items() if k != "epoch" and k not in baseline))
     finally:
         train.close()
@@ -311,30 +313,17 @@ def _train_epoch(model: RegressionModel, batches: ClipBatches, optimizer: torch.
     return total / max(count, 1)
 
 
-def _write_best(out: Path, rows: list[dict[str, Any]], metric: str) -> int:
+def _best_epoch(rows: list[dict[str, Any]], metric: str) -> int:
+    return int(min(rows, key=lambda r: float(r[metric]))["epoch"])
+
+
+def _write_best(run: RunFolder, rows: list[dict[str, Any]], metric: str) -> None:
     """Records the best epoch so far in ``best.json`` (what a run folder means to ``predict``,
-    ``evaluate`` and ``--checkpoint``); returns it."""
-    best = min(rows, key=lambda r: float(r[metric]))
-    epoch = int(best["epoch"])
-    weights = ckpt.weights_path(out / "checkpoints", epoch).relative_to(out)
-    write_json_atomic(out / "best.json", {"epoch": epoch, "metric": metric, "value": float(best[metric]),
-                                          "weights": str(weights)})
-    return epoch
-
-
-def _resumable(cfg: RegressionConfig, folder: Path) -> Callable[[int, dict[str, Any]], None]:
-    """Refuses a checkpoint of another run: one whose sidecar's settings (other than where and
-    how it runs) differ from `cfg`."""
-    def check(step: int, state: dict[str, Any]) -> None:
-        meta = _meta(ckpt.weights_path(folder, step))
-        held = meta.get("config", {})
-        ours = json.loads(json.dumps(asdict(cfg)))  # tuples as lists, as the sidecar holds them
-        differ = [k for k in ours if k not in RUNTIME_FIELDS and k != "epochs" and held.get(k) != ours[k]]
-        if differ:
-            what = ", ".join(f"{k} {held.get(k)!r} there, {ours[k]!r} here" for k in differ)
-            raise ValueError(f"{folder}: holds another run ({what}); pass another --out, or --no-resume to start "
-                             "afresh there")
-    return check
+    ``evaluate`` and ``--checkpoint``)."""
+    epoch = _best_epoch(rows, metric)
+    best = next(r for r in rows if int(r["epoch"]) == epoch)
+    write_json_atomic(run.out / "best.json", {"epoch": epoch, "metric": metric, "value": float(best[metric]),
+                                              "weights": str(run.weights(epoch).relative_to(run.out))})
 
 
 def constant_baseline(train_clips: Sequence[Sequence[Frame]], val_clips: Sequence[Sequence[Frame]], task: RegressionTask,
@@ -393,8 +382,3 @@ def predict(path: str | Path, data: Path, ann: str | None = None, split: str | N
             row |= {f"true_{c}": float(v) for c, v in zip(task.columns, last.target)}
         rows.append(row)
     return rows, weights
-
-
-def mean_std(values: list[float]) -> tuple[float, float]:
-    m = sum(values) / len(values)
-    return m, math.sqrt(sum((v - m) ** 2 for v in values) / max(len(values) - 1, 1))

@@ -20,15 +20,15 @@ import numpy as np
 import torch
 from torch import nn
 
-from compass import _loader
-from compass import checkpoint as ckpt
+from compass.data.loader import LoaderConfig, TorchClipLoader, open_dataset
 from compass.errors import DecodeError
 from compass.finetune.task import load_encoder
 from compass.metrics.kitti import evaluate
 from compass.geometry import matrix_to_rotvec, quat_to_matrix, rotvec_to_matrix
 from compass.metrics.trajectory import T, chain, to_kitti_lines, to_tum_lines
 from compass.plots import plot_trajectory
-from compass.utils.files import read_csv_numbers, write_csv_atomic, write_json_atomic, write_text_atomic
+from compass.runs import RunFolder, parse_resume
+from compass.utils.files import write_text_atomic
 
 __all__ = ["POSE_NORM", "PoseHead", "VOConfig", "dis_flow", "ensure_flow", "run_vo"]
 
@@ -115,68 +115,59 @@ class VOConfig:
     keep_last: int = 3  # checkpoints kept (0: all)
 
 
-def _poses(ds: _loader.Dataset, index: int) -> np.ndarray:
+def _poses(ds: Any, index: int) -> np.ndarray:
     rows = np.array(ds.poses(index))
     out = np.tile(np.eye(4), (len(rows), 1, 1))
     out[:, :3, :3], out[:, :3, 3] = quat_to_matrix(rows[:, 3:]), rows[:, :3]
     return out
 
 
-def _bar(total: int, initial: int, enabled: bool) -> Any:
-    if not enabled:
-        return None
-    import sys
-
-    from tqdm import tqdm
-
-    return tqdm(total=total, initial=initial, desc="vo", unit="step", file=sys.stderr)
+# Settings that may change when a run resumes: how long it goes on, how often it saves and what it keeps.
+RUNTIME = ("steps", "save_every", "keep_last")
 
 
-def _save(folder: Path, step: int, model: nn.Module, optimizer: torch.optim.Optimizer, loader: Any, cfg: "VOConfig",
-          rows: list[dict[str, float]], out: Path, width: float) -> None:
-    """Metrics, training state and weights of `step`, each written atomically."""
-    write_csv_atomic(out / "metrics.csv", rows, ["step", "loss"])
-    state = {"optimizer": optimizer.state_dict(), "step": step, "torch_rng": torch.get_rng_state(), "loader": loader.state_dict()}
-    ckpt.save_checkpoint(folder, step, model, {"config": asdict(cfg), "task": "vo", "modality": "flow", "width": width}, state)
-    ckpt.prune_checkpoints(folder, cfg.keep_last)
-
-
-def run_vo(cfg: VOConfig, out: Path, log: Any = print, resume: bool = True, progress: bool = False) -> dict[str, Any]:
+def run_vo(cfg: VOConfig, out: Path, log: Any = print, resume: str | int | bool = "auto",
+           progress: bool = False) -> dict[str, Any]:
     """Trains on `cfg.train` sequences for `cfg.steps` steps, then evaluates each test sequence
-    (per-frame scale, both protocols); returns the results per sequence."""
+    (per-frame scale, both protocols); returns the results per sequence. `resume` as for
+    :class:`compass.runs.RunFolder` (``auto`` continues a run of the same settings in `out`)."""
     torch.manual_seed(cfg.seed)
-    out.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(out / "config.json", asdict(cfg))
     root = Path(cfg.data)
     for seq in (*cfg.train, *cfg.test):
         if ensure_flow(root / "sequences" / seq):
             log(f"sequence {seq}: no flow files, wrote DIS optical flow")
-    train_ds = _loader.Dataset(root, trajectories=list(cfg.train), modalities=["flow"])
+    train_ds = open_dataset(root, trajectories=list(cfg.train), modalities=["flow"])
     motions = {i: ned_motions(_poses(train_ds, i)) for i in range(len(train_ds))}
-    loader = _loader.ClipLoader(train_ds, ["flow"], batch_size=cfg.batch_size, num_blocks=1, start_step=1,
-                                size=cfg.size, flow_scale=0.05, seed=cfg.seed, allow_overlap=True)
+    loader = TorchClipLoader(train_ds, _pairs(cfg, batch_size=cfg.batch_size, seed=cfg.seed))
     encoder, width = load_encoder(cfg.checkpoint, "flow", cfg.width)
     model = PoseHead(encoder)
     if cfg.freeze:
         for p in model.encoder.parameters():
             p.requires_grad_(False)
     optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.lr)
-    folder = out / "checkpoints"
+    run = RunFolder(out, "step", asdict(cfg), RUNTIME, cfg.keep_last, log=log)
     step = 0
-    rows: list[dict[str, float]] = []
-    state = ckpt.resume_latest(folder, model, optimizer, loader, log=log) if resume else None
+    state = run.resume(resume, model, optimizer, loader)
     if state is not None:
         step = int(state["step"])
-        rows = read_csv_numbers(out / "metrics.csv")[:step]
         log(f"resumed at step {step}")
+    run.begin(step, fresh=parse_resume(resume) == "none")
+    rows = run.metrics()
     log(f"compass.finetune vo: {'frozen encoder, head trained' if cfg.freeze else 'full fine-tuning'}; "
         f"encoder from {cfg.checkpoint or 'scratch'} (width {width}); {loader.num_clips} training pairs")
-    bar = _bar(cfg.steps, step, progress)
+    bar = run.progress(cfg.steps, step, "vo", progress)
+    sidecar = {"task": "vo", "modality": "flow", "width": width}
+
+    def save() -> None:
+        run.save(step, model, sidecar, {"optimizer": optimizer.state_dict(), "step": step,
+                                        "torch_rng": torch.get_rng_state(), "loader": loader.state_dict()})
+
     model.train()
     while step < cfg.steps:
         for batch in loader:
-            flow = torch.from_numpy(batch["flow"][:, 0])  # (B, 2, 1, H, W)
-            target = np.stack([motions[int(t)][int(f)] for t, f in zip(batch["traj_index"], batch["frames"][:, 0, 0])])
+            flow = batch["flow"][:, 0]  # (B, 2, 1, H, W)
+            frames = batch["frames"][:, 0, 0].tolist()
+            target = np.stack([motions[int(t)][int(f)] for t, f in zip(batch["traj_index"].tolist(), frames)])
             target_t = torch.from_numpy(target.astype(np.float32))
             target_t[:, :3] /= POSE_NORM[0]
             loss = vo_loss(model(flow), target_t)
@@ -185,19 +176,20 @@ def run_vo(cfg: VOConfig, out: Path, log: Any = print, resume: bool = True, prog
             optimizer.step()
             step += 1
             rows.append({"step": step, "loss": loss.item()})
+            run.log_metrics(rows[-1])
             if bar is not None:
                 bar.set_postfix(loss=f"{rows[-1]['loss']:.3f}")
                 bar.update(1)
             if cfg.save_every and step % cfg.save_every == 0 and step < cfg.steps:
-                _save(folder, step, model, optimizer, loader, cfg, rows, out, width)
+                save()
             if step >= cfg.steps:
                 break
     if bar is not None:
         bar.close()
-    _save(folder, step, model, optimizer, loader, cfg, rows, out, width)
+    save()
     results: dict[str, Any] = {
         "checkpoint": cfg.checkpoint or "scratch (random initialisation)",
-        "weights": str(folder / f"step_{step:07d}.safetensors"),
+        "weights": str(run.weights(step)),
         "scale": "per-frame (each step rescaled to the ground truth's step length)",
         "train_loss_first": rows[0]["loss"], "train_loss_last": rows[-1]["loss"],
     }
@@ -208,20 +200,25 @@ def run_vo(cfg: VOConfig, out: Path, log: Any = print, resume: bool = True, prog
     return results
 
 
+def _pairs(cfg: VOConfig, **kwargs: Any) -> LoaderConfig:
+    """The loader settings of VO: single flow frames (frame pairs) at the input size, PWC-Net's scale."""
+    return LoaderConfig(modalities=("flow",), num_blocks=1, start_step=1, size=cfg.size, flow_scale=0.05,
+                        allow_overlap=True, **kwargs)
+
+
 def _score_sequence(model: nn.Module, root: Path, seq: str, cfg: VOConfig, out: Path, log: Any) -> dict[str, Any]:
     """Predicts the motions of test sequence `seq`, writes them (``estimate_SEQ_motion.txt``, NED
     ``tx ty tz rx ry rz`` per frame pair, up to scale) and the scored trajectory (per-frame scale,
     KITTI camera frame: ``estimate_SEQ_kitti.txt`` and ``estimate_SEQ_tum.txt``), plots it, and
     scores it in both protocols. ``python -m compass.eval kitti GT estimate_SEQ_motion.txt
     --est-format motion --scale per-frame --protocol P`` gives the same numbers."""
-    ds = _loader.Dataset(root, trajectories=[seq], modalities=["flow"])
+    ds = open_dataset(root, trajectories=[seq], modalities=["flow"])
     gt = _poses(ds, 0)
-    test = _loader.ClipLoader(ds, ["flow"], batch_size=1, num_blocks=1, start_step=1, size=cfg.size,
-                              flow_scale=0.05, shuffle=False, allow_overlap=True)
+    test = TorchClipLoader(ds, _pairs(cfg, batch_size=1, shuffle=False))
     preds = []
     with torch.no_grad():
         for batch in test:
-            preds.append(model(torch.from_numpy(batch["flow"][:, 0]))[0].numpy())
+            preds.append(model(batch["flow"][:, 0])[0].numpy())
     pred = np.array(preds)
     motion = np.concatenate([pred[:, :3] * POSE_NORM[0], pred[:, 3:] * POSE_NORM[1]], axis=1)
     write_text_atomic(out / f"estimate_{seq}_motion.txt", "".join(" ".join(f"{v:.9e}" for v in row) + "\n" for row in motion))
