@@ -192,6 +192,9 @@ struct Samples {
     u8s: Vec<u8>,
     u16s: Vec<u16>,
     f32s: Vec<f32>,
+    /// Scratch of the fast PNG path: the inflated rows, the concatenated IDAT data.
+    png_raw: Vec<u8>,
+    png_idat: Vec<u8>,
 }
 
 /// Reads `path` into `buf` (reusing its capacity), within the process's [`Limits`].
@@ -494,12 +497,29 @@ fn png_frame<R: std::io::BufRead + std::io::Seek>(
 /// Decodes a PNG of 1-16 bits, gray, gray+alpha, RGB, RGBA or palette. Palette and sub-byte
 /// images are expanded to 8 bits; 16-bit samples are kept (as `U16`).
 fn decode_png<'a>(path: &Path, bytes: &[u8], out: &'a mut Samples) -> Result<FrameRef<'a>> {
+    let limits = Limits::get();
+    let check = |h: usize, w: usize, c: usize| {
+        limits
+            .check_frame(path, "PNG header claims", &[h, w, c], 1)
+            .map(|_| ())
+    };
+    if let Some(shape) = crate::png_fast::decode(
+        bytes,
+        &mut out.u8s,
+        &mut out.png_raw,
+        &mut out.png_idat,
+        check,
+    ) {
+        let (height, width, channels) = shape?;
+        return frame(path, PixelsRef::U8(&out.u8s), height, width, channels);
+    }
+    // Everything else, and every broken file, through the `png` crate.
     let mut decoder = png::Decoder::new(Cursor::new(bytes));
     decoder.set_transformations(png::Transformations::EXPAND);
     let mut reader = decoder
         .read_info()
         .map_err(|e| LoaderError::decode(path, format!("PNG header: {e}")))?;
-    png_frame(path, &reader, &Limits::get())?;
+    png_frame(path, &reader, &limits)?;
     let size = reader
         .output_buffer_size()
         .ok_or_else(|| LoaderError::decode(path, "PNG too large"))?;

@@ -11,6 +11,7 @@ pub mod decode;
 pub mod error;
 pub mod index;
 pub mod pipeline;
+mod png_fast;
 pub mod pose;
 pub mod sample;
 pub mod synth;

@@ -14,6 +14,7 @@
 //! u negated by a horizontal flip; masks and segmentation use nearest.
 
 use std::path::Path;
+use std::sync::Arc;
 
 use crate::decode::{FrameRef, PixelsRef};
 use crate::error::{LoaderError, Result};
@@ -347,7 +348,42 @@ thread_local! {
     static ROWS: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
+/// The two passes of [`filter`], built twice: for the baseline x86-64 target (SSE2) and, chosen
+/// at run time where the CPU has it, for AVX2 (twice the lanes). The same operations in the same
+/// order (no FMA contraction), so both give identical bits.
 fn filter_with<T: Copy + Into<f32>>(
+    src: &Window<T>,
+    take: usize,
+    dh: usize,
+    dw: usize,
+    tx: &Taps,
+    ty: &Taps,
+    rows: &mut [f32],
+) -> Vec<f32> {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU supports AVX2 (checked just above).
+        return unsafe { filter_avx2(src, take, dh, dw, tx, ty, rows) };
+    }
+    filter_passes(src, take, dh, dw, tx, ty, rows)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn filter_avx2<T: Copy + Into<f32>>(
+    src: &Window<T>,
+    take: usize,
+    dh: usize,
+    dw: usize,
+    tx: &Taps,
+    ty: &Taps,
+    rows: &mut [f32],
+) -> Vec<f32> {
+    filter_passes(src, take, dh, dw, tx, ty, rows)
+}
+
+#[inline(always)]
+fn filter_passes<T: Copy + Into<f32>>(
     src: &Window<T>,
     take: usize,
     dh: usize,
@@ -374,11 +410,58 @@ fn filter_with<T: Copy + Into<f32>>(
     }
     debug_assert!(take <= 4 && take <= src.channels);
     let mut out = vec![0f32; take * dh * dw];
-    let channels = src.channels;
-    let plane = dh * dw;
+    // The channel count as a constant: the tap loop unrolls over whole pixels.
+    match (src.channels, take) {
+        (1, 1) => horizontal::<1, 1>(rows, row_len, tx, dw, &mut out),
+        (2, 2) => horizontal::<2, 2>(rows, row_len, tx, dw, &mut out),
+        (3, 3) => horizontal::<3, 3>(rows, row_len, tx, dw, &mut out),
+        (4, 3) => horizontal::<4, 3>(rows, row_len, tx, dw, &mut out),
+        (4, 4) => horizontal::<4, 4>(rows, row_len, tx, dw, &mut out),
+        (c, t) => horizontal_any(rows, row_len, tx, dw, c, t, &mut out),
+    }
+    out
+}
+
+/// The horizontal pass over `C`-channel rows, the first `TAKE` channels kept, to planar output.
+#[inline(always)]
+fn horizontal<const C: usize, const TAKE: usize>(
+    rows: &[f32],
+    row_len: usize,
+    tx: &Taps,
+    dw: usize,
+    out: &mut [f32],
+) {
+    let plane = out.len() / TAKE;
+    for (dy, row) in rows.chunks_exact(row_len).enumerate() {
+        let pixels = &row[..row_len / C * C];
+        for (dx, (first, w)) in tx.iter().enumerate() {
+            let mut acc = [0f32; TAKE];
+            let taps = &pixels[first * C..(first + w.len()) * C];
+            for (px, &wt) in taps.chunks_exact(C).zip(w) {
+                for k in 0..TAKE {
+                    acc[k] += wt * px[k];
+                }
+            }
+            for (k, &a) in acc.iter().enumerate() {
+                out[k * plane + dy * dw + dx] = a;
+            }
+        }
+    }
+}
+
+/// [`horizontal`] for any other channel layout.
+fn horizontal_any(
+    rows: &[f32],
+    row_len: usize,
+    tx: &Taps,
+    dw: usize,
+    channels: usize,
+    take: usize,
+    out: &mut [f32],
+) {
+    let plane = out.len() / take.max(1);
     for (dy, row) in rows.chunks_exact(row_len).enumerate() {
         for (dx, (first, w)) in tx.iter().enumerate() {
-            // All channels of a tap at once: one pass over the interleaved pixels (take <= 4).
             let mut acc = [0f32; 4];
             for (j, &wt) in w.iter().enumerate() {
                 let px = &row[(first + j) * channels..(first + j) * channels + take];
@@ -391,7 +474,6 @@ fn filter_with<T: Copy + Into<f32>>(
             }
         }
     }
-    out
 }
 
 /// Nearest-neighbour source index for each of `dst` outputs of a `src`-long axis.
@@ -630,6 +712,24 @@ fn window_of<T>(
         height,
         width,
     }
+}
+
+/// [`augment`] of a shared base frame: the base itself (no copy) when the augmentation leaves it
+/// as it is (no crop, no flip, no jitter, the base already at the output size) — every frame of
+/// an unaugmented run, and every hit of the decoded-frame cache in one.
+pub fn augment_shared(
+    base: &Arc<PlanarFrame>,
+    kind: StreamKind,
+    aug: &Augment,
+    cfg: &TransformConfig,
+) -> Arc<PlanarFrame> {
+    let whole =
+        aug.crop == (0, 0, base.height, base.width) && (base.height, base.width) == cfg.size;
+    let recolour = aug.jitter.is_some() && matches!(kind, StreamKind::Image | StreamKind::Gray);
+    if whole && !aug.flip && !recolour {
+        return Arc::clone(base);
+    }
+    Arc::new(augment(base, kind, aug, cfg))
 }
 
 /// Stage 2: crop, resize to the output size, flip and jitter one base frame of `kind`.

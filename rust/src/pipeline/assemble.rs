@@ -15,7 +15,7 @@ use crate::decode::{decode_file_into, Scratch};
 use crate::error::{LoaderError, Result};
 use crate::sample::{same_moment, ClipRef, EpochPlan, PlannedClip, Rng};
 use crate::transform::{
-    augment, draw_augment, output_intrinsics, to_base, Augment, PlanarFrame, Planes,
+    augment_shared, draw_augment, output_intrinsics, to_base, Augment, PlanarFrame, Planes,
 };
 
 thread_local! {
@@ -30,7 +30,7 @@ struct Item {
 }
 
 /// The decoded frames of one (item, frame): one planar frame per stream.
-type FrameResult = Result<Vec<PlanarFrame>>;
+type FrameResult = Result<Vec<Arc<PlanarFrame>>>;
 
 fn load_frame(
     shared: &Shared,
@@ -38,7 +38,7 @@ fn load_frame(
     stream_pos: usize,
     anchor_frame: usize,
     aug: &Augment,
-) -> Result<PlanarFrame> {
+) -> Result<Arc<PlanarFrame>> {
     let s = &shared.streams[stream_pos];
     let traj = &shared.dataset.trajectories[shared.trajectories[traj_pos]];
     let stream = &traj.streams[&s.name];
@@ -79,7 +79,7 @@ fn load_frame(
             base
         }
     };
-    Ok(augment(&base, s.kind, aug, cfg))
+    Ok(augment_shared(&base, s.kind, aug, cfg))
 }
 
 /// The files of every stream at `anchor_frame` of a trajectory, for an error message.
@@ -368,7 +368,7 @@ fn stream_arrays(
                 results[source(slot) * per_item + j]
                     .as_ref()
                     .ok()
-                    .map(|f| &f[s])
+                    .map(|f| f[s].as_ref())
             };
             let layout = Scatter {
                 count,

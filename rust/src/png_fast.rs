@@ -1,0 +1,324 @@
+//! The common PNG, decoded fast: 8-bit, non-interlaced gray, gray+alpha, RGB or RGBA with no
+//! transparency chunk (what OpenCV, PIL and the built-in world write). The IDAT stream is
+//! inflated by libdeflate in one call into a buffer of the exact size the header implies, then
+//! unfiltered row by row with the left neighbour kept in registers. Measured on 640x480 RGB
+//! frames written by OpenCV, this takes about 60 % of the `png` crate's time, bit-exact
+//! (`benches/RESULTS.md`).
+//!
+//! Anything else (palette, 16-bit or sub-byte samples, interlacing, `tRNS`, an unknown critical
+//! chunk) and anything malformed returns `None`: the caller then decodes with the `png` crate,
+//! which handles every PNG and names what is wrong with a broken one.
+
+use std::cell::RefCell;
+
+/// Decodes `bytes` into `out` (height x width x channels, row-major) when the file is a PNG
+/// of the common kind; `raw` and `idat` are scratch. Returns (height, width, channels), or
+/// `None` to fall back. `check` sees (height, width, channels) before anything is allocated
+/// and may refuse the frame (the process's limits).
+pub fn decode<E>(
+    bytes: &[u8],
+    out: &mut Vec<u8>,
+    raw: &mut Vec<u8>,
+    idat: &mut Vec<u8>,
+    check: impl FnOnce(usize, usize, usize) -> Result<(), E>,
+) -> Option<Result<(usize, usize, usize), E>> {
+    let (h, w, c) = header(bytes)?;
+    if let Err(e) = check(h, w, c) {
+        return Some(Err(e));
+    }
+    if !collect_idat(bytes, idat) {
+        return None;
+    }
+    let stride = w.checked_mul(c)?;
+    let raw_len = h.checked_mul(stride.checked_add(1)?)?;
+    raw.resize(raw_len, 0);
+    let inflated = INFLATE.with(|d| d.borrow_mut().zlib_decompress(idat, raw).ok())?;
+    if inflated != raw_len {
+        return None;
+    }
+    // Every byte is written by `unfilter`: a buffer of the right length needs no zeroing.
+    if out.len() != h * stride {
+        out.clear();
+        out.resize(h * stride, 0);
+    }
+    unfilter(raw, out, stride, c).then_some(Ok((h, w, c)))
+}
+
+thread_local! {
+    /// One decompressor per thread: its state is reused from frame to frame.
+    static INFLATE: RefCell<libdeflater::Decompressor> = RefCell::new(libdeflater::Decompressor::new());
+}
+
+const SIGNATURE: &[u8; 8] = b"\x89PNG\r\n\x1a\n";
+
+/// (height, width, channels) of an IHDR this path decodes (its CRC checked), else `None`.
+fn header(bytes: &[u8]) -> Option<(usize, usize, usize)> {
+    if bytes.get(..8)? != SIGNATURE || bytes.get(12..16)? != b"IHDR" {
+        return None;
+    }
+    if u32::from_be_bytes(bytes.get(8..12)?.try_into().ok()?) != 13 {
+        return None;
+    }
+    let data = bytes.get(16..29)?;
+    let crc = u32::from_be_bytes(bytes.get(29..33)?.try_into().ok()?);
+    if crc32fast::hash(bytes.get(12..29)?) != crc {
+        return None;
+    }
+    let w = u32::from_be_bytes(data[0..4].try_into().ok()?) as usize;
+    let h = u32::from_be_bytes(data[4..8].try_into().ok()?) as usize;
+    let (depth, color, compression, filter, interlace) =
+        (data[8], data[9], data[10], data[11], data[12]);
+    if depth != 8 || compression != 0 || filter != 0 || interlace != 0 || w == 0 || h == 0 {
+        return None;
+    }
+    let c = match color {
+        0 => 1,
+        2 => 3,
+        4 => 2,
+        6 => 4,
+        _ => return None, // palette
+    };
+    Some((h, w, c))
+}
+
+/// Concatenates the IDAT chunks into `idat`; false for a chunk this path leaves to the `png`
+/// crate (`tRNS`, which adds an alpha channel; an unknown critical chunk) or a truncated file.
+fn collect_idat(bytes: &[u8], idat: &mut Vec<u8>) -> bool {
+    idat.clear();
+    let mut pos = 33; // signature + IHDR
+    loop {
+        let Some(head) = bytes.get(pos..pos + 8) else {
+            return false; // no IEND
+        };
+        let len = u32::from_be_bytes([head[0], head[1], head[2], head[3]]) as usize;
+        let kind = &head[4..8];
+        // The chunk's data and its CRC must be there (the CRC itself is left to zlib's Adler-32
+        // of the inflated data: a damaged IDAT fails that, a damaged header its own CRC).
+        let Some(end) = pos.checked_add(12 + len).filter(|&end| end <= bytes.len()) else {
+            return false;
+        };
+        let data = &bytes[pos + 8..end - 4];
+        match kind {
+            b"IDAT" => idat.extend_from_slice(data),
+            b"IEND" => return !idat.is_empty(),
+            b"tRNS" => return false,
+            // Critical chunks have an upper-case first letter; PLTE is a mere suggestion for
+            // true-colour images.
+            k if k[0].is_ascii_uppercase() && k != b"PLTE" => return false,
+            _ => {}
+        }
+        pos = end;
+    }
+}
+
+/// Undoes the per-row filters of `raw` (each row: a filter byte, then `stride` bytes) into
+/// `out`; false for an unknown filter type.
+fn unfilter(raw: &[u8], out: &mut [u8], stride: usize, bpp: usize) -> bool {
+    let mut prev: Option<&[u8]> = None;
+    for (line, cur) in raw
+        .chunks_exact(stride + 1)
+        .zip(out.chunks_exact_mut(stride))
+    {
+        let ok = match bpp {
+            1 => row::<1>(line[0], &line[1..], prev, cur),
+            2 => row::<2>(line[0], &line[1..], prev, cur),
+            3 => row::<3>(line[0], &line[1..], prev, cur),
+            _ => row::<4>(line[0], &line[1..], prev, cur),
+        };
+        if !ok {
+            return false;
+        }
+        prev = Some(cur);
+    }
+    true
+}
+
+#[inline(always)]
+fn paeth(a: u8, b: u8, c: u8) -> u8 {
+    let (a16, b16, c16) = (i16::from(a), i16::from(b), i16::from(c));
+    let pa = (b16 - c16).abs();
+    let pb = (a16 - c16).abs();
+    let pc = (a16 + b16 - 2 * c16).abs();
+    if pa <= pb && pa <= pc {
+        a
+    } else if pb <= pc {
+        b
+    } else {
+        c
+    }
+}
+
+/// One row of `N`-byte pixels. A missing row above counts as zeros (PNG's rule), so Up is a
+/// copy and Paeth is Sub on the first row.
+fn row<const N: usize>(filter: u8, src: &[u8], prev: Option<&[u8]>, cur: &mut [u8]) -> bool {
+    match (filter, prev) {
+        (0, _) | (2, None) => cur.copy_from_slice(src),
+        (1, _) | (4, None) => {
+            let mut a = [0u8; N];
+            for (d, s) in cur.chunks_exact_mut(N).zip(src.chunks_exact(N)) {
+                for k in 0..N {
+                    a[k] = a[k].wrapping_add(s[k]);
+                    d[k] = a[k];
+                }
+            }
+        }
+        (2, Some(p)) => {
+            for ((d, s), b) in cur.iter_mut().zip(src).zip(p) {
+                *d = s.wrapping_add(*b);
+            }
+        }
+        (3, None) => {
+            let mut a = [0u8; N];
+            for (d, s) in cur.chunks_exact_mut(N).zip(src.chunks_exact(N)) {
+                for k in 0..N {
+                    a[k] = s[k].wrapping_add(a[k] / 2);
+                    d[k] = a[k];
+                }
+            }
+        }
+        (3, Some(p)) => {
+            let mut a = [0u8; N];
+            for ((d, s), b) in cur
+                .chunks_exact_mut(N)
+                .zip(src.chunks_exact(N))
+                .zip(p.chunks_exact(N))
+            {
+                for k in 0..N {
+                    a[k] = s[k].wrapping_add(((u16::from(a[k]) + u16::from(b[k])) / 2) as u8);
+                    d[k] = a[k];
+                }
+            }
+        }
+        (4, Some(p)) => {
+            let (mut a, mut c) = ([0u8; N], [0u8; N]);
+            for ((d, s), b) in cur
+                .chunks_exact_mut(N)
+                .zip(src.chunks_exact(N))
+                .zip(p.chunks_exact(N))
+            {
+                for k in 0..N {
+                    a[k] = s[k].wrapping_add(paeth(a[k], b[k], c[k]));
+                    d[k] = a[k];
+                    c[k] = b[k];
+                }
+            }
+        }
+        _ => return false,
+    }
+    true
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A PNG written by the `png` crate with one filter for every row.
+    fn encoded(w: u32, h: u32, color: png::ColorType, filter: png::Filter, data: &[u8]) -> Vec<u8> {
+        let mut out = Vec::new();
+        {
+            let mut e = png::Encoder::new(&mut out, w, h);
+            e.set_color(color);
+            e.set_depth(png::BitDepth::Eight);
+            e.set_filter(filter);
+            let mut writer = e.write_header().unwrap();
+            writer.write_image_data(data).unwrap();
+        }
+        out
+    }
+
+    fn reference(bytes: &[u8]) -> Vec<u8> {
+        let mut r = png::Decoder::new(std::io::Cursor::new(bytes))
+            .read_info()
+            .unwrap();
+        let mut buf = vec![0; r.output_buffer_size().unwrap()];
+        let info = r.next_frame(&mut buf).unwrap();
+        buf.truncate(info.buffer_size());
+        buf
+    }
+
+    fn fast(bytes: &[u8]) -> Option<(Vec<u8>, (usize, usize, usize))> {
+        let (mut out, mut raw, mut idat) = (Vec::new(), Vec::new(), Vec::new());
+        let shape = decode(bytes, &mut out, &mut raw, &mut idat, |_, _, _| {
+            Ok::<(), ()>(())
+        })?
+        .ok()?;
+        Some((out, shape))
+    }
+
+    #[test]
+    fn every_filter_and_colour_type_matches_the_png_crate() {
+        let (w, h) = (37u32, 23u32);
+        for (color, c) in [
+            (png::ColorType::Grayscale, 1),
+            (png::ColorType::GrayscaleAlpha, 2),
+            (png::ColorType::Rgb, 3),
+            (png::ColorType::Rgba, 4),
+        ] {
+            let data: Vec<u8> = (0..(w * h) as usize * c)
+                .map(|i| ((i * 37 + i / 7 * 11) % 251) as u8)
+                .collect();
+            for filter in [
+                png::Filter::NoFilter,
+                png::Filter::Sub,
+                png::Filter::Up,
+                png::Filter::Avg,
+                png::Filter::Paeth,
+                png::Filter::Adaptive,
+            ] {
+                let bytes = encoded(w, h, color, filter, &data);
+                let (pixels, shape) =
+                    fast(&bytes).unwrap_or_else(|| panic!("{color:?} {filter:?} fell back"));
+                assert_eq!(shape, (h as usize, w as usize, c));
+                assert_eq!(pixels, reference(&bytes), "{color:?} {filter:?}");
+                assert_eq!(pixels, data);
+            }
+        }
+    }
+
+    #[test]
+    fn other_pngs_and_broken_ones_fall_back() {
+        let data = vec![7u8; 8 * 4 * 3];
+        let good = encoded(8, 4, png::ColorType::Rgb, png::Filter::Sub, &data);
+        assert!(fast(&good).is_some());
+        // 16-bit samples.
+        let sixteen = {
+            let mut out = Vec::new();
+            let mut e = png::Encoder::new(&mut out, 2, 2);
+            e.set_color(png::ColorType::Grayscale);
+            e.set_depth(png::BitDepth::Sixteen);
+            e.write_header().unwrap().write_image_data(&[0; 8]).unwrap();
+            out
+        };
+        assert!(fast(&sixteen).is_none());
+        // Truncated anywhere, a flipped header byte, a corrupted stream: never a panic.
+        for cut in 0..good.len() {
+            assert!(fast(&good[..cut]).is_none(), "cut at {cut}");
+        }
+        for i in 0..good.len() {
+            let mut bad = good.clone();
+            bad[i] ^= 0x41;
+            if let Some((pixels, _)) = fast(&bad) {
+                // Only bytes that no check covers (an ancillary chunk's, the IDAT CRC) may change
+                // without a fall-back, and then the pixels are the right ones.
+                assert_eq!(pixels, data, "byte {i}");
+            }
+        }
+    }
+
+    #[test]
+    fn the_limits_see_the_header_before_any_allocation() {
+        let bytes = encoded(
+            8,
+            4,
+            png::ColorType::Rgba,
+            png::Filter::Up,
+            &[1u8; 8 * 4 * 4],
+        );
+        let (mut out, mut raw, mut idat) = (Vec::new(), Vec::new(), Vec::new());
+        let refused = decode(&bytes, &mut out, &mut raw, &mut idat, |h, w, c| {
+            Err((h, w, c))
+        });
+        assert_eq!(refused, Some(Err((4, 8, 4))));
+        assert!(out.is_empty() && raw.is_empty());
+    }
+}
