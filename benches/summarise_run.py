@@ -22,12 +22,13 @@ def summarise(run: Path) -> str:
     steady, which = (rows[10:], "median after step 10") if len(rows) > 10 else (rows, "median")
     rate = statistics.median(float(r["clips_per_s"]) for r in steady)
     wait = statistics.mean(float(r["wait_share"]) for r in steady)
-    mem = max((float(r["gpu_mem_gib"]) for r in rows if r.get("gpu_mem_gib")), default=float("nan"))
+    gpu = [float(r["gpu_mem_gib"]) for r in rows if r.get("gpu_mem_gib")]
+    mem = f"{max(gpu):.2f} GiB" if gpu else "n/a (not a CUDA run)"
     last = rows[-20:]
     curves = ", ".join(f"{k} {float(rows[0][k]):.3f} -> {statistics.mean(float(r[k]) for r in last):.3f}"
                        for k in rows[0] if k.startswith(("loss", "acc")))
     return (f"{run.name}: {len(rows)} steps, {rate:.1f} clips/s ({which}), waiting for the loader "
-            f"{100 * wait:.1f} % of the step, peak GPU memory {mem:.2f} GiB; first step -> mean of the last 20: {curves}")
+            f"{100 * wait:.1f} % of the step, peak GPU memory {mem}; first step -> mean of the last 20: {curves}")
 
 
 if __name__ == "__main__":

@@ -1,8 +1,8 @@
 """Online downstream probes: whether the representation is getting better, not only the loss.
 
 Every ``--probe-every`` steps pretraining encodes two held-out task sets with its frozen
-encoders, fits a linear head by ridge regression (closed form, on standardised features) on one
-part and logs its error on the other:
+encoders, fits a linear head by ridge regression (closed form, on standardised features, its
+penalty chosen by leave-one-out error) on one part and logs its error on the other:
 
 - ``probe_steering``: the last frame's steering of 2-frame RGB clips of a small built-in racing
   set (``compass.synth.racing``), fitted on the first 80 % of each track and scored on the rest
@@ -28,7 +28,10 @@ import torch
 
 __all__ = ["Probe", "ProbeSet", "build_probe", "default_racing", "egomotion_set", "ridge_error", "steering_set"]
 
-RIDGE = 1.0  # on standardised features: a light penalty, the fit has many more samples than features
+# The ridge penalties tried, on standardised features; the one with the least leave-one-out
+# error on the fit part is used (a fixed penalty overfits a few dozen samples and underfits
+# thousands).
+RIDGES = tuple(10.0 ** k for k in range(-2, 6))
 
 
 @dataclass(frozen=True)
@@ -58,13 +61,26 @@ class ProbeSet:
 
 
 def ridge_error(fit_f: np.ndarray, fit_y: np.ndarray, test_f: np.ndarray, test_y: np.ndarray, standardise: bool,
-                ridge: float = RIDGE) -> float:
-    """Mean absolute test error of a ridge regression from features to targets."""
+                ridges: Sequence[float] = RIDGES) -> float:
+    """Mean absolute test error of a ridge regression from features to targets, its penalty
+    chosen among `ridges` by leave-one-out error on the fit part (closed form, from one SVD)."""
     mu, sd = fit_f.mean(axis=0), fit_f.std(axis=0) + 1e-6
     a, b = (fit_f - mu) / sd, (test_f - mu) / sd
     y_mu = fit_y.mean(axis=0)
-    w = np.linalg.solve(a.T @ a + ridge * len(a) / 100 * np.eye(a.shape[1]), a.T @ (fit_y - y_mu))
-    pred = b @ w + y_mu
+    yc = fit_y - y_mu
+    u, sv, vt = np.linalg.svd(a, full_matrices=False)
+    uty = u.T @ yc
+    best: tuple[float, np.ndarray] | None = None
+    for lam in ridges:
+        shrink = sv**2 / (sv**2 + lam)
+        fitted = u @ (shrink[:, None] * uty)
+        leverage = np.clip((u**2) @ shrink, 0.0, 1.0 - 1e-9)  # diagonal of the hat matrix
+        loo = float((((yc - fitted) / (1.0 - leverage)[:, None]) ** 2).mean())
+        if best is None or loo < best[0]:
+            w = vt.T @ ((sv / (sv**2 + lam))[:, None] * uty)
+            best = (loo, w)
+    assert best is not None
+    pred = b @ best[1] + y_mu
     scale = fit_y.std(axis=0) + 1e-8 if standardise else 1.0
     return float((np.abs(pred - test_y) / scale).mean())
 

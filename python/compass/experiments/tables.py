@@ -178,8 +178,10 @@ def visual_odometry(ws: Workspace) -> Report:
             cfg = VOConfig(data=str(data), train=tuple(f"{i:02d}" for i in range(9)), test=("09", "10"),
                            checkpoint=str(checkpoint) if checkpoint else None, width=ws.scale.pre_width,
                            size=ws.scale.kitti.size, steps=ws.scale.vo_steps, seed=k,
-                           save_every=max(ws.scale.vo_steps // 2, 1), keep_last=1)
-            out = ws.root / "vo" / f"{preset}-{settings_key(asdict(cfg))}"
+                           save_every=max(ws.scale.vo_steps // 2, 1), keep_last=1, device=ws.device)
+            # Named by what shapes the result: where it runs (device, threads) does not.
+            shaping = {k: v for k, v in asdict(cfg).items() if k not in ("device", "threads")}
+            out = ws.root / "vo" / f"{preset}-{settings_key(shaping)}"
             if not (out / "results.json").is_file():
                 with contextlib.redirect_stdout(io.StringIO()):
                     run_vo(cfg, out, log=lambda _: None)

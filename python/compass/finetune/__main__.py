@@ -182,6 +182,7 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--keep-last", type=nonneg_int, default=3, help="checkpoints kept (default 3; 0 keeps all)")
     _resume(v, "a step")
     v.add_argument("--quiet", action="store_true", help="no progress bar")
+    _runtime(v)
     e = sub.add_parser("export", help="export a trained encoder to ONNX (checked with onnxruntime when installed)",
                        description="Export the encoder of a checkpoint to ONNX and check it against torch.")
     _checkpoint_in(e, "a checkpoint (.safetensors with its sidecar, a fine-tuned run folder, or a reference .pth.tar)")
@@ -293,7 +294,7 @@ def _vo(args: argparse.Namespace) -> int:
     cfg = VOConfig(data=str(args.data), train=tuple(args.train.split(",")), test=tuple(args.test.split(",")),
                    checkpoint=args.checkpoint, freeze=args.freeze, width=args.width, size=args.size,
                    steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed, save_every=args.save_every,
-                   keep_last=args.keep_last)
+                   keep_last=args.keep_last, device=args.device, threads=args.threads)
     results = run_vo(cfg, args.out, resume=_resume_mode(args), progress=not args.quiet)
     for seq in cfg.test:
         for protocol in ("devkit", "reference"):

@@ -28,6 +28,7 @@ from compass.geometry import matrix_to_rotvec, quat_to_matrix, rotvec_to_matrix
 from compass.metrics.trajectory import T, chain, to_kitti_lines, to_tum_lines
 from compass.plots import plot_trajectory
 from compass.runs import RunFolder, parse_resume
+from compass.utils.dist import pick_device
 from compass.utils.files import write_text_atomic
 
 __all__ = ["POSE_NORM", "PoseHead", "VOConfig", "dis_flow", "ensure_flow", "run_vo"]
@@ -113,6 +114,8 @@ class VOConfig:
     seed: int = 0
     save_every: int = 100
     keep_last: int = 3  # checkpoints kept (0: all)
+    device: str = "auto"
+    threads: int = 0  # loader threads (0: every core)
 
 
 def _poses(ds: Any, index: int) -> np.ndarray:
@@ -122,8 +125,9 @@ def _poses(ds: Any, index: int) -> np.ndarray:
     return out
 
 
-# Settings that may change when a run resumes: how long it goes on, how often it saves and what it keeps.
-RUNTIME = ("steps", "save_every", "keep_last")
+# Settings that may change when a run resumes: how long it goes on, how often it saves and what it
+# keeps, where it runs.
+RUNTIME = ("steps", "save_every", "keep_last", "device", "threads")
 
 
 def run_vo(cfg: VOConfig, out: Path, log: Any = print, resume: str | int | bool = "auto",
@@ -138,9 +142,11 @@ def run_vo(cfg: VOConfig, out: Path, log: Any = print, resume: str | int | bool 
             log(f"sequence {seq}: no flow files, wrote DIS optical flow")
     train_ds = open_dataset(root, trajectories=list(cfg.train), modalities=["flow"])
     motions = {i: ned_motions(_poses(train_ds, i)) for i in range(len(train_ds))}
-    loader = TorchClipLoader(train_ds, _pairs(cfg, batch_size=cfg.batch_size, seed=cfg.seed))
+    device = pick_device(cfg.device)
+    loader = TorchClipLoader(train_ds, _pairs(cfg, batch_size=cfg.batch_size, seed=cfg.seed), device=device,
+                             pin_memory=device.type == "cuda")
     encoder, width = load_encoder(cfg.checkpoint, "flow", cfg.width)
-    model = PoseHead(encoder)
+    model = PoseHead(encoder).to(device)
     if cfg.freeze:
         for p in model.encoder.parameters():
             p.requires_grad_(False)
@@ -154,7 +160,7 @@ def run_vo(cfg: VOConfig, out: Path, log: Any = print, resume: str | int | bool 
     run.begin(step, fresh=parse_resume(resume) == "none")
     rows = run.metrics()
     log(f"compass.finetune vo: {'frozen encoder, head trained' if cfg.freeze else 'full fine-tuning'}; "
-        f"encoder from {cfg.checkpoint or 'scratch'} (width {width}); {loader.num_clips} training pairs")
+        f"encoder from {cfg.checkpoint or 'scratch'} (width {width}); {loader.num_clips} training pairs on {device}")
     bar = run.progress(cfg.steps, step, "vo", progress)
     sidecar = {"task": "vo", "modality": "flow", "width": width}
 
@@ -166,10 +172,11 @@ def run_vo(cfg: VOConfig, out: Path, log: Any = print, resume: str | int | bool 
     while step < cfg.steps:
         for batch in loader:
             flow = batch["flow"][:, 0]  # (B, 2, 1, H, W)
-            frames = batch["frames"][:, 0, 0].tolist()
+            frames = batch["frames"][:, 0, 0].tolist()  # metadata: small, moved back once
             target = np.stack([motions[int(t)][int(f)] for t, f in zip(batch["traj_index"].tolist(), frames)])
             target_t = torch.from_numpy(target.astype(np.float32))
             target_t[:, :3] /= POSE_NORM[0]
+            target_t = target_t.to(device)
             loss = vo_loss(model(flow), target_t)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()  # type: ignore[no-untyped-call]
@@ -195,7 +202,7 @@ def run_vo(cfg: VOConfig, out: Path, log: Any = print, resume: str | int | bool 
     }
     model.eval()
     for seq in cfg.test:
-        results[seq] = _score_sequence(model, root, seq, cfg, out, log)
+        results[seq] = _score_sequence(model, root, seq, cfg, out, log, device)
     write_text_atomic(out / "results.json", json.dumps(results, indent=1) + "\n")
     return results
 
@@ -203,10 +210,11 @@ def run_vo(cfg: VOConfig, out: Path, log: Any = print, resume: str | int | bool 
 def _pairs(cfg: VOConfig, **kwargs: Any) -> LoaderConfig:
     """The loader settings of VO: single flow frames (frame pairs) at the input size, PWC-Net's scale."""
     return LoaderConfig(modalities=("flow",), num_blocks=1, start_step=1, size=cfg.size, flow_scale=0.05,
-                        allow_overlap=True, **kwargs)
+                        allow_overlap=True, num_threads=cfg.threads, **kwargs)
 
 
-def _score_sequence(model: nn.Module, root: Path, seq: str, cfg: VOConfig, out: Path, log: Any) -> dict[str, Any]:
+def _score_sequence(model: nn.Module, root: Path, seq: str, cfg: VOConfig, out: Path, log: Any,
+                    device: torch.device) -> dict[str, Any]:
     """Predicts the motions of test sequence `seq`, writes them (``estimate_SEQ_motion.txt``, NED
     ``tx ty tz rx ry rz`` per frame pair, up to scale) and the scored trajectory (per-frame scale,
     KITTI camera frame: ``estimate_SEQ_kitti.txt`` and ``estimate_SEQ_tum.txt``), plots it, and
@@ -214,11 +222,11 @@ def _score_sequence(model: nn.Module, root: Path, seq: str, cfg: VOConfig, out: 
     --est-format motion --scale per-frame --protocol P`` gives the same numbers."""
     ds = open_dataset(root, trajectories=[seq], modalities=["flow"])
     gt = _poses(ds, 0)
-    test = TorchClipLoader(ds, _pairs(cfg, batch_size=1, shuffle=False))
+    test = TorchClipLoader(ds, _pairs(cfg, batch_size=1, shuffle=False), device=device)
     preds = []
     with torch.no_grad():
         for batch in test:
-            preds.append(model(batch["flow"][:, 0])[0].numpy())
+            preds.append(model(batch["flow"][:, 0])[0].float().cpu().numpy())
     pred = np.array(preds)
     motion = np.concatenate([pred[:, :3] * POSE_NORM[0], pred[:, 3:] * POSE_NORM[1]], axis=1)
     write_text_atomic(out / f"estimate_{seq}_motion.txt", "".join(" ".join(f"{v:.9e}" for v in row) + "\n" for row in motion))
