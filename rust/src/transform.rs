@@ -339,7 +339,15 @@ fn filter<T: Copy + Into<f32>>(src: &Window<T>, take: usize, dh: usize, dw: usiz
         let mut rows = rows.borrow_mut();
         // No zeroing: the first tap of each row overwrites it.
         rows.resize(dh * row_len, 0.0);
-        filter_with(src, take, dh, dw, &tx, &ty, &mut rows)
+        let job = Resample {
+            src,
+            take,
+            dh,
+            dw,
+            tx: &tx,
+            ty: &ty,
+        };
+        filter_with(&job, &mut rows)
     })
 }
 
@@ -348,50 +356,47 @@ thread_local! {
     static ROWS: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
-/// The two passes of [`filter`], built twice: for the baseline x86-64 target (SSE2) and, chosen
-/// at run time where the CPU has it, for AVX2 (twice the lanes). The same operations in the same
-/// order (no FMA contraction), so both give identical bits.
-fn filter_with<T: Copy + Into<f32>>(
-    src: &Window<T>,
+/// What [`filter`] computes: `take` channels of `src` to `dh x dw` with taps `tx`, `ty`.
+struct Resample<'a, 'w, T> {
+    src: &'a Window<'w, T>,
     take: usize,
     dh: usize,
     dw: usize,
-    tx: &Taps,
-    ty: &Taps,
-    rows: &mut [f32],
-) -> Vec<f32> {
+    tx: &'a Taps,
+    ty: &'a Taps,
+}
+
+/// The two passes of [`filter`], built twice: for the baseline x86-64 target (SSE2) and, chosen
+/// at run time where the CPU has it, for AVX2 (twice the lanes). The same operations in the same
+/// order (no FMA contraction), so both give identical bits.
+fn filter_with<T: Copy + Into<f32>>(job: &Resample<'_, '_, T>, rows: &mut [f32]) -> Vec<f32> {
     #[cfg(target_arch = "x86_64")]
     if std::is_x86_feature_detected!("avx2") {
         // SAFETY: the CPU supports AVX2 (checked just above).
-        return unsafe { filter_avx2(src, take, dh, dw, tx, ty, rows) };
+        return unsafe { filter_avx2(job, rows) };
     }
-    filter_passes(src, take, dh, dw, tx, ty, rows)
+    filter_passes(job, rows)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn filter_avx2<T: Copy + Into<f32>>(
-    src: &Window<T>,
-    take: usize,
-    dh: usize,
-    dw: usize,
-    tx: &Taps,
-    ty: &Taps,
+    job: &Resample<'_, '_, T>,
     rows: &mut [f32],
 ) -> Vec<f32> {
-    filter_passes(src, take, dh, dw, tx, ty, rows)
+    filter_passes(job, rows)
 }
 
 #[inline(always)]
-fn filter_passes<T: Copy + Into<f32>>(
-    src: &Window<T>,
-    take: usize,
-    dh: usize,
-    dw: usize,
-    tx: &Taps,
-    ty: &Taps,
-    rows: &mut [f32],
-) -> Vec<f32> {
+fn filter_passes<T: Copy + Into<f32>>(job: &Resample<'_, '_, T>, rows: &mut [f32]) -> Vec<f32> {
+    let Resample {
+        src,
+        take,
+        dh,
+        dw,
+        tx,
+        ty,
+    } = *job;
     let row_len = src.width * src.channels;
     for (acc, (first, w)) in rows.chunks_exact_mut(row_len).zip(ty.iter()) {
         for (j, &wt) in w.iter().enumerate() {
