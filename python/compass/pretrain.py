@@ -22,7 +22,6 @@ from typing import Any
 
 import torch
 
-from compass import checkpoint as ckpt
 from compass.config import PRESET_CONFIGS, PretrainConfig
 from compass.data.loader import TorchClipLoader
 from compass.methods import METHODS, config_from_sidecar, method_config
@@ -98,11 +97,7 @@ def check_graph(run: RunFolder, step: int, graph: GraphConfig) -> None:
         ValueError: They differ; the message names each differing setting.
     """
     weights = run.weights(step)
-    # A damaged sidecar is a CheckpointError: --resume auto skips this checkpoint.
-    recorded = ckpt.read_sidecar(weights)
-    if recorded is None:
-        raise ckpt.CheckpointError(f"{weights.with_suffix('.json')}: no sidecar beside the weights")
-    trained = config_from_sidecar(recorded)
+    trained = config_from_sidecar(run.sidecar(step))  # a damaged sidecar: --resume auto skips it
     if trained != graph:
         diff = [f"{k}: {getattr(trained, k)!r} in the checkpoint, {getattr(graph, k)!r} now"
                 for k in asdict(graph) if getattr(trained, k) != getattr(graph, k)]
@@ -122,8 +117,9 @@ def resume_run(run: RunFolder, resume: str | int, model: torch.nn.Module, optimi
             `resume` is not auto, none or a step.
     """
     def check(step: int, state: dict[str, Any]) -> None:
-        check_graph(run, step, graph)  # the most specific message first, then the settings, then the schedule
-        run.check_settings(step)
+        check_graph(run, step, graph)
+
+    def same_schedule(step: int, state: dict[str, Any]) -> None:
         recorded = state.get("schedule")
         if recorded is not None and recorded != schedule:
             diff = ", ".join(f"{k} {recorded.get(k)} -> {v}" for k, v in schedule.items() if recorded.get(k) != v)
@@ -131,7 +127,8 @@ def resume_run(run: RunFolder, resume: str | int, model: torch.nn.Module, optimi
                              "position would not carry over: use the same --batch-size, --blocks, --data and processes, "
                              "or another --out")
 
-    return run.resume(resume, model, optimizer, loader, check=check)
+    # The graph first (its message is the most specific), then the settings, then the schedule.
+    return run.resume(resume, model, optimizer, loader, check=check, after=same_schedule)
 
 
 def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool = True) -> Path:

@@ -123,6 +123,18 @@ class RunFolder:
 
     # ------------------------------------------------------------------ resume
 
+    def sidecar(self, count: int) -> dict[str, Any]:
+        """The sidecar of checkpoint `count`.
+
+        Raises:
+            CheckpointError: It is missing or cannot be read (``auto`` skips such a checkpoint).
+        """
+        weights = self.weights(count)
+        recorded = ckpt.read_sidecar(weights)
+        if recorded is None:
+            raise ckpt.CheckpointError(f"{weights.with_suffix('.json')}: no sidecar beside the weights")
+        return recorded
+
     def check_settings(self, count: int, hint: str = "") -> None:
         """Refuses checkpoint `count` when it was trained with other settings.
 
@@ -131,10 +143,7 @@ class RunFolder:
             CheckpointError: Its sidecar is missing or cannot be read (``auto`` skips it).
         """
         weights = self.weights(count)
-        recorded = ckpt.read_sidecar(weights)
-        if recorded is None:
-            raise ckpt.CheckpointError(f"{weights.with_suffix('.json')}: no sidecar beside the weights")
-        held = recorded.get("config", {})
+        held = self.sidecar(count).get("config", {})
         if self.normalise is not None:
             try:
                 held = self.normalise(held)
@@ -148,26 +157,29 @@ class RunFolder:
 
     def resume(self, mode: str | int | bool | None, model: torch.nn.Module, optimizer: torch.optim.Optimizer,
                loader: Any = None, check: Callable[[int, dict[str, Any]], None] | None = None,
-               hint: str = "") -> dict[str, Any] | None:
+               after: Callable[[int, dict[str, Any]], None] | None = None, hint: str = "") -> dict[str, Any] | None:
         """Restores the checkpoint `mode` names and returns its training state, or None (a
-        fresh start). `check(count, state)` may refuse more (e.g. another graph or schedule,
-        with a message more specific than the settings'); it runs before the settings check. Nothing is written here: see :meth:`begin`.
+        fresh start). `check(count, state)` may refuse it first, with a message more specific
+        than the settings' (e.g. another graph); then the settings are checked; then
+        `after(count, state)` (e.g. another schedule). Nothing is written here: see :meth:`begin`.
 
         Raises:
             ValueError: The checkpoint holds another run, or `mode` is not auto, none or a number.
         """
         mode = parse_resume(mode)
 
-        def both(count: int, state: dict[str, Any]) -> None:
+        def every(count: int, state: dict[str, Any]) -> None:
             if check is not None:
                 check(count, state)
             self.check_settings(count, hint)
+            if after is not None:
+                after(count, state)
 
         if mode == "none":
             return None
         if mode == "auto":
-            return ckpt.resume_latest(self.checkpoints, model, optimizer, loader, log=self.log, check=both, unit=self.unit)
-        return ckpt.restore(self.checkpoints, int(mode), model, optimizer, loader, both, unit=self.unit)
+            return ckpt.resume_latest(self.checkpoints, model, optimizer, loader, log=self.log, check=every, unit=self.unit)
+        return ckpt.restore(self.checkpoints, int(mode), model, optimizer, loader, every, unit=self.unit)
 
     def begin(self, start: int, fresh: bool, extra: dict[str, Any] | None = None) -> None:
         """Takes the folder for this run once it is known to start (a refused resume leaves it

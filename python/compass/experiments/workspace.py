@@ -15,6 +15,7 @@ from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
+from compass.checkpoint import weights_path
 from compass.config import PRESET_CONFIGS, PretrainConfig
 from compass.experiments.settings import Scale
 from compass.synth.common import MARKER
@@ -94,7 +95,7 @@ class Workspace:
             optim=replace(base.optim, epochs=10_000, max_steps=steps),
         )
         out = self.root / "pretrain" / f"{preset}-{variant}-{settings_key(asdict(cfg))}"
-        final = out / "checkpoints" / f"step_{0 if preset == 'scratch' else steps:07d}.safetensors"
+        final = weights_path(out / "checkpoints", 0 if preset == "scratch" else steps)
         if final.is_file():
             return final
         started = time.perf_counter()

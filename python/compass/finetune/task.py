@@ -275,11 +275,11 @@ def run(cfg: RegressionConfig, out: Path, resume: str | int | bool = "auto", log
             row = {"epoch": epoch, "lr": lr, f"train_{cfg.loss}": train_loss, **result, **baseline}
             rows.append(row)
             run.log_metrics(row)
-            best = _best_epoch(rows, task.primary_metric)
+            best = min(rows, key=lambda r: float(r[task.primary_metric]))
             run.save(epoch, model, {**sidecar, **result}, {"optimizer": optimizer.state_dict(),
                                                            "scheduler": scheduler.state_dict(), "step": epoch,
-                                                           "torch_rng": torch.get_rng_state()}, keep=(best,))
-            _write_best(run, rows, task.primary_metric)
+                                                           "torch_rng": torch.get_rng_state()}, keep=(int(best["epoch"]),))
+            _write_best(run, best, task.primary_metric)
             log(f"epoch {epoch}: " + ", ".join(f"{k} {v:.4f}" for k, v in row.items() if k != "epoch" and k not in baseline))
     finally:
         train.close()
@@ -313,15 +313,10 @@ def _train_epoch(model: RegressionModel, batches: ClipBatches, optimizer: torch.
     return total / max(count, 1)
 
 
-def _best_epoch(rows: list[dict[str, Any]], metric: str) -> int:
-    return int(min(rows, key=lambda r: float(r[metric]))["epoch"])
-
-
-def _write_best(run: RunFolder, rows: list[dict[str, Any]], metric: str) -> None:
-    """Records the best epoch so far in ``best.json`` (what a run folder means to ``predict``,
-    ``evaluate`` and ``--checkpoint``)."""
-    epoch = _best_epoch(rows, metric)
-    best = next(r for r in rows if int(r["epoch"]) == epoch)
+def _write_best(run: RunFolder, best: dict[str, Any], metric: str) -> None:
+    """Records the best epoch so far, the metrics row `best`, in ``best.json`` (what a run folder
+    means to ``predict``, ``evaluate`` and ``--checkpoint``)."""
+    epoch = int(best["epoch"])
     write_json_atomic(run.out / "best.json", {"epoch": epoch, "metric": metric, "value": float(best[metric]),
                                               "weights": str(run.weights(epoch).relative_to(run.out))})
 
