@@ -153,15 +153,7 @@ fn paeth(a: u8, b: u8, c: u8) -> u8 {
 fn row<const N: usize>(filter: u8, src: &[u8], prev: Option<&[u8]>, cur: &mut [u8]) -> bool {
     match (filter, prev) {
         (0, _) | (2, None) => cur.copy_from_slice(src),
-        (1, _) | (4, None) => {
-            let mut a = [0u8; N];
-            for (d, s) in cur.chunks_exact_mut(N).zip(src.chunks_exact(N)) {
-                for k in 0..N {
-                    a[k] = a[k].wrapping_add(s[k]);
-                    d[k] = a[k];
-                }
-            }
-        }
+        (1, _) | (4, None) => sub::<N>(src, cur),
         (2, Some(p)) => {
             for ((d, s), b) in cur.iter_mut().zip(src).zip(p) {
                 *d = s.wrapping_add(*b);
@@ -206,6 +198,96 @@ fn row<const N: usize>(filter: u8, src: &[u8], prev: Option<&[u8]>, cur: &mut [u
         _ => return false,
     }
     true
+}
+
+/// The Sub filter (each byte plus the byte one pixel to its left): a running sum per channel.
+/// Where the CPU has SSSE3 (every x86-64 CPU of the last fifteen years) whole groups of pixels
+/// are summed in one register first: the byte loop alone is bound by one store per byte, and
+/// OpenCV writes every row with Sub, so this was most of the unfiltering. The bytes after the
+/// last whole group, and every byte elsewhere, go through the loop below.
+fn sub<const N: usize>(src: &[u8], cur: &mut [u8]) {
+    #[cfg(target_arch = "x86_64")]
+    let done = if std::is_x86_feature_detected!("ssse3") {
+        // SAFETY: the CPU supports SSSE3 (checked just above).
+        unsafe { sub_ssse3::<N>(src, cur) }
+    } else {
+        0
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let done = 0;
+    let mut a = [0u8; N];
+    if done >= N {
+        a.copy_from_slice(&cur[done - N..done]);
+    }
+    for (d, s) in cur[done..]
+        .chunks_exact_mut(N)
+        .zip(src[done..].chunks_exact(N))
+    {
+        for k in 0..N {
+            a[k] = a[k].wrapping_add(s[k]);
+            d[k] = a[k];
+        }
+    }
+}
+
+/// The Sub filter sixteen bytes at a time: a load holds `16 / N` whole pixels (four for RGB,
+/// using 12 of its bytes); shifted adds turn it into running sums within the register, and one
+/// add of the previous group's last pixel, repeated across the register, completes them. That
+/// pixel is the one before plus this group's own last sum, so the chain from group to group is
+/// a single add. Returns the bytes written (whole groups; the rest is the caller's).
+///
+/// # Safety
+/// The CPU must support SSSE3.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "ssse3")]
+unsafe fn sub_ssse3<const N: usize>(src: &[u8], cur: &mut [u8]) -> usize {
+    use std::arch::x86_64::{
+        __m128i, _mm_add_epi8, _mm_loadu_si128, _mm_setr_epi8, _mm_setzero_si128, _mm_shuffle_epi8,
+        _mm_slli_si128, _mm_storeu_si128,
+    };
+    let n = src.len().min(cur.len());
+    // Whole pixels per group, a power of two for the shift ladder below: RGB takes four (12
+    // bytes), not five.
+    let step = if N == 3 { 12 } else { 16 };
+    // The byte indices of the group's last pixel, repeated (-1: a zero byte).
+    let last = step as i8 - N as i8;
+    let pick: [i8; 16] = std::array::from_fn(|k| if k < step { last + (k % N) as i8 } else { -1 });
+    let pick = _mm_setr_epi8(
+        pick[0], pick[1], pick[2], pick[3], pick[4], pick[5], pick[6], pick[7], pick[8], pick[9],
+        pick[10], pick[11], pick[12], pick[13], pick[14], pick[15],
+    );
+    let local = |x: __m128i| match N {
+        1 => {
+            let x = _mm_add_epi8(x, _mm_slli_si128(x, 1));
+            let x = _mm_add_epi8(x, _mm_slli_si128(x, 2));
+            let x = _mm_add_epi8(x, _mm_slli_si128(x, 4));
+            _mm_add_epi8(x, _mm_slli_si128(x, 8))
+        }
+        2 => {
+            let x = _mm_add_epi8(x, _mm_slli_si128(x, 2));
+            let x = _mm_add_epi8(x, _mm_slli_si128(x, 4));
+            _mm_add_epi8(x, _mm_slli_si128(x, 8))
+        }
+        3 => {
+            let x = _mm_add_epi8(x, _mm_slli_si128(x, 3));
+            _mm_add_epi8(x, _mm_slli_si128(x, 6))
+        }
+        _ => {
+            let x = _mm_add_epi8(x, _mm_slli_si128(x, 4));
+            _mm_add_epi8(x, _mm_slli_si128(x, 8))
+        }
+    };
+    let mut carry = _mm_setzero_si128();
+    let mut i = 0;
+    while i + 16 <= n {
+        // SAFETY: 16 bytes from `i` lie inside both slices (`i + 16 <= n`).
+        let sums = local(unsafe { _mm_loadu_si128(src.as_ptr().add(i).cast()) });
+        // Bytes past `step` (RGB's last four) are stored too and rewritten after.
+        unsafe { _mm_storeu_si128(cur.as_mut_ptr().add(i).cast(), _mm_add_epi8(sums, carry)) };
+        carry = _mm_add_epi8(carry, _mm_shuffle_epi8(sums, pick));
+        i += step;
+    }
+    i
 }
 
 #[cfg(test)]
@@ -271,6 +353,27 @@ mod tests {
                 assert_eq!(shape, (h as usize, w as usize, c));
                 assert_eq!(pixels, reference(&bytes), "{color:?} {filter:?}");
                 assert_eq!(pixels, data);
+            }
+        }
+    }
+
+    #[test]
+    fn sub_rows_of_every_width_match_the_png_crate() {
+        // The vector loop of `sub` covers whole groups and leaves a tail of up to 15 bytes to
+        // the byte loop: every width up to a few groups, every pixel size, both meet.
+        for (color, c) in [
+            (png::ColorType::Grayscale, 1),
+            (png::ColorType::GrayscaleAlpha, 2),
+            (png::ColorType::Rgb, 3),
+            (png::ColorType::Rgba, 4),
+        ] {
+            for w in 1..=40u32 {
+                let data: Vec<u8> = (0..(w * 3) as usize * c)
+                    .map(|i| ((i * 7919 + i * i * 31) % 256) as u8)
+                    .collect();
+                let bytes = encoded(w, 3, color, png::Filter::Sub, &data);
+                let (pixels, _) = fast(&bytes).expect("fast path");
+                assert_eq!(pixels, data, "{color:?} width {w}");
             }
         }
     }

@@ -217,24 +217,42 @@ struct Scatter<'a> {
 
 impl Scatter<'_> {
     /// The array, with the planes of `frame_of(slot, j)` copied in (zeros where absent).
+    ///
+    /// Each plane is written once, straight into unzeroed memory: zeroing a batch first (a
+    /// `vec![0; n]` that the allocator serves from reused memory is a `memset` of the whole
+    /// batch) took as long as the copies themselves in epochs served from the decoded cache.
     fn gather<'f, T: Copy + Default + 'f>(
         &self,
         frame_of: &dyn Fn(usize, usize) -> Option<&'f PlanarFrame>,
         planes: impl Fn(&'f PlanarFrame) -> Option<&'f Vec<T>>,
     ) -> Vec<T> {
-        let mut out = vec![T::default(); self.count * self.per_item * self.channels * self.plane];
+        let n_planes = self.count * self.per_item * self.channels;
+        let mut out: Vec<T> = Vec::with_capacity(n_planes * self.plane);
+        let spare = &mut out.spare_capacity_mut()[..n_planes * self.plane];
+        let mut written = vec![false; n_planes];
         for slot in 0..self.count {
             for j in 0..self.per_item {
                 let Some(v) = frame_of(slot, j).and_then(&planes) else {
                     continue;
                 };
                 for ch in 0..self.channels {
-                    let o = (self.offset)(slot * self.per_item + j, ch);
-                    out[o..o + self.plane]
-                        .copy_from_slice(&v[ch * self.plane..(ch + 1) * self.plane]);
+                    let p = (self.offset)(slot * self.per_item + j, ch) / self.plane;
+                    let src = &v[ch * self.plane..(ch + 1) * self.plane];
+                    let dst = &mut spare[p * self.plane..(p + 1) * self.plane];
+                    for (d, &s) in dst.iter_mut().zip(src) {
+                        d.write(s);
+                    }
+                    written[p] = true;
                 }
             }
         }
+        for p in (0..n_planes).filter(|&p| !written[p]) {
+            spare[p * self.plane..(p + 1) * self.plane]
+                .fill(std::mem::MaybeUninit::new(T::default()));
+        }
+        // SAFETY: every plane of the first `n_planes * plane` values was written above, by a
+        // copy or by the fill of the planes that no frame wrote.
+        unsafe { out.set_len(n_planes * self.plane) };
         out
     }
 }

@@ -21,6 +21,9 @@ use crate::error::{LoaderError, Result};
 use crate::index::{Intrinsics, StreamKind};
 use crate::sample::Rng;
 
+#[cfg(target_arch = "x86_64")]
+mod area_avx2;
+
 /// How depth is resampled.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum DepthMode {
@@ -329,74 +332,82 @@ struct Window<'a, T> {
 
 /// Resamples the first `take` channels of a window to `dh x dw` planar float planes.
 ///
-/// The vertical pass runs first: it is a weighted sum of whole source rows (contiguous, so it
-/// vectorises) and leaves only `dh` rows for the strided horizontal pass.
+/// Where the CPU has AVX2, eight output rows at a time (`area_avx2`); elsewhere the portable
+/// passes below. Both give identical bits (tested).
 fn filter<T: Copy + Into<f32>>(src: &Window<T>, take: usize, dh: usize, dw: usize) -> Vec<f32> {
     let tx = Taps::resample(src.width, dw);
     let ty = Taps::resample(src.height, dh);
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        let mut out = vec![0f32; take * dh * dw];
+        let done = AVX2_SCRATCH.with(|scratch| {
+            let (block, cols, sums) = &mut *scratch.borrow_mut();
+            let (tx, ty, o) = (&tx, &ty, &mut out);
+            // SAFETY (every arm): the CPU supports AVX2 (checked just above).
+            match (src.channels, take) {
+                (1, 1) => unsafe {
+                    area_avx2::filter::<T, 1, 1>(src, tx, ty, o, block, cols, sums)
+                },
+                (2, 2) => unsafe {
+                    area_avx2::filter::<T, 2, 2>(src, tx, ty, o, block, cols, sums)
+                },
+                (3, 3) => unsafe {
+                    area_avx2::filter::<T, 3, 3>(src, tx, ty, o, block, cols, sums)
+                },
+                (4, 3) => unsafe {
+                    area_avx2::filter::<T, 4, 3>(src, tx, ty, o, block, cols, sums)
+                },
+                (4, 4) => unsafe {
+                    area_avx2::filter::<T, 4, 4>(src, tx, ty, o, block, cols, sums)
+                },
+                _ => false,
+            }
+        });
+        if done {
+            return out;
+        }
+    }
+    filter_portable(src, take, dh, dw, &tx, &ty)
+}
+
+/// [`filter`] by the portable passes: the vertical pass first, a weighted sum of whole source
+/// rows (contiguous, so it vectorises), leaving only `dh` rows for the strided horizontal pass.
+fn filter_portable<T: Copy + Into<f32>>(
+    src: &Window<T>,
+    take: usize,
+    dh: usize,
+    dw: usize,
+    tx: &Taps,
+    ty: &Taps,
+) -> Vec<f32> {
     let row_len = src.width * src.channels;
     ROWS.with(|rows| {
         let mut rows = rows.borrow_mut();
         // No zeroing: the first tap of each row overwrites it.
         rows.resize(dh * row_len, 0.0);
-        let job = Resample {
-            src,
-            take,
-            dh,
-            dw,
-            tx: &tx,
-            ty: &ty,
-        };
-        filter_with(&job, &mut rows)
+        filter_passes(src, take, dh, dw, tx, ty, &mut rows)
     })
 }
 
 thread_local! {
-    /// The intermediate rows of `filter`, reused: a fresh megabyte per frame costs page faults.
+    /// The intermediate rows of `filter_portable`, reused: a fresh megabyte per frame costs
+    /// page faults.
     static ROWS: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+    /// The transposed columns and sums of the AVX2 passes, reused likewise.
+    #[cfg(target_arch = "x86_64")]
+    static AVX2_SCRATCH: std::cell::RefCell<(Vec<f32>, Vec<f32>, Vec<f32>)> =
+        const { std::cell::RefCell::new((Vec::new(), Vec::new(), Vec::new())) };
 }
 
-/// What [`filter`] computes: `take` channels of `src` to `dh x dw` with taps `tx`, `ty`.
-struct Resample<'a, 'w, T> {
-    src: &'a Window<'w, T>,
+fn filter_passes<T: Copy + Into<f32>>(
+    src: &Window<T>,
     take: usize,
     dh: usize,
     dw: usize,
-    tx: &'a Taps,
-    ty: &'a Taps,
-}
-
-/// The two passes of [`filter`], built twice: for the baseline x86-64 target (SSE2) and, chosen
-/// at run time where the CPU has it, for AVX2 (twice the lanes). The same operations in the same
-/// order (no FMA contraction), so both give identical bits.
-fn filter_with<T: Copy + Into<f32>>(job: &Resample<'_, '_, T>, rows: &mut [f32]) -> Vec<f32> {
-    #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU supports AVX2 (checked just above).
-        return unsafe { filter_avx2(job, rows) };
-    }
-    filter_passes(job, rows)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn filter_avx2<T: Copy + Into<f32>>(
-    job: &Resample<'_, '_, T>,
+    tx: &Taps,
+    ty: &Taps,
     rows: &mut [f32],
 ) -> Vec<f32> {
-    filter_passes(job, rows)
-}
-
-#[inline(always)]
-fn filter_passes<T: Copy + Into<f32>>(job: &Resample<'_, '_, T>, rows: &mut [f32]) -> Vec<f32> {
-    let Resample {
-        src,
-        take,
-        dh,
-        dw,
-        tx,
-        ty,
-    } = *job;
     let row_len = src.width * src.channels;
     for (acc, (first, w)) in rows.chunks_exact_mut(row_len).zip(ty.iter()) {
         for (j, &wt) in w.iter().enumerate() {
@@ -621,10 +632,13 @@ pub fn to_base(
             if c < 2 {
                 return Err(wrong("2 channels (u, v)"));
             }
-            if cfg.check_finite {
+            let mut values = filter(&whole(v, h, w, c), 2, bh, bw);
+            // Every source value reaches some output through a tap (a NaN or inf times any
+            // weight, zero included, stays non-finite), so the small output is checked and only
+            // a failure pays for the search through the frame that names the pixel.
+            if cfg.check_finite && !values.iter().fold(true, |ok, v| ok & v.is_finite()) {
                 check_finite(path, v, c, 2)?;
             }
-            let mut values = filter(&whole(v, h, w, c), 2, bh, bw);
             let (su, sv) = (
                 bw as f32 / w as f32 * cfg.flow_scale,
                 bh as f32 / h as f32 * cfg.flow_scale,
@@ -954,6 +968,40 @@ mod tests {
         )
         .unwrap_err();
         assert!(err.to_string().contains("NaN or inf"));
+    }
+
+    #[test]
+    fn non_finite_flow_is_refused_wherever_it_is() {
+        // The check reads the resampled output: a NaN or inf at any source pixel, shrinking or
+        // enlarging, must still reach it, and the error names the source pixel.
+        let (h, w) = (7, 9);
+        for (bh, bw) in [(3, 4), (7, 9), (10, 12)] {
+            let c = cfg(bh, bw);
+            for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+                for at in 0..h * w * 2 {
+                    let f = frame_f32(h, w, 2, |y, x, k| {
+                        if (y * w + x) * 2 + k == at {
+                            bad
+                        } else {
+                            1.0e30
+                        }
+                    });
+                    let err = to_base(Path::new("f.npy"), &f.as_ref(), StreamKind::Flow, &c)
+                        .unwrap_err()
+                        .to_string();
+                    assert!(err.contains(&format!("at pixel {} ", at / 2)), "{err}");
+                }
+            }
+        }
+        // A third channel is not flow: a NaN there is no error.
+        let f = frame_f32(h, w, 3, |_, _, k| if k == 2 { f32::NAN } else { 1.0 });
+        assert!(to_base(
+            Path::new("f.npy"),
+            &f.as_ref(),
+            StreamKind::Flow,
+            &cfg(3, 4)
+        )
+        .is_ok());
     }
 
     #[test]
