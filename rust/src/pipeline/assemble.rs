@@ -212,8 +212,15 @@ struct Scatter<'a> {
     channels: usize,
     plane: usize,
     /// Offset of (slot * per_item + frame, channel) in the array.
-    offset: &'a dyn Fn(usize, usize) -> usize,
+    offset: &'a (dyn Fn(usize, usize) -> usize + Sync),
+    /// Whether a large array may be filled by two threads (the loader has more than one).
+    split: bool,
 }
+
+/// Arrays at least this large are filled by two threads when `split` is on: one thread's
+/// copies bound the rate of epochs served from the decoded cache, and starting a scoped
+/// thread costs tens of microseconds against milliseconds of copying.
+const SPLIT_BYTES: usize = 1 << 20;
 
 impl Scatter<'_> {
     /// The array, with the planes of `frame_of(slot, j)` copied in (zeros where absent).
@@ -221,25 +228,67 @@ impl Scatter<'_> {
     /// Each plane is written once, straight into unzeroed memory: zeroing a batch first (a
     /// `vec![0; n]` that the allocator serves from reused memory is a `memset` of the whole
     /// batch) took as long as the copies themselves in epochs served from the decoded cache.
-    fn gather<'f, T: Copy + Default + 'f>(
+    /// The array is slot-major, so the slots split into two contiguous halves, one per thread.
+    fn gather<'f, T: Copy + Default + Send + Sync + 'f>(
         &self,
-        frame_of: &dyn Fn(usize, usize) -> Option<&'f PlanarFrame>,
-        planes: impl Fn(&'f PlanarFrame) -> Option<&'f Vec<T>>,
+        frame_of: &(dyn Fn(usize, usize) -> Option<&'f PlanarFrame> + Sync),
+        planes: &(dyn Fn(&'f PlanarFrame) -> Option<&'f Vec<T>> + Sync),
     ) -> Vec<T> {
-        let n_planes = self.count * self.per_item * self.channels;
-        let mut out: Vec<T> = Vec::with_capacity(n_planes * self.plane);
-        let spare = &mut out.spare_capacity_mut()[..n_planes * self.plane];
+        let per_slot = self.per_item * self.channels * self.plane;
+        let total = self.count * per_slot;
+        let mut out: Vec<T> = Vec::with_capacity(total);
+        let spare = &mut out.spare_capacity_mut()[..total];
+        let half = self.count / 2;
+        let mut filled = false;
+        if self.split && half > 0 && total * std::mem::size_of::<T>() >= SPLIT_BYTES {
+            let (first, second) = spare.split_at_mut(half * per_slot);
+            filled = std::thread::scope(|scope| {
+                let helper = std::thread::Builder::new().spawn_scoped(scope, || {
+                    self.fill(half..self.count, second, frame_of, planes)
+                });
+                match helper {
+                    Ok(handle) => {
+                        self.fill(0..half, first, frame_of, planes);
+                        // A panic there is a bug of this file, not of the data: pass it on.
+                        if let Err(panic) = handle.join() {
+                            std::panic::resume_unwind(panic);
+                        }
+                        true
+                    }
+                    Err(_) => false, // no thread to be had: this one fills it all below
+                }
+            });
+        }
+        if !filled {
+            self.fill(0..self.count, spare, frame_of, planes);
+        }
+        // SAFETY: `fill` writes every value of the slots it is given (a copy, or zeros where
+        // no frame is), and the calls above covered all `count` slots of the `total` values.
+        unsafe { out.set_len(total) };
+        out
+    }
+
+    /// Writes every value of `slots`, whose values are `chunk` (slot-major, from its first).
+    fn fill<'f, T: Copy + Default + 'f>(
+        &self,
+        slots: std::ops::Range<usize>,
+        chunk: &mut [std::mem::MaybeUninit<T>],
+        frame_of: &(dyn Fn(usize, usize) -> Option<&'f PlanarFrame> + Sync),
+        planes: &(dyn Fn(&'f PlanarFrame) -> Option<&'f Vec<T>> + Sync),
+    ) {
+        let plane = self.plane;
+        let base = slots.start * self.per_item * self.channels;
+        let n_planes = slots.len() * self.per_item * self.channels;
         let mut written = vec![false; n_planes];
-        for slot in 0..self.count {
+        for slot in slots {
             for j in 0..self.per_item {
-                let Some(v) = frame_of(slot, j).and_then(&planes) else {
+                let Some(v) = frame_of(slot, j).and_then(planes) else {
                     continue;
                 };
                 for ch in 0..self.channels {
-                    let p = (self.offset)(slot * self.per_item + j, ch) / self.plane;
-                    let src = &v[ch * self.plane..(ch + 1) * self.plane];
-                    let dst = &mut spare[p * self.plane..(p + 1) * self.plane];
-                    for (d, &s) in dst.iter_mut().zip(src) {
+                    let p = (self.offset)(slot * self.per_item + j, ch) / plane - base;
+                    let dst = &mut chunk[p * plane..(p + 1) * plane];
+                    for (d, &s) in dst.iter_mut().zip(&v[ch * plane..(ch + 1) * plane]) {
                         d.write(s);
                     }
                     written[p] = true;
@@ -247,13 +296,8 @@ impl Scatter<'_> {
             }
         }
         for p in (0..n_planes).filter(|&p| !written[p]) {
-            spare[p * self.plane..(p + 1) * self.plane]
-                .fill(std::mem::MaybeUninit::new(T::default()));
+            chunk[p * plane..(p + 1) * plane].fill(std::mem::MaybeUninit::new(T::default()));
         }
-        // SAFETY: every plane of the first `n_planes * plane` values was written above, by a
-        // copy or by the fill of the planes that no frame wrote.
-        unsafe { out.set_len(n_planes * self.plane) };
-        out
     }
 }
 
@@ -381,7 +425,7 @@ fn stream_arrays(
             (((slot * n_blocks + n) * c + ch) * sl + k) * plane
         };
         // `count` clip slots, slot i filled from item `source(i)`.
-        let fill = |count: usize, source: &dyn Fn(usize) -> usize| -> ArrayData {
+        let fill = |count: usize, source: &(dyn Fn(usize) -> usize + Sync)| -> ArrayData {
             let frame_of = |slot: usize, j: usize| {
                 results[source(slot) * per_item + j]
                     .as_ref()
@@ -394,14 +438,15 @@ fn stream_arrays(
                 channels: c,
                 plane,
                 offset: &offset,
+                split: cfg.num_threads != 1,
             };
             if stream.kind.is_float() {
-                ArrayData::F32(layout.gather(&frame_of, |f| match &f.data {
+                ArrayData::F32(layout.gather(&frame_of, &|f| match &f.data {
                     Planes::F32(v) => Some(v),
                     Planes::U8(_) => None,
                 }))
             } else {
-                ArrayData::U8(layout.gather(&frame_of, |f| match &f.data {
+                ArrayData::U8(layout.gather(&frame_of, &|f| match &f.data {
                     Planes::U8(v) => Some(v),
                     Planes::F32(_) => None,
                 }))
@@ -500,4 +545,64 @@ fn negative_frames(shared: &Shared, items: &[Item], b_in: usize, kept: &[usize])
         vec![kept.len(), k_neg, n_blocks, sl],
         ArrayData::I64(neg_frames),
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A frame of `c` planes of `plane` values, every value naming its (frame, channel, index).
+    fn frame(id: usize, c: usize, plane: usize) -> PlanarFrame {
+        let values = (0..c * plane).map(|i| (id * 1000 + i) as f32).collect();
+        PlanarFrame {
+            channels: c,
+            height: 1,
+            width: plane,
+            data: Planes::F32(values),
+        }
+    }
+
+    #[test]
+    fn split_and_serial_gathers_place_every_plane_alike() {
+        // 6 slots x 4 frames x 3 channels, planes of 16 Ki floats (a 4.5 MB array: split), one
+        // frame missing (its planes are zeros).
+        let (count, per_item, c, plane) = (6, 4, 3, 16 * 1024);
+        let frames: Vec<PlanarFrame> = (0..count * per_item).map(|i| frame(i, c, plane)).collect();
+        let offset = |slot_frame: usize, ch: usize| (slot_frame * c + ch) * plane;
+        let frame_of = |slot: usize, j: usize| {
+            let i = slot * per_item + j;
+            (i != 9).then(|| &frames[i])
+        };
+        fn planes(f: &PlanarFrame) -> Option<&Vec<f32>> {
+            match &f.data {
+                Planes::F32(v) => Some(v),
+                Planes::U8(_) => None,
+            }
+        }
+        let gather = |split: bool| {
+            Scatter {
+                count,
+                per_item,
+                channels: c,
+                plane,
+                offset: &offset,
+                split,
+            }
+            .gather::<f32>(&frame_of, &planes)
+        };
+        let (serial, split) = (gather(false), gather(true));
+        assert_eq!(serial.len(), count * per_item * c * plane);
+        assert!(serial == split);
+        for i in 0..count * per_item {
+            for ch in 0..c {
+                let got = serial[offset(i, ch)];
+                let want = if i == 9 {
+                    0.0
+                } else {
+                    (i * 1000 + ch * plane) as f32
+                };
+                assert_eq!(got, want, "frame {i} channel {ch}");
+            }
+        }
+    }
 }
