@@ -6,6 +6,7 @@ benches/RESULTS.md ("The training step on the CPU").
 
     python benches/train_step.py --rounds 3
     python benches/train_step.py --profile
+    python benches/train_step.py --channels-last  # also the model in channels-last 3-D format
     python benches/train_step.py --compile-backend aot_eager    # or inductor (minutes on a CPU)
 """
 
@@ -28,9 +29,13 @@ def batch(b: int, n: int, size: int) -> dict[str, torch.Tensor]:
             "same_moment": torch.eye(b, dtype=torch.bool)}
 
 
-def stepper(width: float, optimizer: str, data: dict[str, torch.Tensor]) -> tuple[Any, Any]:
+def stepper(width: float, optimizer: str, data: dict[str, torch.Tensor], channels_last: bool = False) -> tuple[Any, Any]:
     torch.manual_seed(0)
     model = MultimodalGraph(method_config("compass", width=width)).train()
+    if channels_last:  # the 3-D convolutions' weights (and so their outputs) channels-last
+        for m in model.modules():
+            if isinstance(m, torch.nn.Conv3d):
+                m.to(memory_format=torch.channels_last_3d)
     kw = {} if optimizer == "default" else {optimizer: True}
     opt = torch.optim.Adam(model.parameters(), 1e-3, weight_decay=1e-5, **kw)
 
@@ -49,14 +54,18 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=8, help="steps timed per round")
     p.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
     p.add_argument("--profile", action="store_true", help="print a torch.profiler table of 5 default steps")
+    p.add_argument("--channels-last", action="store_true",
+                   help="also time the fused step with the Conv3d weights in channels-last 3-D format (pretraining does not "
+                   "use it: its gradients differ from the contiguous step's, benches/RESULTS.md)")
     p.add_argument("--compile-backend", default=None, help="also time a tiny model's first steps under torch.compile")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     data = batch(8, 4, 64)  # the CPU-sized default: batch 8, 4 steps, 64x64, width 0.25
     times: dict[str, list[float]] = {}
     for _ in range(args.rounds):
-        for kind in ("default", "foreach", "fused"):
-            step, opt = stepper(0.25, kind, data)
+        kinds = ("default", "foreach", "fused", *(("fused channels-last",) if args.channels_last else ()))
+        for kind in kinds:
+            step, opt = stepper(0.25, kind.split()[0], data, channels_last=kind.endswith("channels-last"))
             for _ in range(2):
                 step()
             t = time.perf_counter()
@@ -68,7 +77,7 @@ def main() -> None:
                 opt.step()
             times.setdefault(f"{kind} update", []).append((time.perf_counter() - t) / 20 * 1e3)
     for k, v in times.items():
-        print(f"{k:<16} {' '.join(f'{x:6.1f}' for x in v)} ms")
+        print(f"{k:<30} {' '.join(f'{x:6.1f}' for x in v)} ms")
     if args.profile:
         from torch.profiler import ProfilerActivity, profile
 

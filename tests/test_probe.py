@@ -87,4 +87,7 @@ def test_pretraining_logs_the_probes(tmp_path: Path, monkeypatch: pytest.MonkeyP
     for r in measured.values():
         assert np.isfinite(float(r["probe_steering"])) and np.isfinite(float(r["probe_egomotion"]))
         assert float(r["probe_steering_const"]) > 0 and float(r["probe_seconds"]) > 0
+        assert np.isfinite(float(r["probe_steering_random"])) and np.isfinite(float(r["probe_egomotion_random"]))
+    # The random reference is the untrained network: the same for every row and both calls.
+    assert len({r["probe_steering_random"] for r in measured.values()}) == 1
     assert (out / "loss_curves.png").stat().st_size > 0

@@ -215,11 +215,15 @@ def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool =
     if main_rank and cfg.probe_every and step < total:
         t_probe = time.perf_counter()
         probe = build_probe(graph_cfg.modalities, root, cfg.data.loader.size, cfg.data.loader.flow_scale)
-        if probe is not None:
-            print(f"downstream probes every {cfg.probe_every} steps: {', '.join(s.name for s in probe.sets)} "
-                  f"(prepared in {time.perf_counter() - t_probe:.1f} s; constant predictor: "
-                  + ", ".join(f"{k} {v:.4f}" for k, v in probe.constants.items()) + ")")
-    probe_keys = [*[f"probe_{s.name}" for s in probe.sets], *probe.constants, "probe_seconds"] if probe else []
+    probe_refs: dict[str, float] = {}
+    if probe is not None:
+        with torch.random.fork_rng(devices=[]):  # the untrained model of this seed, the run's RNG untouched
+            torch.manual_seed(cfg.seed)
+            probe_refs = {**probe.constants, **probe.random_reference(MultimodalGraph(graph_cfg), device)}
+        print(f"downstream probes every {cfg.probe_every} steps: {', '.join(s.name for s in probe.sets)} "
+              f"(prepared in {time.perf_counter() - t_probe:.1f} s; references: "
+              + ", ".join(f"{k} {v:.4f}" for k, v in probe_refs.items()) + ")")
+    probe_keys = [*[f"probe_{s.name}" for s in probe.sets], *probe_refs, "probe_seconds"] if probe else []
     model.train()
     while step < total:
         waited = 0.0
@@ -248,7 +252,7 @@ def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool =
             row |= dict.fromkeys(probe_keys, "")
             if probe is not None and (step == 1 or step % cfg.probe_every == 0 or step == total):
                 t_probe = time.perf_counter()
-                row |= {k: round(v, 6) for k, v in {**probe(model, device), **probe.constants}.items()}
+                row |= {k: round(v, 6) for k, v in {**probe(model, device), **probe_refs}.items()}
                 row["probe_seconds"] = round(time.perf_counter() - t_probe, 3)
             run.log_metrics(row)
             if main_rank:

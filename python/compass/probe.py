@@ -14,6 +14,8 @@ penalty chosen by leave-one-out error) on one part and logs its error on the oth
 
 Each probe's features are computed once per call in eval mode and under ``no_grad``; the
 features' dimension is the encoder's (a few hundred), so a fit is one small linear solve.
+Beside each error the run logs ``probe_<name>_random``, the same probe on the run's network at
+its initialisation: an error below it is what pretraining taught the encoder.
 """
 
 from __future__ import annotations
@@ -109,12 +111,26 @@ class Probe:
                 for s in self.sets:
                     if s.modality not in model.encoders:
                         continue
-                    enc = model.encoders[s.modality]
-                    out[f"probe_{s.name}"] = ridge_error(_features(enc, s.fit_x, device), s.fit_y,
-                                                         _features(enc, s.test_x, device), s.test_y, s.standardise)
+                    out[f"probe_{s.name}"] = self._error(model.encoders[s.modality], s, device)
         finally:
             model.train(was_training)
         return out
+
+    def random_reference(self, model: Any, device: torch.device) -> dict[str, float]:
+        """``probe_<name>_random``: each probe's error on `model`'s encoders, which the caller
+        passes untrained (the run's initialisation, before any update): what a fixed random
+        encoder of the same network reaches, the line a logged error has to go below to show
+        that pretraining taught the encoder something the task needs.
+
+        (Its batch-norm statistics are left as initialised. Re-estimating them on the probe's
+        inputs made the random encoder's steering error worse, 0.109-0.113 against 0.097-0.098
+        at 32x32 on two seeds, so that reference would flatter the trained encoder.)"""
+        return {f"{k}_random": v for k, v in self(model, device).items()}
+
+    @staticmethod
+    def _error(encoder: torch.nn.Module, s: ProbeSet, device: torch.device) -> float:
+        return ridge_error(_features(encoder, s.fit_x, device), s.fit_y, _features(encoder, s.test_x, device), s.test_y,
+                           s.standardise)
 
 
 def steering_set(root: Path, size: tuple[int, int], clips: int = 256, split: str = "seen") -> ProbeSet:

@@ -277,6 +277,52 @@ fn validate_runtime(config: &LoaderConfig) -> Result<()> {
     }
 }
 
+/// Bytes of the largest stream array of a batch: `[B, N, C, SL, H, W]`, or its negatives'
+/// `[B, K, N, C, SL, H, W]` when K > 1.
+fn largest_array_bytes(config: &LoaderConfig, streams: &[OutStream]) -> usize {
+    let s = &config.sample;
+    let (h, w) = config.transform.size;
+    let per_channel = [
+        s.batch_size,
+        s.hard_negatives.max(1),
+        s.clip.num_blocks,
+        s.clip.block_len,
+        h,
+        w,
+    ]
+    .iter()
+    .fold(1usize, |acc, &d| acc.saturating_mul(d));
+    streams
+        .iter()
+        .map(|st| {
+            per_channel.saturating_mul(st.kind.channels() * if st.kind.is_float() { 4 } else { 1 })
+        })
+        .max()
+        .unwrap_or(0)
+}
+
+/// Largest block glibc's dynamic mmap threshold follows (`DEFAULT_MMAP_THRESHOLD_MAX` on 64-bit).
+const MMAP_THRESHOLD_MAX: usize = 32 << 20;
+
+/// Allocates and frees one block of `bytes` (at most 32 MiB) before the first batch.
+///
+/// glibc serves a block above its mmap threshold (128 KiB when a process starts) with a fresh
+/// mapping, and raises the threshold to the size of the first such block freed. Until a batch's
+/// arrays are freed, the workers' per-frame buffers of 128 KiB and more (a frame's resized RGB
+/// before rounding, its flow) are mapped and unmapped frame after frame, and the heap is trimmed
+/// under them: the first batch of a process took 0.14-0.17 s where later ones take 0.10 s
+/// (`benches/loader_vs_torch.py`, "first batch"). Freeing one block of a batch array's size here
+/// moves the threshold where the first batch would leave it. Other allocators ignore this.
+fn warm_allocator(bytes: usize) {
+    let bytes = bytes.min(MMAP_THRESHOLD_MAX);
+    if bytes < 1 << 17 {
+        return; // under glibc's starting threshold: nothing to move
+    }
+    let mut block: Vec<u8> = Vec::with_capacity(bytes);
+    block.push(1); // one page touched, and the allocation not optimised away
+    drop(std::hint::black_box(block));
+}
+
 /// The trajectories a loader reads (those with every stream it needs), aligned to the anchor.
 struct UsedTrajectories {
     streams: Vec<OutStream>,
@@ -371,6 +417,7 @@ impl ClipLoader {
             0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
             n => n,
         };
+        warm_allocator(largest_array_bytes(&config, &used.streams));
         let pool = WorkerPool::new(threads)?;
         let cache = match config.cache_bytes {
             0 => None,
@@ -633,6 +680,25 @@ mod tests {
             out.push(b);
         }
         out
+    }
+
+    #[test]
+    fn the_allocator_is_warmed_with_a_batchs_largest_array() {
+        let (_dir, ds) = fixture();
+        for negatives in [0, 1, 2] {
+            let mut cfg = config(1);
+            cfg.sample.hard_negatives = negatives;
+            cfg.modalities = vec!["rgb".into(), "flow".into()];
+            let mut loader = ClipLoader::new(ds.clone(), cfg).unwrap();
+            let batch = loader.next_blocking().unwrap().unwrap();
+            let largest = batch.arrays.iter().map(|a| a.data.nbytes()).max().unwrap();
+            let shared = &loader.shared;
+            assert_eq!(
+                largest_array_bytes(&shared.config, &shared.streams),
+                largest,
+                "{negatives} negatives"
+            );
+        }
     }
 
     #[test]
