@@ -219,7 +219,9 @@ def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool =
     if probe is not None:
         with torch.random.fork_rng(devices=[]):  # the untrained model of this seed, the run's RNG untouched
             torch.manual_seed(cfg.seed)
-            probe_refs = {**probe.constants, **probe.random_reference(MultimodalGraph(graph_cfg), device)}
+            untrained = MultimodalGraph(graph_cfg).to(device)
+            probe_refs = {**probe.constants, **probe.random_reference(untrained, device)}
+            del untrained
         print(f"downstream probes every {cfg.probe_every} steps: {', '.join(s.name for s in probe.sets)} "
               f"(prepared in {time.perf_counter() - t_probe:.1f} s; references: "
               + ", ".join(f"{k} {v:.4f}" for k, v in probe_refs.items()) + ")")

@@ -310,8 +310,8 @@ const MMAP_THRESHOLD_MAX: usize = 32 << 20;
 /// mapping, and raises the threshold to the size of the first such block freed. Until a batch's
 /// arrays are freed, the workers' per-frame buffers of 128 KiB and more (a frame's resized RGB
 /// before rounding, its flow) are mapped and unmapped frame after frame, and the heap is trimmed
-/// under them: the first batch of a process took 0.14-0.17 s where later ones take 0.10 s
-/// (`benches/loader_vs_torch.py`, "first batch"). Freeing one block of a batch array's size here
+/// under them: the first batch of a process took 0.14-0.17 s where a later loader's takes 0.10 s
+/// (`benches/first_batch.py`, benches/RESULTS.md). Freeing one block of a batch array's size here
 /// moves the threshold where the first batch would leave it. Other allocators ignore this.
 fn warm_allocator(bytes: usize) {
     let bytes = bytes.min(MMAP_THRESHOLD_MAX);
