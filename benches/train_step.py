@@ -29,13 +29,31 @@ def batch(b: int, n: int, size: int) -> dict[str, torch.Tensor]:
             "same_moment": torch.eye(b, dtype=torch.bool)}
 
 
-def stepper(width: float, optimizer: str, data: dict[str, torch.Tensor], channels_last: bool = False) -> tuple[Any, Any]:
+def model_of(width: float, channels_last: bool = False) -> MultimodalGraph:
     torch.manual_seed(0)
     model = MultimodalGraph(method_config("compass", width=width)).train()
     if channels_last:  # the 3-D convolutions' weights (and so their outputs) channels-last
         for m in model.modules():
             if isinstance(m, torch.nn.Conv3d):
                 m.to(memory_format=torch.channels_last_3d)
+    return model
+
+
+def gradient_difference(data: dict[str, torch.Tensor]) -> tuple[float, str]:
+    """The largest difference between the channels-last and the contiguous model's gradients
+    (same weights, same batch), relative to that tensor's largest gradient, and its name."""
+    grads = []
+    for channels_last in (False, True):
+        model = model_of(0.25, channels_last)
+        torch.manual_seed(1)
+        model(data)["loss"].backward()
+        grads.append({n: p.grad for n, p in model.named_parameters() if p.grad is not None})
+    return max(((float((grads[0][n] - g).abs().max() / (grads[0][n].abs().max() + 1e-12)), n)
+                for n, g in grads[1].items()))
+
+
+def stepper(width: float, optimizer: str, data: dict[str, torch.Tensor], channels_last: bool = False) -> tuple[Any, Any]:
+    model = model_of(width, channels_last)
     kw = {} if optimizer == "default" else {optimizer: True}
     opt = torch.optim.Adam(model.parameters(), 1e-3, weight_decay=1e-5, **kw)
 
@@ -78,6 +96,9 @@ def main() -> None:
             times.setdefault(f"{kind} update", []).append((time.perf_counter() - t) / 20 * 1e3)
     for k, v in times.items():
         print(f"{k:<30} {' '.join(f'{x:6.1f}' for x in v)} ms")
+    if args.channels_last:
+        worst, name = gradient_difference(data)
+        print(f"channels-last gradients differ from contiguous by up to {100 * worst:.2g} % of a tensor's largest ({name})")
     if args.profile:
         from torch.profiler import ProfilerActivity, profile
 
