@@ -16,17 +16,17 @@ import time
 from pathlib import Path
 
 
+sys.path.insert(0, str(Path(__file__).parent))
+
+import loader_vs_torch as bench  # noqa: E402  (its numpy import is any training process's, not the loader's)
+
+
 def loaders(data: Path, count: int) -> list[float]:
-    import numpy  # noqa: F401  (imported in any training process; its import is not the loader's)
-
-    from compass import _loader
-
-    ds = _loader.Dataset(data, modalities=["rgb", "depth", "flow"])
+    """First-batch seconds of `count` loaders of the benchmark's configuration, built in turn."""
     out = []
-    for seed in range(count):
+    for _ in range(count):
         t = time.perf_counter()
-        loader = _loader.ClipLoader(ds, ["rgb", "depth", "flow"], batch_size=8, num_blocks=8, size=(128, 128),
-                                    num_threads=2, prefetch=2, start_step=1, allow_overlap=True, seed=seed)
+        loader = bench.make_rust(data, 2)
         next(iter(loader))
         out.append(time.perf_counter() - t)
         del loader

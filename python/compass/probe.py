@@ -122,9 +122,9 @@ class Probe:
         encoder of the same network reaches, the line a logged error has to go below to show
         that pretraining taught the encoder something the task needs.
 
-        (Its batch-norm statistics are left as initialised. Re-estimating them on the probe's
-        inputs made the random encoder's steering error worse, 0.109-0.113 against 0.097-0.098
-        at 32x32 on two seeds, so that reference would flatter the trained encoder.)"""
+        (Its batch-norm statistics are left as initialised: re-estimated on the probe's inputs,
+        the random encoder scored worse than as initialised in the runs tried, so that
+        reference would flatter the trained encoder.)"""
         return {f"{k}_random": v for k, v in self(model, device).items()}
 
     @staticmethod
