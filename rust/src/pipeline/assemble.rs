@@ -9,6 +9,7 @@ use std::sync::Arc;
 use crossbeam_channel::{bounded, Receiver, Sender};
 
 use super::pool::Task;
+use super::stream_copy;
 use super::{ArrayData, Batch, NamedArray, OnError, Shared};
 use crate::align::pose_at;
 use crate::decode::{decode_file_into, Scratch};
@@ -288,9 +289,7 @@ impl Scatter<'_> {
                 for ch in 0..self.channels {
                     let p = (self.offset)(slot * self.per_item + j, ch) / plane - base;
                     let dst = &mut chunk[p * plane..(p + 1) * plane];
-                    for (d, &s) in dst.iter_mut().zip(&v[ch * plane..(ch + 1) * plane]) {
-                        d.write(s);
-                    }
+                    stream_copy::copy(dst, &v[ch * plane..(ch + 1) * plane]);
                     written[p] = true;
                 }
             }
@@ -298,6 +297,7 @@ impl Scatter<'_> {
         for p in (0..n_planes).filter(|&p| !written[p]) {
             chunk[p * plane..(p + 1) * plane].fill(std::mem::MaybeUninit::new(T::default()));
         }
+        stream_copy::fence();
     }
 }
 

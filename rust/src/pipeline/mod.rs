@@ -11,6 +11,7 @@
 
 mod assemble;
 mod pool;
+mod stream_copy;
 
 use std::collections::VecDeque;
 use std::path::PathBuf;
