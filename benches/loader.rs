@@ -115,6 +115,39 @@ fn resize(c: &mut Criterion) {
         })
     });
     group.finish();
+
+    // A quarter of the frame (640x120 -> 128x32), whose source fits in a core's L2 cache where
+    // a whole frame does not: four times its time against the whole frame's says what decoding
+    // straight into the resize (rows filtered while still in cache) could save at most.
+    let strip = decode_bytes(
+        Path::new("a.png"),
+        &encode_png(W as u32, H as u32 / 4, 3, &common::rgb_image(W, H / 4, 2)).expect("encode"),
+    )
+    .expect("decode");
+    let flow_strip = decode_bytes(
+        Path::new("f.npy"),
+        &encode_npy(
+            &[H / 4, W, 2],
+            "<f4",
+            &common::f32_bytes((0..W * H / 2).map(|p| (p % 13) as f32)),
+        ),
+    )
+    .expect("decode");
+    let cfg = TransformConfig {
+        size: (32, 128),
+        ..Default::default()
+    };
+    let mut group = c.benchmark_group("resize_640x120_to_128x32");
+    group.throughput(Throughput::Elements(1));
+    for (name, file, frame, kind) in [
+        ("rgb_area", "a.png", &strip, StreamKind::Image),
+        ("flow_area", "f.npy", &flow_strip, StreamKind::Flow),
+    ] {
+        group.bench_function(name, |b| {
+            b.iter(|| to_base(Path::new(file), black_box(&frame.as_ref()), kind, &cfg))
+        });
+    }
+    group.finish();
 }
 
 fn config(threads: usize) -> LoaderConfig {

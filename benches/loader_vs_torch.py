@@ -11,8 +11,9 @@ Writes (or reuses) a TartanAir-format set of 640x480 frames (RGB PNG, float32 de
   count (the best is the peer).
 
 Also: time to first batch, the hand-over time of a ready batch, peak memory above the
-post-import baseline (each in a fresh process), CPU seconds per clip, and the rate of an epoch
-served from the decoded cache. It ends with one line that scripts can read::
+post-import baseline (each in a fresh process), CPU seconds per clip, and the rate of epochs
+served from the decoded cache (at least half a second of whole epochs per round, with the page
+faults per batch). It ends with one line that scripts can read::
 
     RESULT ratio_vs_best_dataloader=X parallel_efficiency=X peak_extra_mb=X first_batch_s=X cached_speedup=X
 
@@ -41,6 +42,7 @@ import numpy as np
 SIZE = (128, 128)
 STEPS = 8
 BATCH = 8
+CACHED_ROUND_S = 0.5  # seconds of cached epochs timed per round
 W, H = 640, 480
 
 
@@ -319,14 +321,22 @@ def main() -> None:
             del source, loader
         print(f"round {r + 1}/{args.rounds}: " + ", ".join(f"{n} {rates[n][-1]:.1f}" for n in configs), flush=True)
 
-    # Cached epochs: warm the cache with one epoch, then time epochs served from it.
+    # Cached epochs: warm the cache with one epoch, then time epochs served from it. An epoch
+    # from the cache takes tens of milliseconds, short enough for a neighbour's burst on a
+    # shared machine to slow every epoch of a round, so each round times whole epochs for at
+    # least CACHED_ROUND_S, and counts the minor page faults (fresh memory under a batch).
     cached = make_rust(root, counts[-1], cache_bytes=4 << 30)
     list(cached)
-    cached_rates = []
+    cached_rates, faults_per_batch = [], []
     for _ in range(max(args.rounds, 3)):
-        t = time.perf_counter()
-        n = sum(b["rgb"].shape[0] for b in cached)
+        n = batches = 0
+        faults0, t = resource.getrusage(resource.RUSAGE_SELF).ru_minflt, time.perf_counter()
+        while time.perf_counter() - t < CACHED_ROUND_S:
+            for b in cached:
+                n += b["rgb"].shape[0]
+                batches += 1
         cached_rates.append(n / (time.perf_counter() - t))
+        faults_per_batch.append((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults0) / batches)
     stats = cached.stats()
     del cached
 
@@ -341,7 +351,8 @@ def main() -> None:
         print(f"{n:<24} {med[n]:>17.1f} {min(rates[n]):>7.1f} {max(rates[n]):>7.1f} {statistics.median(cpus[n]):>11.4f}")
     cached_rate = statistics.median(cached_rates)
     print(f"{top + ' cached':<24} {cached_rate:>17.1f} {min(cached_rates):>7.1f} {max(cached_rates):>7.1f}"
-          f"   (cache {stats['cache_bytes'] / 2**20:.0f} MB, {stats['cache_hits']} hits)")
+          f"   (cache {stats['cache_bytes'] / 2**20:.0f} MB, {stats['cache_hits']} hits; page faults per batch, by round: "
+          + " ".join(f"{f:.0f}" for f in faults_per_batch) + ")")
     ratio = med[top] / med[best_dl]
     efficiency = med[top] / (counts[-1] * med[label(1)])
     bound = (2 + 2) * mem_rust["batch_mb"] + 64
