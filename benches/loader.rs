@@ -8,7 +8,9 @@ use std::hint::black_box;
 use std::path::Path;
 use std::sync::Arc;
 
-use compass_loader::decode::{decode_bytes, decode_file_into, encode_npy, encode_png, Scratch};
+use compass_loader::decode::{
+    decode_bytes, decode_file_into, encode_npy, encode_png, Frame, Scratch,
+};
 use compass_loader::index::{Dataset, IndexOptions, StreamKind};
 use compass_loader::pipeline::{ClipLoader, LoaderConfig};
 use compass_loader::sample::{ClipSpec, SampleConfig};
@@ -63,15 +65,22 @@ fn decode(c: &mut Criterion) {
     group.finish();
 }
 
-fn resize(c: &mut Criterion) {
-    let png = encode_png(W as u32, H as u32, 3, &common::rgb_image(W, H, 2)).expect("encode");
-    let image = decode_bytes(Path::new("a.png"), &png).expect("decode");
-    let flow_bytes = encode_npy(
-        &[H, W, 2],
+/// A decoded RGB frame and a decoded flow frame of `w` x `h`, as the resize benches take them.
+fn rgb_and_flow(w: usize, h: usize) -> (Frame, Frame) {
+    let png = encode_png(w as u32, h as u32, 3, &common::rgb_image(w, h, 2)).expect("encode");
+    let flow = encode_npy(
+        &[h, w, 2],
         "<f4",
-        &common::f32_bytes((0..W * H * 2).map(|p| (p % 13) as f32)),
+        &common::f32_bytes((0..w * h * 2).map(|p| (p % 13) as f32)),
     );
-    let flow = decode_bytes(Path::new("f.npy"), &flow_bytes).expect("decode");
+    (
+        decode_bytes(Path::new("a.png"), &png).expect("decode"),
+        decode_bytes(Path::new("f.npy"), &flow).expect("decode"),
+    )
+}
+
+fn resize(c: &mut Criterion) {
+    let (image, flow) = rgb_and_flow(W, H);
     let depth_bytes = encode_npy(
         &[H, W],
         "<f4",
@@ -119,20 +128,7 @@ fn resize(c: &mut Criterion) {
     // A quarter of the frame (640x120 -> 128x32), whose source fits in a core's L2 cache where
     // a whole frame does not: four times its time against the whole frame's says what decoding
     // straight into the resize (rows filtered while still in cache) could save at most.
-    let strip = decode_bytes(
-        Path::new("a.png"),
-        &encode_png(W as u32, H as u32 / 4, 3, &common::rgb_image(W, H / 4, 2)).expect("encode"),
-    )
-    .expect("decode");
-    let flow_strip = decode_bytes(
-        Path::new("f.npy"),
-        &encode_npy(
-            &[H / 4, W, 2],
-            "<f4",
-            &common::f32_bytes((0..W * H / 2).map(|p| (p % 13) as f32)),
-        ),
-    )
-    .expect("decode");
+    let (strip, flow_strip) = rgb_and_flow(W, H / 4);
     let cfg = TransformConfig {
         size: (32, 128),
         ..Default::default()

@@ -4,8 +4,8 @@
 //! training step reads it, later batches have been written, so it is no longer in the cache.
 //! Ordinary stores first read every destination cache line from memory (to own it) and then
 //! write it back; streaming stores write whole lines without that read. In epochs served from the
-//! decoded-frame cache, where copying is all the loader does, that is a third of the memory
-//! traffic (`benches/cache_epochs.py`).
+//! decoded-frame cache, where copying is all the loader does, that read is one of every three
+//! transfers; measured, such epochs ran 17 % faster (`benches/cache_epochs.py`, RESULTS.md).
 
 use std::mem::MaybeUninit;
 
