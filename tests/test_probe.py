@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from compass.models.encoders import create_encoder
-from compass.probe import Probe, ProbeSet, ridge_error, steering_set
+from compass.probe import Probe, ProbeSet, depth_layout_set, ridge_error, steering_set
 from compass.synth.racing import RacingSpec, write_racing
 
 
@@ -69,6 +69,19 @@ def test_the_steering_probe_set_reads_both_parts(tmp_path: Path) -> None:
     assert np.isfinite(Probe([s])(Holder(), torch.device("cpu"))["probe_steering"])
 
 
+def test_the_depth_probe_set_holds_each_quadrants_inverse_depth(tartanair: Path) -> None:
+    """The test world's depth grows to the right and downwards (1 + x + y + frame): the top-left
+    quadrant is the nearest, the bottom-right the farthest; whole trajectories are held out."""
+    s = depth_layout_set(tartanair, (16, 16), clips=64)
+    assert s.fit_x.shape[1:] == (3, 2, 16, 16) and s.fit_y.shape[1] == 4 and s.standardise
+    assert len(s.test_x) == len(s.test_y) > 0 and len(s.fit_x) == len(s.fit_y) > 0
+    for y in (s.fit_y, s.test_y):
+        top_left, top_right, bottom_left, bottom_right = y.T
+        assert np.all(top_left > top_right) and np.all(top_left > bottom_left)
+        assert np.all(top_right > bottom_right) and np.all(bottom_left > bottom_right)
+        assert np.all(top_left <= 1.0)  # 1 / depth, depth >= 1 m
+
+
 def test_pretraining_logs_the_probes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     from compass.pretrain import main
     from tests.conftest import write_tartanair
@@ -85,9 +98,33 @@ def test_pretraining_logs_the_probes(tmp_path: Path, monkeypatch: pytest.MonkeyP
     measured = {int(r["step"]): r for r in rows if r["probe_steering"]}
     assert sorted(measured) == [1, 2, 3, 4, 5]  # step 1, every 2 steps, the last step of each call
     for r in measured.values():
-        assert np.isfinite(float(r["probe_steering"])) and np.isfinite(float(r["probe_egomotion"]))
+        assert all(np.isfinite(float(r[f"probe_{k}"])) for k in ("steering", "depth", "egomotion"))
         assert float(r["probe_steering_const"]) > 0 and float(r["probe_seconds"]) > 0
         assert np.isfinite(float(r["probe_steering_random"])) and np.isfinite(float(r["probe_egomotion_random"]))
     # The random reference is the untrained network: the same for every row and both calls.
     assert len({r["probe_steering_random"] for r in measured.values()}) == 1
     assert (out / "loss_curves.png").stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_pretraining_teaches_the_rgb_encoder_a_depth_layout_that_a_random_one_lacks(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The CPU-sized default run (the built-in world, 64x64, width 0.25), 300 steps: over its
+    last third the depth probe's error is below that of the run's own network at initialisation
+    (a fixed random encoder, whose head fitted on some trajectories does worse than the constant
+    on the others) and below its own at step 1. Measured over seeds 0-7 (the README's probe
+    section): 0.52-0.63 over the last third against 0.68-0.80 for the random encoder, the least
+    margin 0.09; a single probe moves by up to 0.08 from one to the next, hence the mean."""
+    from compass.pretrain import main
+
+    monkeypatch.setenv("COMPASS_DATA_DIR", str(tmp_path / "cache"))  # the built-in world, written afresh
+    out = tmp_path / "run"
+    assert main(["--out", str(out), "--max-steps", "300", "--probe-every", "100", "--seed", "0", "--quiet"]) == 0
+    with (out / "metrics.csv").open() as f:
+        rows = {int(r["step"]): r for r in csv.DictReader(f) if r["probe_depth"]}
+    assert min(rows) == 1 and max(rows) > 250
+    late = [float(r["probe_depth"]) for step, r in rows.items() if step >= 200]
+    assert len(late) == 2
+    trained, first = float(np.mean(late)), float(rows[1]["probe_depth"])
+    random = float(rows[1]["probe_depth_random"])
+    assert trained < random - 0.05 and trained < first - 0.05, (late, first, random)

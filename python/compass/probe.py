@@ -1,6 +1,6 @@
 """Online downstream probes: whether the representation is getting better, not only the loss.
 
-Every ``--probe-every`` steps pretraining encodes two held-out task sets with its frozen
+Every ``--probe-every`` steps pretraining encodes three held-out task sets with its frozen
 encoders, fits a linear head by ridge regression (closed form, on standardised features, its
 penalty chosen by leave-one-out error) on one part and logs its error on the other:
 
@@ -11,6 +11,13 @@ penalty chosen by leave-one-out error) on one part and logs its error on the oth
   rotation vector) from the flow of t -> t+1 in the pretraining data, fitted on three quarters of
   its trajectories and scored on the rest; the error is the mean absolute error of the six
   targets standardised by the fit part (1 is about the constant predictor's).
+- ``probe_depth``: the layout of the scene's depth from RGB: the mean inverse depth of each
+  quadrant of 2-frame RGB clips of the pretraining data (depth read from its files, not from the
+  network), fitted and scored on the same trajectories as ``probe_egomotion``, standardised the
+  same way. It is the probe that tells a pretrained encoder from a random one at the CPU-sized
+  default: a random encoder's features change with each environment's colours and textures, so a
+  head fitted on some trajectories does worse than the constant on the others; the spatial loss
+  ties RGB to depth, and the pretrained encoder's head carries over.
 
 Each probe's features are computed once per call in eval mode and under ``no_grad``; the
 features' dimension is the encoder's (a few hundred), so a fit is one small linear solve.
@@ -28,7 +35,8 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["Probe", "ProbeSet", "build_probe", "default_racing", "egomotion_set", "ridge_error", "steering_set"]
+__all__ = ["Probe", "ProbeSet", "build_probe", "default_racing", "depth_layout_set", "egomotion_set", "ridge_error",
+           "steering_set"]
 
 # The ridge penalties tried, on standardised features; the one with the least leave-one-out
 # error on the fit part is used (a fixed penalty overfits a few dozen samples and underfits
@@ -191,9 +199,54 @@ def egomotion_set(root: str | Path, size: tuple[int, int], flow_scale: float, cl
         loader.close()
     if len(set(trajs)) < 2:
         raise ValueError(f"{root}: the ego-motion probe needs posed flow in at least two trajectories")
-    test = np.array([t % 4 == 3 for t in trajs]) if len(set(trajs)) >= 4 else np.array([t == max(trajs) for t in trajs])
+    test = _held_out(trajs)
     x, y = torch.stack(xs), np.array(ys)
     return ProbeSet("egomotion", "flow", x[torch.from_numpy(~test)], y[~test], x[torch.from_numpy(test)], y[test],
+                    standardise=True)
+
+
+def _held_out(trajs: Sequence[int]) -> np.ndarray:
+    """Which samples are scored: those of every fourth trajectory (the last one when there are
+    fewer than four), so that the head is scored on trajectories it was not fitted on."""
+    if len(set(trajs)) >= 4:
+        return np.array([t % 4 == 3 for t in trajs])
+    return np.array([t == max(trajs) for t in trajs])
+
+
+# Depth nearer than this (metres) counts as this near: one pixel on a wall cannot dominate a mean.
+NEAREST_DEPTH = 0.1
+
+
+def depth_layout_set(root: str | Path, size: tuple[int, int], clips: int = 768, seed: int = 1234) -> ProbeSet:
+    """The depth-layout probe: 2-frame RGB clips of a dataset with depth, and the mean inverse
+    depth (1/m) of each quadrant of the image over the clip's two frames."""
+    from compass.data.loader import LoaderConfig, TorchClipLoader, open_dataset
+    from compass.utils.images import rgb_to_float
+
+    dataset = open_dataset(root, modalities=["rgb", "depth"])
+    config = LoaderConfig(modalities=("rgb", "depth"), batch_size=64, num_blocks=1, block_len=2, size=size, seed=seed,
+                          depth_scale=1.0, depth_max=None, drop_last=False, num_threads=1)
+    loader = TorchClipLoader(dataset, config)
+    xs: list[torch.Tensor] = []
+    ys: list[np.ndarray] = []
+    trajs: list[int] = []
+    try:
+        for batch in loader:
+            rgb = rgb_to_float(batch["rgb"])[:, 0]  # (B, C, 2, H, W): one block of two frames
+            inverse = 1.0 / batch["depth"][:, 0, 0].float().clamp(min=NEAREST_DEPTH)  # (B, 2, H, W)
+            quadrants = torch.nn.functional.adaptive_avg_pool2d(inverse.mean(dim=1, keepdim=True), 2).flatten(1)
+            xs.append(rgb)
+            ys.append(quadrants.double().numpy())
+            trajs.extend(int(t) for t in batch["traj_index"])
+            if len(trajs) >= clips:
+                break
+    finally:
+        loader.close()
+    if len(set(trajs)) < 2:
+        raise ValueError(f"{root}: the depth probe needs RGB and depth in at least two trajectories")
+    test = _held_out(trajs)
+    x, y = torch.cat(xs), np.concatenate(ys)
+    return ProbeSet("depth", "rgb", x[torch.from_numpy(~test)], y[~test], x[torch.from_numpy(test)], y[test],
                     standardise=True)
 
 
@@ -216,13 +269,18 @@ def default_racing(progress: bool = False) -> Path:
 
 def build_probe(modalities: Sequence[str], data_root: str | Path, size: tuple[int, int], flow_scale: float,
                 clips: int = 256, log: Any = print) -> Probe | None:
-    """The probes a run's encoders can take: steering when it has an RGB encoder, ego-motion
-    when it has a flow encoder and its data has poses. None when neither applies."""
+    """The probes a run's encoders can take: steering, and depth layout when its data has depth,
+    for an RGB encoder; ego-motion when it has a flow encoder and its data has poses. None when
+    none applies."""
     from compass.errors import LoaderError
 
     sets = []
     if "rgb" in modalities:
         sets.append(steering_set(default_racing(), size, clips))
+        try:
+            sets.append(depth_layout_set(data_root, size))
+        except (LoaderError, ValueError) as e:
+            log(f"no depth probe: {e}")
     if "flow" in modalities:
         try:
             sets.append(egomotion_set(data_root, size, flow_scale, clips))
