@@ -10,7 +10,7 @@ penalty chosen by leave-one-out error) on one part and logs its error on the oth
 - ``probe_egomotion``: the camera's motion from frame t to t+1 (body-frame translation and
   rotation vector) from the flow of t -> t+1 in the pretraining data, fitted on three quarters of
   its trajectories and scored on the rest; the error is the mean absolute error of the six
-  targets standardised by the fit part (1 is about the constant predictor's).
+  targets standardised by the fit part (``probe_egomotion_const`` is the constant predictor's).
 - ``probe_depth``: the layout of the scene's depth from RGB: the mean inverse depth of each
   quadrant of 2-frame RGB clips of the pretraining data (depth read from its files, not from the
   network), fitted and scored on the same trajectories as ``probe_egomotion``, standardised the
