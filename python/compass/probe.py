@@ -27,7 +27,7 @@ its initialisation: an error below it is what pretraining taught the encoder.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -180,37 +180,46 @@ def egomotion_set(root: str | Path, size: tuple[int, int], flow_scale: float, cl
                           flow_scale=flow_scale, drop_last=False, num_threads=1)
     loader = TorchClipLoader(dataset, config)
     poses = [np.array(dataset.poses(i)) for i in range(len(dataset))]
-    xs, ys, trajs = [], [], []
+    xs: list[torch.Tensor] = []
+    ys: list[np.ndarray] = []
+    trajs: list[int] = []
+    for batch in _batches(loader, lambda: len(xs) >= clips):
+        for b in range(batch["flow"].shape[0]):
+            t, f = int(batch["traj_index"][b]), int(batch["frames"][b, 0, 0])
+            p = poses[t]
+            if f + 1 >= len(p):
+                continue
+            ra, rb = quat_to_matrix(p[f, 3:]), quat_to_matrix(p[f + 1, 3:])
+            motion = np.concatenate([ra.T @ (p[f + 1, :3] - p[f, :3]), matrix_to_rotvec((ra.T @ rb)[None])[0]])
+            xs.append(batch["flow"][b, 0])
+            ys.append(motion)
+            trajs.append(t)
+    return _split_by_trajectory("egomotion", "flow", torch.stack(xs), np.array(ys), trajs,
+                                f"{root}: the ego-motion probe needs posed flow")
+
+
+def _batches(loader: Any, enough: Callable[[], bool]) -> Iterator[dict[str, Any]]:
+    """`loader`'s batches until `enough()` holds after one; the loader is closed at the end."""
     try:
         for batch in loader:
-            for b in range(batch["flow"].shape[0]):
-                t, f = int(batch["traj_index"][b]), int(batch["frames"][b, 0, 0])
-                p = poses[t]
-                if f + 1 >= len(p):
-                    continue
-                ra, rb = quat_to_matrix(p[f, 3:]), quat_to_matrix(p[f + 1, 3:])
-                motion = np.concatenate([ra.T @ (p[f + 1, :3] - p[f, :3]), matrix_to_rotvec((ra.T @ rb)[None])[0]])
-                xs.append(batch["flow"][b, 0])
-                ys.append(motion)
-                trajs.append(t)
-            if len(xs) >= clips:
-                break
+            yield batch
+            if enough():
+                return
     finally:
         loader.close()
+
+
+def _split_by_trajectory(name: str, modality: str, x: torch.Tensor, y: np.ndarray, trajs: Sequence[int],
+                         needs: str) -> ProbeSet:
+    """A probe set scored on every fourth trajectory (the last one when there are fewer than
+    four) and fitted on the others, so that the head is scored on trajectories it was not fitted
+    on; errors on targets standardised by the fit part. Raises ValueError (`needs`, then "in at
+    least two trajectories") when the samples come from fewer than two."""
     if len(set(trajs)) < 2:
-        raise ValueError(f"{root}: the ego-motion probe needs posed flow in at least two trajectories")
-    test = _held_out(trajs)
-    x, y = torch.stack(xs), np.array(ys)
-    return ProbeSet("egomotion", "flow", x[torch.from_numpy(~test)], y[~test], x[torch.from_numpy(test)], y[test],
-                    standardise=True)
-
-
-def _held_out(trajs: Sequence[int]) -> np.ndarray:
-    """Which samples are scored: those of every fourth trajectory (the last one when there are
-    fewer than four), so that the head is scored on trajectories it was not fitted on."""
-    if len(set(trajs)) >= 4:
-        return np.array([t % 4 == 3 for t in trajs])
-    return np.array([t == max(trajs) for t in trajs])
+        raise ValueError(f"{needs} in at least two trajectories")
+    test = np.array([t % 4 == 3 for t in trajs]) if len(set(trajs)) >= 4 else np.array([t == max(trajs) for t in trajs])
+    fit_rows, test_rows = torch.from_numpy(~test), torch.from_numpy(test)
+    return ProbeSet(name, modality, x[fit_rows], y[~test], x[test_rows], y[test], standardise=True)
 
 
 # Depth nearer than this (metres) counts as this near: one pixel on a wall cannot dominate a mean.
@@ -230,24 +239,14 @@ def depth_layout_set(root: str | Path, size: tuple[int, int], clips: int = 768, 
     xs: list[torch.Tensor] = []
     ys: list[np.ndarray] = []
     trajs: list[int] = []
-    try:
-        for batch in loader:
-            rgb = rgb_to_float(batch["rgb"])[:, 0]  # (B, C, 2, H, W): one block of two frames
-            inverse = 1.0 / batch["depth"][:, 0, 0].float().clamp(min=NEAREST_DEPTH)  # (B, 2, H, W)
-            quadrants = torch.nn.functional.adaptive_avg_pool2d(inverse.mean(dim=1, keepdim=True), 2).flatten(1)
-            xs.append(rgb)
-            ys.append(quadrants.double().numpy())
-            trajs.extend(int(t) for t in batch["traj_index"])
-            if len(trajs) >= clips:
-                break
-    finally:
-        loader.close()
-    if len(set(trajs)) < 2:
-        raise ValueError(f"{root}: the depth probe needs RGB and depth in at least two trajectories")
-    test = _held_out(trajs)
-    x, y = torch.cat(xs), np.concatenate(ys)
-    return ProbeSet("depth", "rgb", x[torch.from_numpy(~test)], y[~test], x[torch.from_numpy(test)], y[test],
-                    standardise=True)
+    for batch in _batches(loader, lambda: len(trajs) >= clips):
+        xs.append(rgb_to_float(batch["rgb"])[:, 0])  # (B, C, 2, H, W): one block of two frames
+        inverse = 1.0 / batch["depth"][:, 0, 0].float().clamp(min=NEAREST_DEPTH)  # (B, 2, H, W)
+        quadrants = torch.nn.functional.adaptive_avg_pool2d(inverse.mean(dim=1, keepdim=True), 2).flatten(1)
+        ys.append(quadrants.double().numpy())
+        trajs.extend(int(t) for t in batch["traj_index"])
+    return _split_by_trajectory("depth", "rgb", torch.cat(xs), np.concatenate(ys), trajs,
+                                f"{root}: the depth probe needs RGB and depth")
 
 
 def default_racing(progress: bool = False) -> Path:
