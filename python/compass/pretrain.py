@@ -340,7 +340,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--save-every", type=nonneg_int, default=None, help="steps between checkpoints (default: every epoch)")
     p.add_argument("--probe-every", type=nonneg_int, default=None,
                    help="steps between downstream probes: a ridge head on frozen features, steering and depth layout "
-                   "(RGB) and ego-motion (flow), logged as probe_* in metrics.csv, TensorBoard and loss_curves.png (default 100; 0: off)")
+                   "(RGB) and ego-motion (flow), logged as probe_* in metrics.csv, TensorBoard and loss_curves.png "
+                   "(default 100; 0: off)")
     p.add_argument("--keep-last", type=nonneg_int, default=None, help="checkpoints kept, the newest (default 0: all)")
     p.add_argument("--resume", default="auto",
                    help="auto (default: the latest checkpoint in --out, if any, when it was trained with the same settings; "

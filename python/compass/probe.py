@@ -270,7 +270,8 @@ def build_probe(modalities: Sequence[str], data_root: str | Path, size: tuple[in
                 clips: int = 256, log: Any = print) -> Probe | None:
     """The probes a run's encoders can take: steering, and depth layout when its data has depth,
     for an RGB encoder; ego-motion when it has a flow encoder and its data has poses. None when
-    none applies."""
+    none applies. `clips` bounds the steering and ego-motion sets; the depth set keeps its own
+    768, the size at which its ordering was measured."""
     from compass.errors import LoaderError
 
     sets = []
