@@ -24,7 +24,9 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=1, help="loader threads (default 1: a profile of one core's work)")
     p.add_argument("--batches", type=int, default=6, help="batches per timed stretch")
     p.add_argument("--stretches", type=int, default=3, help="timed stretches")
+    p.add_argument("--size", type=int, default=bench.SIZE[0], help="output height and width (the benchmark's: 128)")
     args = p.parse_args()
+    bench.SIZE = (args.size, args.size)
     source = bench.Endless(bench.make_rust(args.data, args.threads))
     source.next()  # warm-up
     for _ in range(args.stretches):

@@ -7,6 +7,7 @@ use std::path::Path;
 use std::sync::OnceLock;
 
 use crate::error::{LoaderError, Result};
+use crate::page_buf::PageBuf;
 
 /// Caps on what one file may make the loader read or allocate, checked before anything is
 /// allocated, so that a header that lies (a 74-byte PNG claiming 100000x100000) or a file that
@@ -179,10 +180,11 @@ impl FrameRef<'_> {
 /// it decoded); reused buffers cost that once.
 ///
 /// (Mapping files instead of reading them was measured slower: 3.4 against 3.2 ms per
-/// RGB + depth + flow frame, the unmapping costing more than the copy it saves.)
+/// RGB + depth + flow frame, the unmapping costing more than the copy it saves.) The read
+/// buffer starts on a page: see [`PageBuf`] for why the kernel's copy needs that.
 #[derive(Debug, Default)]
 pub struct Scratch {
-    bytes: Vec<u8>,
+    bytes: PageBuf,
     samples: Samples,
 }
 
@@ -198,7 +200,7 @@ struct Samples {
 }
 
 /// Reads `path` into `buf` (reusing its capacity), within the process's [`Limits`].
-pub fn read_into(path: &Path, buf: &mut Vec<u8>) -> Result<()> {
+pub fn read_into(path: &Path, buf: &mut PageBuf) -> Result<()> {
     read_into_limited(path, buf, &Limits::get())
 }
 
@@ -208,16 +210,15 @@ pub fn read_into(path: &Path, buf: &mut Vec<u8>) -> Result<()> {
 /// # Errors
 /// `NotFound`/`Io` when it cannot be read, `Content` for a non-regular file or one over the
 /// limit.
-pub fn read_into_limited(path: &Path, buf: &mut Vec<u8>, limits: &Limits) -> Result<()> {
+pub fn read_into_limited(path: &Path, buf: &mut PageBuf, limits: &Limits) -> Result<()> {
     use std::io::Read;
     let (file, meta) = open_regular(path, limits)?;
     let len = usize::try_from(meta.len()).unwrap_or(usize::MAX);
     buf.clear();
     buf.reserve(len.saturating_add(1));
     // A file that grows while it is read is still cut at the limit.
-    let read = file
-        .take(limits.max_file_bytes.saturating_add(1))
-        .read_to_end(buf)
+    let read = buf
+        .read_to_end(&mut file.take(limits.max_file_bytes.saturating_add(1)))
         .map_err(|e| LoaderError::io(path, e))?;
     if read as u64 > limits.max_file_bytes {
         return Err(too_large(path, read as u64, limits));
@@ -245,11 +246,11 @@ fn open_regular(path: &Path, limits: &Limits) -> Result<(fs::File, fs::Metadata)
 fn npy_header_and_size(
     path: &Path,
     file: &mut fs::File,
-    buf: &mut Vec<u8>,
+    buf: &mut PageBuf,
     limits: &Limits,
 ) -> Result<(NpyHeader, usize)> {
     read_npy_head(path, file, buf)?;
-    let header = parse_npy_header(path, buf)?;
+    let header = parse_npy_header(path, buf.as_slice())?;
     let need = limits.check_frame(
         path,
         ".npy header claims shape",
@@ -261,17 +262,15 @@ fn npy_header_and_size(
 
 /// Reads a `.npy` file's magic, version, header length and header text into `buf` (a header is a
 /// few hundred bytes; more than 1 MiB is refused), and nothing of its data.
-fn read_npy_head(path: &Path, file: &mut fs::File, buf: &mut Vec<u8>) -> Result<()> {
+fn read_npy_head(path: &Path, file: &mut fs::File, buf: &mut PageBuf) -> Result<()> {
     use std::io::Read;
     buf.clear();
-    file.take(12)
-        .read_to_end(buf)
+    buf.read_to_end(&mut file.take(12))
         .map_err(|e| LoaderError::io(path, e))?;
-    let end = match buf.get(6) {
-        Some(1) if buf.len() >= 10 => u16::from_le_bytes([buf[8], buf[9]]) as u64 + 10,
-        Some(2 | 3) if buf.len() >= 12 => {
-            u32::from_le_bytes([buf[8], buf[9], buf[10], buf[11]]) as u64 + 12
-        }
+    let b = buf.as_slice();
+    let end = match b.get(6) {
+        Some(1) if b.len() >= 10 => u16::from_le_bytes([b[8], b[9]]) as u64 + 10,
+        Some(2 | 3) if b.len() >= 12 => u32::from_le_bytes([b[8], b[9], b[10], b[11]]) as u64 + 12,
         _ => return Ok(()), // too short or no version: parse_npy_header says why
     };
     if end > 1 << 20 {
@@ -282,8 +281,7 @@ fn read_npy_head(path: &Path, file: &mut fs::File, buf: &mut Vec<u8>) -> Result<
     }
     let have = buf.len() as u64;
     if end > have {
-        file.take(end - have)
-            .read_to_end(buf)
+        buf.read_to_end(&mut file.take(end - have))
             .map_err(|e| LoaderError::io(path, e))?;
     } else {
         buf.truncate(end as usize);
@@ -293,12 +291,13 @@ fn read_npy_head(path: &Path, file: &mut fs::File, buf: &mut Vec<u8>) -> Result<
 
 /// Reads a `.npy` file: its header, then only the data bytes its shape needs (a file longer
 /// than its header says is not read to the end), within `limits`.
-fn read_npy_into(path: &Path, buf: &mut Vec<u8>, limits: &Limits) -> Result<()> {
+fn read_npy_into(path: &Path, buf: &mut PageBuf, limits: &Limits) -> Result<()> {
     use std::io::Read;
     let (mut file, _) = open_regular(path, limits)?;
     let (_, need) = npy_header_and_size(path, &mut file, buf, limits)?;
-    file.take(need as u64)
-        .read_to_end(buf)
+    // The data lands at the same offset from the buffer's page as from the file's.
+    buf.reserve(need);
+    buf.read_to_end(&mut file.take(need as u64))
         .map_err(|e| LoaderError::io(path, e))?;
     Ok(())
 }
@@ -342,12 +341,12 @@ fn too_large(path: &Path, len: u64, limits: &Limits) -> LoaderError {
 pub fn decode_file_into<'a>(path: &Path, scratch: &'a mut Scratch) -> Result<FrameRef<'a>> {
     let Scratch { bytes, samples } = scratch;
     read_file(path, bytes)?;
-    decode_slice(path, bytes, samples)
+    decode_slice(path, bytes.as_slice(), samples)
 }
 
 /// Reads what decoding `path` needs: a `.npy` up to the end of the data its header describes,
 /// any other file whole (within the limits).
-fn read_file(path: &Path, buf: &mut Vec<u8>) -> Result<()> {
+fn read_file(path: &Path, buf: &mut PageBuf) -> Result<()> {
     if extension(path) == "npy" {
         read_npy_into(path, buf, &Limits::get())
     } else {
@@ -362,9 +361,9 @@ fn read_file(path: &Path, buf: &mut Vec<u8>) -> Result<()> {
 /// `NotFound`/`Io` when the file cannot be read, `Decode` when its bytes are not valid for the
 /// format, `Content` for a `.npy` of an unsupported dtype or layout.
 pub fn decode_file(path: &Path) -> Result<Frame> {
-    let mut bytes = Vec::new();
+    let mut bytes = PageBuf::default();
     read_file(path, &mut bytes)?;
-    decode_bytes(path, &bytes)
+    decode_bytes(path, bytes.as_slice())
 }
 
 /// Decodes `bytes` that were read from `path` (the path chooses the format and names errors).
@@ -437,7 +436,7 @@ pub fn probe(path: &Path) -> Result<Probe> {
         }
         "npy" => {
             let mut file = file;
-            let mut bytes = Vec::new();
+            let mut bytes = PageBuf::default();
             let (header, need) = npy_header_and_size(path, &mut file, &mut bytes, &limits)?;
             let (h, w, c) = header.hwc(path)?;
             let have = meta.len().saturating_sub(header.data_offset as u64);
@@ -1018,7 +1017,7 @@ mod tests {
         };
         // The error of reading `path`, which must contain every one of `words`.
         let refused = |path: &Path, words: &[&str]| {
-            let err = read_into_limited(path, &mut Vec::new(), &limits)
+            let err = read_into_limited(path, &mut PageBuf::default(), &limits)
                 .unwrap_err()
                 .to_string();
             assert!(words.iter().all(|w| err.contains(w)), "{err}");
@@ -1072,7 +1071,7 @@ mod tests {
         let header_and_data = bytes.len();
         bytes.extend(std::iter::repeat_n(7u8, 4096)); // trailing bytes no decoder needs
         fs::write(&path, &bytes).unwrap();
-        let mut buf = Vec::new();
+        let mut buf = PageBuf::default();
         read_npy_into(&path, &mut buf, &Limits::default()).unwrap();
         assert_eq!(buf.len(), header_and_data);
         assert_eq!(

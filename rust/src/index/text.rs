@@ -8,15 +8,16 @@ use crate::pose::{normalize, Pose};
 /// Reads a text file, naming it in the error: a regular file only, within the file-size limit
 /// (a pose file that is a FIFO would block the index forever).
 pub fn read_text(path: &Path) -> Result<String> {
-    let mut bytes = Vec::new();
+    let mut bytes = crate::page_buf::PageBuf::default();
     crate::decode::read_into(path, &mut bytes)?;
-    String::from_utf8(bytes).map_err(|e| {
-        LoaderError::parse(
+    match std::str::from_utf8(bytes.as_slice()) {
+        Ok(text) => Ok(text.to_owned()),
+        Err(e) => Err(LoaderError::parse(
             path,
             1,
-            format!("not UTF-8 text (byte {})", e.utf8_error().valid_up_to()),
-        )
-    })
+            format!("not UTF-8 text (byte {})", e.valid_up_to()),
+        )),
+    }
 }
 
 /// Non-blank lines with their 1-based line numbers, each split into finite floats.

@@ -1,0 +1,59 @@
+"""How fast the kernel copies a file out of the page cache, by where in a page the destination
+buffer starts: the reason the loader reads into page-aligned buffers (``rust/src/page_buf.rs``).
+
+Reads the loader benchmark's flow ``.npy`` files (2.4 MB each; ``python
+benches/loader_vs_torch.py`` writes them) with one ``read`` call each into a reused buffer that
+starts ``--offsets`` bytes past a page boundary, and prints milliseconds per file for each
+offset, best of ``--passes`` passes. glibc serves an allocation that it maps 16 bytes past a
+page; on the 2-core AMD EPYC machines of this project offsets 8-24 read about six times slower
+than the others.
+
+    python benches/read_alignment.py --files 20 --passes 3
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+PAGE = 4096
+
+
+def page_aligned(nbytes: int) -> np.ndarray:
+    """A zero-filled byte array of `nbytes` (plus a page) whose first byte starts a page."""
+    raw = np.zeros(nbytes + 2 * PAGE, dtype=np.uint8)
+    skip = (-raw.ctypes.data) % PAGE
+    return raw[skip:skip + nbytes + PAGE]
+
+
+def ms_per_file(files: list[Path], buf: np.ndarray, offset: int) -> float:
+    view = memoryview(buf)[offset:]
+    t = time.perf_counter()
+    for path in files:
+        with open(path, "rb", buffering=0) as f:
+            f.readinto(view)
+    return (time.perf_counter() - t) * 1e3 / len(files)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", type=Path, default=Path("bench-data/loader_vs_torch"), help="the loader benchmark's data")
+    p.add_argument("--files", type=int, default=20, help="flow files read per pass")
+    p.add_argument("--passes", type=int, default=3, help="passes over the files; the best is reported")
+    p.add_argument("--offsets", default="0,8,16,24,32,64,128,2048", help="destination offsets from a page boundary, comma-separated")
+    args = p.parse_args()
+    files = sorted(args.data.glob("**/flow/*.npy"))[: args.files]
+    if not files:
+        p.error(f"no flow .npy files under {args.data} (run python benches/loader_vs_torch.py first)")
+    offsets = [int(o) for o in args.offsets.split(",")]
+    buf = page_aligned(max(f.stat().st_size for f in files) + max(offsets))
+    best = {o: min(ms_per_file(files, buf, o) for _ in range(args.passes)) for o in offsets}
+    print(f"{len(files)} files of {files[0].stat().st_size / 1e6:.1f} MB, ms per file by destination offset:")
+    print("  ".join(f"{o}: {ms:.3f}" for o, ms in best.items()))
+
+
+if __name__ == "__main__":
+    main()
