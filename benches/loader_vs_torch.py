@@ -10,6 +10,11 @@ Writes (or reuses) a TartanAir-format set of 640x480 frames (RGB PNG, float32 de
   ``np.load`` and resizes with ``cv2.resize``, with num_workers 0, 1, 2 and the largest thread
   count (the best is the peer).
 
+Each configuration is timed over ``--batches`` batches after it has delivered
+``WARM_UP_BATCHES`` (3), so that both sides are timed in their steady state. A DataLoader's
+workers start together and each builds whole batches, so its batches come in groups of its worker
+count: for it both counts are rounded up to whole groups (two workers: 4 and 6).
+
 Also: time to first batch, the hand-over time of a ready batch, peak memory above the
 post-import baseline (each in a fresh process), CPU seconds per clip, and the rate of epochs
 served from the decoded cache (at least half a second of whole epochs per round, with the page
@@ -17,7 +22,7 @@ faults per batch). It ends with one line that scripts can read::
 
     RESULT ratio_vs_best_dataloader=X parallel_efficiency=X peak_extra_mb=X first_batch_s=X cached_speedup=X
 
-Run: ``python benches/loader_vs_torch.py --rounds 5 --frames 120`` (about a minute).
+Run: ``python benches/loader_vs_torch.py --rounds 5 --frames 120`` (about two minutes).
 """
 
 from __future__ import annotations
@@ -43,6 +48,11 @@ SIZE = (128, 128)
 STEPS = 8
 BATCH = 8
 CACHED_ROUND_S = 0.5  # seconds of cached epochs timed per round
+# Batches each configuration delivers before it is timed, so that a short timed stretch sees the
+# steady state, not a pipeline filled during start-up (a DataLoader's workers all start at once;
+# the loader queues its second batch only once its first is out). A DataLoader with workers
+# rounds this and --batches up to whole groups of its workers' batches (see main).
+WARM_UP_BATCHES = 3
 W, H = 640, 480
 
 
@@ -267,7 +277,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--rounds", type=int, default=5, help="interleaved rounds (the median is reported); at least 5 for RESULTS.md")
     parser.add_argument("--frames", type=int, default=120, help="frames in the generated set (3.7 MB of .npy each); more frames, longer epochs")
-    parser.add_argument("--batches", type=int, default=5, help="batches timed per configuration and round")
+    parser.add_argument("--batches", type=int, default=5, help="batches timed per configuration and round (for a DataLoader with workers, rounded up to whole groups of its workers' batches)")
     parser.add_argument("--data", type=Path, default=Path("bench-data/loader_vs_torch"), help="where the set is written (reused if complete)")
     parser.add_argument("--json", type=Path, default=None, help="also write all figures to this JSON file")
     parser.add_argument("--threads", default="1,2",
@@ -302,9 +312,19 @@ def main() -> None:
 
     top = label(counts[-1])
     configs: dict[str, Callable[[], Any]] = {label(n): (lambda n=n: make_rust(root, n)) for n in counts}  # type: ignore[misc]
+    # Batches delivered before timing, and batches timed, per configuration.
+    warm_up = {label(n): WARM_UP_BATCHES for n in counts}
+    timed = {label(n): args.batches for n in counts}
     # DataLoader peers: no worker, 1, 2, and as many workers as the most loader threads.
     for w in sorted({0, 1, min(2, cores), counts[-1]}):
-        configs[f"DataLoader workers={w}"] = lambda w=w: make_dataloader(root, w)  # type: ignore[misc]
+        name = f"DataLoader workers={w}"
+        configs[name] = lambda w=w: make_dataloader(root, w)  # type: ignore[misc]
+        # Its workers start together and each builds whole batches, so its batches come in
+        # groups of `w`: both counts are whole groups, or a stretch that starts or ends inside
+        # a group times a part of a group's work (five batches after one: 20-30 % too fast).
+        group = max(w, 1)
+        warm_up[name] = -(-WARM_UP_BATCHES // group) * group
+        timed[name] = -(-args.batches // group) * group
     rates: dict[str, list[float]] = {name: [] for name in configs}
     cpus: dict[str, list[float]] = {name: [] for name in configs}
     for r in range(args.rounds):
@@ -312,8 +332,9 @@ def main() -> None:
             # One configuration runs at a time: nothing else prefetches in the background.
             loader = make()
             source = Endless(loader)
-            source.next()  # warm-up: thread or worker start, first batch
-            rate, cpu = timed_batches(source, args.batches)
+            for _ in range(warm_up[name]):  # thread or worker start, first batches
+                source.next()
+            rate, cpu = timed_batches(source, timed[name])
             rates[name].append(rate)
             cpus[name].append(cpu)
             if hasattr(loader, "close"):

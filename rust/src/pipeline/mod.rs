@@ -550,8 +550,18 @@ impl ClipLoader {
             .spawn(move || {
                 let mut inflight: VecDeque<PendingBatch> = VecDeque::new();
                 let mut next = cursor.batch;
+                // A loader's first batch is decoded and assembled before any other is queued:
+                // its assembly (the batch's arrays written into fresh memory) then has the
+                // cores to itself instead of sharing them with the next batch's decoding, which
+                // shortens the time to the first batch by about a tenth, at the price of the
+                // workers idling for that assembly once per loader.
+                let mut in_flight = if shared.batches.load(Ordering::Relaxed) == 0 {
+                    1
+                } else {
+                    BATCHES_IN_FLIGHT
+                };
                 loop {
-                    while inflight.len() < BATCHES_IN_FLIGHT
+                    while inflight.len() < in_flight
                         && next < plan.batches.len()
                         && !stop_flag.load(Ordering::Relaxed)
                     {
@@ -562,6 +572,7 @@ impl ClipLoader {
                         return;
                     };
                     let batch = pending.finish(&shared, cursor.epoch, &plan);
+                    in_flight = BATCHES_IN_FLIGHT;
                     let failed = batch.is_err();
                     if stop_flag.load(Ordering::Relaxed) || tx.send(batch).is_err() || failed {
                         return;
