@@ -293,10 +293,16 @@ fn read_npy_head(path: &Path, file: &mut fs::File, buf: &mut PageBuf) -> Result<
 /// than its header says is not read to the end), within `limits`.
 fn read_npy_into(path: &Path, buf: &mut PageBuf, limits: &Limits) -> Result<()> {
     use std::io::Read;
-    let (mut file, _) = open_regular(path, limits)?;
+    let (mut file, meta) = open_regular(path, limits)?;
+    // Room for the whole file before its header is read, so that the data lands at the same
+    // offset from the buffer's page as from the file's (growing later would move it).
+    buf.clear();
+    buf.reserve(
+        usize::try_from(meta.len())
+            .unwrap_or(usize::MAX)
+            .saturating_add(1),
+    );
     let (_, need) = npy_header_and_size(path, &mut file, buf, limits)?;
-    // The data lands at the same offset from the buffer's page as from the file's.
-    buf.reserve(need);
     buf.read_to_end(&mut file.take(need as u64))
         .map_err(|e| LoaderError::io(path, e))?;
     Ok(())
@@ -361,9 +367,28 @@ fn read_file(path: &Path, buf: &mut PageBuf) -> Result<()> {
 /// `NotFound`/`Io` when the file cannot be read, `Decode` when its bytes are not valid for the
 /// format, `Content` for a `.npy` of an unsupported dtype or layout.
 pub fn decode_file(path: &Path) -> Result<Frame> {
-    let mut bytes = PageBuf::default();
-    read_file(path, &mut bytes)?;
-    decode_bytes(path, bytes.as_slice())
+    thread_local! {
+        /// The read buffer of `decode_file`, kept between calls on a thread: a fresh one of
+        /// megabytes each call costs a page fault per 4 KiB (2.3 against 0.3 ms for reading a
+        /// 2.4 MB flow file), which `compass.data.verify` pays per file of a dataset.
+        static READ_BUF: std::cell::RefCell<PageBuf> = std::cell::RefCell::new(PageBuf::default());
+    }
+    /// A buffer grown past this by a large file is freed rather than kept.
+    const KEEP_BYTES: usize = 64 << 20;
+    let read_and_decode = |bytes: &mut PageBuf| {
+        read_file(path, bytes)?;
+        decode_bytes(path, bytes.as_slice())
+    };
+    READ_BUF.with(|cell| match cell.try_borrow_mut() {
+        Ok(mut bytes) => {
+            let frame = read_and_decode(&mut bytes);
+            if bytes.capacity() > KEEP_BYTES {
+                *bytes = PageBuf::default();
+            }
+            frame
+        }
+        Err(_) => read_and_decode(&mut PageBuf::default()),
+    })
 }
 
 /// Decodes `bytes` that were read from `path` (the path chooses the format and names errors).

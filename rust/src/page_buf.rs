@@ -1,4 +1,4 @@
-//! A growable byte buffer that starts on a page boundary, for reading files.
+//! A growable byte buffer whose bytes start on a page boundary, for reading files.
 //!
 //! Why: the kernel copies a file out of the page cache with `rep movsb`, and on this project's
 //! AMD EPYC machines that copy runs about six times slower (1.6 against 0.27 ms for a 2.4 MB
@@ -6,97 +6,91 @@
 //! source (a load stalls on the store just before it that shares its low address bits, "4K
 //! aliasing"). The page cache is page-aligned, and glibc hands out every allocation that it
 //! maps (all large ones below its threshold for the heap) 16 bytes past a page boundary:
-//! exactly the slow case. A buffer that starts on a page keeps file offset and buffer offset
+//! exactly the slow case. Bytes that start on a page keep file offset and buffer offset
 //! congruent, so the copy runs at the aligned speed whatever the allocator does.
 //! (`python benches/read_alignment.py` measures the effect on a machine.)
+//!
+//! How: a `Vec<u8>` with a page of slack, whose first `start` bytes are padding up to the
+//! first page boundary. Reads append through `Read::read_to_end`, which fills spare capacity
+//! without zeroing it first.
 
-use std::io::{ErrorKind, Read};
-
-use bytemuck::{Pod, Zeroable};
+use std::io::Read;
 
 const PAGE: usize = 4096;
 
-/// One page of bytes, aligned to a page.
-#[derive(Clone, Copy, Pod, Zeroable)]
-#[repr(C, align(4096))]
-struct Page([u8; PAGE]);
-
-/// Bytes `0..len` of page-aligned storage; the storage is kept across [`PageBuf::clear`].
-#[derive(Default)]
+/// Bytes `start..` of `bytes`; `bytes[start..]` begins on a page unless the vector had to grow
+/// during a read (then it is only slower, never wrong).
+#[derive(Debug, Default)]
 pub struct PageBuf {
-    pages: Vec<Page>,
-    len: usize,
-}
-
-impl std::fmt::Debug for PageBuf {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("PageBuf")
-            .field("len", &self.len)
-            .field("capacity", &self.capacity())
-            .finish()
-    }
+    bytes: Vec<u8>,
+    start: usize,
 }
 
 impl PageBuf {
     /// The bytes held.
     pub fn as_slice(&self) -> &[u8] {
-        &bytemuck::cast_slice::<Page, u8>(&self.pages)[..self.len]
+        &self.bytes[self.start..]
     }
 
     pub fn len(&self) -> usize {
-        self.len
+        self.bytes.len() - self.start
     }
 
     pub fn is_empty(&self) -> bool {
-        self.len == 0
+        self.len() == 0
     }
 
-    /// Bytes of storage.
+    /// Bytes of storage, padding included.
     pub fn capacity(&self) -> usize {
-        self.pages.len() * PAGE
+        self.bytes.capacity()
     }
 
-    /// Empties the buffer, keeping its storage.
+    /// Empties the buffer, keeping its storage (and where its bytes start).
     pub fn clear(&mut self) {
-        self.len = 0;
+        self.bytes.truncate(self.start);
     }
 
     /// Keeps the first `len` bytes (no-op if it holds fewer).
     pub fn truncate(&mut self, len: usize) {
-        self.len = self.len.min(len);
+        self.bytes.truncate(self.start.saturating_add(len));
     }
 
-    /// Makes room for at least `additional` more bytes after the held ones. New storage is
-    /// zeroed once (page-aligned storage from the allocator holds no initialised bytes).
+    /// Makes room for at least `additional` more bytes. Reserve before the first read of a
+    /// file: an empty buffer re-aligns its start to the new storage, a non-empty one cannot.
     pub fn reserve(&mut self, additional: usize) {
-        let need = self.len.saturating_add(additional).div_ceil(PAGE);
-        if need > self.pages.len() {
-            self.pages.resize(need, Page::zeroed());
+        if self.bytes.capacity() - self.bytes.len() >= additional {
+            return;
+        }
+        if self.is_empty() {
+            self.bytes.clear();
+            self.bytes.reserve(additional.saturating_add(PAGE));
+            self.align_start();
+        } else {
+            self.bytes.reserve(additional);
         }
     }
 
-    /// Appends everything `reader` yields until its end, growing as needed, and returns the
-    /// number of bytes appended (as `Read::read_to_end`).
+    /// Pads an empty buffer up to the first page boundary of its storage.
+    fn align_start(&mut self) {
+        self.bytes.clear();
+        let pad = self.bytes.as_ptr().align_offset(PAGE).min(PAGE - 1);
+        self.bytes.resize(pad, 0);
+        self.start = pad;
+    }
+
+    /// Appends everything `reader` yields until its end and returns the number of bytes
+    /// appended (as `Read::read_to_end`).
     ///
     /// # Errors
-    /// The reader's error other than `Interrupted` (which is retried); the bytes read before it
-    /// stay in the buffer.
+    /// The reader's error; the bytes read before it stay in the buffer.
     pub fn read_to_end(&mut self, reader: &mut impl Read) -> std::io::Result<usize> {
-        let start = self.len;
-        loop {
-            if self.len == self.capacity() {
-                // Doubling, as a Vec grows: a file longer than its metadata said still reads in
-                // a logarithmic number of steps.
-                self.reserve(self.capacity().max(PAGE));
+        if self.is_empty() {
+            if self.bytes.capacity() < 2 * PAGE {
+                self.reserve(PAGE);
             }
-            let spare = &mut bytemuck::cast_slice_mut::<Page, u8>(&mut self.pages)[self.len..];
-            match reader.read(spare) {
-                Ok(0) => return Ok(self.len - start),
-                Ok(n) => self.len += n,
-                Err(e) if e.kind() == ErrorKind::Interrupted => {}
-                Err(e) => return Err(e),
-            }
+            self.align_start();
         }
+        reader.read_to_end(&mut self.bytes)
     }
 }
 
@@ -104,58 +98,46 @@ impl PageBuf {
 mod tests {
     use super::*;
 
-    /// A reader that yields `data` a few bytes at a time, with an interruption first.
-    struct Trickle<'a> {
-        data: &'a [u8],
-        interrupted: bool,
-    }
-
-    impl Read for Trickle<'_> {
-        fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
-            if !self.interrupted {
-                self.interrupted = true;
-                return Err(std::io::Error::from(ErrorKind::Interrupted));
-            }
-            let n = buf.len().min(self.data.len()).min(1000);
-            buf[..n].copy_from_slice(&self.data[..n]);
-            self.data = &self.data[n..];
-            Ok(n)
-        }
+    fn starts_on_a_page(buf: &PageBuf) -> bool {
+        buf.as_slice().as_ptr() as usize % PAGE == 0
     }
 
     #[test]
-    fn reads_append_whole_streams_from_a_page_boundary() {
+    fn reserved_reads_start_on_a_page_and_append() {
         let data: Vec<u8> = (0..3 * PAGE + 123).map(|i| (i * 7 % 251) as u8).collect();
         let mut buf = PageBuf::default();
-        let mut head = Trickle {
-            data: &data[..10],
-            interrupted: false,
-        };
-        assert_eq!(buf.read_to_end(&mut head).unwrap(), 10);
-        let mut rest = Trickle {
-            data: &data[10..],
-            interrupted: false,
-        };
-        assert_eq!(buf.read_to_end(&mut rest).unwrap(), data.len() - 10);
+        buf.reserve(data.len() + 1);
+        assert_eq!(buf.read_to_end(&mut &data[..10]).unwrap(), 10);
+        assert_eq!(buf.read_to_end(&mut &data[10..]).unwrap(), data.len() - 10);
         assert_eq!(buf.as_slice(), &data[..]);
-        assert_eq!(buf.as_slice().as_ptr() as usize % PAGE, 0);
-        // Cleared, the storage is kept and refilled from its start.
+        assert!(starts_on_a_page(&buf));
+        // Cleared, it refills from the same start, without growing.
         let capacity = buf.capacity();
         buf.clear();
         assert!(buf.is_empty());
         buf.read_to_end(&mut &data[..5]).unwrap();
-        assert_eq!((buf.as_slice(), buf.capacity()), (&data[..5], capacity));
+        assert_eq!(buf.as_slice(), &data[..5]);
+        assert!(starts_on_a_page(&buf));
+        assert_eq!(buf.capacity(), capacity);
         buf.truncate(2);
         assert_eq!(buf.len(), 2);
     }
 
     #[test]
-    fn a_reserved_buffer_reads_without_growing() {
+    fn unreserved_reads_are_right_and_small_ones_aligned() {
         let mut buf = PageBuf::default();
-        buf.reserve(PAGE + 1);
-        assert_eq!(buf.capacity(), 2 * PAGE);
-        buf.read_to_end(&mut &[1u8; PAGE][..]).unwrap();
-        assert_eq!(buf.capacity(), 2 * PAGE);
+        buf.read_to_end(&mut &b"header"[..]).unwrap();
+        assert!(starts_on_a_page(&buf));
+        // Growing past the storage moves the bytes: still right, if no longer aligned.
+        let big = vec![9u8; 5 * PAGE];
+        buf.read_to_end(&mut &big[..]).unwrap();
+        assert_eq!(&buf.as_slice()[..6], b"header");
+        assert_eq!(buf.len(), 6 + big.len());
+        // A larger file after clear(): reserve re-aligns the empty buffer to new storage.
+        buf.clear();
+        buf.reserve(40 * PAGE);
+        buf.read_to_end(&mut &vec![1u8; 40 * PAGE][..]).unwrap();
+        assert!(starts_on_a_page(&buf));
     }
 
     #[test]
