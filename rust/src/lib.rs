@@ -10,7 +10,7 @@ pub mod cache;
 pub mod decode;
 pub mod error;
 pub mod index;
-mod page_buf;
+pub mod page_buf;
 pub mod pipeline;
 mod png_fast;
 pub mod pose;
