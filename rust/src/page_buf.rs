@@ -5,8 +5,8 @@
 //! flow `.npy`) when the destination sits 8 to 24 bytes past a page boundary relative to the
 //! source (a load stalls on the store just before it that shares its low address bits, "4K
 //! aliasing"). The page cache is page-aligned, and glibc hands out every allocation that it
-//! maps (all large ones below its threshold for the heap) 16 bytes past a page boundary:
-//! exactly the slow case. Bytes that start on a page keep file offset and buffer offset
+//! maps (those above its mmap threshold, 128 KiB until the process frees a larger block)
+//! 16 bytes past a page boundary: exactly the slow case. Bytes that start on a page keep file offset and buffer offset
 //! congruent, so the copy runs at the aligned speed whatever the allocator does.
 //! (`python benches/read_alignment.py` measures the effect on a machine.)
 //!
