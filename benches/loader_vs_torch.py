@@ -321,7 +321,7 @@ def main() -> None:
         configs[name] = lambda w=w: make_dataloader(root, w)  # type: ignore[misc]
         # Its workers start together and each builds whole batches, so its batches come in
         # groups of `w`: both counts are whole groups, or a stretch that starts or ends inside
-        # a group times a part of a group's work (five batches after one: 20-30 % too fast).
+        # a group times a part of a group's work (five batches after one: about 15 % too fast).
         group = max(w, 1)
         warm_up[name] = -(-WARM_UP_BATCHES // group) * group
         timed[name] = -(-args.batches // group) * group

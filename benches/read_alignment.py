@@ -4,7 +4,8 @@ buffer starts: the reason the loader reads into page-aligned buffers (``rust/src
 Reads the loader benchmark's flow ``.npy`` files (2.4 MB each; ``python
 benches/loader_vs_torch.py`` writes them) with one ``read`` call each into a reused buffer that
 starts ``--offsets`` bytes past a page boundary, and prints milliseconds per file for each
-offset, best of ``--passes`` passes. glibc serves an allocation that it maps 16 bytes past a
+offset, best of ``--passes`` passes; then the same for a 300 KB ``memcpy`` in user space
+(numpy's copy, glibc's ``memcpy``). glibc serves an allocation that it maps 16 bytes past a
 page; on the 2-core AMD EPYC machines of this project offsets 8-24 read about six times slower
 than the others.
 
@@ -38,6 +39,20 @@ def ms_per_file(files: list[Path], buf: np.ndarray, offset: int) -> float:
     return (time.perf_counter() - t) * 1e3 / len(files)
 
 
+def memcpy_us(nbytes: int, offset: int, repeats: int = 20) -> float:
+    """Microseconds per copy of `nbytes` by numpy (glibc's memcpy) from a page-aligned source
+    into a destination `offset` bytes past a page, best of three."""
+    src, dst = page_aligned(nbytes), page_aligned(nbytes + offset)
+    s, d = src[:nbytes], dst[offset:offset + nbytes]
+    best = float("inf")
+    for _ in range(3):
+        t = time.perf_counter()
+        for _ in range(repeats):
+            np.copyto(d, s)
+        best = min(best, (time.perf_counter() - t) / repeats)
+    return best * 1e6
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", type=Path, default=Path("bench-data/loader_vs_torch"), help="the loader benchmark's data")
@@ -53,6 +68,8 @@ def main() -> None:
     best = {o: min(ms_per_file(files, buf, o) for _ in range(args.passes)) for o in offsets}
     print(f"{len(files)} files of {files[0].stat().st_size / 1e6:.1f} MB, ms per file by destination offset:")
     print("  ".join(f"{o}: {ms:.3f}" for o, ms in best.items()))
+    print("a 300 KB memcpy in user space (numpy, glibc), us by destination offset:")
+    print("  ".join(f"{o}: {memcpy_us(300_000, o):.0f}" for o in offsets))
 
 
 if __name__ == "__main__":
