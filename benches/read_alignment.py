@@ -31,7 +31,7 @@ def page_aligned(nbytes: int) -> np.ndarray:
 
 
 def ms_per_file(files: list[Path], buf: np.ndarray, offset: int) -> float:
-    view = memoryview(buf)[offset:]
+    view = buf.data[offset:]
     t = time.perf_counter()
     for path in files:
         with open(path, "rb", buffering=0) as f:
