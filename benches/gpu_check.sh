@@ -22,7 +22,7 @@ else
   thread_list=$("$PY" -c "import os; n = os.cpu_count() or 1; print(','.join(str(t) for t in (1, 2, 4, 8, 16) if t <= n))")
   shape=()
   compile=(--compile)
-  bench=(--rounds 3)
+  bench=(--rounds 3 --frames 280)  # an epoch of 33 batches: 16 workers warm up for 16 and are timed over 16
 fi
 rm -rf "$OUT"
 common=(--preset-config paper --device "$device" --max-steps "$steps" --threads "$threads" --save-every 0 --quiet)

@@ -325,6 +325,13 @@ def main() -> None:
         group = max(w, 1)
         warm_up[name] = -(-WARM_UP_BATCHES // group) * group
         timed[name] = -(-args.batches // group) * group
+    # A stretch that runs past the end of an epoch times the restart too (a DataLoader refills
+    # all its workers): say so, and how many frames would avoid it.
+    per_epoch = len(clip_starts(root)) // BATCH
+    longest = max(warm_up[c] + timed[c] for c in configs)
+    if longest > per_epoch:
+        print(f"note: {longest} batches per configuration and round, {per_epoch} in an epoch of --frames "
+              f"{args.frames}: the rates include an epoch's restart (--frames {2 * (longest * BATCH // 2 + STEPS)} avoids it)")
     rates: dict[str, list[float]] = {name: [] for name in configs}
     cpus: dict[str, list[float]] = {name: [] for name in configs}
     for r in range(args.rounds):
