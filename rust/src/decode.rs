@@ -213,9 +213,7 @@ pub fn read_into(path: &Path, buf: &mut PageBuf) -> Result<()> {
 pub fn read_into_limited(path: &Path, buf: &mut PageBuf, limits: &Limits) -> Result<()> {
     use std::io::Read;
     let (file, meta) = open_regular(path, limits)?;
-    let len = usize::try_from(meta.len()).unwrap_or(usize::MAX);
-    buf.clear();
-    buf.reserve(len.saturating_add(1));
+    buf.clear_for(meta.len());
     // A file that grows while it is read is still cut at the limit.
     let read = buf
         .read_to_end(&mut file.take(limits.max_file_bytes.saturating_add(1)))
@@ -296,12 +294,7 @@ fn read_npy_into(path: &Path, buf: &mut PageBuf, limits: &Limits) -> Result<()> 
     let (mut file, meta) = open_regular(path, limits)?;
     // Room for the whole file before its header is read, so that the data lands at the same
     // offset from the buffer's page as from the file's (growing later would move it).
-    buf.clear();
-    buf.reserve(
-        usize::try_from(meta.len())
-            .unwrap_or(usize::MAX)
-            .saturating_add(1),
-    );
+    buf.clear_for(meta.len());
     let (_, need) = npy_header_and_size(path, &mut file, buf, limits)?;
     buf.read_to_end(&mut file.take(need as u64))
         .map_err(|e| LoaderError::io(path, e))?;
@@ -369,8 +362,8 @@ fn read_file(path: &Path, buf: &mut PageBuf) -> Result<()> {
 pub fn decode_file(path: &Path) -> Result<Frame> {
     thread_local! {
         /// The read buffer of `decode_file`, kept between calls on a thread: a fresh one of
-        /// megabytes each call costs a page fault per 4 KiB (2.3 against 0.3 ms for reading a
-        /// 2.4 MB flow file), which `compass.data.verify` pays per file of a dataset.
+        /// megabytes each call costs a page fault per 4 KiB (3.7 against 0.5 ms per 2.4 MB flow
+        /// file, `benches/decode_speed.py`), which `compass.data.verify` pays per file.
         static READ_BUF: std::cell::RefCell<PageBuf> = std::cell::RefCell::new(PageBuf::default());
     }
     /// A buffer grown past this by a large file is freed rather than kept.

@@ -55,6 +55,17 @@ impl PageBuf {
         self.bytes.truncate(self.start.saturating_add(len));
     }
 
+    /// Empties the buffer and makes room for a file of `file_len` bytes (and the read that
+    /// finds its end), its first byte on a page: call it before reading a file.
+    pub fn clear_for(&mut self, file_len: u64) {
+        self.clear();
+        self.reserve(
+            usize::try_from(file_len)
+                .unwrap_or(usize::MAX)
+                .saturating_add(1),
+        );
+    }
+
     /// Makes room for at least `additional` more bytes. Reserve before the first read of a
     /// file: an empty buffer re-aligns its start to the new storage, a non-empty one cannot.
     pub fn reserve(&mut self, additional: usize) {
@@ -85,9 +96,7 @@ impl PageBuf {
     /// The reader's error; the bytes read before it stay in the buffer.
     pub fn read_to_end(&mut self, reader: &mut impl Read) -> std::io::Result<usize> {
         if self.is_empty() {
-            if self.bytes.capacity() < 2 * PAGE {
-                self.reserve(PAGE);
-            }
+            self.reserve(PAGE);
             self.align_start();
         }
         reader.read_to_end(&mut self.bytes)

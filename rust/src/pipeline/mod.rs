@@ -555,13 +555,13 @@ impl ClipLoader {
                 // cores to itself instead of sharing them with the next batch's decoding, which
                 // shortens the time to the first batch by about a tenth, at the price of the
                 // workers idling for that assembly once per loader.
-                let mut in_flight = if shared.batches.load(Ordering::Relaxed) == 0 {
+                let mut most_in_flight = if shared.batches.load(Ordering::Relaxed) == 0 {
                     1
                 } else {
                     BATCHES_IN_FLIGHT
                 };
                 loop {
-                    while inflight.len() < in_flight
+                    while inflight.len() < most_in_flight
                         && next < plan.batches.len()
                         && !stop_flag.load(Ordering::Relaxed)
                     {
@@ -572,7 +572,7 @@ impl ClipLoader {
                         return;
                     };
                     let batch = pending.finish(&shared, cursor.epoch, &plan);
-                    in_flight = BATCHES_IN_FLIGHT;
+                    most_in_flight = BATCHES_IN_FLIGHT;
                     let failed = batch.is_err();
                     if stop_flag.load(Ordering::Relaxed) || tx.send(batch).is_err() || failed {
                         return;
