@@ -15,10 +15,15 @@ Each configuration is timed over ``--batches`` batches after it has delivered
 workers start together and each builds whole batches, so its batches come in groups of its worker
 count: for it both counts are rounded up to whole groups (two workers: 4 and 6).
 
-Also: time to first batch, the hand-over time of a ready batch, peak memory above the
-post-import baseline (each in a fresh process), CPU seconds per clip, and the rate of epochs
-served from the decoded cache (at least half a second of whole epochs per round, with the page
-faults per batch). It ends with one line that scripts can read::
+The ratio to the best DataLoader and the parallel efficiency (the largest thread count's rate
+over that count times the 1-thread rate) are the medians of each round's own ratios; the loader's
+thread counts run back to back in every round, in alternate order, so that a round's ratio sees
+one state of the machine. The ratios of the medians are printed beside them.
+
+Also: time to first batch (the median of three fresh processes), the hand-over time of a ready
+batch and peak memory above the post-import baseline (the largest of those three), CPU seconds
+per clip, and the rate of epochs served from the decoded cache (at least half a second of whole
+epochs per round, with the page faults per batch). It ends with one line that scripts can read::
 
     RESULT ratio_vs_best_dataloader=X parallel_efficiency=X peak_extra_mb=X first_batch_s=X cached_speedup=X
 
@@ -48,6 +53,7 @@ SIZE = (128, 128)
 STEPS = 8
 BATCH = 8
 CACHED_ROUND_S = 0.5  # seconds of cached epochs timed per round
+FRESH_PROCESSES = 3  # fresh processes timed to their first batch (the median is reported)
 # Batches each configuration delivers before it is timed, so that a short timed stretch sees the
 # steady state, not a pipeline filled during start-up (a DataLoader's workers all start at once;
 # the loader queues its second batch only once its first is out). A DataLoader with workers
@@ -270,6 +276,31 @@ def measure_in_child(kind: str, root: Path, batches: int) -> dict[str, float]:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def fresh_processes(kind: str, root: Path, batches: int) -> dict[str, Any]:
+    """`measure_in_child` in FRESH_PROCESSES processes: the median first batch (each run's too),
+    the largest peak memory and hand-over time."""
+    runs = [measure_in_child(kind, root, batches) for _ in range(FRESH_PROCESSES)]
+    firsts = [r["first_batch_s"] for r in runs]
+    return {
+        "first_batch_s": statistics.median(firsts),
+        "first_batch_runs_s": firsts,
+        "handoff_ms": max(r["handoff_ms"] for r in runs),
+        "peak_extra_mb": max(r["peak_extra_mb"] for r in runs),
+        "batch_mb": runs[0]["batch_mb"],
+    }
+
+
+def paired(num: list[float], den: list[float], scale: float = 1.0) -> list[float]:
+    """Each round's own ratio num / (scale x den).
+
+    The machine's speed drifts by 10-20 % over a run (a shared VM). A ratio of two medians can
+    pair one configuration's fast rounds with the other's slow ones (for one loader, on one
+    machine, it gave parallel efficiencies from 0.85 to 1.02), where a ratio within a round, of
+    stretches timed seconds apart, compares the two under one state of the machine.
+    """
+    return [a / (scale * b) for a, b in zip(num, den)]
+
+
 # ----------------------------------------------------------------------------- main
 
 
@@ -334,8 +365,14 @@ def main() -> None:
               f"{args.frames}: the rates include an epoch's restart (--frames {2 * (longest * BATCH // 2 + STEPS)} avoids it)")
     rates: dict[str, list[float]] = {name: [] for name in configs}
     cpus: dict[str, list[float]] = {name: [] for name in configs}
+    compass_names = [label(n) for n in counts]
+    others = [n for n in configs if n not in compass_names]
     for r in range(args.rounds):
-        for name, make in configs.items():
+        # The loader's thread counts run back to back, in alternate order from round to round, so
+        # that each round's own ratio of them sees one state of the machine (see `paired`).
+        order = (compass_names if r % 2 == 0 else compass_names[::-1]) + others
+        for name in order:
+            make = configs[name]
             # One configuration runs at a time: nothing else prefetches in the background.
             loader = make()
             source = Endless(loader)
@@ -368,9 +405,9 @@ def main() -> None:
     stats = cached.stats()
     del cached
 
-    mem_rust = measure_in_child(f"rust{min(counts[-1], 2)}", root, args.batches)
     best_dl = max((n for n in configs if n.startswith("DataLoader")), key=lambda n: statistics.median(rates[n]))
-    mem_dl = measure_in_child(f"dataloader{min(int(best_dl.split('=')[1]), 2)}", root, args.batches)
+    mem_rust = fresh_processes(f"rust{min(counts[-1], 2)}", root, args.batches)
+    mem_dl = fresh_processes(f"dataloader{min(int(best_dl.split('=')[1]), 2)}", root, args.batches)
 
     med = {n: statistics.median(v) for n, v in rates.items()}
     print()
@@ -381,15 +418,21 @@ def main() -> None:
     print(f"{top + ' cached':<24} {cached_rate:>17.1f} {min(cached_rates):>7.1f} {max(cached_rates):>7.1f}"
           f"   (cache {stats['cache_bytes'] / 2**20:.0f} MB, {stats['cache_hits']} hits; page faults per batch, by round: "
           + " ".join(f"{f:.0f}" for f in faults_per_batch) + ")")
-    ratio = med[top] / med[best_dl]
-    efficiency = med[top] / (counts[-1] * med[label(1)])
+    ratio_rounds = paired(rates[top], rates[best_dl])
+    efficiency_rounds = paired(rates[top], rates[label(1)], counts[-1])
+    ratio, efficiency = statistics.median(ratio_rounds), statistics.median(efficiency_rounds)
     bound = (2 + 2) * mem_rust["batch_mb"] + 64
     print()
-    print("scaling: " + ", ".join(f"{n} thread(s) {med[label(n)]:.1f} clips/s (efficiency {med[label(n)] / (n * med[label(1)]):.2f})"
+    print("scaling: " + ", ".join(f"{n} thread(s) {med[label(n)]:.1f} clips/s "
+                                  f"(efficiency {statistics.median(paired(rates[label(n)], rates[label(1)], n)):.2f})"
                                   for n in counts))
-    print(f"best DataLoader: {best_dl}; {top} / best = {ratio:.2f}x")
-    print(f"parallel efficiency ({counts[-1]} threads / {counts[-1]} x 1 thread) = {efficiency:.2f}")
-    print(f"first batch: compass {mem_rust['first_batch_s']:.3f} s, {best_dl} {mem_dl['first_batch_s']:.3f} s")
+    print(f"best DataLoader: {best_dl}; {top} / best = {ratio:.2f}x (median of the rounds' own ratios: "
+          + " ".join(f"{x:.2f}" for x in ratio_rounds) + f"; ratio of the medians {med[top] / med[best_dl]:.2f}x)")
+    print(f"parallel efficiency ({counts[-1]} threads / {counts[-1]} x 1 thread) = {efficiency:.2f} (median of the rounds' own: "
+          + " ".join(f"{x:.2f}" for x in efficiency_rounds)
+          + f"; ratio of the medians {med[top] / (counts[-1] * med[label(1)]):.2f})")
+    print(f"first batch (median of {FRESH_PROCESSES} fresh processes): compass {mem_rust['first_batch_s']:.3f} s "
+          f"({' '.join(f'{x:.3f}' for x in mem_rust['first_batch_runs_s'])}), {best_dl} {mem_dl['first_batch_s']:.3f} s")
     print(f"hand-over of a ready batch: {mem_rust['handoff_ms']:.3f} ms")
     print(f"peak memory above baseline: compass {mem_rust['peak_extra_mb']:.0f} MB (bound {bound:.0f} MB for prefetch 2, "
           f"batch {mem_rust['batch_mb']:.1f} MB), {best_dl} {mem_dl['peak_extra_mb']:.0f} MB")
@@ -403,7 +446,8 @@ def main() -> None:
         "cached_speedup": cached_rate / med[top],
     }
     if args.json:
-        args.json.write_text(json.dumps({"median_clips_per_s": med, "rates": rates, "memory": [mem_rust, mem_dl], **result}, indent=2))
+        args.json.write_text(json.dumps({"median_clips_per_s": med, "rates": rates, "ratio_rounds": ratio_rounds,
+                                         "efficiency_rounds": efficiency_rounds, "memory": [mem_rust, mem_dl], **result}, indent=2))
     print("RESULT " + " ".join(f"{k}={v:.3f}" for k, v in result.items()))
 
 

@@ -8,7 +8,7 @@ use std::sync::Arc;
 
 use crossbeam_channel::{bounded, Receiver, Sender};
 
-use super::pool::Task;
+use super::pool::{FillHelper, Task};
 use super::stream_copy;
 use super::{ArrayData, Batch, NamedArray, OnError, Shared};
 use crate::align::pose_at;
@@ -183,7 +183,14 @@ pub(super) fn submit(
 
 impl PendingBatch {
     /// Waits for every frame of the batch and assembles it.
-    pub(super) fn finish(self, shared: &Shared, epoch: u64, plan: &EpochPlan) -> Result<Batch> {
+    /// `fill` fills half of each large array, if given.
+    pub(super) fn finish(
+        self,
+        shared: &Shared,
+        epoch: u64,
+        plan: &EpochPlan,
+        fill: Option<&FillHelper>,
+    ) -> Result<Batch> {
         let mut slots: Vec<Option<FrameResult>> = (0..self.tasks).map(|_| None).collect();
         for _ in 0..self.tasks {
             match self.results.recv() {
@@ -202,6 +209,7 @@ impl PendingBatch {
             &plan.batches[self.index],
             &self.items,
             results,
+            fill,
         )
     }
 }
@@ -214,13 +222,13 @@ struct Scatter<'a> {
     plane: usize,
     /// Offset of (slot * per_item + frame, channel) in the array.
     offset: &'a (dyn Fn(usize, usize) -> usize + Sync),
-    /// Whether a large array may be filled by two threads (the loader has more than one).
-    split: bool,
+    /// The thread that fills half of a large array, if the loader has more than one worker.
+    helper: Option<&'a FillHelper>,
 }
 
-/// Arrays at least this large are filled by two threads when `split` is on: one thread's
-/// copies bound the rate of epochs served from the decoded cache, and starting a scoped
-/// thread costs tens of microseconds against milliseconds of copying.
+/// Arrays at least this large are filled by two threads when there is a helper: one thread's
+/// copies bound the rate of epochs served from the decoded cache, and handing half to the
+/// helper costs a wake-up (microseconds) against hundreds of microseconds of copying.
 const SPLIT_BYTES: usize = 1 << 20;
 
 impl Scatter<'_> {
@@ -240,28 +248,17 @@ impl Scatter<'_> {
         let mut out: Vec<T> = Vec::with_capacity(total);
         let spare = &mut out.spare_capacity_mut()[..total];
         let half = self.count / 2;
-        let mut filled = false;
-        if self.split && half > 0 && total * std::mem::size_of::<T>() >= SPLIT_BYTES {
-            let (first, second) = spare.split_at_mut(half * per_slot);
-            filled = std::thread::scope(|scope| {
-                let helper = std::thread::Builder::new().spawn_scoped(scope, || {
-                    self.fill(half..self.count, second, frame_of, planes)
+        match self.helper {
+            Some(helper) if half > 0 && total * std::mem::size_of::<T>() >= SPLIT_BYTES => {
+                let (first, second) = spare.split_at_mut(half * per_slot);
+                // Returns once both halves are filled; a panic in the helper's half (a bug of
+                // this file, not of the data) is passed on here.
+                helper.in_place_scope(|scope| {
+                    scope.spawn(|_| self.fill(half..self.count, second, frame_of, planes));
+                    self.fill(0..half, first, frame_of, planes);
                 });
-                match helper {
-                    Ok(handle) => {
-                        self.fill(0..half, first, frame_of, planes);
-                        // A panic there is a bug of this file, not of the data: pass it on.
-                        if let Err(panic) = handle.join() {
-                            std::panic::resume_unwind(panic);
-                        }
-                        true
-                    }
-                    Err(_) => false, // no thread to be had: this one fills it all below
-                }
-            });
-        }
-        if !filled {
-            self.fill(0..self.count, spare, frame_of, planes);
+            }
+            _ => self.fill(0..self.count, spare, frame_of, planes),
         }
         // SAFETY: `fill` writes every value of the slots it is given (a copy, or zeros where
         // no frame is), and the calls above covered all `count` slots of the `total` values.
@@ -318,13 +315,14 @@ fn assemble(
     planned: &[PlannedClip],
     items: &[Item],
     results: Vec<FrameResult>,
+    fill: Option<&FillHelper>,
 ) -> Result<Batch> {
     let b_in = planned.len();
     let kept = match surviving_clips(shared, b_in, &results) {
         Ok(kept) => kept,
         Err(task) => return Err(first_error(results, task)),
     };
-    let mut arrays = stream_arrays(shared, b_in, &kept, &results);
+    let mut arrays = stream_arrays(shared, b_in, &kept, &results, fill);
     arrays.extend(metadata_arrays(shared, items, &kept));
     if shared.config.sample.hard_negatives > 0 {
         arrays.push(negative_frames(shared, items, b_in, &kept));
@@ -406,6 +404,7 @@ fn stream_arrays(
     b_in: usize,
     kept: &[usize],
     results: &[FrameResult],
+    fill: Option<&FillHelper>,
 ) -> Vec<NamedArray> {
     let cfg = &shared.config;
     let spec = cfg.sample.clip;
@@ -438,7 +437,7 @@ fn stream_arrays(
                 channels: c,
                 plane,
                 offset: &offset,
-                split: cfg.num_threads != 1,
+                helper: fill,
             };
             if stream.kind.is_float() {
                 ArrayData::F32(layout.gather(&frame_of, &|f| match &f.data {
@@ -579,18 +578,22 @@ mod tests {
                 Planes::U8(_) => None,
             }
         }
-        let gather = |split: bool| {
+        let helper = rayon_core::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap();
+        let gather = |helper: Option<&FillHelper>| {
             Scatter {
                 count,
                 per_item,
                 channels: c,
                 plane,
                 offset: &offset,
-                split,
+                helper,
             }
             .gather::<f32>(&frame_of, &planes)
         };
-        let (serial, split) = (gather(false), gather(true));
+        let (serial, split) = (gather(None), gather(Some(&helper)));
         assert_eq!(serial.len(), count * per_item * c * plane);
         assert!(serial == split);
         for i in 0..count * per_item {

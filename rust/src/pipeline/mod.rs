@@ -541,6 +541,7 @@ impl ClipLoader {
             .as_ref()
             .and_then(WorkerPool::sender)
             .ok_or_else(|| LoaderError::internal("", "the loader's workers have stopped"))?;
+        let fill = self.pool.as_ref().and_then(WorkerPool::fill_helper);
         // The queue holds what `prefetch` leaves beyond the batches in flight.
         let (tx, rx) = bounded(shared.config.prefetch.saturating_sub(1).max(1));
         let stop = Arc::new(AtomicBool::new(false));
@@ -571,7 +572,7 @@ impl ClipLoader {
                     let Some(pending) = inflight.pop_front() else {
                         return;
                     };
-                    let batch = pending.finish(&shared, cursor.epoch, &plan);
+                    let batch = pending.finish(&shared, cursor.epoch, &plan, fill.as_deref());
                     most_in_flight = BATCHES_IN_FLIGHT;
                     let failed = batch.is_err();
                     if stop_flag.load(Ordering::Relaxed) || tx.send(batch).is_err() || failed {

@@ -1,5 +1,7 @@
-//! The worker threads: one FIFO queue of tasks that they drain.
+//! The worker threads: one FIFO queue of tasks that they drain; and, beside them, one helper
+//! thread that fills half of a large batch array while the coordinator fills the other half.
 
+use std::sync::Arc;
 use std::thread::JoinHandle;
 
 use crossbeam_channel::{unbounded, Sender};
@@ -14,7 +16,18 @@ pub(super) type Task = Box<dyn FnOnce() + Send>;
 pub(super) struct WorkerPool {
     tasks: Option<Sender<Task>>,
     threads: Vec<JoinHandle<()>>,
+    fill: Option<Arc<FillHelper>>,
 }
+
+/// A persistent thread that fills part of a batch array (`Scatter::gather`).
+///
+/// It used to be a scoped thread started for each large array. Linux often starts a new thread
+/// on its parent's core and does not move it within the few hundred microseconds that half an
+/// array takes, so in epochs served from the decoded cache (where copying is all the loader
+/// does) the two halves ran one after the other on one core about half the time while the
+/// other core idled (`perf record --sample-cpu` of `benches/cache_epochs.py`). A sleeping
+/// thread that is woken goes to an idle core.
+pub(super) type FillHelper = rayon_core::ThreadPool;
 
 impl WorkerPool {
     pub(super) fn new(count: usize) -> Result<WorkerPool> {
@@ -32,14 +45,32 @@ impl WorkerPool {
                 .map_err(|e| LoaderError::config(format!("cannot start worker thread {i}: {e}")))?;
             threads.push(handle);
         }
+        // With one worker, batches are filled by the coordinator alone (the second core, if
+        // any, is the training step's). No helper to be had: the same, with a thread fewer.
+        let fill = (count > 1)
+            .then(|| {
+                rayon_core::ThreadPoolBuilder::new()
+                    .num_threads(1)
+                    .thread_name(|_| "compass-loader-fill".into())
+                    .build()
+                    .ok()
+            })
+            .flatten()
+            .map(Arc::new);
         Ok(WorkerPool {
             tasks: Some(tx),
             threads,
+            fill,
         })
     }
 
     pub(super) fn sender(&self) -> Option<Sender<Task>> {
         self.tasks.clone()
+    }
+
+    /// The helper that fills half of a large array, if the pool has more than one worker.
+    pub(super) fn fill_helper(&self) -> Option<Arc<FillHelper>> {
+        self.fill.clone()
     }
 }
 
