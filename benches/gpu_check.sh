@@ -15,7 +15,7 @@ if [ "${1:-}" = "--cpu" ]; then
   device=cpu steps=${STEPS:-4} threads=2 thread_list=1,2
   shape=(--size 32x32 --width 0.125 --batch-size 2 --blocks 3 --amp-cpu)
   compile=(--compile --compile-backend aot_eager)
-  bench=(--rounds 1 --batches 2 --frames 24 --data "$OUT/bench-data")
+  bench=(--rounds 1 --repeats 1 --batches 2 --frames 24 --data "$OUT/bench-data")
 else
   "$PY" -c "import torch, sys; sys.exit(0 if torch.cuda.is_available() else 'no CUDA device: run with --cpu to check the script')"
   device=cuda steps=${STEPS:-300} threads=${THREADS:-16}

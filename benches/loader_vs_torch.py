@@ -15,19 +15,22 @@ Each configuration is timed over ``--batches`` batches after it has delivered
 workers start together and each builds whole batches, so its batches come in groups of its worker
 count: for it both counts are rounded up to whole groups (two workers: 4 and 6).
 
-The ratio to the best DataLoader and the parallel efficiency (the largest thread count's rate
-over that count times the 1-thread rate) are the medians of each round's own ratios; the loader's
-thread counts run back to back in every round, in alternate order, so that a round's ratio sees
-one state of the machine. The ratios of the medians are printed beside them.
+Ratios are taken within a round, then their median reported (the ratios of the medians are
+printed beside them). In every round the loader's thread counts run back to back ``--repeats``
+times (3), in alternate order, so that each repeat's parallel efficiency (the largest thread
+count's rate over that count times the 1-thread rate) compares them under one state of the
+machine: the speed of this machine's cores swings from second to second (benches/RESULTS.md),
+and a short stretch of one count can meet a fast moment where the other met a slow one. The ratio
+to the best DataLoader takes each round's median repeat against that round's DataLoader.
 
-Also: time to first batch (the median of three fresh processes), the hand-over time of a ready
-batch and peak memory above the post-import baseline (the largest of those three), CPU seconds
+Also: time to first batch and the hand-over time of a ready batch (the medians of three fresh
+processes), peak memory above the post-import baseline (the largest of those three), CPU seconds
 per clip, and the rate of epochs served from the decoded cache (at least half a second of whole
 epochs per round, with the page faults per batch). It ends with one line that scripts can read::
 
     RESULT ratio_vs_best_dataloader=X parallel_efficiency=X peak_extra_mb=X first_batch_s=X cached_speedup=X
 
-Run: ``python benches/loader_vs_torch.py --rounds 5 --frames 120`` (about two minutes).
+Run: ``python benches/loader_vs_torch.py --rounds 5 --frames 120`` (about three minutes).
 """
 
 from __future__ import annotations
@@ -277,14 +280,14 @@ def measure_in_child(kind: str, root: Path, batches: int) -> dict[str, float]:
 
 
 def fresh_processes(kind: str, root: Path, batches: int) -> dict[str, Any]:
-    """`measure_in_child` in FRESH_PROCESSES processes: the median first batch (each run's too),
-    the largest peak memory and hand-over time."""
+    """`measure_in_child` in FRESH_PROCESSES processes: the median first batch (each run's too)
+    and hand-over, the largest peak memory."""
     runs = [measure_in_child(kind, root, batches) for _ in range(FRESH_PROCESSES)]
     firsts = [r["first_batch_s"] for r in runs]
     return {
         "first_batch_s": statistics.median(firsts),
         "first_batch_runs_s": firsts,
-        "handoff_ms": max(r["handoff_ms"] for r in runs),
+        "handoff_ms": statistics.median(r["handoff_ms"] for r in runs),
         "peak_extra_mb": max(r["peak_extra_mb"] for r in runs),
         "batch_mb": runs[0]["batch_mb"],
     }
@@ -311,6 +314,9 @@ def main() -> None:
     parser.add_argument("--batches", type=int, default=5, help="batches timed per configuration and round (for a DataLoader with workers, rounded up to whole groups of its workers' batches)")
     parser.add_argument("--data", type=Path, default=Path("bench-data/loader_vs_torch"), help="where the set is written (reused if complete)")
     parser.add_argument("--json", type=Path, default=None, help="also write all figures to this JSON file")
+    parser.add_argument("--repeats", type=int, default=3,
+                        help="times the loader's thread counts are timed in each round, back to back in alternate order "
+                        "(the parallel efficiency is the median of the rounds x repeats ratios)")
     parser.add_argument("--threads", default="1,2",
                         help="loader thread counts to time, comma-separated, e.g. 1,2,4,8,16 (each at most the machine's "
                         "cores); the largest is compared with the DataLoader, and each with its count times the 1-thread rate")
@@ -334,6 +340,8 @@ def main() -> None:
         counts = sorted({int(t) for t in args.threads.split(",") if t.strip()} | {1})
     except ValueError:
         parser.error(f"--threads must be comma-separated integers, got {args.threads!r}")
+    if args.rounds < 1 or args.repeats < 1 or args.batches < 1:
+        parser.error("--rounds, --repeats and --batches must be at least 1")
     cores = os.cpu_count() or 1
     if counts[0] < 1 or counts[-1] > cores:
         parser.error(f"--threads must be between 1 and the machine's {cores} cores, got {args.threads!r}")
@@ -368,9 +376,10 @@ def main() -> None:
     compass_names = [label(n) for n in counts]
     others = [n for n in configs if n not in compass_names]
     for r in range(args.rounds):
-        # The loader's thread counts run back to back, in alternate order from round to round, so
-        # that each round's own ratio of them sees one state of the machine (see `paired`).
-        order = (compass_names if r % 2 == 0 else compass_names[::-1]) + others
+        # The loader's thread counts run back to back, --repeats times, in alternate order, so
+        # that each repeat's own ratio of them sees one state of the machine (see `paired`).
+        order = [name for k in range(args.repeats)
+                 for name in (compass_names if (r * args.repeats + k) % 2 == 0 else compass_names[::-1])] + others
         for name in order:
             make = configs[name]
             # One configuration runs at a time: nothing else prefetches in the background.
@@ -384,7 +393,8 @@ def main() -> None:
             if hasattr(loader, "close"):
                 loader.close()
             del source, loader
-        print(f"round {r + 1}/{args.rounds}: " + ", ".join(f"{n} {rates[n][-1]:.1f}" for n in configs), flush=True)
+        print(f"round {r + 1}/{args.rounds}: " + ", ".join(
+            f"{n} {' '.join(f'{x:.1f}' for x in rates[n][-(args.repeats if n in compass_names else 1):])}" for n in configs), flush=True)
 
     # Cached epochs: warm the cache with one epoch, then time epochs served from it. An epoch
     # from the cache takes tens of milliseconds, short enough for a neighbour's burst on a
@@ -418,7 +428,9 @@ def main() -> None:
     print(f"{top + ' cached':<24} {cached_rate:>17.1f} {min(cached_rates):>7.1f} {max(cached_rates):>7.1f}"
           f"   (cache {stats['cache_bytes'] / 2**20:.0f} MB, {stats['cache_hits']} hits; page faults per batch, by round: "
           + " ".join(f"{f:.0f}" for f in faults_per_batch) + ")")
-    ratio_rounds = paired(rates[top], rates[best_dl])
+    # Per round: the median of the loader's repeats against that round's DataLoader.
+    top_by_round = [statistics.median(rates[top][r * args.repeats:(r + 1) * args.repeats]) for r in range(args.rounds)]
+    ratio_rounds = paired(top_by_round, rates[best_dl])
     efficiency_rounds = paired(rates[top], rates[label(1)], counts[-1])
     ratio, efficiency = statistics.median(ratio_rounds), statistics.median(efficiency_rounds)
     bound = (2 + 2) * mem_rust["batch_mb"] + 64
@@ -428,7 +440,7 @@ def main() -> None:
                                   for n in counts))
     print(f"best DataLoader: {best_dl}; {top} / best = {ratio:.2f}x (median of the rounds' own ratios: "
           + " ".join(f"{x:.2f}" for x in ratio_rounds) + f"; ratio of the medians {med[top] / med[best_dl]:.2f}x)")
-    print(f"parallel efficiency ({counts[-1]} threads / {counts[-1]} x 1 thread) = {efficiency:.2f} (median of the rounds' own: "
+    print(f"parallel efficiency ({counts[-1]} threads / {counts[-1]} x 1 thread) = {efficiency:.2f} (median of the repeats' own: "
           + " ".join(f"{x:.2f}" for x in efficiency_rounds)
           + f"; ratio of the medians {med[top] / (counts[-1] * med[label(1)]):.2f})")
     print(f"first batch (median of {FRESH_PROCESSES} fresh processes): compass {mem_rust['first_batch_s']:.3f} s "
