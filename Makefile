@@ -56,7 +56,7 @@ pretrain: setup ## Pretrain COMPASS on the built-in world (CPU-sized; generated 
 	$(PY) -m compass.pretrain --out runs/pretrain
 
 .PHONY: bench-loader
-bench-loader: setup ## The loader against a torch DataLoader (about two minutes; prints RESULT ...)
+bench-loader: setup ## The loader against a torch DataLoader (about three minutes; prints RESULT ...)
 	$(PY) benches/loader_vs_torch.py --rounds 5 --frames 120
 
 .PHONY: all
