@@ -82,3 +82,20 @@ impl Drop for WorkerPool {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_fill_helper_only_beside_more_than_one_worker() {
+        assert!(WorkerPool::new(1).unwrap().fill_helper().is_none());
+        let pool = WorkerPool::new(2).unwrap();
+        let helper = pool.fill_helper().unwrap();
+        // It runs work on its own thread, not the caller's.
+        let caller = std::thread::current().id();
+        let mut on = None;
+        helper.in_place_scope(|s| s.spawn(|_| on = Some(std::thread::current().id())));
+        assert!(on.is_some_and(|id| id != caller));
+    }
+}
