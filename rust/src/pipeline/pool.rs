@@ -11,12 +11,13 @@ use crate::error::{LoaderError, Result};
 /// A unit of work for a worker thread.
 pub(super) type Task = Box<dyn FnOnce() + Send>;
 
-/// Worker threads draining one FIFO queue of tasks. Dropping it closes the queue and joins
-/// the threads once the queued tasks are done.
+/// Worker threads draining one FIFO queue of tasks, and the fill helper. Dropping it closes the
+/// queue and joins the threads once the queued tasks are done, the helper's too.
 pub(super) struct WorkerPool {
     tasks: Option<Sender<Task>>,
     threads: Vec<JoinHandle<()>>,
     fill: Option<Arc<FillHelper>>,
+    fill_thread: Option<JoinHandle<()>>,
 }
 
 /// A persistent thread that fills part of a batch array (`Scatter::gather`).
@@ -47,20 +48,15 @@ impl WorkerPool {
         }
         // With one worker, batches are filled by the coordinator alone (the second core, if
         // any, is the training step's). No helper to be had: the same, with a thread fewer.
-        let fill = (count > 1)
-            .then(|| {
-                rayon_core::ThreadPoolBuilder::new()
-                    .num_threads(1)
-                    .thread_name(|_| "compass-loader-fill".into())
-                    .build()
-                    .ok()
-            })
-            .flatten()
-            .map(Arc::new);
+        let (fill, fill_thread) = match (count > 1).then(start_fill_helper).flatten() {
+            Some((pool, thread)) => (Some(Arc::new(pool)), Some(thread)),
+            None => (None, None),
+        };
         Ok(WorkerPool {
             tasks: Some(tx),
             threads,
             fill,
+            fill_thread,
         })
     }
 
@@ -74,11 +70,39 @@ impl WorkerPool {
     }
 }
 
+/// The fill helper and its thread, started here rather than by rayon so that closing a loader
+/// can join it (a rayon pool's threads exit on their own after it is dropped).
+fn start_fill_helper() -> Option<(FillHelper, JoinHandle<()>)> {
+    let mut thread = None;
+    let pool = rayon_core::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .spawn_handler(|worker| {
+            thread = Some(
+                std::thread::Builder::new()
+                    .name("compass-loader-fill".into())
+                    .spawn(|| worker.run())?,
+            );
+            Ok(())
+        })
+        .build()
+        .ok()?;
+    Some((pool, thread?))
+}
+
 impl Drop for WorkerPool {
     fn drop(&mut self) {
         self.tasks = None;
         for handle in self.threads.drain(..) {
             let _ = handle.join();
+        }
+        // The coordinator, which borrows the helper, has stopped before the pool is dropped: this
+        // is its last handle, and dropping it lets the thread finish. Were it not the last, the
+        // thread could not finish yet, and is left to end with the pool's last user.
+        if let Some(pool) = self.fill.take().and_then(Arc::into_inner) {
+            drop(pool);
+            if let Some(handle) = self.fill_thread.take() {
+                let _ = handle.join();
+            }
         }
     }
 }
