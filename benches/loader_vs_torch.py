@@ -294,12 +294,13 @@ def fresh_processes(kind: str, root: Path, batches: int) -> dict[str, Any]:
 
 
 def paired(num: list[float], den: list[float], scale: float = 1.0) -> list[float]:
-    """Each round's own ratio num / (scale x den).
+    """The ratios num[i] / (scale x den[i]) of stretches timed close together (one round, or one
+    repeat of the loader's thread counts).
 
     The machine's speed drifts by 10-20 % over a run (a shared VM). A ratio of two medians can
-    pair one configuration's fast rounds with the other's slow ones (for one loader, on one
-    machine, it gave parallel efficiencies from 0.85 to 1.02), where a ratio within a round, of
-    stretches timed seconds apart, compares the two under one state of the machine.
+    pair one configuration's fast stretches with the other's slow ones (for one loader, on one
+    machine, it gave parallel efficiencies from 0.85 to 1.02), where a ratio of stretches timed
+    seconds apart compares the two under one state of the machine.
     """
     return [a / (scale * b) for a, b in zip(num, den)]
 
@@ -431,8 +432,8 @@ def main() -> None:
     # Per round: the median of the loader's repeats against that round's DataLoader.
     top_by_round = [statistics.median(rates[top][r * args.repeats:(r + 1) * args.repeats]) for r in range(args.rounds)]
     ratio_rounds = paired(top_by_round, rates[best_dl])
-    efficiency_rounds = paired(rates[top], rates[label(1)], counts[-1])
-    ratio, efficiency = statistics.median(ratio_rounds), statistics.median(efficiency_rounds)
+    efficiency_repeats = paired(rates[top], rates[label(1)], counts[-1])
+    ratio, efficiency = statistics.median(ratio_rounds), statistics.median(efficiency_repeats)
     bound = (2 + 2) * mem_rust["batch_mb"] + 64
     print()
     print("scaling: " + ", ".join(f"{n} thread(s) {med[label(n)]:.1f} clips/s "
@@ -440,8 +441,8 @@ def main() -> None:
                                   for n in counts))
     print(f"best DataLoader: {best_dl}; {top} / best = {ratio:.2f}x (median of the rounds' own ratios: "
           + " ".join(f"{x:.2f}" for x in ratio_rounds) + f"; ratio of the medians {med[top] / med[best_dl]:.2f}x)")
-    print(f"parallel efficiency ({counts[-1]} threads / {counts[-1]} x 1 thread) = {efficiency:.2f} (median of the repeats' own: "
-          + " ".join(f"{x:.2f}" for x in efficiency_rounds)
+    print(f"parallel efficiency ({counts[-1]} threads / {counts[-1]} x 1 thread) = {efficiency:.3f} (median of the repeats' own: "
+          + " ".join(f"{x:.2f}" for x in efficiency_repeats)
           + f"; ratio of the medians {med[top] / (counts[-1] * med[label(1)]):.2f})")
     print(f"first batch (median of {FRESH_PROCESSES} fresh processes): compass {mem_rust['first_batch_s']:.3f} s "
           f"({' '.join(f'{x:.3f}' for x in mem_rust['first_batch_runs_s'])}), {best_dl} {mem_dl['first_batch_s']:.3f} s")
@@ -459,7 +460,7 @@ def main() -> None:
     }
     if args.json:
         args.json.write_text(json.dumps({"median_clips_per_s": med, "rates": rates, "ratio_rounds": ratio_rounds,
-                                         "efficiency_rounds": efficiency_rounds, "memory": [mem_rust, mem_dl], **result}, indent=2))
+                                         "efficiency_repeats": efficiency_repeats, "memory": [mem_rust, mem_dl], **result}, indent=2))
     print("RESULT " + " ".join(f"{k}={v:.3f}" for k, v in result.items()))
 
 
