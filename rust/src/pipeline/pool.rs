@@ -16,8 +16,8 @@ pub(super) type Task = Box<dyn FnOnce() + Send>;
 pub(super) struct WorkerPool {
     tasks: Option<Sender<Task>>,
     threads: Vec<JoinHandle<()>>,
-    fill: Option<Arc<FillHelper>>,
-    fill_thread: Option<JoinHandle<()>>,
+    /// The fill helper and the thread it runs on (none with one worker).
+    fill: Option<(Arc<FillHelper>, JoinHandle<()>)>,
 }
 
 /// A persistent thread that fills part of a batch array (`Scatter::gather`).
@@ -48,15 +48,14 @@ impl WorkerPool {
         }
         // With one worker, batches are filled by the coordinator alone (the second core, if
         // any, is the training step's). No helper to be had: the same, with a thread fewer.
-        let (fill, fill_thread) = match (count > 1).then(start_fill_helper).flatten() {
-            Some((pool, thread)) => (Some(Arc::new(pool)), Some(thread)),
-            None => (None, None),
-        };
+        let fill = (count > 1)
+            .then(start_fill_helper)
+            .flatten()
+            .map(|(pool, thread)| (Arc::new(pool), thread));
         Ok(WorkerPool {
             tasks: Some(tx),
             threads,
             fill,
-            fill_thread,
         })
     }
 
@@ -66,7 +65,7 @@ impl WorkerPool {
 
     /// The helper that fills half of a large array, if the pool has more than one worker.
     pub(super) fn fill_helper(&self) -> Option<Arc<FillHelper>> {
-        self.fill.clone()
+        self.fill.as_ref().map(|(pool, _)| pool.clone())
     }
 }
 
@@ -98,10 +97,10 @@ impl Drop for WorkerPool {
         // The coordinator, which borrows the helper, has stopped before the pool is dropped: this
         // is its last handle, and dropping it lets the thread finish. Were it not the last, the
         // thread could not finish yet, and is left to end with the pool's last user.
-        if let Some(pool) = self.fill.take().and_then(Arc::into_inner) {
-            drop(pool);
-            if let Some(handle) = self.fill_thread.take() {
-                let _ = handle.join();
+        if let Some((pool, thread)) = self.fill.take() {
+            if let Some(pool) = Arc::into_inner(pool) {
+                drop(pool);
+                let _ = thread.join();
             }
         }
     }
