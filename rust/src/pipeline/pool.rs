@@ -26,8 +26,8 @@ pub(super) struct WorkerPool {
 /// on its parent's core and does not move it within the few hundred microseconds that half an
 /// array takes, so in epochs served from the decoded cache (where copying is all the loader
 /// does) the two halves ran one after the other on one core about half the time while the
-/// other core idled (`perf record --sample-cpu` of `benches/cache_epochs.py`). A sleeping
-/// thread that is woken goes to an idle core.
+/// other core idled (`benches/perf_bins.py` over a profile of `benches/cache_epochs.py`). A
+/// sleeping thread that is woken goes to an idle core.
 pub(super) type FillHelper = rayon_core::ThreadPool;
 
 impl WorkerPool {
