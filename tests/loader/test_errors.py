@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -146,6 +147,31 @@ def test_skip_mode_counts_and_reports(tartanair_copy: Path) -> None:
     assert stats["skipped_errors"] == sum(b["skipped"] for b in batches) == 1
     assert "000003_left.png" in stats["errors"][0]
     assert sum(b["rgb"].shape[0] for b in batches) == stats["clips"]
+
+
+def test_skipped_clips_leave_the_others_and_their_negatives_intact(tmp_path: Path, tartanair_copy: Path) -> None:
+    # Each frame task writes into its batch's arrays; a clip that fails is left out and the clips
+    # after it close up. Their arrays, negatives too, must be those of a loader over intact data.
+    from tests.conftest import write_tartanair
+
+    intact = write_tartanair(tmp_path / "intact", frames=9)
+    (tartanair_copy / P0 / "depth_left/000000_left_depth.npy").write_bytes(b"broken")
+    kw: dict[str, Any] = dict(batch_size=3, num_blocks=2, shuffle=False, size=(8, 8), hard_negatives=1, min_gap=1,
+                              start_step=1, allow_overlap=True, on_error="skip", num_threads=2)
+
+    def batches(root: Path) -> list[dict[str, Any]]:
+        return list(_loader.ClipLoader(_loader.Dataset(root, trajectories=[P0]), ["depth", "flow"], **kw))
+
+    moved = 0
+    for broken, whole in zip(batches(tartanair_copy), batches(intact), strict=True):
+        assert broken["skipped"] == whole["depth"].shape[0] - broken["depth"].shape[0]
+        slots = {tuple(whole["frames"][i].ravel()): i for i in range(whole["depth"].shape[0])}
+        for i in range(broken["depth"].shape[0]):
+            j = slots[tuple(broken["frames"][i].ravel())]
+            moved += j != i
+            for key in ("depth", "flow", "neg_depth", "neg_flow", "neg_frames", "poses"):
+                np.testing.assert_array_equal(broken[key][i], whole[key][j], err_msg=f"{key} of clip {i}")
+    assert moved > 0  # a clip did close up over a skipped one
 
 
 def test_exceptions_are_exported() -> None:

@@ -1,5 +1,6 @@
-//! Batch assembly: the frame tasks of a batch (every stream of one clip frame per task), and the
-//! contiguous arrays `[B, N, C, SL, H, W]` and metadata built from their results.
+//! Batch assembly: the frame tasks of a batch (every stream of one clip frame per task, each
+//! writing its planes into the batch's arrays `[B, N, C, SL, H, W]`), and the batch built from
+//! those arrays, with its metadata, once every task has reported.
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::PathBuf;
@@ -8,15 +9,15 @@ use std::sync::Arc;
 
 use crossbeam_channel::{bounded, Receiver, Sender};
 
-use super::pool::{FillHelper, Task};
-use super::stream_copy;
+use super::batch_out::BatchOut;
+use super::pool::Task;
 use super::{ArrayData, Batch, NamedArray, OnError, Shared};
 use crate::align::pose_at;
 use crate::decode::{decode_file_into, Scratch};
 use crate::error::{LoaderError, Result};
 use crate::sample::{same_moment, ClipRef, EpochPlan, PlannedClip, Rng};
 use crate::transform::{
-    augment_shared, draw_augment, output_intrinsics, to_base, Augment, PlanarFrame, Planes,
+    augment_shared, draw_augment, output_intrinsics, to_base, Augment, PlanarFrame,
 };
 
 thread_local! {
@@ -30,8 +31,8 @@ struct Item {
     aug: Augment,
 }
 
-/// The decoded frames of one (item, frame): one planar frame per stream.
-type FrameResult = Result<Vec<Arc<PlanarFrame>>>;
+/// Whether the frames of one (item, frame) were decoded and written into the batch's arrays.
+type FrameResult = Result<()>;
 
 fn load_frame(
     shared: &Shared,
@@ -102,10 +103,12 @@ fn frame_files(shared: &Shared, traj_pos: usize, anchor_frame: usize) -> String 
     files.join(", ")
 }
 
-/// A batch whose frame tasks are queued: its items and where their results arrive.
+/// A batch whose frame tasks are queued: its items, the arrays the tasks write and where their
+/// results arrive.
 pub(super) struct PendingBatch {
     index: usize,
     items: Arc<Vec<Item>>,
+    out: Arc<BatchOut>,
     results: Receiver<(usize, FrameResult)>,
     tasks: usize,
 }
@@ -139,10 +142,22 @@ pub(super) fn submit(
         }
     }
     let items = Arc::new(items);
+    let (oh, ow) = cfg.transform.size;
+    let out = Arc::new(BatchOut::new(
+        shared
+            .streams
+            .iter()
+            .map(|s| (s.kind.channels(), s.kind.is_float())),
+        planned.len(),
+        k_neg,
+        (spec.num_blocks, spec.block_len),
+        oh * ow,
+    ));
     let tasks = items.len() * per_item;
     let (result_tx, results) = bounded(tasks);
     for task in 0..tasks {
         let (shared, items, result_tx) = (shared.clone(), items.clone(), result_tx.clone());
+        let out = out.clone();
         let stop = stop.clone();
         let job: Task = Box::new(move || {
             if stop.load(Ordering::Relaxed) {
@@ -157,9 +172,12 @@ pub(super) fn submit(
                 j % spec.block_len,
             );
             let result = catch_unwind(AssertUnwindSafe(|| {
-                (0..shared.streams.len())
+                let frames = (0..shared.streams.len())
                     .map(|s| load_frame(&shared, item.clip.traj as usize, s, frame, &item.aug))
-                    .collect::<Result<Vec<_>>>()
+                    .collect::<Result<Vec<_>>>()?;
+                // SAFETY: this task is the only one of frame j of its item.
+                unsafe { out.write(task / per_item, j, &frames) };
+                Ok(())
             }))
             .unwrap_or_else(|panic| {
                 Err(LoaderError::from_panic(
@@ -167,6 +185,9 @@ pub(super) fn submit(
                     panic.as_ref(),
                 ))
             });
+            // Let go of the arrays before reporting: once every task has reported, the
+            // coordinator holds them alone and can take them.
+            drop(out);
             let _ = result_tx.send((task, result));
         });
         if queue.send(job).is_err() {
@@ -176,6 +197,7 @@ pub(super) fn submit(
     PendingBatch {
         index,
         items,
+        out,
         results,
         tasks,
     }
@@ -183,14 +205,7 @@ pub(super) fn submit(
 
 impl PendingBatch {
     /// Waits for every frame of the batch and assembles it.
-    /// `fill` fills half of each large array, if given.
-    pub(super) fn finish(
-        self,
-        shared: &Shared,
-        epoch: u64,
-        plan: &EpochPlan,
-        fill: Option<&FillHelper>,
-    ) -> Result<Batch> {
+    pub(super) fn finish(self, shared: &Shared, epoch: u64, plan: &EpochPlan) -> Result<Batch> {
         let mut slots: Vec<Option<FrameResult>> = (0..self.tasks).map(|_| None).collect();
         for _ in 0..self.tasks {
             match self.results.recv() {
@@ -202,6 +217,9 @@ impl PendingBatch {
             .into_iter()
             .map(|r| r.unwrap_or_else(|| Err(LoaderError::internal("", "a frame task was lost"))))
             .collect();
+        // Every task has reported, and let go of the arrays before it did.
+        let out = Arc::into_inner(self.out)
+            .ok_or_else(|| LoaderError::internal("", "a frame task still holds its batch"))?;
         assemble(
             shared,
             epoch,
@@ -209,92 +227,8 @@ impl PendingBatch {
             &plan.batches[self.index],
             &self.items,
             results,
-            fill,
+            out,
         )
-    }
-}
-
-/// Where the planes of each clip frame go in a `[count, N, C, SL, H, W]` array.
-struct Scatter<'a> {
-    count: usize,
-    per_item: usize,
-    channels: usize,
-    plane: usize,
-    /// Offset of (slot * per_item + frame, channel) in the array.
-    offset: &'a (dyn Fn(usize, usize) -> usize + Sync),
-    /// The thread that fills half of a large array, if the loader has more than one worker.
-    helper: Option<&'a FillHelper>,
-}
-
-/// Arrays at least this large are filled by two threads when there is a helper: one thread's
-/// copies bound the rate of epochs served from the decoded cache, and handing half to the
-/// helper costs a wake-up (microseconds) against hundreds of microseconds of copying.
-const SPLIT_BYTES: usize = 1 << 20;
-
-impl Scatter<'_> {
-    /// The array, with the planes of `frame_of(slot, j)` copied in (zeros where absent).
-    ///
-    /// Each plane is written once, straight into unzeroed memory: zeroing a batch first (a
-    /// `vec![0; n]` that the allocator serves from reused memory is a `memset` of the whole
-    /// batch) took as long as the copies themselves in epochs served from the decoded cache.
-    /// The array is slot-major, so the slots split into two contiguous halves, one per thread.
-    fn gather<'f, T: Copy + Default + Send + Sync + 'f>(
-        &self,
-        frame_of: &(dyn Fn(usize, usize) -> Option<&'f PlanarFrame> + Sync),
-        planes: &(dyn Fn(&'f PlanarFrame) -> Option<&'f Vec<T>> + Sync),
-    ) -> Vec<T> {
-        let per_slot = self.per_item * self.channels * self.plane;
-        let total = self.count * per_slot;
-        let mut out: Vec<T> = Vec::with_capacity(total);
-        let spare = &mut out.spare_capacity_mut()[..total];
-        let half = self.count / 2;
-        match self.helper {
-            Some(helper) if half > 0 && total * std::mem::size_of::<T>() >= SPLIT_BYTES => {
-                let (first, second) = spare.split_at_mut(half * per_slot);
-                // Returns once both halves are filled; a panic in the helper's half (a bug of
-                // this file, not of the data) is passed on here.
-                helper.in_place_scope(|scope| {
-                    scope.spawn(|_| self.fill(half..self.count, second, frame_of, planes));
-                    self.fill(0..half, first, frame_of, planes);
-                });
-            }
-            _ => self.fill(0..self.count, spare, frame_of, planes),
-        }
-        // SAFETY: `fill` writes every value of the slots it is given (a copy, or zeros where
-        // no frame is), and the calls above covered all `count` slots of the `total` values.
-        unsafe { out.set_len(total) };
-        out
-    }
-
-    /// Writes every value of `slots`, whose values are `chunk` (slot-major, from its first).
-    fn fill<'f, T: Copy + Default + 'f>(
-        &self,
-        slots: std::ops::Range<usize>,
-        chunk: &mut [std::mem::MaybeUninit<T>],
-        frame_of: &(dyn Fn(usize, usize) -> Option<&'f PlanarFrame> + Sync),
-        planes: &(dyn Fn(&'f PlanarFrame) -> Option<&'f Vec<T>> + Sync),
-    ) {
-        let plane = self.plane;
-        let base = slots.start * self.per_item * self.channels;
-        let n_planes = slots.len() * self.per_item * self.channels;
-        let mut written = vec![false; n_planes];
-        for slot in slots {
-            for j in 0..self.per_item {
-                let Some(v) = frame_of(slot, j).and_then(planes) else {
-                    continue;
-                };
-                for ch in 0..self.channels {
-                    let p = (self.offset)(slot * self.per_item + j, ch) / plane - base;
-                    let dst = &mut chunk[p * plane..(p + 1) * plane];
-                    stream_copy::copy(dst, &v[ch * plane..(ch + 1) * plane]);
-                    written[p] = true;
-                }
-            }
-        }
-        for p in (0..n_planes).filter(|&p| !written[p]) {
-            chunk[p * plane..(p + 1) * plane].fill(std::mem::MaybeUninit::new(T::default()));
-        }
-        stream_copy::fence();
     }
 }
 
@@ -315,14 +249,14 @@ fn assemble(
     planned: &[PlannedClip],
     items: &[Item],
     results: Vec<FrameResult>,
-    fill: Option<&FillHelper>,
+    out: BatchOut,
 ) -> Result<Batch> {
     let b_in = planned.len();
     let kept = match surviving_clips(shared, b_in, &results) {
         Ok(kept) => kept,
         Err(task) => return Err(first_error(results, task)),
     };
-    let mut arrays = stream_arrays(shared, b_in, &kept, &results, fill);
+    let mut arrays = stream_arrays(shared, &kept, out);
     arrays.extend(metadata_arrays(shared, items, &kept));
     if shared.config.sample.hard_negatives > 0 {
         arrays.push(negative_frames(shared, items, b_in, &kept));
@@ -399,66 +333,27 @@ fn surviving_clips(
 
 /// Per stream, `[B, N, C, SL, H, W]` of the kept clips, and `[B, K, N, C, SL, H, W]` of their
 /// hard negatives.
-fn stream_arrays(
-    shared: &Shared,
-    b_in: usize,
-    kept: &[usize],
-    results: &[FrameResult],
-    fill: Option<&FillHelper>,
-) -> Vec<NamedArray> {
+fn stream_arrays(shared: &Shared, kept: &[usize], out: BatchOut) -> Vec<NamedArray> {
     let cfg = &shared.config;
     let spec = cfg.sample.clip;
     let (n_blocks, sl) = (spec.num_blocks, spec.block_len);
     let k_neg = cfg.sample.hard_negatives;
-    let per_item = n_blocks * sl;
     let b = kept.len();
     let (oh, ow) = cfg.transform.size;
-    let plane = oh * ow;
+    // SAFETY: the tasks have all reported (`PendingBatch::finish`), and a kept clip is one whose
+    // every frame task, and its negatives' every one, succeeded and so wrote its planes.
+    let data = unsafe { out.into_kept(kept) };
     let mut arrays = Vec::new();
-    for (s, stream) in shared.streams.iter().enumerate() {
+    for (stream, (positives, negatives)) in shared.streams.iter().zip(data) {
         let c = stream.kind.channels();
-        // Offset of (clip slot, frame j = n * SL + k, channel ch) in [.., N, C, SL, H, W].
-        let offset = move |slot_frame: usize, ch: usize| {
-            let (slot, j) = (slot_frame / per_item, slot_frame % per_item);
-            let (n, k) = (j / sl, j % sl);
-            (((slot * n_blocks + n) * c + ch) * sl + k) * plane
-        };
-        // `count` clip slots, slot i filled from item `source(i)`.
-        let fill = |count: usize, source: &(dyn Fn(usize) -> usize + Sync)| -> ArrayData {
-            let frame_of = |slot: usize, j: usize| {
-                results[source(slot) * per_item + j]
-                    .as_ref()
-                    .ok()
-                    .map(|f| f[s].as_ref())
-            };
-            let layout = Scatter {
-                count,
-                per_item,
-                channels: c,
-                plane,
-                offset: &offset,
-                helper: fill,
-            };
-            if stream.kind.is_float() {
-                ArrayData::F32(layout.gather(&frame_of, &|f| match &f.data {
-                    Planes::F32(v) => Some(v),
-                    Planes::U8(_) => None,
-                }))
-            } else {
-                ArrayData::U8(layout.gather(&frame_of, &|f| match &f.data {
-                    Planes::U8(v) => Some(v),
-                    Planes::F32(_) => None,
-                }))
-            }
-        };
-        let data = fill(b, &|slot| kept[slot]);
-        arrays.push(named(&stream.name, vec![b, n_blocks, c, sl, oh, ow], data));
+        arrays.push(named(
+            &stream.name,
+            vec![b, n_blocks, c, sl, oh, ow],
+            positives,
+        ));
         if k_neg > 0 {
-            let data = fill(b * k_neg, &|slot| {
-                b_in + kept[slot / k_neg] * k_neg + slot % k_neg
-            });
             let shape = vec![b, k_neg, n_blocks, c, sl, oh, ow];
-            arrays.push(named(&format!("neg_{}", stream.name), shape, data));
+            arrays.push(named(&format!("neg_{}", stream.name), shape, negatives));
         }
     }
     arrays
@@ -544,68 +439,4 @@ fn negative_frames(shared: &Shared, items: &[Item], b_in: usize, kept: &[usize])
         vec![kept.len(), k_neg, n_blocks, sl],
         ArrayData::I64(neg_frames),
     )
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// A frame of `c` planes of `plane` values, every value naming its (frame, channel, index).
-    fn frame(id: usize, c: usize, plane: usize) -> PlanarFrame {
-        let values = (0..c * plane).map(|i| (id * 1000 + i) as f32).collect();
-        PlanarFrame {
-            channels: c,
-            height: 1,
-            width: plane,
-            data: Planes::F32(values),
-        }
-    }
-
-    #[test]
-    fn split_and_serial_gathers_place_every_plane_alike() {
-        // 6 slots x 4 frames x 3 channels, planes of 16 Ki floats (a 4.5 MB array: split), one
-        // frame missing (its planes are zeros).
-        let (count, per_item, c, plane) = (6, 4, 3, 16 * 1024);
-        let frames: Vec<PlanarFrame> = (0..count * per_item).map(|i| frame(i, c, plane)).collect();
-        let offset = |slot_frame: usize, ch: usize| (slot_frame * c + ch) * plane;
-        let frame_of = |slot: usize, j: usize| {
-            let i = slot * per_item + j;
-            (i != 9).then(|| &frames[i])
-        };
-        fn planes(f: &PlanarFrame) -> Option<&Vec<f32>> {
-            match &f.data {
-                Planes::F32(v) => Some(v),
-                Planes::U8(_) => None,
-            }
-        }
-        let helper = rayon_core::ThreadPoolBuilder::new()
-            .num_threads(1)
-            .build()
-            .unwrap();
-        let gather = |helper: Option<&FillHelper>| {
-            Scatter {
-                count,
-                per_item,
-                channels: c,
-                plane,
-                offset: &offset,
-                helper,
-            }
-            .gather::<f32>(&frame_of, &planes)
-        };
-        let (serial, split) = (gather(None), gather(Some(&helper)));
-        assert_eq!(serial.len(), count * per_item * c * plane);
-        assert!(serial == split);
-        for i in 0..count * per_item {
-            for ch in 0..c {
-                let got = serial[offset(i, ch)];
-                let want = if i == 9 {
-                    0.0
-                } else {
-                    (i * 1000 + ch * plane) as f32
-                };
-                assert_eq!(got, want, "frame {i} channel {ch}");
-            }
-        }
-    }
 }

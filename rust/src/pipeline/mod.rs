@@ -5,11 +5,14 @@
 //! per clip frame (all modalities of that frame) in a FIFO queue that the workers drain; the
 //! coordinator keeps two batches queued, so workers never idle at the end of a batch, and FIFO
 //! order finishes the older batch first. (A work-stealing pool did worse here: a worker
-//! blocked in a join of batch k would pick up batch k+1 and delay k.) The coordinator assembles
-//! each batch into one contiguous array per modality, `[B, N, C, SL, H, W]`, and queues it. The
-//! consumer takes batches with a timeout so that the Python side can check for Ctrl-C.
+//! blocked in a join of batch k would pick up batch k+1 and delay k.) Each task writes its
+//! frame's planes straight into the batch's contiguous arrays, one per modality,
+//! `[B, N, C, SL, H, W]` (`batch_out.rs`); once all have reported, the coordinator adds the
+//! metadata and queues the batch. The consumer takes batches with a timeout so that the Python
+//! side can check for Ctrl-C.
 
 mod assemble;
+mod batch_out;
 mod pool;
 mod stream_copy;
 
@@ -541,7 +544,6 @@ impl ClipLoader {
             .as_ref()
             .and_then(WorkerPool::sender)
             .ok_or_else(|| LoaderError::internal("", "the loader's workers have stopped"))?;
-        let fill = self.pool.as_ref().and_then(WorkerPool::fill_helper);
         // The queue holds what `prefetch` leaves beyond the batches in flight.
         let (tx, rx) = bounded(shared.config.prefetch.saturating_sub(1).max(1));
         let stop = Arc::new(AtomicBool::new(false));
@@ -551,18 +553,8 @@ impl ClipLoader {
             .spawn(move || {
                 let mut inflight: VecDeque<PendingBatch> = VecDeque::new();
                 let mut next = cursor.batch;
-                // A loader's first batch is decoded and assembled before any other is queued:
-                // its assembly (the batch's arrays written into fresh memory) then has the
-                // cores to itself instead of sharing them with the next batch's decoding, which
-                // shortens the time to the first batch by about a tenth, at the price of the
-                // workers idling for that assembly once per loader.
-                let mut most_in_flight = if shared.batches.load(Ordering::Relaxed) == 0 {
-                    1
-                } else {
-                    BATCHES_IN_FLIGHT
-                };
                 loop {
-                    while inflight.len() < most_in_flight
+                    while inflight.len() < BATCHES_IN_FLIGHT
                         && next < plan.batches.len()
                         && !stop_flag.load(Ordering::Relaxed)
                     {
@@ -572,8 +564,7 @@ impl ClipLoader {
                     let Some(pending) = inflight.pop_front() else {
                         return;
                     };
-                    let batch = pending.finish(&shared, cursor.epoch, &plan, fill.as_deref());
-                    most_in_flight = BATCHES_IN_FLIGHT;
+                    let batch = pending.finish(&shared, cursor.epoch, &plan);
                     let failed = batch.is_err();
                     if stop_flag.load(Ordering::Relaxed) || tx.send(batch).is_err() || failed {
                         return;
