@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import multiprocessing as mp
 import pickle
 import subprocess
@@ -20,16 +21,38 @@ from compass.data import LoaderConfig, TorchClipLoader, rgb_to_float
 from compass.errors import ForkError
 
 
+def test_a_held_batch_is_never_written_again(tartanair: Path) -> None:
+    # Stream buffers go back to the loader only when numpy and torch let go of them: a batch
+    # (or a tensor over it) kept while the loader runs on, closes and is gone keeps its values.
+    ds = _loader.Dataset(tartanair)
+    loader = _loader.ClipLoader(ds, ["rgb", "depth"], batch_size=2, size=(8, 8), num_threads=2, prefetch=1)
+    it = iter(loader)
+    held = next(it)
+    tensor = torch.from_numpy(held["depth"])
+    snapshot = {k: v.copy() for k, v in held.items() if isinstance(v, np.ndarray)}
+    for _ in range(2):
+        for _ in loader:
+            pass
+    loader.close()
+    del loader, it
+    gc.collect()
+    for k, v in snapshot.items():
+        np.testing.assert_array_equal(held[k], v, err_msg=k)
+    np.testing.assert_array_equal(tensor.numpy(), snapshot["depth"])
+
+
 def test_batch_arrays_own_rusts_buffer(tartanair: Path) -> None:
     ds = _loader.Dataset(tartanair)
     batch = next(iter(_loader.ClipLoader(ds, ["rgb", "depth"], batch_size=2, size=(8, 8))))
-    for name in ("rgb", "depth", "same_moment", "poses"):
+    # numpy did not allocate: the base is Rust's buffer, no ndarray in between (which would mean
+    # a second buffer). A stream array's base hands its buffer back to the loader when freed;
+    # the metadata's is the Vec wrapped by rust-numpy.
+    for name, base in (("rgb", "ArrayOwner"), ("depth", "ArrayOwner"), ("same_moment", "PySliceContainer"),
+                       ("poses", "PySliceContainer")):
         arr = batch[name]
-        # numpy did not allocate: the base is the Rust Vec wrapped by rust-numpy, no ndarray
-        # in between (which would mean a second buffer).
         assert not arr.flags["OWNDATA"]
-        assert type(arr.base).__name__ == "PySliceContainer"
-        assert arr.flags["C_CONTIGUOUS"]
+        assert type(arr.base).__name__ == base
+        assert arr.flags["C_CONTIGUOUS"] and arr.flags["WRITEABLE"]
     t = torch.from_numpy(batch["rgb"])
     assert t.data_ptr() == batch["rgb"].ctypes.data
 

@@ -144,6 +144,7 @@ pub(super) fn submit(
     let items = Arc::new(items);
     let (oh, ow) = cfg.transform.size;
     let out = Arc::new(BatchOut::new(
+        &shared.buffers,
         shared
             .streams
             .iter()

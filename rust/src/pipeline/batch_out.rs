@@ -8,7 +8,9 @@
 //! cache, and the copies of a batch run on as many threads as there are workers.
 
 use std::mem::MaybeUninit;
+use std::sync::Arc;
 
+use super::recycle::{BufferPool, Recycled, Reusable};
 use super::stream_copy;
 use super::ArrayData;
 use crate::transform::{PlanarFrame, Planes};
@@ -41,7 +43,7 @@ impl Layout {
 /// A buffer that several threads write at once, each into its own ranges, and that becomes a
 /// `Vec` once they are done.
 struct SharedBuf<T> {
-    /// Owns the memory; its length stays 0 until `into_kept`.
+    /// Owns the memory (at least `capacity` values); its length stays 0 until `into_kept`.
     buf: Vec<T>,
     /// `buf`'s memory, taken once so that writers need no reference to `buf`.
     ptr: *mut T,
@@ -54,9 +56,10 @@ struct SharedBuf<T> {
 unsafe impl<T: Send> Send for SharedBuf<T> {}
 unsafe impl<T: Send> Sync for SharedBuf<T> {}
 
-impl<T: Copy + Default> SharedBuf<T> {
-    fn new(capacity: usize) -> SharedBuf<T> {
-        let mut buf = Vec::with_capacity(capacity);
+impl<T: Reusable + Default> SharedBuf<T> {
+    /// `capacity` values, in a buffer from `pool`.
+    fn new(pool: &BufferPool, capacity: usize) -> SharedBuf<T> {
+        let mut buf = pool.take(capacity);
         let ptr = buf.as_mut_ptr();
         SharedBuf { buf, ptr, capacity }
     }
@@ -84,7 +87,7 @@ impl<T: Copy + Default> SharedBuf<T> {
     ///
     /// # Safety
     /// Every value of the kept blocks was written, and no writer is left.
-    unsafe fn into_kept(self, block: usize, kept: &[usize]) -> Vec<T> {
+    unsafe fn into_kept(self, block: usize, kept: &[usize], pool: &Arc<BufferPool>) -> Recycled<T> {
         let mut buf = self.buf;
         for (to, &from) in kept.iter().enumerate() {
             assert!(
@@ -100,7 +103,7 @@ impl<T: Copy + Default> SharedBuf<T> {
         }
         // SAFETY: the first `kept.len()` blocks now hold the kept ones, all written.
         unsafe { buf.set_len(kept.len() * block) };
-        buf
+        Recycled::new(buf, pool)
     }
 }
 
@@ -111,11 +114,11 @@ enum StreamBuf {
 }
 
 impl StreamBuf {
-    fn new(float: bool, capacity: usize) -> StreamBuf {
+    fn new(pool: &BufferPool, float: bool, capacity: usize) -> StreamBuf {
         if float {
-            StreamBuf::F32(SharedBuf::new(capacity))
+            StreamBuf::F32(SharedBuf::new(pool, capacity))
         } else {
-            StreamBuf::U8(SharedBuf::new(capacity))
+            StreamBuf::U8(SharedBuf::new(pool, capacity))
         }
     }
 
@@ -145,10 +148,10 @@ impl StreamBuf {
 
     /// # Safety
     /// As [`SharedBuf::into_kept`].
-    unsafe fn into_kept(self, block: usize, kept: &[usize]) -> ArrayData {
+    unsafe fn into_kept(self, block: usize, kept: &[usize], pool: &Arc<BufferPool>) -> ArrayData {
         match self {
-            StreamBuf::U8(b) => ArrayData::U8(unsafe { b.into_kept(block, kept) }),
-            StreamBuf::F32(b) => ArrayData::F32(unsafe { b.into_kept(block, kept) }),
+            StreamBuf::U8(b) => ArrayData::U8(unsafe { b.into_kept(block, kept, pool) }),
+            StreamBuf::F32(b) => ArrayData::F32(unsafe { b.into_kept(block, kept, pool) }),
         }
     }
 }
@@ -159,12 +162,16 @@ pub(super) struct BatchOut {
     streams: Vec<(Layout, StreamBuf, Layout, StreamBuf)>,
     positives: usize,
     negatives_per_clip: usize,
+    /// Where the buffers came from, and go back to once the consumer drops the arrays.
+    pool: Arc<BufferPool>,
 }
 
 impl BatchOut {
     /// Unwritten arrays for `positives` clips with `negatives_per_clip` hard negatives each;
-    /// `streams` gives each stream's channels and whether its values are floats.
+    /// `streams` gives each stream's channels and whether its values are floats; the buffers
+    /// come from `pool`.
     pub fn new(
+        pool: &Arc<BufferPool>,
         streams: impl IntoIterator<Item = (usize, bool)>,
         positives: usize,
         negatives_per_clip: usize,
@@ -182,8 +189,8 @@ impl BatchOut {
                     plane,
                 };
                 let (pos, neg) = (layout(positives), layout(positives * negatives_per_clip));
-                let pos_buf = StreamBuf::new(float, pos.count * pos.per_slot());
-                let neg_buf = StreamBuf::new(float, neg.count * neg.per_slot());
+                let pos_buf = StreamBuf::new(pool, float, pos.count * pos.per_slot());
+                let neg_buf = StreamBuf::new(pool, float, neg.count * neg.per_slot());
                 (pos, pos_buf, neg, neg_buf)
             })
             .collect();
@@ -191,6 +198,7 @@ impl BatchOut {
             streams,
             positives,
             negatives_per_clip,
+            pool: pool.clone(),
         }
     }
 
@@ -220,7 +228,7 @@ impl BatchOut {
     /// Every frame of every kept positive and of its negatives was written, and no writer is
     /// left.
     pub unsafe fn into_kept(self, kept: &[usize]) -> Vec<(ArrayData, ArrayData)> {
-        let k = self.negatives_per_clip;
+        let (k, pool) = (self.negatives_per_clip, &self.pool);
         self.streams
             .into_iter()
             .map(|(pos, pos_buf, neg, neg_buf)| {
@@ -228,8 +236,8 @@ impl BatchOut {
                 // `k` slots at `b * k`.
                 unsafe {
                     (
-                        pos_buf.into_kept(pos.per_slot(), kept),
-                        neg_buf.into_kept(k * neg.per_slot(), kept),
+                        pos_buf.into_kept(pos.per_slot(), kept, pool),
+                        neg_buf.into_kept(k * neg.per_slot(), kept, pool),
                     )
                 }
             })
@@ -240,7 +248,6 @@ impl BatchOut {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use std::sync::Arc;
 
     /// A frame of `c` planes of `plane` values, every value naming its (id, channel, index).
     fn frame(id: usize, c: usize, plane: usize) -> Arc<PlanarFrame> {
@@ -258,7 +265,8 @@ mod tests {
         // 4 clips x 1 negative each, N = 2 blocks of SL = 3, one 2-channel float stream and a
         // 1-channel byte stream whose frames are floats (zeros), planes of 5 values.
         let (b, k, n, sl, plane) = (4, 1, 2, 3, 5);
-        let out = BatchOut::new([(2, true), (1, false)], b, k, (n, sl), plane);
+        let pool = BufferPool::new(1 << 20);
+        let out = BatchOut::new(&pool, [(2, true), (1, false)], b, k, (n, sl), plane);
         let items = b * (1 + k);
         let frames: Vec<Vec<Arc<PlanarFrame>>> = (0..items * n * sl)
             .map(|t| vec![frame(t, 2, plane), frame(t, 1, plane)])
@@ -312,7 +320,7 @@ mod tests {
 
     #[test]
     fn a_batch_without_negatives_has_empty_negative_arrays() {
-        let out = BatchOut::new([(1, true)], 2, 0, (1, 1), 4);
+        let out = BatchOut::new(&BufferPool::new(0), [(1, true)], 2, 0, (1, 1), 4);
         for item in 0..2 {
             // SAFETY: one thread, each frame once.
             unsafe { out.write(item, 0, &[frame(item, 1, 4)]) };

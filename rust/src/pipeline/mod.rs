@@ -14,6 +14,7 @@
 mod assemble;
 mod batch_out;
 mod pool;
+mod recycle;
 mod stream_copy;
 
 use std::collections::VecDeque;
@@ -33,6 +34,8 @@ use crate::sample::{batches_per_epoch, candidates, plan_epoch, Candidates, Curso
 use crate::transform::TransformConfig;
 use assemble::{submit, PendingBatch};
 use pool::WorkerPool;
+use recycle::BufferPool;
+pub use recycle::Recycled;
 
 /// Batches whose frame tasks are queued at the same time.
 const BATCHES_IN_FLIGHT: usize = 2;
@@ -116,8 +119,9 @@ pub struct NamedArray {
 /// The element buffer of a batch array; the Python side hands it to numpy without a copy.
 #[derive(Debug, PartialEq)]
 pub enum ArrayData {
-    U8(Vec<u8>),
-    F32(Vec<f32>),
+    /// Stream arrays, whose buffers go back to their loader when dropped.
+    U8(Recycled<u8>),
+    F32(Recycled<f32>),
     F64(Vec<f64>),
     I64(Vec<i64>),
     Bool(Vec<bool>),
@@ -201,6 +205,8 @@ struct Shared {
     clips: AtomicUsize,
     skipped_errors: AtomicUsize,
     errors: Mutex<Vec<String>>,
+    /// The stream arrays' buffers, back from the consumer (`recycle.rs`).
+    buffers: Arc<BufferPool>,
 }
 
 struct Running {
@@ -279,6 +285,28 @@ fn validate_runtime(config: &LoaderConfig) -> Result<()> {
             s.batch_size, s.hard_negatives, s.clip.num_blocks, s.clip.block_len, config.modalities
         ))),
     }
+}
+
+/// Bytes of a batch's stream arrays, negatives included.
+fn stream_batch_bytes(config: &LoaderConfig, streams: &[OutStream]) -> usize {
+    let s = &config.sample;
+    let (h, w) = config.transform.size;
+    let per_channel = [
+        s.batch_size,
+        1 + s.hard_negatives,
+        s.clip.num_blocks,
+        s.clip.block_len,
+        h,
+        w,
+    ]
+    .iter()
+    .fold(1usize, |acc, &d| acc.saturating_mul(d));
+    streams
+        .iter()
+        .map(|st| {
+            per_channel.saturating_mul(st.kind.channels() * if st.kind.is_float() { 4 } else { 1 })
+        })
+        .fold(0usize, usize::saturating_add)
 }
 
 /// Bytes of the largest stream array of a batch: `[B, N, C, SL, H, W]`, or its negatives'
@@ -422,6 +450,11 @@ impl ClipLoader {
             n => n,
         };
         warm_allocator(largest_array_bytes(&config, &used.streams));
+        // Free buffers kept for the batches that can be written or waiting at once.
+        let buffers = BufferPool::new(
+            stream_batch_bytes(&config, &used.streams)
+                .saturating_mul(BATCHES_IN_FLIGHT + config.prefetch),
+        );
         let pool = WorkerPool::new(threads)?;
         let cache = match config.cache_bytes {
             0 => None,
@@ -441,6 +474,7 @@ impl ClipLoader {
                 clips: AtomicUsize::new(0),
                 skipped_errors: AtomicUsize::new(0),
                 errors: Mutex::new(Vec::new()),
+                buffers,
             }),
             cursor: Cursor::default(),
             running: None,
@@ -493,6 +527,7 @@ impl ClipLoader {
     pub fn close(&mut self) {
         self.stop();
         self.pool = None;
+        self.shared.buffers.close();
     }
 
     pub fn stats(&self) -> LoaderStats {
@@ -538,6 +573,7 @@ impl ClipLoader {
         ));
         if self.pool.is_none() {
             self.pool = Some(WorkerPool::new(self.threads)?);
+            self.shared.buffers.open();
         }
         let tasks = self
             .pool
@@ -703,6 +739,47 @@ mod tests {
                 "{negatives} negatives"
             );
         }
+    }
+
+    #[test]
+    fn dropped_stream_arrays_come_back_and_are_written_again() {
+        let (_dir, ds) = fixture();
+        let mut loader = ClipLoader::new(ds, config(2)).unwrap();
+        let first = loader.next_blocking().unwrap().unwrap();
+        let bytes = stream_batch_bytes(&loader.shared.config, &loader.shared.streams);
+        let streams: usize = first
+            .arrays
+            .iter()
+            .filter(|a| matches!(a.data, ArrayData::U8(_) | ArrayData::F32(_)))
+            .map(|a| a.data.nbytes())
+            .sum();
+        assert_eq!(streams, bytes);
+        let address = |b: &Batch| match &b.get("rgb").unwrap().data {
+            ArrayData::U8(v) => v.as_ptr() as usize,
+            _ => 0,
+        };
+        let (at, buffers) = (address(&first), loader.shared.buffers.clone());
+        // Once the queue is full the coordinator waits and takes no buffer: the first batch's
+        // are all kept when it is dropped, and the next batch queued is written into them.
+        let assembled = || loader.shared.batches.load(Ordering::Relaxed);
+        let mut waited = 0;
+        loop {
+            let before = assembled();
+            std::thread::sleep(Duration::from_millis(100));
+            waited += 1;
+            if (assembled() == before && before >= 2) || waited == 100 {
+                break;
+            }
+        }
+        drop(first);
+        assert_eq!(buffers.kept_bytes(), bytes);
+        let mut rest = Vec::new();
+        while let Some(b) = loader.next_blocking().unwrap() {
+            rest.push(b);
+        }
+        assert!(rest.iter().any(|b| address(b) == at), "the rgb buffer was not written again");
+        loader.close();
+        assert_eq!(buffers.kept_bytes(), 0);
     }
 
     #[test]

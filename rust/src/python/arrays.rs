@@ -1,13 +1,15 @@
 //! Rust buffers -> numpy arrays without a copy: numpy takes over the `Vec` (rust-numpy's
-//! `into_pyarray` on an owned ndarray), so the array's base is Rust's allocation.
+//! `into_pyarray` on an owned ndarray), so the array's base is Rust's allocation. A stream
+//! array's base is an [`ArrayOwner`] instead, which hands the buffer back to its loader when
+//! numpy (and torch, through `from_numpy`) let go of it.
 
-use ndarray::{ArrayD, IxDyn};
-use numpy::{Element, IntoPyArray};
+use ndarray::{ArrayD, ArrayViewD, IxDyn};
+use numpy::{Element, IntoPyArray, PyArray};
 use pyo3::prelude::*;
 
 use crate::decode::Pixels;
 use crate::error::LoaderError;
-use crate::pipeline::ArrayData;
+use crate::pipeline::{ArrayData, Recycled};
 
 use super::to_pyerr;
 
@@ -34,14 +36,62 @@ pub fn pixels_to_numpy<'py>(
     }
 }
 
+/// The base object of a stream array: it owns the values, and gives the buffer back to its
+/// loader when dropped.
+#[pyclass(frozen, module = "compass._loader")]
+pub struct ArrayOwner {
+    values: OwnedValues,
+}
+
+enum OwnedValues {
+    U8(Recycled<u8>),
+    F32(Recycled<f32>),
+}
+
+/// An array of `shape` over the values of `owner`, which becomes its base.
+fn owned_to_numpy<'py, T: Element>(
+    owner: Bound<'py, ArrayOwner>,
+    shape: &[usize],
+    values: impl Fn(&OwnedValues) -> &[T],
+) -> PyResult<Bound<'py, PyAny>> {
+    let view = ArrayViewD::from_shape(IxDyn(shape), values(&owner.get().values))
+        .map_err(|e| to_pyerr(LoaderError::config(format!("array shape {shape:?}: {e}"))))?;
+    // SAFETY: the values belong to `owner`, which is frozen (they never move or change from
+    // Rust) and is the array's base, so it lives as long as the array.
+    let array = unsafe { PyArray::borrow_from_array(&view, owner.clone().into_any()) };
+    Ok(array.into_any())
+}
+
 pub fn array_to_numpy<'py>(
     py: Python<'py>,
     shape: &[usize],
     data: ArrayData,
 ) -> PyResult<Bound<'py, PyAny>> {
     match data {
-        ArrayData::U8(v) => vec_to_numpy(py, shape, v),
-        ArrayData::F32(v) => vec_to_numpy(py, shape, v),
+        ArrayData::U8(v) => {
+            let owner = Bound::new(
+                py,
+                ArrayOwner {
+                    values: OwnedValues::U8(v),
+                },
+            )?;
+            owned_to_numpy(owner, shape, |o| match o {
+                OwnedValues::U8(v) => v,
+                OwnedValues::F32(_) => &[],
+            })
+        }
+        ArrayData::F32(v) => {
+            let owner = Bound::new(
+                py,
+                ArrayOwner {
+                    values: OwnedValues::F32(v),
+                },
+            )?;
+            owned_to_numpy(owner, shape, |o| match o {
+                OwnedValues::F32(v) => v,
+                OwnedValues::U8(_) => &[],
+            })
+        }
         ArrayData::F64(v) => vec_to_numpy(py, shape, v),
         ArrayData::I64(v) => vec_to_numpy(py, shape, v),
         ArrayData::Bool(v) => vec_to_numpy(py, shape, v),
