@@ -777,7 +777,10 @@ mod tests {
         while let Some(b) = loader.next_blocking().unwrap() {
             rest.push(b);
         }
-        assert!(rest.iter().any(|b| address(b) == at), "the rgb buffer was not written again");
+        assert!(
+            rest.iter().any(|b| address(b) == at),
+            "the rgb buffer was not written again"
+        );
         loader.close();
         assert_eq!(buffers.kept_bytes(), 0);
     }
