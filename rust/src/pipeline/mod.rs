@@ -35,7 +35,7 @@ use crate::transform::TransformConfig;
 use assemble::{submit, PendingBatch};
 use pool::WorkerPool;
 use recycle::BufferPool;
-pub use recycle::Recycled;
+pub use recycle::{Recycled, Reusable};
 
 /// Batches whose frame tasks are queued at the same time.
 const BATCHES_IN_FLIGHT: usize = 2;
@@ -287,13 +287,17 @@ fn validate_runtime(config: &LoaderConfig) -> Result<()> {
     }
 }
 
-/// Bytes of a batch's stream arrays, negatives included.
-fn stream_batch_bytes(config: &LoaderConfig, streams: &[OutStream]) -> usize {
+/// Bytes of each stream's array `[B, copies, N, C, SL, H, W]`, in the order of `streams`.
+fn stream_array_bytes<'a>(
+    config: &LoaderConfig,
+    streams: &'a [OutStream],
+    copies: usize,
+) -> impl Iterator<Item = usize> + 'a {
     let s = &config.sample;
     let (h, w) = config.transform.size;
     let per_channel = [
         s.batch_size,
-        1 + s.hard_negatives,
+        copies,
         s.clip.num_blocks,
         s.clip.block_len,
         h,
@@ -301,34 +305,21 @@ fn stream_batch_bytes(config: &LoaderConfig, streams: &[OutStream]) -> usize {
     ]
     .iter()
     .fold(1usize, |acc, &d| acc.saturating_mul(d));
-    streams
-        .iter()
-        .map(|st| {
-            per_channel.saturating_mul(st.kind.channels() * if st.kind.is_float() { 4 } else { 1 })
-        })
+    streams.iter().map(move |st| {
+        per_channel.saturating_mul(st.kind.channels() * if st.kind.is_float() { 4 } else { 1 })
+    })
+}
+
+/// Bytes of a batch's stream arrays, negatives included.
+fn stream_batch_bytes(config: &LoaderConfig, streams: &[OutStream]) -> usize {
+    stream_array_bytes(config, streams, 1 + config.sample.hard_negatives)
         .fold(0usize, usize::saturating_add)
 }
 
 /// Bytes of the largest stream array of a batch: `[B, N, C, SL, H, W]`, or its negatives'
 /// `[B, K, N, C, SL, H, W]` when K > 1.
 fn largest_array_bytes(config: &LoaderConfig, streams: &[OutStream]) -> usize {
-    let s = &config.sample;
-    let (h, w) = config.transform.size;
-    let per_channel = [
-        s.batch_size,
-        s.hard_negatives.max(1),
-        s.clip.num_blocks,
-        s.clip.block_len,
-        h,
-        w,
-    ]
-    .iter()
-    .fold(1usize, |acc, &d| acc.saturating_mul(d));
-    streams
-        .iter()
-        .map(|st| {
-            per_channel.saturating_mul(st.kind.channels() * if st.kind.is_float() { 4 } else { 1 })
-        })
+    stream_array_bytes(config, streams, config.sample.hard_negatives.max(1))
         .max()
         .unwrap_or(0)
 }

@@ -9,7 +9,7 @@ use pyo3::prelude::*;
 
 use crate::decode::Pixels;
 use crate::error::LoaderError;
-use crate::pipeline::{ArrayData, Recycled};
+use crate::pipeline::{ArrayData, Recycled, Reusable};
 
 use super::to_pyerr;
 
@@ -48,13 +48,49 @@ enum OwnedValues {
     F32(Recycled<f32>),
 }
 
-/// An array of `shape` over the values of `owner`, which becomes its base.
-fn owned_to_numpy<'py, T: Element>(
-    owner: Bound<'py, ArrayOwner>,
+/// The element types of stream arrays, which an [`ArrayOwner`] holds.
+trait OwnedElement: Element + Reusable {
+    fn wrap(values: Recycled<Self>) -> OwnedValues;
+    fn values(owned: &OwnedValues) -> &[Self];
+}
+
+impl OwnedElement for u8 {
+    fn wrap(values: Recycled<u8>) -> OwnedValues {
+        OwnedValues::U8(values)
+    }
+    fn values(owned: &OwnedValues) -> &[u8] {
+        match owned {
+            OwnedValues::U8(v) => v,
+            OwnedValues::F32(_) => &[],
+        }
+    }
+}
+
+impl OwnedElement for f32 {
+    fn wrap(values: Recycled<f32>) -> OwnedValues {
+        OwnedValues::F32(values)
+    }
+    fn values(owned: &OwnedValues) -> &[f32] {
+        match owned {
+            OwnedValues::F32(v) => v,
+            OwnedValues::U8(_) => &[],
+        }
+    }
+}
+
+/// An array of `shape` over `values`, whose [`ArrayOwner`] becomes its base.
+fn recycled_to_numpy<'py, T: OwnedElement>(
+    py: Python<'py>,
     shape: &[usize],
-    values: impl Fn(&OwnedValues) -> &[T],
+    values: Recycled<T>,
 ) -> PyResult<Bound<'py, PyAny>> {
-    let view = ArrayViewD::from_shape(IxDyn(shape), values(&owner.get().values))
+    let owner = Bound::new(
+        py,
+        ArrayOwner {
+            values: T::wrap(values),
+        },
+    )?;
+    let view = ArrayViewD::from_shape(IxDyn(shape), T::values(&owner.get().values))
         .map_err(|e| to_pyerr(LoaderError::config(format!("array shape {shape:?}: {e}"))))?;
     // SAFETY: the values belong to `owner`, which is frozen (they never move or change from
     // Rust) and is the array's base, so it lives as long as the array.
@@ -68,30 +104,8 @@ pub fn array_to_numpy<'py>(
     data: ArrayData,
 ) -> PyResult<Bound<'py, PyAny>> {
     match data {
-        ArrayData::U8(v) => {
-            let owner = Bound::new(
-                py,
-                ArrayOwner {
-                    values: OwnedValues::U8(v),
-                },
-            )?;
-            owned_to_numpy(owner, shape, |o| match o {
-                OwnedValues::U8(v) => v,
-                OwnedValues::F32(_) => &[],
-            })
-        }
-        ArrayData::F32(v) => {
-            let owner = Bound::new(
-                py,
-                ArrayOwner {
-                    values: OwnedValues::F32(v),
-                },
-            )?;
-            owned_to_numpy(owner, shape, |o| match o {
-                OwnedValues::F32(v) => v,
-                OwnedValues::U8(_) => &[],
-            })
-        }
+        ArrayData::U8(v) => recycled_to_numpy(py, shape, v),
+        ArrayData::F32(v) => recycled_to_numpy(py, shape, v),
         ArrayData::F64(v) => vec_to_numpy(py, shape, v),
         ArrayData::I64(v) => vec_to_numpy(py, shape, v),
         ArrayData::Bool(v) => vec_to_numpy(py, shape, v),
