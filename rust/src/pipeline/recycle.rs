@@ -64,8 +64,12 @@ impl BufferPool {
     }
 
     /// An empty `Vec` with room for at least `capacity` values: the smallest free buffer that
-    /// has it, or a new one.
+    /// has it, or a new one. For no values, no buffer: an empty array (a batch's negatives
+    /// without `hard_negatives`) would otherwise hold a whole array's buffer for nothing.
     pub fn take<T: Reusable>(&self, capacity: usize) -> Vec<T> {
+        if capacity == 0 {
+            return Vec::new();
+        }
         if let Ok(mut state) = self.state.lock() {
             let list = T::free_list(&mut state);
             let best = (0..list.len())
@@ -179,6 +183,9 @@ mod tests {
         let first: Vec<f32> = pool.take(1000);
         let address = first.as_ptr();
         drop(Recycled::new(first, &pool));
+        assert_eq!(pool.kept_bytes(), 4000);
+        // An empty array takes nothing.
+        assert_eq!(pool.take::<f32>(0).capacity(), 0);
         assert_eq!(pool.kept_bytes(), 4000);
         // A byte buffer is another list; the float one comes back, empty, same memory.
         assert_eq!(pool.take::<u8>(10).capacity(), 10);
