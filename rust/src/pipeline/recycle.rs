@@ -9,10 +9,8 @@
 //! runs and none in others, and 2,300-3,300 clips/s against 5,000-7,300
 //! (`benches/cache_epochs.py`, benches/RESULTS.md). Which runs did depended on the order of
 //! allocations and frees, not on anything a user sets. Kept here, a buffer stays mapped.
-//! The price: a new loader starts with no buffers, so it faults its first few batches in even
-//! where glibc could have handed it what an earlier loader of the process freed (a fresh
-//! loader's first dozen batches ~2.5 % slower in `benches/ab_builds.py`; a loader that has run
-//! a while is not slower).
+//! A new loader starts with none and faults in the pages of the batches it first holds at once
+//! (about five), as the first loader of a process does with glibc too.
 
 use std::ops::Deref;
 use std::sync::{Arc, Mutex, Weak};
