@@ -335,7 +335,8 @@ const MMAP_THRESHOLD_MAX: usize = 32 << 20;
 /// before rounding, its flow) are mapped and unmapped frame after frame, and the heap is trimmed
 /// under them: the first batch of a process took 0.14-0.17 s where a later loader's takes 0.10 s
 /// (`benches/first_batch.py`, benches/RESULTS.md). Freeing one block of a batch array's size here
-/// moves the threshold where the first batch would leave it. Other allocators ignore this.
+/// moves the threshold where freed batches would have left it; since batch arrays go back to the
+/// loader's pool (`recycle.rs`), not to glibc, nothing else moves it. Other allocators ignore this.
 fn warm_allocator(bytes: usize) {
     let bytes = bytes.min(MMAP_THRESHOLD_MAX);
     if bytes < 1 << 17 {
