@@ -7,7 +7,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from compass.data.loader import LoaderConfig
+from compass.data.settings import LoaderConfig
 
 __all__ = ["DataConfig", "OptimConfig", "PRESET_CONFIGS", "PRETRAIN_LOADER", "PretrainConfig"]
 

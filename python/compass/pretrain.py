@@ -16,7 +16,7 @@ import os
 import subprocess
 import sys
 import time
-from dataclasses import asdict, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +29,7 @@ from compass.models.graph import GRAPH_OPTIONS, GRAPH_VARIANTS, GraphConfig, Mul
 from compass.plots import plot_curves
 from compass.probe import build_probe
 from compass.runs import RunFolder, parse_resume
+from compass.training import Precision, checkpoint_state, make_optimizer, optimiser_step
 from compass.utils import dist
 from compass.utils.cli import image_size, nonneg_int, positive_float, positive_int
 
@@ -131,159 +132,215 @@ def resume_run(run: RunFolder, resume: str | int, model: torch.nn.Module, optimi
     return run.resume(resume, model, optimizer, loader, check=check, after=same_schedule)
 
 
+@dataclass
+class _Run:
+    """Everything one pretraining run holds while it trains (built by :func:`_start`)."""
+
+    cfg: PretrainConfig
+    out: Path
+    precision: Precision
+    model: MultimodalGraph
+    net: torch.nn.Module  # the model as trained: wrapped by DDP and torch.compile where asked
+    optimizer: torch.optim.Optimizer
+    loader: TorchClipLoader
+    folder: RunFolder
+    sidecar: dict[str, Any]
+    schedule: dict[str, int]
+    total: int
+    step: int
+    probe: Any = None
+    probe_refs: dict[str, float] = field(default_factory=dict)
+    writer: Any = None
+    bar: Any = None
+    last_path: Path | None = None
+
+    @property
+    def main_rank(self) -> bool:
+        return dist.rank() == 0
+
+    def save(self) -> None:
+        """A checkpoint of the current step (rank 0 writes it)."""
+        state = checkpoint_state(self.step, self.optimizer, loader=self.loader, schedule=self.schedule)
+        self.last_path = self.folder.save(self.step, self.model, self.sidecar, state) or self.last_path
+
+
 def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool = True) -> Path:
     """Runs pretraining; returns the path of the final weights."""
-    device = dist.pick_device(cfg.device)
-    distributed = dist.init_from_env(device)
-    rank, world = dist.rank(), dist.world_size()
-    main_rank = rank == 0
+    r = _start(cfg, out, resume, progress)
+    if isinstance(r, Path):  # scratch: nothing to train
+        return r
+    while r.step < r.total:
+        train_one_epoch(r)
+    return _finish(r)
+
+
+def _start(cfg: PretrainConfig, out: Path, resume: str, progress: bool) -> _Run | Path:
+    """Builds the model, resumes it where asked, opens the data, the probes and the logs;
+    returns the run, or the checkpoint of a method with nothing to train (scratch)."""
+    precision = Precision.choose(cfg.device, cfg.amp, cfg.amp_cpu)
+    distributed = dist.init_from_env(precision.device)
+    main_rank, world = dist.rank() == 0, dist.world_size()
     torch.manual_seed(cfg.seed)
-    if device.type == "cuda":
+    if precision.device.type == "cuda":
         torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
     graph_cfg = graph_config(cfg)
     if main_rank:
         out.mkdir(parents=True, exist_ok=True)
-        print(f"compass.pretrain {cfg.preset} (git {git_commit()}, {world} process(es), {device})")
+        print(f"compass.pretrain {cfg.preset} (git {git_commit()}, {world} process(es), {precision.device})")
         print(cfg.to_json())
-
-    model = MultimodalGraph(graph_cfg).to(device)
-    run = RunFolder(out, "step", asdict(cfg), RUNTIME, cfg.keep_last, writer=main_rank,
-                    log=print if main_rank else (lambda _: None), normalise=lambda d: asdict(PretrainConfig.from_dict(d)))
+    model = MultimodalGraph(graph_cfg).to(precision.device)
+    folder = RunFolder(out, "step", asdict(cfg), RUNTIME, cfg.keep_last, writer=main_rank,
+                       log=print if main_rank else (lambda _: None), normalise=lambda d: asdict(PretrainConfig.from_dict(d)))
     sidecar = {"preset": cfg.preset, "graph": asdict(graph_cfg), "modalities": list(graph_cfg.modalities)}
     if not graph_cfg.losses:  # scratch: a random initialisation is the whole method
-        run.begin(0, fresh=True, extra={"graph": asdict(graph_cfg)})
-        path = run.save(0, model, sidecar, {"step": 0}) or run.weights(0)
+        folder.begin(0, fresh=True, extra={"graph": asdict(graph_cfg)})
+        path = folder.save(0, model, sidecar, {"step": 0}) or folder.weights(0)
         if main_rank:
             print(f"final checkpoint: {path}")
         return path
 
-    root = cfg.data.root
-    if root is None:
-        from compass.synth import default_dataset
-
-        if main_rank:
-            root = str(default_dataset(progress=progress))
-        if distributed:
-            torch.distributed.barrier()
-        root = str(default_dataset(progress=False)) if not main_rank else root
-    assert root is not None
-    loader = TorchClipLoader(root, replace(cfg.data.loader, modalities=graph_cfg.modalities, seed=cfg.seed, rank=rank,
-                                           world_size=world))
-    # The fused Adam updates every parameter in one kernel: on the CPU-sized default it takes a
-    # quarter of the per-tensor loop's time (benches/train_step.py, benches/RESULTS.md).
-    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay, fused=True)
-    step = 0
+    root = _data_root(cfg, progress, distributed)
+    loader = TorchClipLoader(root, replace(cfg.data.loader, modalities=graph_cfg.modalities, seed=cfg.seed,
+                                           rank=dist.rank(), world_size=world))
+    optimizer = make_optimizer(model, cfg.optim.lr, cfg.optim.weight_decay)
     schedule = {"steps_per_epoch": len(loader), "world_size": world, "batch_size": cfg.data.loader.batch_size}
-    state = resume_run(run, parse_resume(resume), model, optimizer, loader, graph_cfg, schedule)
-    if state is not None:
-        step = int(state["step"])
-        if main_rank:
-            print(f"resumed from step {step} ({run.checkpoints})")
+    state = resume_run(folder, parse_resume(resume), model, optimizer, loader, graph_cfg, schedule)
+    step = int(state["step"]) if state is not None else 0
+    if state is not None and main_rank:
+        print(f"resumed from step {step} ({folder.checkpoints})")
     # Only once the run is known to start (a refused resume leaves the folder as it was).
-    run.begin(step, fresh=parse_resume(resume) == "none", extra={"graph": asdict(graph_cfg)})
+    folder.begin(step, fresh=parse_resume(resume) == "none", extra={"graph": asdict(graph_cfg)})
     net: torch.nn.Module = model
     if distributed:
         net = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
     if cfg.compile:
         net = torch.compile(net, backend=cfg.compile_backend)  # type: ignore[assignment]
-    steps_per_epoch = len(loader)
-    total = cfg.optim.epochs * steps_per_epoch
+    total = cfg.optim.epochs * len(loader)
     if cfg.optim.max_steps is not None:
         total = min(total, cfg.optim.max_steps)
-    writer = None
-    if main_rank:
-        try:
-            from torch.utils.tensorboard import SummaryWriter
-
-            writer = SummaryWriter(str(out / "tensorboard"))
-        except ImportError:
-            pass
-    bar = run.progress(total, step, "pretrain", progress)
-    amp = cfg.amp and (device.type == "cuda" or cfg.amp_cpu)
-    last_path: Path | None = None
-
-    def save() -> Path | None:
-        if not main_rank:
-            return None
-        return run.save(step, model, sidecar, {"optimizer": optimizer.state_dict(), "step": step,
-                                               "torch_rng": torch.get_rng_state(), "loader": loader.state_dict(),
-                                               "schedule": schedule})
-
+    r = _Run(cfg, out, precision, model, net, optimizer, loader, folder, sidecar, schedule, total, step)
     if step >= total and main_rank:
         print(f"nothing to train: the run is at step {step} of {total} (raise --epochs or --max-steps to go on)")
-    probe = None
     if main_rank and cfg.probe_every and step < total:
-        t_probe = time.perf_counter()
-        probe = build_probe(graph_cfg.modalities, root, cfg.data.loader.size, cfg.data.loader.flow_scale)
-    probe_refs: dict[str, float] = {}
-    if probe is not None:
-        with torch.random.fork_rng(devices=[]):  # the untrained model of this seed, the run's RNG untouched
-            torch.manual_seed(cfg.seed)
-            untrained = MultimodalGraph(graph_cfg).to(device)
-            probe_refs = {**probe.constants, **probe.random_reference(untrained, device)}
-            del untrained
-        print(f"downstream probes every {cfg.probe_every} steps: {', '.join(s.name for s in probe.sets)} "
-              f"(prepared in {time.perf_counter() - t_probe:.1f} s; references: "
-              + ", ".join(f"{k} {v:.4f}" for k, v in probe_refs.items()) + ")")
-    probe_keys = [*[f"probe_{s.name}" for s in probe.sets], *probe_refs, "probe_seconds"] if probe else []
-    model.train()
-    while step < total:
-        waited = 0.0
-        t_wait = time.perf_counter()
-        for batch in loader:
-            t0 = time.perf_counter()
-            waited = t0 - t_wait
-            if batch["same_moment"].shape[0] == 0:  # on_error="skip" left no clip of this batch
-                if distributed:  # the other ranks would wait for this one's gradients forever
-                    raise ValueError(f"rank {rank}: every clip of batch {batch['index']} was skipped as broken")
-                t_wait = time.perf_counter()
-                continue
-            batch = {k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
-            with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=amp):
-                losses = net(batch)
-            optimizer.zero_grad(set_to_none=True)
-            losses["loss"].backward()
-            optimizer.step()
-            step += 1
-            t1 = time.perf_counter()
-            clips = batch["rgb"].shape[0] * world if "rgb" in batch else 0
-            row = {"step": step, "epoch": loader.epoch, **{k: round(float(v.detach()), 6) for k, v in losses.items()},
-                   "clips_per_s": round(clips / max(t1 - t_wait, 1e-9), 2), "wait_share": round(waited / max(t1 - t_wait, 1e-9), 4)}
-            if device.type == "cuda":  # the most GPU memory the run has held so far
-                row["gpu_mem_gib"] = round(torch.cuda.max_memory_allocated() / 2**30, 3)
-            row |= dict.fromkeys(probe_keys, "")
-            if probe is not None and (step == 1 or step % cfg.probe_every == 0 or step == total):
-                t_probe = time.perf_counter()
-                row |= {k: round(v, 6) for k, v in {**probe(model, device), **probe_refs}.items()}
-                row["probe_seconds"] = round(time.perf_counter() - t_probe, 3)
-            run.log_metrics(row)
-            if main_rank:
-                if writer is not None:
-                    for k, v in row.items():
-                        if k not in ("step", "epoch") and v != "":
-                            writer.add_scalar(k, v, step)
-                if bar is not None:
-                    bar.set_postfix(loss=f"{row['loss']:.3f}", clips_s=row["clips_per_s"], wait=f"{100 * row['wait_share']:.0f}%")
-                    bar.update(1)
-            if (cfg.save_every and step % cfg.save_every == 0) or step == total:
-                last_path = save() or last_path
-            if step >= total:
-                break
-            t_wait = time.perf_counter()
-        else:
-            if not cfg.save_every:
-                last_path = save() or last_path
-    if bar is not None:
-        bar.close()
-    if writer is not None:
-        writer.close()
-    print(f"rank {rank} weights {weights_digest(model)}", flush=True)
+        _start_probe(r, graph_cfg, root)
     if main_rank:
-        plot_losses(run.metrics_path, out / "loss_curves.png")
-        final = last_path or run.weights(step)
-        print(f"final checkpoint: {final}")
-        return final
-    return run.weights(step)
+        r.writer = _tensorboard(out)
+    r.bar = folder.progress(total, step, "pretrain", progress)
+    model.train()
+    return r
+
+
+def _data_root(cfg: PretrainConfig, progress: bool, distributed: bool) -> str:
+    """The dataset's root: the configured one, or the built-in world (rank 0 generates it once,
+    the other ranks wait for it)."""
+    if cfg.data.root is not None:
+        return cfg.data.root
+    from compass.synth import default_dataset
+
+    main_rank = dist.rank() == 0
+    root = str(default_dataset(progress=progress)) if main_rank else ""
+    if distributed:
+        torch.distributed.barrier()
+    return root or str(default_dataset(progress=False))
+
+
+def _start_probe(r: _Run, graph_cfg: GraphConfig, root: str) -> None:
+    """Prepares the online downstream probes and their references (the constant predictor, and
+    the untrained model of this seed, built without touching the run's RNG)."""
+    t_probe = time.perf_counter()
+    r.probe = build_probe(graph_cfg.modalities, root, r.cfg.data.loader.size, r.cfg.data.loader.flow_scale)
+    if r.probe is None:
+        return
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(r.cfg.seed)
+        untrained = MultimodalGraph(graph_cfg).to(r.precision.device)
+        r.probe_refs = {**r.probe.constants, **r.probe.random_reference(untrained, r.precision.device)}
+        del untrained
+    print(f"downstream probes every {r.cfg.probe_every} steps: {', '.join(s.name for s in r.probe.sets)} "
+          f"(prepared in {time.perf_counter() - t_probe:.1f} s; references: "
+          + ", ".join(f"{k} {v:.4f}" for k, v in r.probe_refs.items()) + ")")
+
+
+def _tensorboard(out: Path) -> Any:
+    """A TensorBoard writer in ``OUT/tensorboard``, or None where tensorboard is not installed."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        return None
+    return SummaryWriter(str(out / "tensorboard"))
+
+
+def train_one_epoch(r: _Run) -> None:
+    """Trains over the loader's next epoch, or up to the run's last step; checkpoints every
+    ``save_every`` steps, at the last step, and (``save_every`` 0) at the end of the epoch."""
+    t_wait = time.perf_counter()
+    for batch in r.loader:
+        waited = time.perf_counter() - t_wait
+        if batch["same_moment"].shape[0] == 0:  # on_error="skip" left no clip of this batch
+            if dist.world_size() > 1:  # the other ranks would wait for this one's gradients forever
+                raise ValueError(f"rank {dist.rank()}: every clip of batch {batch['index']} was skipped as broken")
+            t_wait = time.perf_counter()
+            continue
+        batch = {k: (v.to(r.precision.device, non_blocking=True) if isinstance(v, torch.Tensor) else v)
+                 for k, v in batch.items()}
+        losses: dict[str, torch.Tensor] = {}
+
+        def loss_of() -> torch.Tensor:
+            losses.update(r.net(batch))
+            return losses["loss"]
+
+        optimiser_step(r.optimizer, r.precision, loss_of)
+        r.step += 1
+        _log_step(r, losses, batch, t_wait, waited)
+        if (r.cfg.save_every and r.step % r.cfg.save_every == 0) or r.step == r.total:
+            r.save()
+        if r.step >= r.total:
+            return
+        t_wait = time.perf_counter()
+    if not r.cfg.save_every:
+        r.save()
+
+
+def _log_step(r: _Run, losses: dict[str, torch.Tensor], batch: dict[str, Any], t_wait: float, waited: float) -> None:
+    """One metrics row (losses, speed, the probes on their steps) to metrics.csv, TensorBoard
+    and the progress bar."""
+    t1 = time.perf_counter()
+    clips = batch["rgb"].shape[0] * dist.world_size() if "rgb" in batch else 0
+    row: dict[str, Any] = {"step": r.step, "epoch": r.loader.epoch,
+                           **{k: round(float(v.detach()), 6) for k, v in losses.items()},
+                           "clips_per_s": round(clips / max(t1 - t_wait, 1e-9), 2),
+                           "wait_share": round(waited / max(t1 - t_wait, 1e-9), 4)}
+    if r.precision.device.type == "cuda":  # the most GPU memory the run has held so far
+        row["gpu_mem_gib"] = round(torch.cuda.max_memory_allocated() / 2**30, 3)
+    if r.probe is not None:
+        row |= dict.fromkeys([*[f"probe_{s.name}" for s in r.probe.sets], *r.probe_refs, "probe_seconds"], "")
+        if r.step == 1 or r.step % r.cfg.probe_every == 0 or r.step == r.total:
+            t_probe = time.perf_counter()
+            row |= {k: round(v, 6) for k, v in {**r.probe(r.model, r.precision.device), **r.probe_refs}.items()}
+            row["probe_seconds"] = round(time.perf_counter() - t_probe, 3)
+    r.folder.log_metrics(row)
+    if r.writer is not None:
+        for k, v in row.items():
+            if k not in ("step", "epoch") and v != "":
+                r.writer.add_scalar(k, v, r.step)
+    if r.bar is not None:
+        r.bar.set_postfix(loss=f"{row['loss']:.3f}", clips_s=row["clips_per_s"], wait=f"{100 * row['wait_share']:.0f}%")
+        r.bar.update(1)
+
+
+def _finish(r: _Run) -> Path:
+    """Closes the bar and the logs, plots the losses; returns the final checkpoint's path."""
+    if r.bar is not None:
+        r.bar.close()
+    if r.writer is not None:
+        r.writer.close()
+    print(f"rank {dist.rank()} weights {weights_digest(r.model)}", flush=True)
+    if not r.main_rank:
+        return r.folder.weights(r.step)
+    plot_losses(r.folder.metrics_path, r.out / "loss_curves.png")
+    final = r.last_path or r.folder.weights(r.step)
+    print(f"final checkpoint: {final}")
+    return final
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -146,14 +146,13 @@ def steering_set(root: Path, size: tuple[int, int], clips: int = 256, split: str
     ``seen`` split (fit on the first 80 % of each track, score on the rest) by default: at a
     probe's size, unseen tracks are beyond what even supervised training reaches, so the probe
     would not move."""
-    from compass.finetune.data import ClipBatches
-    from compass.finetune.task import annotated_clips
-    from compass.finetune.tasks import get_task
+    from compass.data.clips import ClipBatches, annotated_clips
+    from compass.tasks import get_task
 
     task = get_task("racing")
     parts = []
     for ann in task.annotations[split]:
-        all_clips = annotated_clips(root, ann, task)
+        all_clips = annotated_clips(root, ann, task.target, task.clip_len)
         keep = np.linspace(0, len(all_clips) - 1, min(clips, len(all_clips))).round().astype(int)
         batches = ClipBatches(root, [all_clips[i] for i in keep], size, 64, threads=1, outputs=1)
         xs, ys = [], []

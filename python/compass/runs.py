@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import csv
 import json
-import sys
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,6 +27,7 @@ from typing import Any
 import torch
 
 from compass import checkpoint as ckpt
+from compass.training import progress
 from compass.utils.files import read_csv_numbers, write_json_atomic
 
 __all__ = ["RunFolder", "differing_settings", "flatten_settings", "parse_resume"]
@@ -227,12 +227,8 @@ class RunFolder:
         return path
 
     def progress(self, total: int, initial: int, desc: str, enabled: bool = True) -> Any:
-        """A tqdm bar on stderr (None when disabled or on a process that does not write)."""
-        if not (enabled and self.writer):
-            return None
-        from tqdm import tqdm
-
-        return tqdm(total=total, initial=initial, desc=desc, unit=self.unit, file=sys.stderr)
+        """The run's progress bar (None when disabled or on a process that does not write)."""
+        return progress(total, initial, desc, self.unit, enabled and self.writer)
 
 
 def _csv_header(path: Path) -> list[str] | None:

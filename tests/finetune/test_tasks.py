@@ -15,8 +15,8 @@ import torch
 
 from compass.data.annotations import Frame
 from compass.finetune.__main__ import build_parser, main, regression_config
-from compass.finetune.data import ClipBatches, read_image
-from compass.finetune.drone import drone_denormalize, drone_normalize
+from compass.data.clips import ClipBatches, read_image
+from compass.tasks.drone import drone_denormalize, drone_normalize
 from compass.synth.drone import DroneSpec, write_drone
 from compass.synth.racing import RacingSpec, write_racing
 

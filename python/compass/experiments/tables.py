@@ -129,7 +129,7 @@ def rgb_ablation(ws: Workspace) -> Report:
 def drone_efficiency(ws: Workspace) -> Report:
     """COMPASS and Scratch fine-tuned on shares of the drone training data; per-axis and mean
     velocity error."""
-    from compass.finetune.drone import AXES
+    from compass.tasks.drone import AXES
 
     report = Report("Data efficiency on the drone task")
     results: dict[tuple[str, float], list[dict[str, Any]]] = {}

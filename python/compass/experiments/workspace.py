@@ -110,7 +110,7 @@ class Workspace:
         (``run``'s) and ``rows`` (its metrics.csv). `width` is a scratch encoder's (default: the
         scale's pretraining width; a checkpoint brings its own)."""
         from compass.finetune.task import RegressionConfig, run
-        from compass.finetune.tasks import get_task
+        from compass.tasks import get_task
 
         s = self.scale
         t = get_task(task)

@@ -15,9 +15,9 @@ from typing import Any
 
 from compass.checkpoint import CheckpointError
 from compass.errors import LoaderError
-from compass.finetune.data import image_size as first_image_size
+from compass.data.clips import image_size as first_image_size
 from compass.finetune.task import RegressionConfig, annotated_clips, evaluate, predict, run
-from compass.finetune.tasks import RegressionTask, TrainingSettings, get_task
+from compass.tasks import RegressionTask, TrainingSettings, get_task
 from compass.utils.cli import fraction, image_size, nonneg_int, positive_float, positive_int
 from compass.utils.files import write_json_atomic, write_text_atomic
 from compass.utils.stats import mean_std

@@ -7,10 +7,8 @@ saved model (:func:`evaluate`, :func:`predict`).
 
 from __future__ import annotations
 
-import contextlib
 import json
-import sys
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -20,13 +18,15 @@ import torch
 from torch import nn
 
 from compass import checkpoint as ckpt
-from compass.data.annotations import Frame, clips, read_video_annotations
-from compass.finetune.data import ClipBatches
-from compass.finetune.tasks import RegressionTask, get_task
+from compass.data.annotations import Frame
+from compass.data.clips import ClipBatches
+from compass.data.clips import annotated_clips as read_clips
 from compass.models.encoders import create_encoder
 from compass.plots import plot_curves
-from compass.utils.dist import pick_device
 from compass.runs import RunFolder, parse_resume
+from compass.tasks import RegressionTask, get_task
+from compass.training import Precision, checkpoint_state, freeze, make_optimizer, optimiser_step, progress, train_mode
+from compass.utils.dist import pick_device
 from compass.utils.files import write_json_atomic
 
 __all__ = ["RegressionConfig", "RegressionModel", "evaluate", "load_encoder", "load_finetuned", "pick_device",
@@ -176,36 +176,35 @@ def load_finetuned(path: str | Path) -> tuple[RegressionModel, RegressionTask, d
     return model.eval(), task, dict(meta.get("config", {})), p
 
 
-def _autocast(device: torch.device, amp: bool) -> contextlib.AbstractContextManager[Any]:
-    """bfloat16 autocast on CUDA (unless `amp` is off); nothing on the CPU."""
-    if device.type == "cuda" and amp:
-        return torch.autocast(device_type="cuda", dtype=torch.bfloat16)
-    return contextlib.nullcontext()
-
-
-def predictions(model: nn.Module, batches: ClipBatches, device: torch.device, amp: bool) -> np.ndarray:
+def predictions(model: nn.Module, batches: ClipBatches, precision: Precision) -> np.ndarray:
     """The model's outputs for every clip of `batches`, in the clips' order."""
     out = np.full((len(batches.clips), int(batches.targets.shape[1])), np.nan, np.float32)
     model.eval()
     with torch.no_grad():
         for x, _, index in batches:
-            with _autocast(device, amp):
-                y = model(x.to(device, non_blocking=True))
+            with precision.autocast():
+                y = model(x.to(precision.device, non_blocking=True))
             out[index] = y.float().cpu().numpy()
     return out
 
 
 def annotated_clips(root: Path, ann: str, task: RegressionTask, require_target: bool = True) -> list[Sequence[Frame]]:
     """The task's clips of the annotation file `ann` in `root`."""
-    return clips(read_video_annotations(root / ann, task.target, require_target=require_target), task.clip_len)
+    return read_clips(root, ann, task.target, task.clip_len, require_target)
 
 
-def _progress(batches: ClipBatches, desc: str, enabled: bool) -> Iterator[Any]:
-    if not enabled:
-        return iter(batches)
-    from tqdm import tqdm
+@dataclass
+class _Data:
+    """A fine-tuning run's clips: the training and validation batches, and the constant
+    predictor's validation metrics."""
 
-    return iter(tqdm(batches, desc=desc, unit="batch", leave=False, file=sys.stderr))
+    train: ClipBatches
+    val: ClipBatches
+    baseline: dict[str, float]
+
+    def close(self) -> None:
+        self.train.close()
+        self.val.close()
 
 
 def run(cfg: RegressionConfig, out: Path, resume: str | int | bool = "auto", log: Callable[[str], None] = print,
@@ -220,7 +219,54 @@ def run(cfg: RegressionConfig, out: Path, resume: str | int | bool = "auto", log
     if cfg.split not in task.annotations:
         raise ValueError(f"{cfg.task}: unknown split {cfg.split!r} (expected {', '.join(task.annotations)})")
     torch.manual_seed(cfg.seed)
-    device = pick_device(cfg.device)
+    precision = Precision.choose(cfg.device, cfg.amp)
+    encoder, width = load_encoder(cfg.checkpoint, "rgb", cfg.width)
+    model = RegressionModel(encoder, task.outputs).to(precision.device)
+    if cfg.freeze:
+        freeze(model.encoder)
+    data = _open_data(cfg, task, log)
+    log(f"compass.finetune {cfg.task}: {'frozen encoder, head trained' if cfg.freeze else 'full fine-tuning'}; "
+        f"encoder from {cfg.checkpoint or 'scratch (random initialisation)'} (width {width}); "
+        f"{len(data.train.clips)} training clips, {len(data.val.clips)} validation clips; "
+        f"{cfg.size[1]}x{cfg.size[0]} on {precision.device}")
+    optimizer = make_optimizer(model, cfg.lr)
+    scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, list(cfg.lr_milestones), gamma=0.1)
+    folder = RunFolder(out, "epoch", asdict(cfg), RUNTIME, cfg.keep_last, log=log)
+    state = folder.resume(resume, model, optimizer, hint="pass another --out, or --resume none to start afresh there")
+    start = int(state["step"]) if state is not None else 0
+    if state is not None:
+        if "scheduler" in state:
+            scheduler.load_state_dict(state["scheduler"])
+        log(f"resumed after epoch {start}")
+    fresh = parse_resume(resume) == "none"
+    folder.begin(start, fresh)  # only once this run owns the folder
+    if fresh:
+        (out / "best.json").unlink(missing_ok=True)
+    rows: list[dict[str, Any]] = list(folder.metrics())  # the epochs up to `start`; later ones run again
+    sidecar = {"task": cfg.task, "modality": "rgb", "width": width}
+    loss_fn = nn.L1Loss() if cfg.loss == "l1" else nn.MSELoss()
+    try:
+        for epoch in range(start + 1, cfg.epochs + 1):
+            lr = optimizer.param_groups[0]["lr"]
+            train_loss = train_one_epoch(model, data.train, optimizer, loss_fn, precision, cfg, epoch, progress)
+            scheduler.step()
+            result = task.metrics(predictions(model, data.val, precision), data.val.targets)
+            rows.append({"epoch": epoch, "lr": lr, f"train_{cfg.loss}": train_loss, **result, **data.baseline})
+            folder.log_metrics(rows[-1])
+            best = min(rows, key=lambda r: float(r[task.primary_metric]))
+            folder.save(epoch, model, {**sidecar, **result}, checkpoint_state(epoch, optimizer, scheduler),
+                        keep=(int(best["epoch"]),))
+            _write_best(folder, best, task.primary_metric)
+            log(f"epoch {epoch}: " + ", ".join(f"{k} {v:.4f}" for k, v in rows[-1].items()
+                                               if k != "epoch" and k not in data.baseline))
+    finally:
+        data.close()
+    return _summary(rows, out, task, data.baseline, cfg.epochs)
+
+
+def _open_data(cfg: RegressionConfig, task: RegressionTask, log: Callable[[str], None]) -> _Data:
+    """The run's training clips (its data fraction, its first `max_train_clips`) and validation
+    clips as batches, and the constant predictor's metrics (logged)."""
     root = Path(cfg.data)
     train_ann, val_ann = task.annotations[cfg.split]
     train_clips, val_clips = annotated_clips(root, train_ann, task), annotated_clips(root, val_ann, task)
@@ -233,59 +279,19 @@ def run(cfg: RegressionConfig, out: Path, resume: str | int | bool = "auto", log
         raise ValueError(f"{root}: no clips of {task.clip_len} valid frames in {train_ann} or {val_ann}")
     baseline = constant_baseline(train_clips, val_clips, task, cfg.loss)
     log("constant predictor (no learning): " + ", ".join(f"{k[6:]} {v:.4f}" for k, v in baseline.items()))
-    encoder, width = load_encoder(cfg.checkpoint, "rgb", cfg.width)
-    model = RegressionModel(encoder, task.outputs).to(device)
-    if cfg.freeze:
-        for p in model.encoder.parameters():
-            p.requires_grad_(False)
-    mode = "frozen encoder, head trained" if cfg.freeze else "full fine-tuning"
-    log(f"compass.finetune {cfg.task}: {mode}; encoder from {cfg.checkpoint or 'scratch (random initialisation)'} "
-        f"(width {width}); {len(train_clips)} training clips, {len(val_clips)} validation clips; "
-        f"{cfg.size[1]}x{cfg.size[0]} on {device}")
-    to_model = task.to_model
     train = ClipBatches(root, train_clips, cfg.size, cfg.batch_size, shuffle=True, seed=cfg.seed,
-                        crop_scale=cfg.crop_scale, threads=cfg.threads, outputs=task.outputs, to_model=to_model)
+                        crop_scale=cfg.crop_scale, threads=cfg.threads, outputs=task.outputs, to_model=task.to_model)
     val = ClipBatches(root, val_clips, cfg.size, cfg.batch_size, threads=cfg.threads, outputs=task.outputs,
-                      to_model=to_model)
-    optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.lr)
-    scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, list(cfg.lr_milestones), gamma=0.1)
-    loss_fn = nn.L1Loss() if cfg.loss == "l1" else nn.MSELoss()
-    run = RunFolder(out, "epoch", asdict(cfg), RUNTIME, cfg.keep_last, log=log)
-    sidecar = {"task": cfg.task, "modality": "rgb", "width": width}
-    start = 0
-    state = run.resume(resume, model, optimizer,
-                       hint="pass another --out, or --resume none to start afresh there")
-    if state is not None:
-        start = int(state["step"])
-        if "scheduler" in state:
-            scheduler.load_state_dict(state["scheduler"])
-        log(f"resumed after epoch {start}")
-    fresh = parse_resume(resume) == "none"
-    run.begin(start, fresh)  # only once this run owns the folder
-    if fresh:
-        (out / "best.json").unlink(missing_ok=True)
-    rows: list[dict[str, Any]] = list(run.metrics())  # the epochs up to `start`; later ones run again
-    try:
-        for epoch in range(start + 1, cfg.epochs + 1):
-            lr = optimizer.param_groups[0]["lr"]
-            train_loss = _train_epoch(model, train, optimizer, loss_fn, device, cfg, epoch, progress)
-            scheduler.step()
-            pred = predictions(model, val, device, cfg.amp)
-            result = task.metrics(pred, val.targets)
-            row = {"epoch": epoch, "lr": lr, f"train_{cfg.loss}": train_loss, **result, **baseline}
-            rows.append(row)
-            run.log_metrics(row)
-            best = min(rows, key=lambda r: float(r[task.primary_metric]))
-            run.save(epoch, model, {**sidecar, **result}, {"optimizer": optimizer.state_dict(),
-                                                           "scheduler": scheduler.state_dict(), "step": epoch,
-                                                           "torch_rng": torch.get_rng_state()}, keep=(int(best["epoch"]),))
-            _write_best(run, best, task.primary_metric)
-            log(f"epoch {epoch}: " + ", ".join(f"{k} {v:.4f}" for k, v in row.items() if k != "epoch" and k not in baseline))
-    finally:
-        train.close()
-        val.close()
+                      to_model=task.to_model)
+    return _Data(train, val, baseline)
+
+
+def _summary(rows: list[dict[str, Any]], out: Path, task: RegressionTask, baseline: dict[str, float],
+             epochs: int) -> dict[str, float]:
+    """Plots the curves; returns the last epoch's validation metrics, the best epoch's, and the
+    constant predictor's."""
     if not rows:
-        raise ValueError(f"{out}: no epoch was trained (epochs {cfg.epochs})")
+        raise ValueError(f"{out}: no epoch was trained (epochs {epochs})")
     plot_curves(rows, "epoch", [k for k in rows[0] if k not in ("epoch", "lr")], out / "curves.png")
     primary = task.primary_metric
     best_row = min(rows, key=lambda r: float(r[primary]))
@@ -294,22 +300,21 @@ def run(cfg: RegressionConfig, out: Path, resume: str | int | bool = "auto", log
             "last_epoch": float(rows[-1]["epoch"])}
 
 
-def _train_epoch(model: RegressionModel, batches: ClipBatches, optimizer: torch.optim.Optimizer, loss_fn: nn.Module,
-                 device: torch.device, cfg: RegressionConfig, epoch: int, progress: bool) -> float:
+def train_one_epoch(model: RegressionModel, batches: ClipBatches, optimizer: torch.optim.Optimizer, loss_fn: nn.Module,
+                    precision: Precision, cfg: RegressionConfig, epoch: int, show: bool) -> float:
     """One pass over the training clips; returns the mean loss."""
-    model.train()
-    if cfg.freeze:
-        model.encoder.eval()  # frozen: batch statistics stay those of pretraining
+    train_mode(model, model.encoder if cfg.freeze else None)
     batches.set_epoch(epoch - 1)
+    bar = progress(len(batches), desc=f"{cfg.task} epoch {epoch}/{cfg.epochs}", unit="batch", enabled=show, leave=False)
     total, count = 0.0, 0
-    for x, y, _ in _progress(batches, f"{cfg.task} epoch {epoch}/{cfg.epochs}", progress):
-        x, y = x.to(device, non_blocking=True), y.to(device, non_blocking=True)
-        with _autocast(device, cfg.amp):
-            loss = loss_fn(model(x).float(), y)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
+    for x, y, _ in batches:
+        x, y = x.to(precision.device, non_blocking=True), y.to(precision.device, non_blocking=True)
+        loss = optimiser_step(optimizer, precision, lambda: loss_fn(model(x).float(), y))
         total, count = total + loss.item() * len(x), count + len(x)
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
     return total / max(count, 1)
 
 
@@ -347,7 +352,7 @@ def _score_clips(path: str | Path, data: Path, ann: str | None, split: str | Non
     batches = ClipBatches(Path(data), clip_list, (int(size[0]), int(size[1])), batch_size, threads=threads,
                           outputs=task.outputs, to_model=task.to_model)
     try:
-        pred = predictions(model.to(dev), batches, dev, amp=True)
+        pred = predictions(model.to(dev), batches, Precision(dev, dev.type == "cuda"))
     finally:
         batches.close()
     return task, clip_list, batches, pred, weights

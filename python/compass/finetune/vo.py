@@ -28,7 +28,7 @@ from compass.geometry import matrix_to_rotvec, quat_to_matrix, rotvec_to_matrix
 from compass.metrics.trajectory import T, chain, to_kitti_lines, to_tum_lines
 from compass.plots import plot_trajectory
 from compass.runs import RunFolder, parse_resume
-from compass.utils.dist import pick_device
+from compass.training import Precision, checkpoint_state, freeze, make_optimizer, optimiser_step, train_mode
 from compass.utils.files import write_text_atomic
 
 __all__ = ["POSE_NORM", "PoseHead", "VOConfig", "dis_flow", "ensure_flow", "run_vo"]
@@ -115,6 +115,7 @@ class VOConfig:
     save_every: int = 100
     keep_last: int = 3  # checkpoints kept (0: all)
     device: str = "auto"
+    amp: bool = True  # bfloat16 autocast on CUDA
     threads: int = 0  # loader threads (0: every core)
 
 
@@ -127,7 +128,28 @@ def _poses(ds: Any, index: int) -> np.ndarray:
 
 # Settings that may change when a run resumes: how long it goes on, how often it saves and what it
 # keeps, where it runs.
-RUNTIME = ("steps", "save_every", "keep_last", "device", "threads")
+RUNTIME = ("steps", "save_every", "keep_last", "device", "amp", "threads")
+
+
+@dataclass
+class _Run:
+    """What a VO run holds while it trains (built by :func:`run_vo`)."""
+
+    cfg: VOConfig
+    precision: Precision
+    model: PoseHead
+    optimizer: torch.optim.Optimizer
+    loader: TorchClipLoader
+    motions: dict[int, np.ndarray]  # per training trajectory: the NED motion of each frame pair
+    folder: RunFolder
+    sidecar: dict[str, Any]
+    step: int
+    rows: list[dict[str, Any]]
+    bar: Any = None
+
+    def save(self) -> None:
+        self.folder.save(self.step, self.model, self.sidecar,
+                         checkpoint_state(self.step, self.optimizer, loader=self.loader))
 
 
 def run_vo(cfg: VOConfig, out: Path, log: Any = print, resume: str | int | bool = "auto",
@@ -142,69 +164,65 @@ def run_vo(cfg: VOConfig, out: Path, log: Any = print, resume: str | int | bool 
             log(f"sequence {seq}: no flow files, wrote DIS optical flow")
     train_ds = open_dataset(root, trajectories=list(cfg.train), modalities=["flow"])
     motions = {i: ned_motions(_poses(train_ds, i)) for i in range(len(train_ds))}
-    device = pick_device(cfg.device)
+    precision = Precision.choose(cfg.device, cfg.amp)
+    device = precision.device
     loader = TorchClipLoader(train_ds, _pairs(cfg, batch_size=cfg.batch_size, seed=cfg.seed), device=device,
                              pin_memory=device.type == "cuda")
     encoder, width = load_encoder(cfg.checkpoint, "flow", cfg.width)
     model = PoseHead(encoder).to(device)
     if cfg.freeze:
-        for p in model.encoder.parameters():
-            p.requires_grad_(False)
-    optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.lr)
-    run = RunFolder(out, "step", asdict(cfg), RUNTIME, cfg.keep_last, log=log)
-    step = 0
-    state = run.resume(resume, model, optimizer, loader)
+        freeze(model.encoder)
+    optimizer = make_optimizer(model, cfg.lr)
+    folder = RunFolder(out, "step", asdict(cfg), RUNTIME, cfg.keep_last, log=log)
+    state = folder.resume(resume, model, optimizer, loader)
+    step = int(state["step"]) if state is not None else 0
     if state is not None:
-        step = int(state["step"])
         log(f"resumed at step {step}")
-    run.begin(step, fresh=parse_resume(resume) == "none")
-    rows = run.metrics()
+    folder.begin(step, fresh=parse_resume(resume) == "none")
     log(f"compass.finetune vo: {'frozen encoder, head trained' if cfg.freeze else 'full fine-tuning'}; "
         f"encoder from {cfg.checkpoint or 'scratch'} (width {width}); {loader.num_clips} training pairs on {device}")
-    bar = run.progress(cfg.steps, step, "vo", progress)
-    sidecar = {"task": "vo", "modality": "flow", "width": width}
-
-    def save() -> None:
-        run.save(step, model, sidecar, {"optimizer": optimizer.state_dict(), "step": step,
-                                        "torch_rng": torch.get_rng_state(), "loader": loader.state_dict()})
-
-    model.train()
-    while step < cfg.steps:
-        for batch in loader:
-            flow = batch["flow"][:, 0]  # (B, 2, 1, H, W)
-            frames = batch["frames"][:, 0, 0].tolist()  # metadata: small, moved back once
-            target = np.stack([motions[int(t)][int(f)] for t, f in zip(batch["traj_index"].tolist(), frames)])
-            target_t = torch.from_numpy(target.astype(np.float32))
-            target_t[:, :3] /= POSE_NORM[0]
-            target_t = target_t.to(device)
-            loss = vo_loss(model(flow), target_t)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()  # type: ignore[no-untyped-call]
-            optimizer.step()
-            step += 1
-            rows.append({"step": step, "loss": loss.item()})
-            run.log_metrics(rows[-1])
-            if bar is not None:
-                bar.set_postfix(loss=f"{rows[-1]['loss']:.3f}")
-                bar.update(1)
-            if cfg.save_every and step % cfg.save_every == 0 and step < cfg.steps:
-                save()
-            if step >= cfg.steps:
-                break
-    if bar is not None:
-        bar.close()
-    save()
+    r = _Run(cfg, precision, model, optimizer, loader, motions, folder, {"task": "vo", "modality": "flow", "width": width},
+             step, folder.metrics(), folder.progress(cfg.steps, step, "vo", progress))
+    while r.step < cfg.steps:
+        train_one_epoch(r)
+    if r.bar is not None:
+        r.bar.close()
+    r.save()
     results: dict[str, Any] = {
         "checkpoint": cfg.checkpoint or "scratch (random initialisation)",
-        "weights": str(run.weights(step)),
+        "weights": str(folder.weights(r.step)),
         "scale": "per-frame (each step rescaled to the ground truth's step length)",
-        "train_loss_first": rows[0]["loss"], "train_loss_last": rows[-1]["loss"],
+        "train_loss_first": r.rows[0]["loss"], "train_loss_last": r.rows[-1]["loss"],
     }
     model.eval()
     for seq in cfg.test:
         results[seq] = _score_sequence(model, root, seq, cfg, out, log, device)
     write_text_atomic(out / "results.json", json.dumps(results, indent=1) + "\n")
     return results
+
+
+def train_one_epoch(r: _Run) -> None:
+    """Trains over the loader's next epoch, or up to the run's last step; checkpoints every
+    ``save_every`` steps before the last (which :func:`run_vo` saves)."""
+    train_mode(r.model, r.model.encoder if r.cfg.freeze else None)
+    for batch in r.loader:
+        flow = batch["flow"][:, 0]  # (B, 2, 1, H, W)
+        frames = batch["frames"][:, 0, 0].tolist()  # metadata: small, moved back once
+        target = np.stack([r.motions[int(t)][int(f)] for t, f in zip(batch["traj_index"].tolist(), frames)])
+        target_t = torch.from_numpy(target.astype(np.float32))
+        target_t[:, :3] /= POSE_NORM[0]
+        target_t = target_t.to(r.precision.device)
+        loss = optimiser_step(r.optimizer, r.precision, lambda: vo_loss(r.model(flow).float(), target_t))
+        r.step += 1
+        r.rows.append({"step": r.step, "loss": loss.item()})
+        r.folder.log_metrics(r.rows[-1])
+        if r.bar is not None:
+            r.bar.set_postfix(loss=f"{r.rows[-1]['loss']:.3f}")
+            r.bar.update(1)
+        if r.cfg.save_every and r.step % r.cfg.save_every == 0 and r.step < r.cfg.steps:
+            r.save()
+        if r.step >= r.cfg.steps:
+            return
 
 
 def _pairs(cfg: VOConfig, **kwargs: Any) -> LoaderConfig:

@@ -1,4 +1,5 @@
-"""Batches of annotated clips for the regression tasks (docs/reference.md, sections 6.1 and 6.2).
+"""Batches of annotated clips, for the downstream tasks and the pretraining's probes (docs/reference.md,
+sections 6.1 and 6.2).
 
 Frames on disk go through the native loader: the clips are handed to ``compass._loader`` as an
 in-memory manifest (one trajectory per clip), and Rust decodes, resizes and augments them in its
@@ -21,13 +22,13 @@ import cv2
 import numpy as np
 import torch
 
-from compass.data.annotations import Frame
+from compass.data.annotations import Frame, clips as split_clips, read_video_annotations
 from compass import _loader
 from compass.data.loader import LoaderConfig, TorchClipLoader
 from compass.utils.images import rgb_to_float
 from compass.errors import DecodeError, MissingFileError
 
-__all__ = ["ClipBatches", "clip_manifest", "image_size", "read_image"]
+__all__ = ["ClipBatches", "annotated_clips", "clip_manifest", "image_size", "read_image"]
 
 _ZIPS: dict[str, zipfile.ZipFile] = {}
 Batch = tuple[torch.Tensor, torch.Tensor, np.ndarray]
@@ -61,6 +62,12 @@ def read_image(root: Path, rel: str) -> np.ndarray:
     if img is None:
         raise DecodeError(f"{name}: cannot decode the image")
     return np.asarray(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
+
+
+def annotated_clips(root: Path, ann: str, target: str, clip_len: int, require_target: bool = True) -> list[Sequence[Frame]]:
+    """The clips of `clip_len` frames of the annotation file `ann` in `root`, with `target` (an
+    annotation key such as ``steering``) as each frame's target."""
+    return split_clips(read_video_annotations(Path(root) / ann, target, require_target=require_target), clip_len)
 
 
 def image_size(root: Path, clip: Sequence[Frame]) -> tuple[int, int]:

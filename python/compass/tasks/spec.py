@@ -1,7 +1,7 @@
-"""The interface of a regression fine-tuning task (steering, velocity): what it reads from the
-annotations, how its targets are normalised, how its error is measured, and the reference
-code's training settings. ``racing.py`` and ``drone.py`` each define one; ``vo.py`` is the
-visual-odometry task, trained by steps on flow rather than by epochs on annotated clips."""
+"""The interface of a regression task on annotated clips (steering, velocity): what it reads
+from the annotations, how its targets are normalised, how its error is measured, and the
+reference code's training settings. ``racing.py`` and ``drone.py`` each define one; the table
+is :mod:`compass.tasks`."""
 
 from __future__ import annotations
 
@@ -11,9 +11,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["RegressionTask", "TrainingSettings", "get_task", "TASK_NAMES"]
-
-TASK_NAMES = ("racing", "drone")
+__all__ = ["RegressionTask", "TrainingSettings"]
 
 
 @dataclass(frozen=True)
@@ -81,16 +79,3 @@ class RegressionTask:
         """The metric the best epoch is chosen by."""
         zero = np.zeros((1, self.outputs), np.float32)
         return list(self.metrics(zero, zero))[-1]
-
-
-def get_task(name: str) -> RegressionTask:
-    """The task called `name` (``racing`` or ``drone``)."""
-    if name == "racing":
-        from compass.finetune.racing import RACING
-
-        return RACING
-    if name == "drone":
-        from compass.finetune.drone import DRONE
-
-        return DRONE
-    raise ValueError(f"unknown task {name!r} (expected one of {', '.join(TASK_NAMES)})")

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from compass.finetune.tasks import RegressionTask, TrainingSettings
+from compass.tasks.spec import RegressionTask, TrainingSettings
 
 __all__ = ["RACING", "racing_metrics"]
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from compass.finetune.tasks import RegressionTask, TrainingSettings
+from compass.tasks.spec import RegressionTask, TrainingSettings
 
 __all__ = ["AXES", "DRONE", "drone_denormalize", "drone_metrics", "drone_normalize"]
 

@@ -1,0 +1,127 @@
+"""The pieces every training loop of the package shares, so that pretraining, fine-tuning and
+visual odometry have one shape: a short loop over epochs that calls a one-epoch function, and
+inside it one :func:`optimiser_step` per batch.
+
+- :class:`Precision`: where a run computes and in which precision (one policy for every loop).
+- :func:`make_optimizer`: Adam over the parameters that train.
+- :func:`optimiser_step`: autocast forward, backward, optimiser step (and a gradient scaler,
+  where one is given).
+- :func:`freeze` and :func:`train_mode`: an encoder trained no further, with its batch-norm
+  statistics those it was trained with.
+- :func:`checkpoint_state`: the training state a checkpoint holds besides the weights, the one
+  layout :mod:`compass.checkpoint` restores.
+- :func:`progress`: the one progress bar (tqdm on stderr).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import nn
+
+from compass.utils.dist import pick_device
+
+__all__ = ["Precision", "checkpoint_state", "freeze", "make_optimizer", "optimiser_step", "progress", "train_mode"]
+
+
+@dataclass(frozen=True)
+class Precision:
+    """The device a run computes on and whether it autocasts to bfloat16.
+
+    bfloat16 runs where it was asked for: on CUDA unless ``amp`` is off, on the CPU only with
+    ``amp_cpu`` as well (CPUs without AVX-512 BF16 or AMX run it slower than float32).
+    """
+
+    device: torch.device
+    bf16: bool
+
+    @classmethod
+    def choose(cls, device: str, amp: bool = True, amp_cpu: bool = False) -> Precision:
+        """The policy for a run's ``--device`` (``auto``, ``cpu``, ``cuda``) and precision flags.
+
+        Raises:
+            ValueError: ``cuda`` without a CUDA device.
+        """
+        dev = pick_device(device)
+        return cls(dev, amp and (dev.type == "cuda" or amp_cpu))
+
+    def autocast(self) -> contextlib.AbstractContextManager[Any]:
+        """The context a forward pass runs in."""
+        if not self.bf16:
+            return contextlib.nullcontext()
+        return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16)
+
+
+def make_optimizer(model: nn.Module, lr: float, weight_decay: float = 0.0) -> torch.optim.Adam:
+    """Adam over the parameters of `model` that train (a frozen encoder's are left out).
+
+    The fused implementation updates every parameter in one kernel: on the CPU-sized default
+    pretraining it takes a quarter of the per-tensor loop's time (benches/RESULTS.md).
+    """
+    params = [p for p in model.parameters() if p.requires_grad]
+    return torch.optim.Adam(params, lr=lr, weight_decay=weight_decay, fused=True)
+
+
+def optimiser_step(optimizer: torch.optim.Optimizer, precision: Precision, loss_of: Callable[[], torch.Tensor],
+                   scaler: torch.amp.GradScaler | None = None) -> torch.Tensor:
+    """One training step: `loss_of()` (the forward pass and the loss) under the run's autocast,
+    backward, and the optimiser's step; returns the loss, detached.
+
+    `scaler` (float16 runs only; bfloat16 needs none) scales the loss and unscales the
+    gradients before the step.
+    """
+    with precision.autocast():
+        loss = loss_of()
+    optimizer.zero_grad(set_to_none=True)
+    if scaler is None:
+        loss.backward()  # type: ignore[no-untyped-call]
+        optimizer.step()
+    else:
+        scaler.scale(loss).backward()  # type: ignore[no-untyped-call]
+        scaler.step(optimizer)
+        scaler.update()
+    return loss.detach()
+
+
+def freeze(module: nn.Module) -> None:
+    """Trains `module` no further: its parameters get no gradient (see :func:`train_mode` for
+    its batch-norm statistics)."""
+    for p in module.parameters():
+        p.requires_grad_(False)
+
+
+def train_mode(model: nn.Module, frozen: nn.Module | None = None) -> None:
+    """Puts `model` in training mode, except `frozen` (a frozen encoder): its batch norm keeps
+    the statistics it was trained with rather than drifting to the task's batches."""
+    model.train()
+    if frozen is not None:
+        frozen.eval()
+
+
+def checkpoint_state(step: int, optimizer: torch.optim.Optimizer, scheduler: Any = None, loader: Any = None,
+                     **extra: Any) -> dict[str, Any]:
+    """What a checkpoint keeps besides the weights (``compass.checkpoint.restore`` puts it back):
+    the count reached, the optimiser, torch's RNG, and where given the learning-rate schedule
+    and the loader's position; `extra` entries are kept as they are."""
+    state: dict[str, Any] = {"optimizer": optimizer.state_dict(), "step": step, "torch_rng": torch.get_rng_state()}
+    if scheduler is not None:
+        state["scheduler"] = scheduler.state_dict()
+    if loader is not None:
+        state["loader"] = loader.state_dict()
+    return state | extra
+
+
+def progress(total: int, initial: int = 0, desc: str = "", unit: str = "step", enabled: bool = True,
+             leave: bool = True) -> Any:
+    """A tqdm bar on stderr counting to `total`; None when disabled (callers test for None, so a
+    quiet run needs no tqdm). Callers ``update(1)`` it per step and ``close()`` it at the end."""
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, desc=desc, unit=unit, file=sys.stderr, leave=leave)

@@ -1,0 +1,81 @@
+"""The package's layering, read from the source (imports inside functions included): no module
+imports a layer above its own, pretraining does not import fine-tuning, and importing the
+settings loads neither the native extension nor torch. ``make lint`` runs this file too."""
+
+from __future__ import annotations
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+PACKAGE = Path(__file__).resolve().parents[1] / "python" / "compass"
+
+# Lowest first. A module may import its own layer and those below it.
+LAYERS: tuple[tuple[str, ...], ...] = (
+    ("compass", "compass.errors", "compass._loader", "compass.__version__", "compass.utils", "compass.geometry"),
+    ("compass.data", "compass.checkpoint", "compass.metrics", "compass.synth", "compass.plots", "compass.tasks",
+     "compass.export", "compass.losses", "compass.models"),
+    ("compass.config", "compass.training", "compass.runs", "compass.methods", "compass.probe"),
+    ("compass.pretrain", "compass.finetune", "compass.eval"),
+    ("compass.experiments",),
+)
+# Pairs of the same layer that must stay apart: (importer prefix, imported prefix).
+APART = (("compass.pretrain", "compass.finetune"), ("compass.probe", "compass.finetune"),
+         ("compass.finetune", "compass.pretrain"))
+
+
+def layer(module: str) -> int:
+    """The layer of `module`: that of the longest prefix listed."""
+    best, found = -1, -1
+    for k, names in enumerate(LAYERS):
+        for name in names:
+            if (module == name or module.startswith(name + ".")) and len(name) > best:
+                best, found = len(name), k
+    if found < 0:
+        raise AssertionError(f"{module}: in no layer of tests/test_layers.py")
+    return found
+
+
+def imports() -> dict[str, set[str]]:
+    """Each module of the package and the package modules it imports."""
+    graph: dict[str, set[str]] = {}
+    for path in sorted(PACKAGE.rglob("*.py")):
+        module = ".".join(("compass", *path.relative_to(PACKAGE).with_suffix("").parts)).removesuffix(".__init__")
+        deps: set[str] = set()
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] == "compass":
+                deps.add(node.module)
+                if node.module == "compass":  # from compass import _loader
+                    deps |= {f"compass.{a.name}" for a in node.names}
+            elif isinstance(node, ast.Import):
+                deps |= {a.name for a in node.names if a.name.split(".")[0] == "compass"}
+        graph[module] = deps
+    return graph
+
+
+def test_no_module_imports_a_higher_layer() -> None:
+    upward = [f"{m} (layer {layer(m)}) imports {d} (layer {layer(d)})"
+              for m, deps in imports().items() for d in sorted(deps) if layer(d) > layer(m)]
+    assert not upward, "\n".join(upward)
+
+
+def test_pretraining_and_fine_tuning_stay_apart() -> None:
+    crossing = [f"{m} imports {d}" for m, deps in imports().items() for d in sorted(deps)
+                for a, b in APART if m.startswith(a) and d.startswith(b)]
+    assert not crossing, "\n".join(crossing)
+
+
+def test_the_layer_map_knows_every_module() -> None:
+    for module in imports():
+        layer(module)
+
+
+@pytest.mark.parametrize("module", ["compass.config", "compass.data.settings", "compass.tasks"])
+def test_importing_settings_loads_neither_the_extension_nor_torch(module: str) -> None:
+    code = (f"import sys, {module}; "
+            "print(sorted(m for m in ('compass._loader', 'torch') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]", f"importing {module} loaded {out.strip()}"
