@@ -191,7 +191,9 @@ def _start(cfg: PretrainConfig, out: Path, resume: str, progress: bool) -> _Run 
     model = MultimodalGraph(graph_cfg).to(precision.device)
     folder = RunFolder(out, "step", asdict(cfg), RUNTIME, cfg.keep_last, writer=main_rank,
                        log=print if main_rank else (lambda _: None), normalise=lambda d: asdict(PretrainConfig.from_dict(d)))
-    sidecar = {"preset": cfg.preset, "graph": asdict(graph_cfg), "modalities": list(graph_cfg.modalities)}
+    # The commit that trained it: a reused work folder may hold checkpoints of older builds.
+    sidecar = {"preset": cfg.preset, "graph": asdict(graph_cfg), "modalities": list(graph_cfg.modalities),
+               "git": git_commit()}
     if not graph_cfg.losses:  # scratch: a random initialisation is the whole method
         folder.begin(0, fresh=True, extra={"graph": asdict(graph_cfg)})
         path = folder.save(0, model, sidecar, {"step": 0}) or folder.weights(0)

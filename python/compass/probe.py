@@ -5,8 +5,9 @@ encoders, fits a linear head by ridge regression (closed form, on standardised f
 penalty chosen by leave-one-out error) on one part and logs its error on the other:
 
 - ``probe_steering``: the last frame's steering of 2-frame RGB clips of a small built-in racing
-  set (``compass.synth.racing``), fitted on the first 80 % of each track and scored on the rest
-  (L1, steering in [0, 1]); ``probe_steering_const`` is the training median's error.
+  set (``compass.synth.racing``), fitted on the training part of each track and scored on its
+  validation part (L1, steering in [0, 1]); ``probe_steering_const`` is the training median's
+  error.
 - ``probe_egomotion``: the camera's motion from frame t to t+1 (body-frame translation and
   rotation vector) from the flow of t -> t+1 in the pretraining data, fitted on three quarters of
   its trajectories and scored on the rest; the error is the mean absolute error of the six
@@ -143,7 +144,8 @@ class Probe:
 
 def steering_set(root: Path, size: tuple[int, int], clips: int = 256, split: str = "seen") -> ProbeSet:
     """The steering probe on a racing set, at most `clips` clips a part, evenly spaced. The
-    ``seen`` split (fit on the first 80 % of each track, score on the rest) by default: at a
+    ``seen`` split (fit on the training part of each track, score on its validation part) by
+    default: at a
     probe's size, unseen tracks are beyond what even supervised training reaches, so the probe
     would not move."""
     from compass.data.clips import ClipBatches, annotated_clips
@@ -151,7 +153,7 @@ def steering_set(root: Path, size: tuple[int, int], clips: int = 256, split: str
 
     task = get_task("racing")
     parts = []
-    for ann in task.annotations[split]:
+    for ann in task.annotations[split][:2]:  # fitted on training, scored on validation: test stays unseen
         all_clips = annotated_clips(root, ann, task.target, task.clip_len)
         keep = np.linspace(0, len(all_clips) - 1, min(clips, len(all_clips))).round().astype(int)
         batches = ClipBatches(root, [all_clips[i] for i in keep], size, 64, threads=1, outputs=1)

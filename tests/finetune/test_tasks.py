@@ -29,7 +29,7 @@ def rows(out: Path) -> list[dict[str, float]]:
 
 @pytest.fixture(scope="module")
 def tiny_racing(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return write_racing(tmp_path_factory.mktemp("racing"), RacingSpec(tracks=3, runs=1, frames=12, size=(32, 32)), progress=False)
+    return write_racing(tmp_path_factory.mktemp("racing"), RacingSpec(tracks=3, runs=1, frames=20, size=(32, 32)), progress=False)
 
 
 def test_scratch_halves_the_constant_predictors_error_on_seen_tracks(tmp_path: Path) -> None:
@@ -43,11 +43,13 @@ def test_scratch_halves_the_constant_predictors_error_on_seen_tracks(tmp_path: P
     r = rows(out)
     assert len(r) == 6 and r[-1]["val_l1"] < 0.5 * r[-1]["const_val_l1"], r[-1]
     assert len({row["const_val_l1"] for row in r}) == 1  # the constant row is in every line of metrics.csv
+    assert not any(k.startswith(("test_", "const_test_")) for k in r[0])  # selection sees no test number
     summary = json.loads((out / "summary.json").read_text())
     assert summary["best_val_l1"]["mean"] == min(row["val_l1"] for row in r)
-    assert summary["val_l1"]["mean"] == r[-1]["val_l1"] and summary["const_val_l1"]["mean"] == r[-1]["const_val_l1"]
     best = json.loads((out / "best.json").read_text())
     assert best["value"] == min(row["val_l1"] for row in r) and (out / best["weights"]).is_file()
+    # The test part, scored once at the epoch validation chose.
+    assert summary["test_l1"]["mean"] == best["test_l1"] < 0.5 * summary["const_test_l1"]["mean"], summary
     # Retention: the last 3 and the best epoch's.
     kept = sorted(p.name for p in (out / "checkpoints").glob("*.safetensors"))
     assert len(kept) <= 4 and "epoch_0000006.safetensors" in kept and Path(best["weights"]).name in kept
@@ -55,11 +57,12 @@ def test_scratch_halves_the_constant_predictors_error_on_seen_tracks(tmp_path: P
     # Resume: nothing left to do, the last epoch's metrics come back.
     assert main(args) == 0
     assert len(rows(out)) == 6
-    # Unseen tracks: a clear margin too (the same network and schedule).
+    # Unseen tracks (three to train on, one to choose the epoch, two to test): a margin too, smaller
+    # (the same network and schedule; the epoch chosen on the validation track, not on the test's).
     unseen = tmp_path / "unseen"
     assert main([*args[:4], str(unseen), *args[5:8], "unseen", *args[9:]]) == 0
     u = json.loads((unseen / "summary.json").read_text())
-    assert u["best_val_l1"]["mean"] < 0.75 * u["const_val_l1"]["mean"], u
+    assert u["test_l1"]["mean"] < 0.85 * u["const_test_l1"]["mean"], u
 
 
 def test_racing_from_a_pretrained_checkpoint_and_frozen(tmp_path: Path, tiny_racing: Path,
@@ -89,6 +92,7 @@ def test_drone_normalisation_and_scratch_against_the_constant_predictor(tmp_path
     assert main(["drone", "--data", str(data), "--out", str(out), "--epochs", "6", "--size", "64x48", "--quiet"]) == 0
     r = rows(out)
     assert {"val_mae_vx_m_s", "val_mae_vy_m_s", "val_mae_vz_m_s", "val_mae_vyaw_rad_s"} <= set(r[-1])
+    assert {"drone_train_ann.json", "drone_val_ann.json", "drone_test_ann.json"} <= {p.name for p in data.iterdir()}
     assert {"const_val_mae_vx_m_s", "const_val_mae_mean"} <= set(r[-1])
     best = min(row["val_mae_mean"] for row in r)
     assert best < 0.75 * r[-1]["const_val_mae_mean"], r
@@ -158,14 +162,14 @@ def test_a_fine_tuned_model_is_an_artefact(tmp_path: Path, tiny_racing: Path, ca
     scored = tmp_path / "score.json"
     assert main(["evaluate", "--checkpoint", str(first), "--data", str(tiny_racing), "--out", str(scored)]) == 0
     result = json.loads(scored.read_text())
-    assert result["val_l1"] == pytest.approx(best["value"], abs=1e-6)
+    assert result["metrics"]["l1"] == pytest.approx(best["test_l1"], abs=1e-6)  # the test file by default
     assert Path(result["checkpoint"]).name == Path(best["weights"]).name
     preds = tmp_path / "preds.csv"
     assert main(["predict", "--checkpoint", str(first), "--data", str(tiny_racing), "--out", str(preds)]) == 0
     table = list(csv.DictReader(preds.open()))
     assert len(table) == result["clips"]
     errors = [abs(float(r["pred_steering"]) - float(r["true_steering"])) for r in table]
-    assert np.mean(errors) == pytest.approx(result["val_l1"], abs=1e-5)
+    assert np.mean(errors) == pytest.approx(result["metrics"]["l1"], abs=1e-5)
     # New frames without labels: predictions only.
     ann = json.loads((tiny_racing / "racing_seen_test_ann.json").read_text())
     for frames in ann["ann"].values():
@@ -212,7 +216,7 @@ def test_a_folder_of_another_run_is_not_resumed(tmp_path: Path, tiny_racing: Pat
 
 
 def test_paper_settings_and_their_overrides(tmp_path: Path) -> None:
-    data = write_drone(tmp_path / "drone", DroneSpec(runs=2, frames=4, size=(30, 40)), progress=False)
+    data = write_drone(tmp_path / "drone", DroneSpec(runs=3, frames=4, size=(30, 40)), progress=False)
     parser = build_parser()
     cfg = regression_config(parser.parse_args(["racing", "--data", "d", "--out", "o", "--paper"]))
     assert (cfg.size, cfg.width, cfg.batch_size, cfg.epochs, cfg.lr, cfg.lr_milestones) == ((224, 224), 1.0, 32, 16, 1e-4, (8,))
@@ -222,3 +226,32 @@ def test_paper_settings_and_their_overrides(tmp_path: Path) -> None:
     assert cfg.size == (224, 299) and cfg.crop_scale == (0.08, 1.0) and cfg.loss == "mse"  # short side 224, 4:3 kept
     cfg = regression_config(parser.parse_args(["drone", "--data", str(data), "--out", "o"]))
     assert cfg.size == (64, 64) and cfg.crop_scale == (1.0, 1.0) and cfg.lr_milestones == ()
+
+
+def test_a_set_without_validation_or_test_files_gets_its_parts_carved(tmp_path: Path, tiny_racing: Path) -> None:
+    """The reference racing set ships training and test files only: validation is carved from
+    the end of each training video; the reference drone set ships training and validation only:
+    its validation file is the test part and validation is carved."""
+    from compass.data.clips import CARVED_VALIDATION, split_clips
+    from compass.tasks import get_task
+
+    task = get_task("racing")
+    files = task.annotations["seen"]
+    whole = split_clips(tiny_racing, files, task.target, task.clip_len)
+    assert whole.note == "" and whole.train and whole.val and whole.test
+    ref = tmp_path / "reference"
+    ref.mkdir()
+    for name in (files[0], files[2]):
+        (ref / name).write_bytes((tiny_racing / name).read_bytes())
+    carved = split_clips(ref, files, task.target, task.clip_len)
+    assert "carved" in carved.note and carved.test == whole.test
+    train_frames = {f.image for c in carved.train for f in c}
+    val_frames = {f.image for c in carved.val for f in c}
+    assert val_frames and not train_frames & val_frames
+    ann = json.loads((tiny_racing / files[0]).read_text())["ann"]
+    per_video = {v: round(CARVED_VALIDATION * len(frames)) for v, frames in ann.items()}
+    assert all(any(f.video == v for c in carved.val for f in c) for v, n in per_video.items() if n >= task.clip_len)
+    (ref / files[2]).unlink()
+    (ref / files[1]).write_bytes((tiny_racing / files[2]).read_bytes())
+    drone_like = split_clips(ref, files, task.target, task.clip_len)
+    assert "scored as the test part" in drone_like.note and drone_like.test == whole.test

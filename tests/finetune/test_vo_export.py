@@ -28,13 +28,19 @@ def kitti(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_vo_trains_and_scores_the_test_sequence(kitti: Path, tmp_path: Path) -> None:
     out = tmp_path / "vo"
     args = ["vo", "--data", str(kitti), "--out", str(out), "--train", "00,01,02,03", "--test", "09",
-            "--size", "96x32", "--steps", "60", "--width", "0.125", "--batch-size", "8", "--lr", "1e-3"]
+            "--size", "96x32", "--steps", "60", "--width", "0.125", "--batch-size", "8", "--lr", "1e-3",
+            "--save-every", "30"]
     assert main(args) == 0
     losses = [float(r["loss"]) for r in csv.DictReader((out / "metrics.csv").open())]
     assert len(losses) == 60 and np.mean(losses[-10:]) < np.mean(losses[:10])
     assert (out / "trajectory_09.png").is_file()
     results = json.loads((out / "results.json").read_text())
     assert results["checkpoint"].startswith("scratch") and Path(results["weights"]).is_file()
+    # The checkpoint is chosen on the validation sequence (08 by default): its loss at every save.
+    best = json.loads((out / "best.json").read_text())
+    scored = [r for r in csv.DictReader((out / "metrics.csv").open()) if r["val_loss"]]
+    assert len(scored) == 2 and best["val_loss"] == min(float(r["val_loss"]) for r in scored)
+    assert results["weights"].endswith(f"step_{best['step']:07d}.safetensors") and "validation" in results["chosen"]
     assert "per-frame" in results["scale"]
     for protocol in ("devkit", "reference"):
         r = results["09"][protocol]

@@ -38,23 +38,26 @@ class TestRacing:
         videos = read_video_annotations(racing / "racing_seen_train_ann.json", "steering")
         assert set(videos) == {f"track{k}_run0" for k in range(4)}
         frames = [f for v in videos.values() for f in v if f is not None]
-        assert len(frames) == 4 * 24
+        assert len(frames) == 4 * 21  # the first 70 % of each run's 30 frames
         for f in frames[:5]:
             assert (racing / f.image).is_file()
         steering = np.array([f.target[0] for f in frames])
         assert ((steering >= 0) & (steering <= 1)).all()
         assert steering.std() > 0.01  # turns and recoveries, not a constant
-        assert len(clips(videos, 2)) == 4 * 23
+        assert len(clips(videos, 2)) == 4 * 20
 
     def test_seen_and_unseen_splits(self, racing: Path) -> None:
         ann = lambda name: json.loads((racing / f"racing_{name}_ann.json").read_text())["ann"]  # noqa: E731
-        seen_train, seen_test = ann("seen_train"), ann("seen_test")
-        assert set(seen_train) == set(seen_test)  # the same tracks, other frames
-        for v in seen_train:
-            assert {f["img_rel_path"] for f in seen_train[v]}.isdisjoint(f["img_rel_path"] for f in seen_test[v])
-        unseen_train, unseen_test = ann("unseen_train"), ann("unseen_test")
+        images = lambda a, v: {f["img_rel_path"] for f in a[v]}  # noqa: E731
+        seen = {part: ann(f"seen_{part}") for part in ("train", "val", "test")}
+        assert set(seen["train"]) == set(seen["val"]) == set(seen["test"])  # the same tracks, other frames
+        for v in seen["train"]:
+            parts = [images(seen[p], v) for p in ("train", "val", "test")]
+            assert sum(map(len, parts)) == len(set().union(*parts)) == 30
+        unseen = {part: ann(f"unseen_{part}") for part in ("train", "val", "test")}
         tracks = lambda a: {v.split("_")[0] for v in a}  # noqa: E731
-        assert tracks(unseen_test) == {"track2", "track3"} and tracks(unseen_train).isdisjoint(tracks(unseen_test))
+        assert tracks(unseen["train"]) == {"track0", "track1"}
+        assert tracks(unseen["val"]) == {"track2"} and tracks(unseen["test"]) == {"track3"}
 
     def test_perturbed_car_recovers_and_labels_lead_the_turns(self) -> None:
         from compass.synth.common import tangents
@@ -91,12 +94,13 @@ class TestDrone:
     def test_annotations_parse_with_velocities_in_the_reference_ranges(self, drone: Path) -> None:
         train = read_video_annotations(drone / "drone_train_ann.json", "vel")
         val = read_video_annotations(drone / "drone_val_ann.json", "vel")
-        assert set(train) == {"run00", "run01"} and set(val) == {"run02"}
+        test = read_video_annotations(drone / "drone_test_ann.json", "vel")
+        assert set(train) == {"run00"} and set(val) == {"run01"} and set(test) == {"run02"}  # whole flights
         vel = np.array([f.target for v in train.values() for f in v if f is not None])
         lo, hi = np.array([-1, -3, -3, -1]), np.array([7, 3, 3, 1])
         assert ((vel >= lo) & (vel <= hi)).all()
         assert vel[:, 0].mean() > 2  # flying forward
-        assert len(clips(train, 3)) == 2 * 18
+        assert len(clips(train, 3)) == 18
 
     def test_velocities_integrate_to_the_ground_truth_poses(self, drone: Path) -> None:
         from tests.synth.test_world import quat_to_matrix

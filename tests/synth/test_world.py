@@ -280,8 +280,8 @@ def test_other_sets_are_deterministic(tmp_path: Path) -> None:
     from compass.synth.racing import RacingSpec, write_racing
 
     for name, write, spec in (
-        ("racing", write_racing, RacingSpec(tracks=2, runs=1, frames=3, size=(16, 24))),
-        ("drone", write_drone, DroneSpec(runs=2, frames=3, size=(16, 24))),
+        ("racing", write_racing, RacingSpec(tracks=3, runs=1, frames=3, size=(16, 24))),
+        ("drone", write_drone, DroneSpec(runs=3, frames=3, size=(16, 24))),
         ("kitti", write_kitti, KittiSpec(sequences=2, frames=3, long_m=5, size=(16, 24))),
     ):
         a = digest(write(tmp_path / f"{name}-a", spec, progress=False, num_threads=1))

@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import zipfile
 from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -22,13 +23,18 @@ import cv2
 import numpy as np
 import torch
 
-from compass.data.annotations import Frame, clips as split_clips, read_video_annotations
+from compass.data.annotations import Frame, read_video_annotations
+from compass.data.annotations import clips as split_clips_of
 from compass import _loader
 from compass.data.loader import LoaderConfig, TorchClipLoader
 from compass.utils.images import rgb_to_float
 from compass.errors import DecodeError, MissingFileError
 
-__all__ = ["ClipBatches", "annotated_clips", "clip_manifest", "image_size", "read_image"]
+__all__ = ["ClipBatches", "Splits", "annotated_clips", "clip_manifest", "image_size", "read_image", "split_clips"]
+
+# The share of each training video's frames that becomes validation where a set ships no
+# validation file (its last frames, so that no validation frame sits between training frames).
+CARVED_VALIDATION = 0.15
 
 _ZIPS: dict[str, zipfile.ZipFile] = {}
 Batch = tuple[torch.Tensor, torch.Tensor, np.ndarray]
@@ -67,7 +73,50 @@ def read_image(root: Path, rel: str) -> np.ndarray:
 def annotated_clips(root: Path, ann: str, target: str, clip_len: int, require_target: bool = True) -> list[Sequence[Frame]]:
     """The clips of `clip_len` frames of the annotation file `ann` in `root`, with `target` (an
     annotation key such as ``steering``) as each frame's target."""
-    return split_clips(read_video_annotations(Path(root) / ann, target, require_target=require_target), clip_len)
+    return split_clips_of(read_video_annotations(Path(root) / ann, target, require_target=require_target), clip_len)
+
+
+@dataclass(frozen=True)
+class Splits:
+    """The clips of a task's training, validation and test parts, and how they were found."""
+
+    train: list[Sequence[Frame]]
+    val: list[Sequence[Frame]]
+    test: list[Sequence[Frame]]
+    note: str = ""
+
+
+def split_clips(root: Path, files: tuple[str, str, str], target: str, clip_len: int) -> Splits:
+    """The training, validation and test clips of the annotation `files` in `root`.
+
+    A set without the validation file gets one: the last ``CARVED_VALIDATION`` of each training
+    video's frames (the reference racing set ships training and test files only). A set without
+    the test file but with the validation file (the reference drone set) is scored on that file
+    as its test, and its validation is carved the same way. `note` says which happened.
+
+    Raises:
+        MissingFileError: The training file, or both of the others, are missing.
+    """
+    root = Path(root)
+    train_f, val_f, test_f = files
+    have_val, have_test = (root / val_f).is_file(), (root / test_f).is_file()
+    note = ""
+    if not have_test and have_val:
+        test_f, have_val, have_test = val_f, False, True
+        note = f"no {files[2]}: {val_f} is scored as the test part"
+    if not have_test:
+        raise MissingFileError(f"{root / test_f}: no test annotations (nor {root / val_f})")
+    videos = read_video_annotations(root / train_f, target)
+    if have_val:
+        val = split_clips_of(read_video_annotations(root / val_f, target), clip_len)
+    else:
+        carved = {v: frames[len(frames) - max(1, round(CARVED_VALIDATION * len(frames))):] for v, frames in videos.items()}
+        videos = {v: frames[: len(frames) - len(carved[v])] for v, frames in videos.items()}
+        val = split_clips_of(carved, clip_len)
+        note = "; ".join(filter(None, [note, f"validation carved from the last {100 * CARVED_VALIDATION:.0f} % of each "
+                                             f"training video of {train_f}"]))
+    test = split_clips_of(read_video_annotations(root / test_f, target), clip_len)
+    return Splits(split_clips_of(videos, clip_len), val, test, note)
 
 
 def image_size(root: Path, clip: Sequence[Frame]) -> tuple[int, int]:

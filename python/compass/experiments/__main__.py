@@ -8,11 +8,13 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import re
 import shlex
 import sys
 import time
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 from compass.experiments.settings import SCALES
 from compass.experiments.tables import EXPERIMENTS
@@ -26,7 +28,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("name", choices=[*EXPERIMENTS, "all"],
                    help="steering-table (methods on seen/unseen tracks), rgb-ablation (train/val curves of COMPASS, "
                    "RGB-only, Scratch), drone-efficiency (10-100 %% of the drone data), vo (KITTI-layout 09/10), "
-                   "pretraining-study (pretraining length, data, resolution, width and downstream data, one at a time), or all")
+                   "pretraining-study (pretraining length, data, resolution, width and downstream data, one at a time); "
+                   "the evidence experiments, on a world built for the question with paired seeds and intervals: "
+                   "evidence-world (its difficulty, Scratch alone), evidence-probe (linear probes), evidence-finetune "
+                   "(fine-tuning); fingerprint (where build-to-build differences come from); or all")
     scale = p.add_mutually_exclusive_group()
     scale.add_argument("--quick", action="store_true", help="minutes: tiny sets and runs, every cell filled (the test suite's)")
     scale.add_argument("--gpu", action="store_true", help="the paper's scale, for a CUDA machine (hours)")
@@ -36,16 +41,40 @@ def build_parser() -> argparse.ArgumentParser:
                    "its own subfolder)")
     p.add_argument("--repeats", type=positive_int, default=None, help="fine-tuning runs per cell (default: the scale's; full: 5)")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"], help="auto (default) picks CUDA when available")
+    p.add_argument("--world-seed", default="0,1", type=_seeds,
+                   help="world seeds: another random world of the same spec each (default 0,1). The evidence experiments "
+                   "run on every one given and state a finding only where it holds on all; the others take one (the "
+                   "seed of their sets) and, given two, use the first")
+    p.add_argument("--threads", type=positive_int, default=None,
+                   help="torch's threads (default: every core); recorded in the results header")
+    p.add_argument("--quiet", action="store_true", help="only the line per experiment written (no per-job lines)")
     return p
+
+
+def _seeds(text: str) -> tuple[int, ...]:
+    try:
+        seeds = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seeds like 0,1, got {text!r}") from None
+    if not seeds or min(seeds) < 0:
+        raise argparse.ArgumentTypeError(f"expected non-negative seeds like 0,1, got {text!r}")
+    return seeds
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    import torch
+
+    torch.set_num_threads(args.threads or os.cpu_count() or 1)  # explicit, and recorded in every header
     name = "quick" if args.quick else "gpu" if args.gpu else "full"
     scale = SCALES[name]
     if args.repeats is not None:
         scale = replace(scale, repeats=args.repeats)
-    ws = Workspace(args.work / name, scale, args.device)
+    world = args.world_seed[0]
+    scale = replace(scale, world=replace(scale.world, seed=world), racing=replace(scale.racing, seed=world),
+                    drone=replace(scale.drone, seed=world), kitti=replace(scale.kitti, seed=world))
+    log = (lambda _: None) if args.quiet else None
+    ws = Workspace(args.work / name, scale, args.device, log=log, scale_name=name, world_seeds=args.world_seed)
     names = list(EXPERIMENTS) if args.name == "all" else [args.name]
     for experiment in names:
         started = time.perf_counter()
@@ -54,12 +83,36 @@ def main(argv: list[str] | None = None) -> int:
         args.out.mkdir(parents=True, exist_ok=True)
         for png, draw in report.figures.items():
             draw(args.out / png)
-        write_text_atomic(args.out / f"{experiment}.md", _markdown(experiment, report, name, wall, argv))
+        if report.rows:
+            from compass.experiments.evidence import write_rows
+
+            write_rows(args.out / f"{experiment}.csv", report.rows)
+        write_text_atomic(args.out / f"{experiment}.md", _markdown(experiment, report, name, wall, argv, ws))
         print(f"{experiment}: wrote {args.out / (experiment + '.md')} ({wall / 60:.1f} min)")
     return 0
 
 
-def _markdown(experiment: str, report: object, scale: str, wall: float, argv: list[str] | None) -> str:
+def provenance() -> list[str]:
+    """What the numbers were computed on: CPU model and ISA, torch and oneDNN, threads."""
+    import torch
+
+    cpu, flags = platform.processor() or "unknown CPU", set()
+    try:
+        info = Path("/proc/cpuinfo").read_text()
+        cpu = re.search(r"model name\s*:\s*(.+)", info).group(1).strip()  # type: ignore[union-attr]
+        flags = set(re.search(r"flags\s*:\s*(.+)", info).group(1).split())  # type: ignore[union-attr]
+    except (OSError, AttributeError):
+        pass
+    isa = [f for f in ("avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "amx_tile", "amx_bf16") if f in flags]
+    onednn = re.search(r"(?:oneDNN|MKL-DNN) (v[\d.]+)", torch.__config__.show())
+    return [f"- CPU: {cpu}, {os.cpu_count()} cores; ISA flags: {' '.join(isa) or 'none of avx2/avx512/amx'}; "
+            f"ATen kernels: {torch.backends.cpu.get_cpu_capability()}",
+            f"- torch {torch.__version__}, oneDNN {onednn.group(1) if onednn else 'unknown'}; torch threads "
+            f"{torch.get_num_threads()} (intra-op), {torch.get_num_interop_threads()} (inter-op); "
+            f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}"]
+
+
+def _markdown(experiment: str, report: object, scale: str, wall: float, argv: list[str] | None, ws: Any = None) -> str:
     import torch
 
     from compass import __version__
@@ -71,6 +124,9 @@ def _markdown(experiment: str, report: object, scale: str, wall: float, argv: li
              f"- compass {__version__}, git {git_commit()}, torch {torch.__version__}",
              f"- machine: {platform.platform()}, {os.cpu_count()} CPU cores"
              + (f", {torch.cuda.get_device_name()}" if torch.cuda.is_available() else ", no GPU"),
+             *provenance(),
+             f"- world seed(s): {', '.join(map(str, ws.world_seeds)) if ws is not None else '0'}; checkpoints: the commit "
+             "that trained each is in the CSV's trained_by column (a reused work folder may hold older builds')",
              f"- wall time: {wall / 60:.1f} min (jobs found finished in the work folder are reused, not timed)", ""]
     for section in getattr(report, "sections"):
         lines += [section, ""]

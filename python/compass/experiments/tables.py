@@ -35,6 +35,7 @@ class Report:
     title: str
     sections: list[str] = field(default_factory=list)
     figures: dict[str, Callable[[Path], None]] = field(default_factory=dict)
+    rows: list[dict[str, Any]] = field(default_factory=list)  # per-seed results, written as NAME.csv
 
     def table(self, header: list[str], rows: list[list[str]], caption: str = "") -> None:
         lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
@@ -84,21 +85,21 @@ def steering_table(ws: Workspace) -> Report:
         row = [label]
         for split in ("seen", "unseen"):
             runs = cells.get((label, split)) or cells[(STEERING_ROWS[1][0], split)]
-            key = "const_val_l1" if preset is None else "val_l1"
-            row.append(_pm([r[key] for r in runs]))
+            row.append(_pm([r["const_test_l1" if preset is None else "test_l1"] for r in runs]))
             row.append("—" if preset is None else _pm([r["best_val_l1"] for r in runs]))
         paper = PAPER_STEERING.get(preset or "", ("—", "—")) if variant == "paper" and not frozen else ("—", "—")
         rows.append([row[0], row[1], row[2], paper[0], row[3], row[4], paper[1]])
-    report.table(["method", "seen L1 (last epoch)", "seen L1 (best epoch)", "paper, seen", "unseen L1 (last epoch)",
-                  "unseen L1 (best epoch)", "paper, unseen"], rows,
+    report.table(["method", "seen test L1", "seen validation L1", "paper, seen", "unseen test L1",
+                  "unseen validation L1", "paper, unseen"], rows,
                  f"Mean ± standard deviation over {ws.scale.repeats} fine-tuning runs (seeds 0..{ws.scale.repeats - 1}); "
-                 "the best epoch is chosen on the same test tracks, so it is optimistic; the last epoch is the honest one.")
+                 "each run's epoch is chosen on its validation part (a validation track for unseen) and scored once on "
+                 "the test part. Descriptive: `evidence` holds the powered comparison with intervals.")
     return report
 
 
 def rgb_ablation(ws: Workspace) -> Report:
     """Training and validation L1 per epoch of COMPASS, RGB-only COMPASS and Scratch (unseen
-    tracks), mean over ``repeats`` runs."""
+    split: the validation track), mean over ``repeats`` runs."""
     report = Report("Multimodal against RGB-only pretraining: steering curves on unseen tracks")
     methods = [("COMPASS", "compass"), ("RGB-only COMPASS", "rgb"), ("Scratch", "scratch")]
     curves: dict[str, tuple[np.ndarray, np.ndarray, float]] = {}
@@ -122,7 +123,7 @@ def rgb_ablation(ws: Workspace) -> Report:
         axes[1].axhline(const, color="grey", linestyle="--", label="constant predictor")
 
     report.figures["rgb-ablation.png"] = lambda png: plot_axes(
-        png, [("epoch", "training L1"), ("epoch", "validation L1 (unseen tracks)")], draw)
+        png, [("epoch", "training L1"), ("epoch", "validation L1 (the unseen split's validation track)")], draw)
     return report
 
 
@@ -140,20 +141,21 @@ def drone_efficiency(ws: Workspace) -> Report:
                                           for k in range(ws.scale.repeats)]
     rows = []
     for (label, fraction), runs in results.items():
-        rows.append([label, f"{100 * fraction:.0f} %", *(_pm([r[f"val_mae_{a}"] for r in runs]) for a in AXES),
-                     _pm([r["val_mae_mean"] for r in runs])])
+        rows.append([label, f"{100 * fraction:.0f} %", *(_pm([r[f"test_mae_{a}"] for r in runs]) for a in AXES),
+                     _pm([r["test_mae_mean"] for r in runs])])
     some = next(iter(results.values()))[0]
-    rows.append(["Constant predictor (training mean)", "100 %", *(f"{some[f'const_val_mae_{a}']:.4f}" for a in AXES),
-                 f"{some['const_val_mae_mean']:.4f}"])
+    rows.append(["Constant predictor (training mean)", "100 %", *(f"{some[f'const_test_mae_{a}']:.4f}" for a in AXES),
+                 f"{some['const_test_mae_mean']:.4f}"])
     report.table(["method", "training data", *(f"MAE {a}" for a in AXES), "mean MAE"], rows,
-                 f"Last epoch, mean ± standard deviation over {ws.scale.repeats} runs; m/s and rad/s.")
+                 f"Test flights, at the epoch chosen on the validation flight; mean ± standard deviation over "
+                 f"{ws.scale.repeats} runs; m/s and rad/s.")
 
     def draw(axes: Any) -> None:
         xs = [100 * f for f in ws.scale.fractions]
         for label in ("COMPASS", "Scratch"):
-            stats = [mean_std([r["val_mae_mean"] for r in results[(label, f)]]) for f in ws.scale.fractions]
+            stats = [mean_std([r["test_mae_mean"] for r in results[(label, f)]]) for f in ws.scale.fractions]
             axes[0].errorbar(xs, [m for m, _ in stats], yerr=[s for _, s in stats], marker="o", capsize=3, label=label)
-        axes[0].axhline(some["const_val_mae_mean"], color="grey", linestyle="--", label="constant predictor")
+        axes[0].axhline(some["const_test_mae_mean"], color="grey", linestyle="--", label="constant predictor")
 
     report.figures["drone-efficiency.png"] = lambda png: plot_axes(png, [("training data (%)", "mean velocity error")], draw)
     return report
@@ -161,8 +163,8 @@ def drone_efficiency(ws: Workspace) -> Report:
 
 def visual_odometry(ws: Workspace) -> Report:
     """The COMPASS-pretrained flow encoder against Scratch on the built-in ``kitti`` sequences 09
-    and 10 after training on 00-08; both KITTI protocols, per-frame and sim(3) scale; zero motion
-    as the row that needs no learning."""
+    and 10 after training on 00-07, the checkpoint chosen on 08; both KITTI protocols, per-frame
+    and sim(3) scale; zero motion as the row that needs no learning."""
     from compass.finetune.vo import VOConfig, run_vo
     from compass.metrics.kitti import evaluate
     from compass.metrics.trajectory import read_trajectory
@@ -175,7 +177,7 @@ def visual_odometry(ws: Workspace) -> Report:
         checkpoint = _checkpoint(ws, preset, "paper")
         scores: dict[tuple[str, str, str], list[float]] = {}
         for k in range(ws.scale.repeats):
-            cfg = VOConfig(data=str(data), train=tuple(f"{i:02d}" for i in range(9)), test=("09", "10"),
+            cfg = VOConfig(data=str(data), train=tuple(f"{i:02d}" for i in range(8)), val=("08",), test=("09", "10"),
                            checkpoint=str(checkpoint) if checkpoint else None, width=ws.scale.pre_width,
                            size=ws.scale.kitti.size, steps=ws.scale.vo_steps, seed=k,
                            save_every=max(ws.scale.vo_steps // 2, 1), keep_last=1, device=ws.device)
@@ -260,16 +262,28 @@ def pretraining_study(ws: Workspace) -> Report:
         for frozen in (False, True):
             runs = [ws.finetune("pretraining-study", "racing", checkpoint, split="unseen", seed=k, freeze=frozen, **row.finetune)
                     for k in range(repeats)]
-            const = float(runs[0]["const_val_l1"]) if const is None else const  # all the training data's
-            cells += [_pm([r["val_l1"] for r in runs]), _pm([r["best_val_l1"] for r in runs])]
+            const = float(runs[0]["const_test_l1"]) if const is None else const  # all the training data's
+            cells += [_pm([r["test_l1"] for r in runs]), _pm([r["best_val_l1"] for r in runs])]
         rows.append([row.label, *cells])
     rows.append(["Constant predictor (training median)", *([f"{const:.4f}", "—"] * 2)])
-    report.table(["method", "fine-tuned L1 (last epoch)", "fine-tuned L1 (best epoch)", "frozen L1 (last epoch)",
-                  "frozen L1 (best epoch)"], rows,
-                 f"Mean ± standard deviation over {repeats} fine-tuning runs (seeds 0..{repeats - 1}); unseen tracks; "
+    report.table(["method", "fine-tuned test L1", "fine-tuned validation L1", "frozen test L1",
+                  "frozen validation L1"], rows,
+                 f"Mean ± standard deviation over {repeats} fine-tuning runs (seeds 0..{repeats - 1}); unseen tracks, "
+                 "the epoch chosen on the validation track; "
                  "frozen: the encoder kept as pretrained (for Scratch: random), the head alone trained; each row "
                  "changes one setting of the scale and keeps the rest.")
     return report
+
+
+def _evidence(name: str) -> Callable[[Workspace], Report]:
+    def run(ws: Workspace) -> Report:
+        from compass.experiments.evidence import EVIDENCE_EXPERIMENTS
+
+        report: Report = EVIDENCE_EXPERIMENTS[name](ws)
+        return report
+
+    run.__doc__ = f"The {name} experiment (compass.experiments.evidence)."
+    return run
 
 
 EXPERIMENTS: dict[str, Callable[[Workspace], Report]] = {
@@ -278,4 +292,14 @@ EXPERIMENTS: dict[str, Callable[[Workspace], Report]] = {
     "drone-efficiency": drone_efficiency,
     "vo": visual_odometry,
     "pretraining-study": pretraining_study,
+    **{name: _evidence(name) for name in ("evidence-world", "evidence-probe", "evidence-finetune")},
+    "fingerprint": lambda ws: _fingerprint(ws),
 }
+
+
+def _fingerprint(ws: Workspace) -> Report:
+    """Where build-to-build differences come from (compass.experiments.fingerprint)."""
+    from compass.experiments.fingerprint import fingerprint
+
+    report: Report = fingerprint(ws)
+    return report

@@ -19,6 +19,7 @@ from compass.checkpoint import weights_path
 from compass.config import PRESET_CONFIGS, PretrainConfig
 from compass.experiments.settings import Scale
 from compass.synth.common import MARKER
+from compass.synth.racing import RacingSpec
 from compass.synth.tartanair import TartanAirSpec
 from compass.utils.files import read_csv_numbers, write_json_atomic
 
@@ -35,10 +36,15 @@ class Workspace:
 
     Args:
         log: Where progress lines go (one per job, with its time).
+        scale_name: The scale's name (``quick``, ``full``, ``gpu``).
+        world_seeds: The world seeds of the evidence experiments (the others use the scale's
+            world).
     """
 
-    def __init__(self, root: Path, scale: Scale, device: str = "auto", log: Any = None) -> None:
+    def __init__(self, root: Path, scale: Scale, device: str = "auto", log: Any = None, scale_name: str = "full",
+                 world_seeds: tuple[int, ...] = (0, 1)) -> None:
         self.root, self.scale, self.device = Path(root), scale, device
+        self.scale_name, self.world_seeds = scale_name, world_seeds
         self.log = log or (lambda text: print(text, file=sys.stderr, flush=True))
         self.jobs = 0
 
@@ -58,10 +64,11 @@ class Workspace:
 
         return self._data("tartanair", spec or self.scale.world, write_tartanair)
 
-    def racing(self) -> Path:
+    def racing(self, spec: RacingSpec | None = None) -> Path:
+        """The racing set of `spec` (default: the scale's)."""
         from compass.synth.racing import write_racing
 
-        return self._data("racing", self.scale.racing, write_racing)
+        return self._data("racing", spec or self.scale.racing, write_racing)
 
     def drone(self) -> Path:
         from compass.synth.drone import write_drone
@@ -76,10 +83,12 @@ class Workspace:
     # ------------------------------------------------------------------ jobs
 
     def pretrained(self, preset: str, variant: str = "paper", *, steps: int | None = None, width: float | None = None,
-                   size: tuple[int, int] | None = None, world: TartanAirSpec | None = None) -> Path:
+                   size: tuple[int, int] | None = None, world: TartanAirSpec | None = None, seed: int = 0) -> Path:
         """The final checkpoint of `preset` (graph `variant`) pretrained on the built-in world;
         trained (or finished) on first use. `steps`, `width`, input `size` (H, W) and the `world`
-        default to the scale's (``pretraining-study`` changes one at a time)."""
+        default to the scale's (``pretraining-study`` changes one at a time); `seed` is the
+        pretraining seed (initialisation, sampling, augmentation). ``scratch`` writes its random
+        initialisation of that seed."""
         from compass.pretrain import train
 
         s = self.scale
@@ -87,7 +96,7 @@ class Workspace:
         base = PRESET_CONFIGS["cpu"]
         cfg: PretrainConfig = replace(
             base, preset=preset, graph_variant=variant, width=s.pre_width if width is None else width, device=self.device,
-            probe_every=0,
+            probe_every=0, seed=seed,
             data=replace(base.data, root=str(self.world(world)),
                          loader=replace(base.data.loader, size=size or s.pre_size, batch_size=s.pre_batch,
                                         num_blocks=s.pre_blocks,
@@ -105,21 +114,23 @@ class Workspace:
         return path
 
     def finetune(self, name: str, task: str, checkpoint: Path | None, *, split: str = "default", seed: int = 0,
-                 data_fraction: float = 1.0, freeze: bool = False, width: float | None = None) -> dict[str, Any]:
+                 data_fraction: float = 1.0, freeze: bool = False, width: float | None = None, lr: float | None = None,
+                 racing: RacingSpec | None = None, epochs: int | None = None, val_every: int = 1) -> dict[str, Any]:
         """One fine-tuning run (resumed or reused when its folder has it); returns its result
-        (``run``'s) and ``rows`` (its metrics.csv). `width` is a scratch encoder's (default: the
-        scale's pretraining width; a checkpoint brings its own)."""
+        (``run``'s), ``rows`` (its metrics.csv) and ``out`` (its folder). `width` is a scratch
+        encoder's (default: the scale's pretraining width; a checkpoint brings its own); `lr`,
+        `epochs` and the `racing` set default to the scale's."""
         from compass.finetune.task import RegressionConfig, run
         from compass.tasks import get_task
 
         s = self.scale
         t = get_task(task)
-        data = self.racing() if task == "racing" else self.drone()
+        data = self.racing(racing) if task == "racing" else self.drone()
         cfg = RegressionConfig(task=task, data=str(data), split=split if split != "default" else t.default_split,
                                checkpoint=str(checkpoint) if checkpoint is not None else None, freeze=freeze,
-                               width=s.pre_width if width is None else width, size=s.ft_size, batch_size=s.ft_batch, epochs=s.ft_epochs, lr=s.ft_lr,
+                               width=s.pre_width if width is None else width, size=s.ft_size, batch_size=s.ft_batch, epochs=s.ft_epochs if epochs is None else epochs, lr=s.ft_lr if lr is None else lr,
                                loss=t.defaults.loss, data_fraction=data_fraction, seed=seed, device=self.device,
-                               keep_last=1)
+                               keep_last=1, val_every=val_every)
         # Named by the settings alone: experiments that need the same run share it.
         out = self.root / "finetune" / f"{task}-{settings_key(asdict(cfg))}"
         done = out / "result.json"
@@ -128,9 +139,10 @@ class Workspace:
         started = time.perf_counter()
         result: dict[str, Any] = dict(run(cfg, out, log=lambda _: None))
         result["rows"] = read_csv_numbers(out / "metrics.csv")
+        result["out"] = str(out)
         write_json_atomic(done, result)
         self.jobs += 1
-        key = t.primary_metric
-        self.log(f"{name}: {task} {cfg.split} seed {seed}: best {key} {result[f'best_{key}']:.4f} "
-                 f"(constant {result[f'const_{key}']:.4f}) ({time.perf_counter() - started:.0f} s)")
+        key = t.primary
+        self.log(f"{name}: {task} {cfg.split} seed {seed}: test {key} {result[f'test_{key}']:.4f} at the epoch chosen "
+                 f"on validation (constant {result[f'const_test_{key}']:.4f}) ({time.perf_counter() - started:.0f} s)")
         return result

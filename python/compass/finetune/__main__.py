@@ -155,9 +155,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="the set's folder (the annotations' image paths are relative to it)")
         e.add_argument("old_data", nargs="?", type=Path, default=None, help=argparse.SUPPRESS)
         e.add_argument("--ann", default=None,
-                       help="annotation file in DATA (default: the validation file of the split the model was trained on)"
+                       help="annotation file in DATA (default: the test file of the split the model was trained on)"
                        + ("; frames need no target" if name == "predict" else ""))
-        e.add_argument("--split", default=None, help="take the validation file of this split instead (racing: seen, unseen)")
+        e.add_argument("--split", default=None, help="take the test file of this split instead (racing: seen, unseen)")
         e.add_argument("--batch-size", type=positive_int, default=16, help="clips per batch (default 16)")
         e.add_argument("--out", type=Path, default=None,
                        help="write the result there: .json, or .csv (predict); default: predict prints CSV, evaluate a line")
@@ -168,8 +168,10 @@ def build_parser() -> argparse.ArgumentParser:
                        "and scores them with the KITTI metric (per-frame scale, devkit and reference protocols).")
     v.add_argument("--data", type=Path, required=True, help="a KITTI-layout root (sequences/XX, poses/XX.txt)")
     v.add_argument("--out", type=Path, required=True, help="where config.json, metrics.csv, checkpoints/ and results.json go")
-    v.add_argument("--train", default="00,01,02,03,04,05,06,07,08", help="training sequences (default 00-08)")
-    v.add_argument("--test", default="09,10", help="test sequences (default 09,10)")
+    v.add_argument("--train", default="00,01,02,03,04,05,06,07", help="training sequences (default 00-07)")
+    v.add_argument("--val", default="08", help="validation sequences: each checkpoint is scored on them and the best one "
+                   "is tested (default 08; '' tests the last step's weights)")
+    v.add_argument("--test", default="09,10", help="test sequences, scored once (default 09,10)")
     v.add_argument("--checkpoint", default=None, help="pretrained weights with a flow encoder (ours or the reference .pth.tar)")
     v.add_argument("--freeze", action="store_true", help="freeze the encoder, train the pose head only")
     v.add_argument("--width", type=positive_float, default=0.25, help="encoder width when training from scratch (default 0.25)")
@@ -248,11 +250,12 @@ def _fine_tune(args: argparse.Namespace) -> int:
     for k in range(args.repeats):
         out = args.out if args.repeats == 1 else args.out / f"run{k}"
         results.append(run(replace(cfg, seed=cfg.seed + k), out, resume=_resume_mode(args), progress=not args.quiet))
-    key = task.primary_metric
+    key = task.primary
     mode = "frozen encoder" if cfg.freeze else "fine-tuned"
     summary: dict[str, Any] = {"task": cfg.task, "split": cfg.split, "mode": mode, "checkpoint": cfg.checkpoint or "scratch",
                                "metric": key, "runs": results}
-    for label, name in (("last epoch", key), ("best epoch", f"best_{key}"), ("constant predictor", f"const_{key}")):
+    for label, name in (("test, at the epoch chosen on validation", f"test_{key}"),
+                        ("validation, best epoch", f"best_val_{key}"), ("constant predictor, test", f"const_test_{key}")):
         m, s = mean_std([r[name] for r in results])
         summary[name] = {"mean": m, "std": s}
         print(f"{cfg.task} ({mode}, {len(results)} run(s)), {label}: {key} {m:.4f} +- {s:.4f}")
@@ -265,7 +268,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     if args.out is not None:
         write_json_atomic(args.out, result)
     print(f"{result['task']} on {result['clips']} clips of {args.data} ({result['checkpoint']}): "
-          + ", ".join(f"{k} {v:.4f}" for k, v in result.items() if k.startswith("val_")))
+          + ", ".join(f"{k} {v:.4f}" for k, v in result["metrics"].items()))
     return 0
 
 
@@ -292,6 +295,7 @@ def _vo(args: argparse.Namespace) -> int:
     from compass.finetune.vo import VOConfig, run_vo
 
     cfg = VOConfig(data=str(args.data), train=tuple(args.train.split(",")), test=tuple(args.test.split(",")),
+                   val=tuple(s for s in args.val.split(",") if s),
                    checkpoint=args.checkpoint, freeze=args.freeze, width=args.width, size=args.size,
                    steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed, save_every=args.save_every,
                    keep_last=args.keep_last, device=args.device, threads=args.threads)

@@ -1,8 +1,12 @@
 """Fine-tuning of a regression task (``racing``, ``drone``): an encoder from a checkpoint (ours,
 a fine-tuned one, or the reference layout) or from scratch, a two-layer MLP head on the pooled
-features, L1 or MSE, per-epoch validation against the constant predictor, the best and the last
-epoch, CSV metrics, atomic checkpoints with retention, resume, curves; and the scoring of a
-saved model (:func:`evaluate`, :func:`predict`).
+features, L1 or MSE, per-epoch validation against the constant predictor, the epoch chosen on
+validation and scored once on the test part, CSV metrics, atomic checkpoints with retention,
+resume, curves; and the scoring of a saved model (:func:`evaluate`, :func:`predict`).
+
+Selection never sees the test part: the per-epoch rows of metrics.csv hold training and
+validation numbers only, the best epoch is chosen from them, and only then are that epoch's
+weights scored on the test clips (``test_*`` in the result and in ``best.json``).
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ from compass import checkpoint as ckpt
 from compass.data.annotations import Frame
 from compass.data.clips import ClipBatches
 from compass.data.clips import annotated_clips as read_clips
+from compass.data.clips import split_clips
 from compass.models.encoders import create_encoder
 from compass.plots import plot_curves
 from compass.runs import RunFolder, parse_resume
@@ -52,6 +57,10 @@ class RegressionConfig:
         max_train_clips: Keep the first N training clips (the reference racing code: 6500).
         device, amp, threads: Where and how it runs; they do not change the result's meaning.
         keep_last: Checkpoints kept besides the best epoch's (0: all).
+        val_every: Epochs between validations (and checkpoints; always at the last epoch): a
+            run on a share of the labels with proportionally more epochs validates at the same
+            optimiser steps as one on all of them. The training loss logged is the mean over
+            the epochs since the last validation.
     """
 
     task: str
@@ -74,6 +83,7 @@ class RegressionConfig:
     amp: bool = True
     threads: int = 0
     keep_last: int = 3
+    val_every: int = 1
 
 
 # Settings that may change between a run and its resumption (they do not shape the model, the
@@ -195,24 +205,28 @@ def annotated_clips(root: Path, ann: str, task: RegressionTask, require_target: 
 
 @dataclass
 class _Data:
-    """A fine-tuning run's clips: the training and validation batches, and the constant
-    predictor's validation metrics."""
+    """A fine-tuning run's clips: the training, validation and test batches, and the constant
+    predictor's validation and test metrics."""
 
     train: ClipBatches
     val: ClipBatches
+    test: ClipBatches
     baseline: dict[str, float]
 
     def close(self) -> None:
         self.train.close()
         self.val.close()
+        self.test.close()
 
 
 def run(cfg: RegressionConfig, out: Path, resume: str | int | bool = "auto", log: Callable[[str], None] = print,
         progress: bool = False) -> dict[str, float]:
     """Trains and validates; returns the last epoch's validation metrics, the best epoch's by the
-    task's primary metric (``best_<metric>``, ``best_epoch``), and those of the constant predictor
-    (``const_<metric>``: the training targets' median under L1, their mean under MSE, the best
-    constant for each loss), which needs no learning and says what the numbers mean.
+    task's primary validation metric (``best_<metric>``, ``best_epoch``), that epoch's test
+    metrics (``test_<metric>``, scored once, after training), and those of the constant predictor
+    on both parts (``const_val_<metric>``, ``const_test_<metric>``: the training targets' median
+    under L1, their mean under MSE, the best constant for each loss), which needs no learning and
+    says what the numbers mean.
     `resume`: ``auto`` (continue the run in `out` when its settings are these), ``none`` (start
     afresh there) or an epoch (see :class:`compass.runs.RunFolder`)."""
     task = get_task(cfg.task)
@@ -227,7 +241,7 @@ def run(cfg: RegressionConfig, out: Path, resume: str | int | bool = "auto", log
     data = _open_data(cfg, task, log)
     log(f"compass.finetune {cfg.task}: {'frozen encoder, head trained' if cfg.freeze else 'full fine-tuning'}; "
         f"encoder from {cfg.checkpoint or 'scratch (random initialisation)'} (width {width}); "
-        f"{len(data.train.clips)} training clips, {len(data.val.clips)} validation clips; "
+        f"{len(data.train.clips)} training, {len(data.val.clips)} validation, {len(data.test.clips)} test clips; "
         f"{cfg.size[1]}x{cfg.size[0]} on {precision.device}")
     optimizer = make_optimizer(model, cfg.lr)
     scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, list(cfg.lr_milestones), gamma=0.1)
@@ -246,12 +260,17 @@ def run(cfg: RegressionConfig, out: Path, resume: str | int | bool = "auto", log
     sidecar = {"task": cfg.task, "modality": "rgb", "width": width}
     loss_fn = nn.L1Loss() if cfg.loss == "l1" else nn.MSELoss()
     try:
+        losses: list[float] = []
         for epoch in range(start + 1, cfg.epochs + 1):
             lr = optimizer.param_groups[0]["lr"]
-            train_loss = train_one_epoch(model, data.train, optimizer, loss_fn, precision, cfg, epoch, progress)
+            losses.append(train_one_epoch(model, data.train, optimizer, loss_fn, precision, cfg, epoch, progress))
             scheduler.step()
-            result = task.metrics(predictions(model, data.val, precision), data.val.targets)
-            rows.append({"epoch": epoch, "lr": lr, f"train_{cfg.loss}": train_loss, **result, **data.baseline})
+            if epoch % cfg.val_every and epoch != cfg.epochs:
+                continue  # validated, and saved, every val_every epochs and at the last
+            train_loss, losses = float(np.mean(losses)), []
+            result = task.score(predictions(model, data.val, precision), data.val.targets, "val")
+            rows.append({"epoch": epoch, "lr": lr, f"train_{cfg.loss}": train_loss, **result,
+                         **{k: v for k, v in data.baseline.items() if k.startswith("const_val_")}})
             folder.log_metrics(rows[-1])
             best = min(rows, key=lambda r: float(r[task.primary_metric]))
             folder.save(epoch, model, {**sidecar, **result}, checkpoint_state(epoch, optimizer, scheduler),
@@ -259,31 +278,49 @@ def run(cfg: RegressionConfig, out: Path, resume: str | int | bool = "auto", log
             _write_best(folder, best, task.primary_metric)
             log(f"epoch {epoch}: " + ", ".join(f"{k} {v:.4f}" for k, v in rows[-1].items()
                                                if k != "epoch" and k not in data.baseline))
+        summary = _summary(rows, out, task, data.baseline, cfg.epochs)
+        summary |= _score_test(folder, model, data.test, precision, task, int(summary["best_epoch"]), log)
     finally:
         data.close()
-    return _summary(rows, out, task, data.baseline, cfg.epochs)
+    return summary
+
+
+def _score_test(folder: RunFolder, model: RegressionModel, test: ClipBatches, precision: Precision,
+                task: RegressionTask, epoch: int, log: Callable[[str], None]) -> dict[str, float]:
+    """The test metrics of the epoch chosen on validation (its weights read back from its
+    checkpoint), recorded in ``best.json`` beside the choice."""
+    model.load_state_dict(ckpt.load_weights(folder.weights(epoch)))
+    scores = task.score(predictions(model, test, precision), test.targets, "test")
+    best_file = folder.out / "best.json"
+    write_json_atomic(best_file, {**json.loads(best_file.read_text()), **scores})
+    log(f"test, at epoch {epoch} (chosen on validation): " + ", ".join(f"{k} {v:.4f}" for k, v in scores.items()))
+    return scores
 
 
 def _open_data(cfg: RegressionConfig, task: RegressionTask, log: Callable[[str], None]) -> _Data:
     """The run's training clips (its data fraction, its first `max_train_clips`) and validation
     clips as batches, and the constant predictor's metrics (logged)."""
     root = Path(cfg.data)
-    train_ann, val_ann = task.annotations[cfg.split]
-    train_clips, val_clips = annotated_clips(root, train_ann, task), annotated_clips(root, val_ann, task)
+    parts = split_clips(root, task.annotations[cfg.split], task.target, task.clip_len)
+    if parts.note:
+        log(parts.note)
+    train_clips, val_clips, test_clips = parts.train, parts.val, parts.test
     if cfg.data_fraction < 1.0:
         keep = np.random.default_rng(cfg.seed).permutation(len(train_clips))[: max(1, round(cfg.data_fraction * len(train_clips)))]
         train_clips = [train_clips[i] for i in sorted(keep)]
     if cfg.max_train_clips is not None:
         train_clips = train_clips[: cfg.max_train_clips]
-    if not train_clips or not val_clips:
-        raise ValueError(f"{root}: no clips of {task.clip_len} valid frames in {train_ann} or {val_ann}")
-    baseline = constant_baseline(train_clips, val_clips, task, cfg.loss)
+    if not train_clips or not val_clips or not test_clips:
+        raise ValueError(f"{root}: no clips of {task.clip_len} valid frames in one of "
+                         f"{', '.join(task.annotations[cfg.split])} (training, validation, test)")
+    baseline = {**constant_baseline(train_clips, val_clips, task, cfg.loss, "val"),
+                **constant_baseline(train_clips, test_clips, task, cfg.loss, "test")}
     log("constant predictor (no learning): " + ", ".join(f"{k[6:]} {v:.4f}" for k, v in baseline.items()))
     train = ClipBatches(root, train_clips, cfg.size, cfg.batch_size, shuffle=True, seed=cfg.seed,
                         crop_scale=cfg.crop_scale, threads=cfg.threads, outputs=task.outputs, to_model=task.to_model)
-    val = ClipBatches(root, val_clips, cfg.size, cfg.batch_size, threads=cfg.threads, outputs=task.outputs,
-                      to_model=task.to_model)
-    return _Data(train, val, baseline)
+    val, test = (ClipBatches(root, c, cfg.size, cfg.batch_size, threads=cfg.threads, outputs=task.outputs,
+                             to_model=task.to_model) for c in (val_clips, test_clips))
+    return _Data(train, val, test, baseline)
 
 
 def _summary(rows: list[dict[str, Any]], out: Path, task: RegressionTask, baseline: dict[str, float],
@@ -327,15 +364,29 @@ def _write_best(run: RunFolder, best: dict[str, Any], metric: str) -> None:
 
 
 def constant_baseline(train_clips: Sequence[Sequence[Frame]], val_clips: Sequence[Sequence[Frame]], task: RegressionTask,
-                      loss: str) -> dict[str, float]:
-    """The validation metrics of always predicting one value: the training targets' median (the
-    best constant under L1) or mean (under MSE), as ``const_<metric>``."""
+                      loss: str, part: str = "val") -> dict[str, float]:
+    """The metrics on `val_clips` (the `part` scored) of always predicting one value: the
+    training targets' median (the best constant under L1) or mean (under MSE), as
+    ``const_<part>_<metric>``."""
     def targets(cs: Sequence[Sequence[Frame]]) -> np.ndarray:
         return task.to_model(np.array([c[-1].target for c in cs], np.float32))
 
     y_train, y_val = targets(train_clips), targets(val_clips)
     constant = np.median(y_train, axis=0) if loss == "l1" else y_train.mean(axis=0)
-    return {f"const_{k}": v for k, v in task.metrics(np.tile(constant, (len(y_val), 1)), y_val).items()}
+    return {f"const_{k}": v for k, v in task.score(np.tile(constant, (len(y_val), 1)), y_val, part).items()}
+
+
+def heldout_file(root: Path, task: RegressionTask, split: str) -> str:
+    """The annotation file a trained model is scored on by default: the split's test file, or
+    its validation file where the set ships no test file (the reference drone set).
+
+    Raises:
+        ValueError: An unknown split.
+    """
+    if split not in task.annotations:
+        raise ValueError(f"--split {split!r}: {task.name} has the splits {', '.join(task.annotations)}")
+    _, val, test = task.annotations[split]
+    return test if (root / test).is_file() or not (root / val).is_file() else val
 
 
 def _score_clips(path: str | Path, data: Path, ann: str | None, split: str | None, device: str, threads: int,
@@ -344,7 +395,7 @@ def _score_clips(path: str | Path, data: Path, ann: str | None, split: str | Non
     model, task, config, weights = load_finetuned(path)
     size = tuple(config.get("size", (64, 64)))
     if ann is None:
-        ann = task.annotations[split or str(config.get("split", task.default_split))][1]
+        ann = heldout_file(Path(data), task, split or str(config.get("split", task.default_split)))
     clip_list = annotated_clips(Path(data), ann, task, require_target)
     if not clip_list:
         raise ValueError(f"{Path(data) / ann}: no clips of {task.clip_len} frames")
@@ -360,10 +411,11 @@ def _score_clips(path: str | Path, data: Path, ann: str | None, split: str | Non
 
 def evaluate(path: str | Path, data: Path, ann: str | None = None, split: str | None = None, device: str = "auto",
              threads: int = 0, batch_size: int = 16) -> dict[str, Any]:
-    """Scores a fine-tuned model on an annotated set: the task's validation metrics (by default
-    on the validation annotations of the split it was trained on)."""
+    """Scores a fine-tuned model on an annotated set: the task's metrics (``l1``, ``mae_mean``,
+    ...) on `ann`, by default the test annotations of the split it was trained on."""
     task, clip_list, batches, pred, weights = _score_clips(path, data, ann, split, device, threads, batch_size, True)
-    return {"checkpoint": str(weights), "task": task.name, "clips": len(clip_list), **task.metrics(pred, batches.targets)}
+    return {"checkpoint": str(weights), "task": task.name, "clips": len(clip_list),
+            "metrics": task.metrics(pred, batches.targets)}
 
 
 def predict(path: str | Path, data: Path, ann: str | None = None, split: str | None = None, device: str = "auto",

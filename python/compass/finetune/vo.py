@@ -6,12 +6,16 @@ Targets: translation / 0.13 made unit-length (monocular scale is unobservable), 
 / 0.013; loss = (L1 of the unit translations + L1 of the rotations) / 2. Inputs: the loader's flow
 resized to the input size (its vectors scaled with the size, unlike the reference code) times
 0.05 (PWC-Net's scale). Sequences with images but no flow get OpenCV's DIS optical flow.
+
+Selection: with validation sequences (``val``, KITTI's 08 in the experiments), every checkpoint
+is scored by its loss on their frame pairs, the best one is kept, and the test sequences are
+scored once, with it. Without them the last step's weights are scored.
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +24,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from compass import checkpoint as ckpt
 from compass.data.loader import LoaderConfig, TorchClipLoader, open_dataset
 from compass.errors import DecodeError
 from compass.finetune.task import load_encoder
@@ -104,6 +109,7 @@ class VOConfig:
     data: str
     train: tuple[str, ...]
     test: tuple[str, ...]
+    val: tuple[str, ...] = ()  # sequences the checkpoint is chosen on (none: the last step's)
     checkpoint: str | None = None
     freeze: bool = False
     width: float = 0.25
@@ -146,10 +152,21 @@ class _Run:
     step: int
     rows: list[dict[str, Any]]
     bar: Any = None
+    val: TorchClipLoader | None = None  # the validation pairs
+    val_motions: dict[int, np.ndarray] = field(default_factory=dict)
+
+    def best(self) -> tuple[int, float] | None:
+        """The step with the least validation loss so far, and that loss."""
+        scored = [(int(r["step"]), float(r["val_loss"])) for r in self.rows if r.get("val_loss") not in (None, "")]
+        return min(scored, key=lambda s: s[1]) if scored else None
 
     def save(self) -> None:
-        self.folder.save(self.step, self.model, self.sidecar,
-                         checkpoint_state(self.step, self.optimizer, loader=self.loader))
+        """A checkpoint of this step (the best step's, by validation loss, is always kept)."""
+        best = self.best()
+        self.folder.save(self.step, self.model, self.sidecar, checkpoint_state(self.step, self.optimizer, loader=self.loader),
+                         keep=(best[0],) if best else ())
+        if best:
+            write_text_atomic(self.folder.out / "best.json", json.dumps({"step": best[0], "val_loss": best[1]}) + "\n")
 
 
 def run_vo(cfg: VOConfig, out: Path, log: Any = print, resume: str | int | bool = "auto",
@@ -159,11 +176,12 @@ def run_vo(cfg: VOConfig, out: Path, log: Any = print, resume: str | int | bool 
     :class:`compass.runs.RunFolder` (``auto`` continues a run of the same settings in `out`)."""
     torch.manual_seed(cfg.seed)
     root = Path(cfg.data)
-    for seq in (*cfg.train, *cfg.test):
+    for seq in (*cfg.train, *cfg.val, *cfg.test):
         if ensure_flow(root / "sequences" / seq):
             log(f"sequence {seq}: no flow files, wrote DIS optical flow")
     train_ds = open_dataset(root, trajectories=list(cfg.train), modalities=["flow"])
     motions = {i: ned_motions(_poses(train_ds, i)) for i in range(len(train_ds))}
+    val_ds = open_dataset(root, trajectories=list(cfg.val), modalities=["flow"]) if cfg.val else None
     precision = Precision.choose(cfg.device, cfg.amp)
     device = precision.device
     loader = TorchClipLoader(train_ds, _pairs(cfg, batch_size=cfg.batch_size, seed=cfg.seed), device=device,
@@ -183,14 +201,23 @@ def run_vo(cfg: VOConfig, out: Path, log: Any = print, resume: str | int | bool 
         f"encoder from {cfg.checkpoint or 'scratch'} (width {width}); {loader.num_clips} training pairs on {device}")
     r = _Run(cfg, precision, model, optimizer, loader, motions, folder, {"task": "vo", "modality": "flow", "width": width},
              step, folder.metrics(), folder.progress(cfg.steps, step, "vo", progress))
+    if val_ds is not None:
+        r.val = TorchClipLoader(val_ds, _pairs(cfg, batch_size=64, shuffle=False, drop_last=False), device=device)
+        r.val_motions = {i: ned_motions(_poses(val_ds, i)) for i in range(len(val_ds))}
     while r.step < cfg.steps:
         train_one_epoch(r)
     if r.bar is not None:
         r.bar.close()
     r.save()
+    best = r.best()
+    chosen = best[0] if best else r.step
+    if chosen != r.step:
+        model.load_state_dict(ckpt.load_weights(folder.weights(chosen)))
     results: dict[str, Any] = {
         "checkpoint": cfg.checkpoint or "scratch (random initialisation)",
-        "weights": str(folder.weights(r.step)),
+        "weights": str(folder.weights(chosen)),
+        "chosen": f"step {chosen}, the least validation loss on {','.join(cfg.val)} ({best[1]:.4f})" if best
+        else f"the last step ({chosen}); no validation sequences",
         "scale": "per-frame (each step rescaled to the ground truth's step length)",
         "train_loss_first": r.rows[0]["loss"], "train_loss_last": r.rows[-1]["loss"],
     }
@@ -207,22 +234,45 @@ def train_one_epoch(r: _Run) -> None:
     train_mode(r.model, r.model.encoder if r.cfg.freeze else None)
     for batch in r.loader:
         flow = batch["flow"][:, 0]  # (B, 2, 1, H, W)
-        frames = batch["frames"][:, 0, 0].tolist()  # metadata: small, moved back once
-        target = np.stack([r.motions[int(t)][int(f)] for t, f in zip(batch["traj_index"].tolist(), frames)])
-        target_t = torch.from_numpy(target.astype(np.float32))
-        target_t[:, :3] /= POSE_NORM[0]
-        target_t = target_t.to(r.precision.device)
+        target_t = _targets(batch, r.motions, r.precision.device)
         loss = optimiser_step(r.optimizer, r.precision, lambda: vo_loss(r.model(flow).float(), target_t))
         r.step += 1
-        r.rows.append({"step": r.step, "loss": loss.item()})
+        due = (r.cfg.save_every and r.step % r.cfg.save_every == 0) or r.step >= r.cfg.steps
+        r.rows.append({"step": r.step, "loss": loss.item(), "val_loss": ""})
+        if due and r.val is not None:  # every checkpoint is scored on the validation pairs
+            r.rows[-1]["val_loss"] = _val_loss(r.model, r.val, r.val_motions, r.precision)
+            train_mode(r.model, r.model.encoder if r.cfg.freeze else None)
         r.folder.log_metrics(r.rows[-1])
         if r.bar is not None:
             r.bar.set_postfix(loss=f"{r.rows[-1]['loss']:.3f}")
             r.bar.update(1)
-        if r.cfg.save_every and r.step % r.cfg.save_every == 0 and r.step < r.cfg.steps:
+        if due and r.step < r.cfg.steps:
             r.save()
         if r.step >= r.cfg.steps:
             return
+
+
+def _targets(batch: dict[str, Any], motions: dict[int, np.ndarray], device: torch.device) -> torch.Tensor:
+    """The normalised motion of each frame pair of `batch` (translation / POSE_NORM[0])."""
+    frames = batch["frames"][:, 0, 0].tolist()  # metadata: small, moved back once
+    target = np.stack([motions[int(t)][int(f)] for t, f in zip(batch["traj_index"].tolist(), frames)])
+    target_t = torch.from_numpy(target.astype(np.float32))
+    target_t[:, :3] /= POSE_NORM[0]
+    return target_t.to(device)
+
+
+def _val_loss(model: nn.Module, val: TorchClipLoader, motions: dict[int, np.ndarray], precision: Precision) -> float:
+    """The mean loss over every validation pair (what the checkpoint is chosen by)."""
+    model.eval()
+    total, count = 0.0, 0
+    with torch.no_grad():
+        for batch in val:
+            with precision.autocast():
+                pred = model(batch["flow"][:, 0])
+            n = len(pred)
+            total += float(vo_loss(pred.float(), _targets(batch, motions, precision.device))) * n
+            count += n
+    return round(total / max(count, 1), 6)
 
 
 def _pairs(cfg: VOConfig, **kwargs: Any) -> LoaderConfig:

@@ -50,7 +50,8 @@ def main(argv: list[str] | None = None) -> int:
         "perturbations; the reference car-racing annotation JSON (img_rel_path, steering) with seen and unseen splits.",
     )
     _common(r, "160x120")
-    r.add_argument("--tracks", type=positive_int, default=TRACKS, help=f"track environments (default {TRACKS}); the last two are the unseen test tracks")
+    r.add_argument("--tracks", type=positive_int, default=TRACKS, help=f"track environments (default {TRACKS}, at least 3); unseen split: the last two are test "
+                   "tracks, the one before them the validation track")
     r.add_argument("--runs", type=positive_int, default=2, help="runs per track (default 2)")
     r.add_argument("--frames", type=positive_int, default=200, help="frames per run (default 200, 10 Hz)")
 
@@ -58,10 +59,10 @@ def main(argv: list[str] | None = None) -> int:
         "drone",
         help="drone gates: flights through gates, velocity commands (vx, vy, vz, vyaw)",
         description="A drone flying through gates of varied shape, size, colour and texture; the reference "
-        "drone annotation JSON (img_rel_path, vel) split into train and validation runs; poses/ holds ground truth.",
+        "drone annotation JSON (img_rel_path, vel) split into training, validation and test flights; poses/ holds ground truth.",
     )
     _common(d, "160x120")
-    d.add_argument("--runs", type=positive_int, default=10, help="flights (default 10; 80 %% train, 20 %% validation)")
+    d.add_argument("--runs", type=positive_int, default=10, help="flights (default 10, at least 3; a fifth each for validation and test)")
     d.add_argument("--frames", type=positive_int, default=300, help="frames per flight (default 300, 10 Hz)")
 
     k = sets.add_parser(

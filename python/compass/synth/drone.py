@@ -7,8 +7,9 @@ the turns it sees coming, with a smooth disturbance of its commands; the velocit
 frame t+1: body-frame (NED: x forward, y right, z down) linear velocity in m/s and yaw
 rate in rad/s, ``vel = [vx, vy, vz, vyaw]`` at 10 Hz, inside the reference normalisation
 ranges (vx [-1, 7], vy and vz [-3, 3], vyaw [-1, 1]). Written: ``images/<run>/NNNNNN.png``,
-``poses/<run>.txt`` (TartanAir pose lines, the ground truth) and
-``drone_{train,val}_ann.json`` (runs split 80/20) and a loader manifest, ``manifest.json``.
+``poses/<run>.txt`` (TartanAir pose lines, the ground truth),
+``drone_{train,val,test}_ann.json`` (whole flights: a fifth each for validation and test, at
+least one each, the rest for training) and a loader manifest, ``manifest.json``.
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ class DroneSpec:
     frames: int = 300
     size: tuple[int, int] = (120, 160)
     seed: int = 0
-    version: int = 3
+    version: int = 4
 
 
 def gate_objects(centre: np.ndarray, heading: float, rng: np.random.Generator) -> list[dict[str, Any]]:
@@ -161,8 +162,8 @@ def fly(centres: np.ndarray, frames: int, rng: np.random.Generator) -> tuple[np.
 
 def write_drone(out: Path, spec: DroneSpec, *, num_threads: int = 0, progress: bool = True) -> Path:
     """Writes the drone set under `out`; returns `out`."""
-    if spec.runs < 2 or spec.frames < 2:
-        raise ValueError("need at least 2 runs (train and validation) and 2 frames")
+    if spec.runs < 3 or spec.frames < 2:
+        raise ValueError("need at least 3 runs (training, validation, test) and 2 frames")
     out = Path(out)
     (out / "poses").mkdir(parents=True, exist_ok=True)
     bar = Progress(spec.runs * spec.frames, progress, f"compass.synth drone -> {out}")
@@ -188,8 +189,9 @@ def write_drone(out: Path, spec: DroneSpec, *, num_threads: int = 0, progress: b
     bar.close()
     write_json_atomic(out / "manifest.json", {"version": 1, "trajectories": manifest})
     names = sorted(videos)
-    n_train = max(1, min(len(names) - 1, round(0.8 * len(names))))
-    write_json_atomic(out / "drone_train_ann.json", {"type": "video", "ann": {v: videos[v] for v in names[:n_train]}})
-    write_json_atomic(out / "drone_val_ann.json", {"type": "video", "ann": {v: videos[v] for v in names[n_train:]}})
+    held = max(1, round(0.2 * len(names)))
+    n_train = len(names) - 2 * held
+    for part, chosen in (("train", names[:n_train]), ("val", names[n_train:n_train + held]), ("test", names[n_train + held:])):
+        write_json_atomic(out / f"drone_{part}_ann.json", {"type": "video", "ann": {v: videos[v] for v in chosen}})
     write_json_atomic(out / MARKER, {"set": "drone", **asdict(spec)})
     return out

@@ -4,10 +4,18 @@ annotation format (docs/reference.md, section 6.1).
 Nine track environments. A car camera is driven along one lane by a pure-pursuit controller
 while a random steering perturbation pushes it off its line, so recoveries are in the data; the
 label is the controller's steering, normalised to [0, 1] (0.5 straight, 0 full left, 1 full
-right at +-``MAX_STEER`` rad). Written: ``images/<video>/NNNNNN.png`` and the annotation files
-``racing_{seen,unseen}_{train,test}_ann.json`` and a loader manifest, ``manifest.json`` (seen: every track, the first 80 % of each run for
-training and the rest for testing; unseen: the last two tracks (7 and 8 of nine) for testing
-only, the others for training).
+right at +-``MAX_STEER`` rad). Written: ``images/<video>/NNNNNN.png``, the annotation files
+``racing_{seen,unseen}_{train,val,test}_ann.json`` and a loader manifest, ``manifest.json``:
+
+- seen: every track; the first 70 % of each run for training, the next 10 % for validation,
+  the last 20 % for testing.
+- unseen: whole tracks. The last two (7 and 8 of nine; the last one below five tracks) for
+  testing, the one before them for validation, the others for training.
+
+With ``heldout_appearance`` the test tracks of ``unseen`` are rendered at dusk (low warm sun,
+dense fog) with a ground and cone palette no other track has: an appearance held out of
+training and validation, and of the built-in pretraining world (whose environments use day,
+night, desert and indoor light).
 """
 
 from __future__ import annotations
@@ -49,21 +57,31 @@ class RacingSpec:
     frames: int = 200
     size: tuple[int, int] = (120, 160)
     seed: int = 0
-    version: int = 2
+    heldout_appearance: bool = False
+    version: int = 3
 
 
-def track(k: int, seed: int) -> tuple[dict[str, Any], np.ndarray]:
-    """Track environment `k`: its scene and centre line (dense closed curve)."""
+def split_tracks(tracks: int) -> tuple[range, range, range]:
+    """The tracks of the ``unseen`` split: training, validation, test."""
+    test = 2 if tracks >= 5 else 1
+    return range(tracks - test - 1), range(tracks - test - 1, tracks - test), range(tracks - test, tracks)
+
+
+def track(k: int, seed: int, heldout: bool = False) -> tuple[dict[str, Any], np.ndarray]:
+    """Track environment `k`: its scene and centre line (dense closed curve); `heldout` renders
+    it in the held-out appearance (dusk, fog, a palette of its own)."""
     rng = np.random.default_rng(seed_of(seed, "track", k))
     wobble = [(2, rng.uniform(0.05, 0.2), rng.uniform(0, 6.3)), (3, rng.uniform(0.0, 0.12), rng.uniform(0, 6.3))]
     centre = dense_loop(rng.uniform(22, 32), wobble)
     tang = tangents(centre)
     normal = np.stack([-tang[:, 1], tang[:, 0]], axis=1)
     palette = [(0.95, 0.45, 0.05), (0.1, 0.3, 0.9), (0.95, 0.9, 0.1), (0.9, 0.1, 0.1), (0.95, 0.95, 0.95), (0.1, 0.7, 0.2)]
+    if heldout:
+        palette = [(0.7, 0.2, 0.8), (0.1, 0.85, 0.85), (0.55, 0.35, 0.15), (0.95, 0.6, 0.7), (0.4, 0.9, 0.3), (0.2, 0.2, 0.5)]
     left, right, middle = (palette[i] for i in rng.permutation(len(palette))[:3])
     grounds = [("noise", (0.3, 0.5, 0.2), (0.4, 0.45, 0.25)), ("checker", (0.45, 0.45, 0.42), (0.38, 0.38, 0.36)),
                ("noise", (0.6, 0.5, 0.35), (0.5, 0.42, 0.3)), ("stripes", (0.25, 0.45, 0.2), (0.3, 0.5, 0.22))]
-    g = grounds[k % len(grounds)]
+    g = ("checker", (0.35, 0.3, 0.45), (0.5, 0.42, 0.55)) if heldout else grounds[k % len(grounds)]
     objects: list[dict[str, Any]] = [scenes.ground(scenes.material(g[0], g[1], g[2], rng.uniform(0.8, 2.0)))]
     arc = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(centre, axis=0), axis=1))])
     spacing = rng.uniform(2.0, 3.0)
@@ -101,7 +119,7 @@ def track(k: int, seed: int) -> tuple[dict[str, Any], np.ndarray]:
         else:  # fence
             objects.append(scenes.box((float(x), float(y), -0.6), (5.0, 0.05, 0.6),
                                       scenes.material("checker", (0.7, 0.7, 0.72), (0.4, 0.4, 0.45), 0.3), scenes.WALL, yaw=heading))
-    light = scenes.lighting("day" if k % 3 else "desert", rng)
+    light = scenes.lighting("dusk" if heldout else "day" if k % 3 else "desert", rng)
     return {"objects": objects, "lighting": light}, centre
 
 
@@ -144,15 +162,16 @@ def drive(centre: np.ndarray, frames: int, rng: np.random.Generator) -> tuple[np
 
 def write_racing(out: Path, spec: RacingSpec, *, num_threads: int = 0, progress: bool = True) -> Path:
     """Writes the racing set under `out`; returns `out`."""
-    if spec.tracks < 2 or spec.frames < 2 or spec.runs < 1:
-        raise ValueError("need at least 2 tracks, 1 run and 2 frames")
+    if spec.tracks < 3 or spec.frames < 2 or spec.runs < 1:
+        raise ValueError("need at least 3 tracks (training, validation, test), 1 run and 2 frames")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     bar = Progress(spec.tracks * spec.runs * spec.frames, progress, f"compass.synth racing -> {out}")
     videos: dict[str, list[dict[str, Any]]] = {}
     manifest: list[dict[str, Any]] = []
+    train_tracks, val_tracks, test_tracks = split_tracks(spec.tracks)
     for k in range(spec.tracks):
-        scene, centre = track(k, spec.seed)
+        scene, centre = track(k, spec.seed, heldout=spec.heldout_appearance and k in test_tracks)
         scene_json = json.dumps(scene, separators=(",", ":"))
         for r in range(spec.runs):
             name = f"track{k}_run{r}"
@@ -175,18 +194,15 @@ def write_racing(out: Path, spec: RacingSpec, *, num_threads: int = 0, progress:
     def ann(selected: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
         return {"type": "video", "ann": selected}
 
-    def cut(frames: list[dict[str, Any]]) -> int:
-        return int(0.8 * len(frames))
+    def part(frames: list[dict[str, Any]], lo: float, hi: float) -> list[dict[str, Any]]:
+        return frames[int(lo * len(frames)): int(hi * len(frames))]
 
-    write_json_atomic(out / "racing_seen_train_ann.json", ann({v: f[: cut(f)] for v, f in videos.items()}))
-    write_json_atomic(out / "racing_seen_test_ann.json", ann({v: f[cut(f):] for v, f in videos.items()}))
-    unseen = {f"track{k}" for k in (spec.tracks - 2, spec.tracks - 1)}
-
-    def is_unseen(video: str) -> bool:
-        return video.split("_")[0] in unseen
-
-    write_json_atomic(out / "racing_unseen_train_ann.json", ann({v: f for v, f in videos.items() if not is_unseen(v)}))
-    write_json_atomic(out / "racing_unseen_test_ann.json", ann({v: f for v, f in videos.items() if is_unseen(v)}))
+    for name, (lo, hi) in (("train", (0.0, 0.7)), ("val", (0.7, 0.8)), ("test", (0.8, 1.0))):
+        write_json_atomic(out / f"racing_seen_{name}_ann.json", ann({v: part(f, lo, hi) for v, f in videos.items()}))
+    for name, tracks in (("train", train_tracks), ("val", val_tracks), ("test", test_tracks)):
+        keep = {f"track{k}" for k in tracks}
+        write_json_atomic(out / f"racing_unseen_{name}_ann.json",
+                          ann({v: f for v, f in videos.items() if v.split("_")[0] in keep}))
     write_json_atomic(out / "manifest.json", {"version": 1, "trajectories": manifest})
     write_json_atomic(out / MARKER, {"set": "racing", **asdict(spec)})
     return out

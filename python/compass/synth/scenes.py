@@ -73,6 +73,14 @@ def lighting(kind: str, rng: np.random.Generator) -> Json:
             sky_top=[0.5, 0.5, 0.5], sky_horizon=[0.6, 0.6, 0.6],
             fog_color=[0.4, 0.38, 0.35], fog_density=0.01, shadows=False,
         )
+    if kind == "dusk":  # held out: no environment of the world and no training track uses it
+        elev = rng.uniform(0.05, 0.2)
+        return dict(
+            sun_dir=[math.cos(az) * math.cos(elev), math.sin(az) * math.cos(elev), -math.sin(elev)],
+            sun_color=[1.0, 0.55, 0.35], ambient=[0.2, 0.14, 0.22],
+            sky_top=[0.2, 0.15, 0.4], sky_horizon=[0.95, 0.5, 0.35],
+            fog_color=[0.6, 0.4, 0.45], fog_density=0.04,
+        )
     # desert
     elev = rng.uniform(0.4, 0.8)
     return dict(

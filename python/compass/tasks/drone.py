@@ -29,7 +29,7 @@ def drone_denormalize(v: np.ndarray) -> np.ndarray:
 def drone_metrics(pred: np.ndarray, target: np.ndarray) -> dict[str, float]:
     """Mean absolute error per axis after de-normalising, and their mean."""
     err = np.abs(drone_denormalize(pred) - drone_denormalize(target)).mean(axis=0)
-    return {f"val_mae_{a}": float(e) for a, e in zip(AXES, err)} | {"val_mae_mean": float(err.mean())}
+    return {f"mae_{a}": float(e) for a, e in zip(AXES, err)} | {"mae_mean": float(err.mean())}
 
 
 DRONE = RegressionTask(
@@ -37,7 +37,7 @@ DRONE = RegressionTask(
     target="vel",
     columns=("vx", "vy", "vz", "vyaw"),
     clip_len=3,
-    annotations={"default": ("drone_train_ann.json", "drone_val_ann.json")},
+    annotations={"default": ("drone_train_ann.json", "drone_val_ann.json", "drone_test_ann.json")},
     default_split="default",
     metrics=drone_metrics,
     normalize=drone_normalize,

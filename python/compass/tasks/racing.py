@@ -12,7 +12,7 @@ __all__ = ["RACING", "racing_metrics"]
 
 def racing_metrics(pred: np.ndarray, target: np.ndarray) -> dict[str, float]:
     """Mean absolute steering error."""
-    return {"val_l1": float(np.abs(pred[:, 0] - target[:, 0]).mean())}
+    return {"l1": float(np.abs(pred[:, 0] - target[:, 0]).mean())}
 
 
 RACING = RegressionTask(
@@ -21,8 +21,8 @@ RACING = RegressionTask(
     columns=("steering",),
     clip_len=2,
     annotations={
-        "seen": ("racing_seen_train_ann.json", "racing_seen_test_ann.json"),
-        "unseen": ("racing_unseen_train_ann.json", "racing_unseen_test_ann.json"),
+        "seen": ("racing_seen_train_ann.json", "racing_seen_val_ann.json", "racing_seen_test_ann.json"),
+        "unseen": ("racing_unseen_train_ann.json", "racing_unseen_val_ann.json", "racing_unseen_test_ann.json"),
     },
     default_split="unseen",
     metrics=racing_metrics,

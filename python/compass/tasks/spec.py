@@ -38,10 +38,14 @@ class RegressionTask:
         target: Annotation key of the target (``steering``, ``vel``).
         columns: Names of the target's components (prediction files use them).
         clip_len: Frames per clip.
-        annotations: Split name -> (training, validation) annotation files in the set's folder.
+        annotations: Split name -> (training, validation, test) annotation files in the set's
+            folder. Every choice (epoch, learning rate, penalty) is made on validation; test is
+            scored once. A set that ships no validation file gets one carved from its training
+            videos, and one that ships no test file (the reference drone set) has its validation
+            file scored as test (:func:`compass.data.clips.split_clips`).
         default_split: The split used when none is given.
-        metrics: (predictions, targets), both normalised -> validation metrics; the last key is
-            the one the best epoch is chosen by.
+        metrics: (predictions, targets), both normalised -> metrics by name (no prefix); the
+            last is the one choices are made by.
         normalize, denormalize: Raw target <-> what the model regresses (identity for None).
         defaults: Settings of the CPU-sized default run.
         paper: The reference code's settings (``--paper``).
@@ -51,7 +55,7 @@ class RegressionTask:
     target: str
     columns: tuple[str, ...]
     clip_len: int
-    annotations: dict[str, tuple[str, str]]
+    annotations: dict[str, tuple[str, str, str]]
     default_split: str
     metrics: Callable[[np.ndarray, np.ndarray], dict[str, float]]
     defaults: TrainingSettings
@@ -74,8 +78,18 @@ class RegressionTask:
         values = np.asarray(values, np.float32)
         return np.asarray(self.denormalize(values), np.float32) if self.denormalize is not None else values
 
+    def score(self, pred: np.ndarray, target: np.ndarray, part: str) -> dict[str, float]:
+        """The metrics of `pred` against `target` named for the part scored (``val_l1``,
+        ``test_l1``)."""
+        return {f"{part}_{k}": v for k, v in self.metrics(pred, target).items()}
+
     @property
-    def primary_metric(self) -> str:
-        """The metric the best epoch is chosen by."""
+    def primary(self) -> str:
+        """The name of the metric choices are made by (``l1``, ``mae_mean``)."""
         zero = np.zeros((1, self.outputs), np.float32)
         return list(self.metrics(zero, zero))[-1]
+
+    @property
+    def primary_metric(self) -> str:
+        """The validation metric the best epoch is chosen by (``val_l1``)."""
+        return f"val_{self.primary}"

@@ -40,11 +40,33 @@ def write_json_atomic(path: Path, value: Any) -> None:
 
 
 def read_csv_numbers(path: Path) -> list[dict[str, float]]:
-    """The rows of a metrics CSV with every value a float ([] when there is no file)."""
+    """The rows of a metrics CSV with every value a float, empty cells left out ([] when there
+    is no file).
+
+    Raises:
+        ValueError: A cell is not a number; the message names the file, the line and the column.
+    """
     if not path.is_file():
         return []
+    rows: list[dict[str, float]] = []
     with path.open(newline="") as f:
-        return [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+        reader = csv.DictReader(f)
+        for r in reader:
+            try:
+                rows.append({k: float(v) for k, v in r.items() if v not in ("", None)})
+            except (TypeError, ValueError):
+                bad = next(k for k, v in r.items() if not _is_number(v))
+                raise ValueError(f"{path}, line {reader.line_num}: {bad} is {r[bad]!r}, not a number (a damaged or "
+                                 "mixed-up metrics file: restore it, or start afresh with --resume none)") from None
+    return rows
+
+
+def _is_number(value: object) -> bool:
+    try:
+        float(value) if value not in ("", None) else 0.0  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        return False
+    return True
 
 
 def write_csv_atomic(path: Path, rows: Iterable[dict[str, Any]], fields: Sequence[str]) -> None:
