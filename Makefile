@@ -41,6 +41,7 @@ lint: setup ## rustfmt, clippy (with and without the python feature), mypy, stub
 	$(PY) -m mypy python/compass
 	$(PY) -m mypy.stubtest compass._loader
 	@if grep -rl 'pyo3' rust/src | grep -v '^rust/src/python/'; then echo "pyo3 used outside rust/src/python"; exit 1; fi
+	$(PY) -m pytest -q -p no:cacheprovider tests/test_layers.py
 
 .PHONY: fmt
 fmt: ## Format the Rust code
@@ -58,6 +59,19 @@ pretrain: setup ## Pretrain COMPASS on the built-in world (CPU-sized; generated 
 .PHONY: bench-loader
 bench-loader: setup ## The loader against a torch DataLoader (about three minutes; prints RESULT ...)
 	$(PY) benches/loader_vs_torch.py --rounds 5 --frames 120
+
+.PHONY: bench-synth
+bench-synth: setup ## The built-in world's render speed (frames/s, the default set's time and size)
+	$(PY) benches/synth_speed.py
+
+.PHONY: bench-train-step
+bench-train-step: setup ## The default pretraining step on the CPU (synthetic batch) and the paper-scale step's FLOPs
+	$(PY) benches/train_step.py --rounds 2
+	$(PY) benches/step_flops.py
+
+.PHONY: bench-decode
+bench-decode: setup ## Decoding one PNG / .npy file through the native loader
+	$(PY) benches/decode_speed.py --files 40 --passes 5
 
 .PHONY: all
 all: lint test ## Lint and test (what CI runs)

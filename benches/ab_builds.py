@@ -1,6 +1,6 @@
 """Two builds of the extension against each other in one process, in short alternated stretches.
 
-The speed of this machine's cores swings from second to second (benches/RESULTS.md), so two
+The speed of this machine's cores swings from second to second (benches/JOURNAL-2026-12.md), so two
 builds timed in separate runs minutes apart compare the machine as much as the builds. This
 loads both ``.so`` files at once (each as the ``_loader`` of its own throw-away package, so
 that neither shadows the other), then alternates them: each round builds a fresh loader of

@@ -2,7 +2,7 @@
 # The training step on a GPU, as one script a person with a CUDA machine runs:
 #   benches/gpu_check.sh          # the paper-sized configuration on CUDA (a few minutes on one H100)
 #   benches/gpu_check.sh --cpu    # the same steps, tiny and on the CPU (checks the script itself)
-# It pretrains `--preset-config paper` (128x128, full-width encoders, batch 16) for STEPS steps in
+# It pretrains `--scale paper` (128x128, full-width encoders, batch 16) for STEPS steps in
 # bfloat16, without and with torch.compile, prints clips/s of the step, the share of time spent
 # waiting for the loader and the peak GPU memory of each (benches/summarise_run.py), then times
 # the loader alone at 1..16 threads (benches/loader_vs_torch.py --threads) to show how many
@@ -25,7 +25,7 @@ else
   bench=(--rounds 3 --frames 280)  # an epoch of 33 batches: 16 workers warm up for 16 and are timed over 16
 fi
 rm -rf "$OUT"
-common=(--preset-config paper --device "$device" --max-steps "$steps" --threads "$threads" --save-every 0 --quiet)
+common=(--scale paper --device "$device" --max-steps "$steps" --threads "$threads" --save-every 0 --quiet)
 echo "== pretrain, bf16, eager ($steps steps on $device)"
 "$PY" -m compass.pretrain "${common[@]}" "${shape[@]}" --out "$OUT/bf16"
 echo "== pretrain, bf16, torch.compile"

@@ -19,7 +19,7 @@ Ratios are taken within a round, then their median reported (the ratios of the m
 printed beside them). In every round the loader's thread counts run back to back ``--repeats``
 times (3), in alternate order, so that each repeat's parallel efficiency (the largest thread
 count's rate over that count times the 1-thread rate) compares them under one state of the
-machine: the speed of this machine's cores swings from second to second (benches/RESULTS.md),
+machine: the speed of this machine's cores swings from second to second (benches/JOURNAL-2026-12.md),
 and a short stretch of one count can meet a fast moment where the other met a slow one. The ratio
 to the best DataLoader takes each round's median repeat against that round's DataLoader.
 

@@ -1,4 +1,4 @@
-"""FLOPs of the `--gpu` scale's steps, counted (not timed): a COMPASS pretraining step at the
+"""FLOPs of the `--scale gpu`'s steps, counted (not timed): a COMPASS pretraining step at the
 paper preset (128x128, width 1.0, 4 blocks, RGB + depth + flow) and a 224x224 racing fine-tuning
 step (2-frame clips through the RGB encoder), forward and backward, with
 ``torch.utils.flop_counter``. What the README's estimate of a GPU run's length starts from:

@@ -1,7 +1,7 @@
 """Summarises pretraining runs from their ``OUT/metrics.csv``: steps, the median clips/s after
 the first 10 steps (warm-up and compilation excluded), the mean share of the step spent waiting
 for the loader, the peak GPU memory (CUDA runs), and each loss and accuracy at the first step and
-as the mean of the last 20. benches/gpu_check.sh calls it; benches/RESULTS.md's pretraining
+as the mean of the last 20. benches/gpu_check.sh calls it; benches/JOURNAL-2026-12.md's pretraining
 figures come from it.
 
     python benches/summarise_run.py runs/paper-default runs/legacy-default

@@ -2,7 +2,7 @@
 and per optimizer update with Adam's three implementations (per-tensor loop, ``foreach``,
 ``fused``), interleaved over rounds; optionally the first and second step under
 ``torch.compile`` of a tiny model; optionally a ``torch.profiler`` table. Figures in
-benches/RESULTS.md ("The training step on the CPU").
+benches/JOURNAL-2026-12.md ("The training step on the CPU").
 
     python benches/train_step.py --rounds 3
     python benches/train_step.py --profile
@@ -74,7 +74,7 @@ def main() -> None:
     p.add_argument("--profile", action="store_true", help="print a torch.profiler table of 5 default steps")
     p.add_argument("--channels-last", action="store_true",
                    help="also time the fused step with the Conv3d weights in channels-last 3-D format (pretraining does not "
-                   "use it: its gradients differ from the contiguous step's, benches/RESULTS.md)")
+                   "use it: its gradients differ from the contiguous step's, benches/JOURNAL-2026-12.md)")
     p.add_argument("--compile-backend", default=None, help="also time a tiny model's first steps under torch.compile")
     args = p.parse_args()
     torch.set_num_threads(args.threads)

@@ -19,4 +19,6 @@ for target in decode_npy decode_png decode_jpeg text_files manifest; do
     echo "$target: crash inputs in fuzz/artifacts/$target"; exit 1
   fi
 done
+echo "== annotations (${budget} s, Python)"
+"$python" annotations.py --seconds "$budget"
 echo "no crash in any target"

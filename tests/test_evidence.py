@@ -59,7 +59,7 @@ def test_the_world_keeps_its_rules_and_its_hash() -> None:
 def quick(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("evidence")
     for name, seeds in (("evidence-probe", "0,1"), ("evidence-finetune", "0")):
-        assert main([name, "--quick", "--out", str(root / "results"), "--work", str(root / "work"), "--world-seed", seeds,
+        assert main([name, "--scale", "quick", "--out", str(root / "results"), "--work", str(root / "work"), "--world-seed", seeds,
                      "--quiet"]) == 0
     return root / "results"
 
@@ -85,3 +85,22 @@ def test_quick_writes_every_seed_and_the_intervals(quick: Path, name: str, evalu
     assert "COMPASS - Scratch" in text and "## Findings" in text and "ISA flags" in text
     if len(worlds) == 1:
         assert "One world seed only: no finding is stated" in text
+
+
+def test_quick_world_and_fingerprint_report(tmp_path: Path) -> None:
+    """evidence-world applies its rule and says so; fingerprint compares every variant with
+    hashes and first losses, and writes its conclusion."""
+    out, work = tmp_path / "results", tmp_path / "work"
+    assert main(["evidence-world", "--scale", "quick", "--out", str(out), "--work", str(work), "--world-seed", "0",
+                 "--quiet"]) == 0
+    text = (out / "evidence-world.md").read_text()
+    assert "Verdict:" in text and "Scratch / constant" in text and PROTOCOLS["quick"].world.digest() in text
+    assert main(["fingerprint", "--scale", "quick", "--out", str(out), "--work", str(work), "--quiet"]) == 0
+    text = (out / "fingerprint.md").read_text()
+    assert "## What it shows" in text and "one ulp" in text and "initial weights" in text
+    rows = list(csv.DictReader((out / "fingerprint.csv").open()))
+    assert len(rows) == 5 and len({r["input"] for r in rows}) == 1  # the loader's bytes never depend on torch
+    ulp = next(r for r in rows if "ulp" in r["variant"])
+    same = next(r for r in rows if r["variant"] == "1 thread")
+    again = next(r for r in rows if r["variant"] == "1 thread, again")
+    assert ulp["initial"] != same["initial"] and again["final"] == same["final"]  # a run repeats itself exactly

@@ -17,9 +17,9 @@ PACKAGE = Path(__file__).resolve().parents[1] / "python" / "compass"
 LAYERS: tuple[tuple[str, ...], ...] = (
     ("compass", "compass.errors", "compass._loader", "compass.__version__", "compass.utils", "compass.geometry"),
     ("compass.data", "compass.checkpoint", "compass.metrics", "compass.synth", "compass.plots", "compass.tasks",
-     "compass.export", "compass.losses", "compass.models", "compass.linear_probe"),
+     "compass.losses", "compass.models", "compass.linear_probe"),
     ("compass.config", "compass.training", "compass.runs", "compass.methods", "compass.probe"),
-    ("compass.pretrain", "compass.finetune", "compass.eval"),
+    ("compass.pretrain", "compass.finetune", "compass.eval", "compass.export"),
     ("compass.experiments",),
 )
 # Pairs of the same layer that must stay apart: (importer prefix, imported prefix).

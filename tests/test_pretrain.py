@@ -159,7 +159,7 @@ def test_a_checkpoint_of_the_first_release_rebuilds_its_graph(tmp_path: Path) ->
 
 def test_bf16_autocast_and_compile_on_the_cpu(tartanair: Path, tmp_path: Path) -> None:
     # aot_eager: dynamo and AOT autograd trace the graph as inductor would, without the minutes of
-    # C++ code generation a CPU's first inductor step takes (benches/RESULTS.md).
+    # C++ code generation a CPU's first inductor step takes (benches/JOURNAL-2026-12.md).
     out = tmp_path / "fast"
     args = ["--data", str(tartanair), "--out", str(out), "--max-steps", "2", "--device", "cpu", "--amp-cpu", "--compile",
             "--compile-backend", "aot_eager", *TINY]
@@ -176,7 +176,7 @@ def test_help_explains_every_flag(capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit):
         main(["--help"])
     text = capsys.readouterr().out
-    for flag in ("--preset", "--preset-config", "--data", "--out", "--max-steps", "--epochs", "--device", "--compile", "--resume",
+    for flag in ("--preset", "--scale", "--config", "--init", "--keep-last", "--data", "--out", "--max-steps", "--epochs", "--device", "--compile", "--resume",
                  "--graph-variant", "--aggregate", "--st-anchors", "--spatial-loss", "--reduction"):
         assert flag in text
 

@@ -112,7 +112,7 @@ def test_pretraining_teaches_the_rgb_encoder_a_depth_layout_that_a_random_one_la
     """The CPU-sized default run (the built-in world, 64x64, width 0.25), 300 steps: over its
     last third the depth probe's error is below that of the run's own network at initialisation
     (a fixed random encoder, whose head fitted on some trajectories does worse than the constant
-    on the others) and below its own at step 1. Measured over seeds 0-7 (the README's probe
+    on the others) and below its own at step 1. Measured over seeds 0-7 (docs/method.md's probe
     section): 0.52-0.63 over the last third against 0.68-0.80 for the random encoder, the least
     margin 0.09; a single probe moves by up to 0.08 from one to the next, hence the mean."""
     from compass.pretrain import main

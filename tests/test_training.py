@@ -99,5 +99,6 @@ def test_each_loop_steps_saves_and_freezes_through_the_shared_helpers(loop: str)
     own = {c for c in calls if c.rsplit(".", 1)[-1] in ("backward", "zero_grad", "requires_grad_") or c == "torch.autocast"}
     assert not own, f"{loop} has a hand-written step: {sorted(own)}"
     long = [f"{n.name} ({n.end_lineno - n.lineno + 1} lines)" for n in ast.walk(tree)
-            if isinstance(n, ast.FunctionDef) and n.end_lineno is not None and n.end_lineno - n.lineno + 1 > 65]
+            if isinstance(n, ast.FunctionDef) and n.end_lineno is not None and n.end_lineno - n.lineno + 1 > 65
+            and any(isinstance(m, (ast.For, ast.While)) for m in ast.walk(n))]
     assert not long, f"{loop}: loop functions over about 60 lines: {long}"

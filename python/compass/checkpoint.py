@@ -8,12 +8,21 @@ weight and buffer), ``step_S.json`` (config, modalities, key schema) and ``step_
 (optimiser, step, RNG state, loader cursor; tensors and plain values only, so
 ``weights_only=True`` loads it).
 Each is written to a temporary file and renamed: a crash never leaves half a checkpoint.
+
+A checkpoint proves itself: the sidecar holds the SHA-256 of the weights and of the training
+state, and :func:`restore` refuses one whose files do not match it, whose weights or optimiser
+state hold NaN or inf, or that does not fit the model, the optimiser or the loader
+(:class:`CheckpointError`, naming the file and the reason); ``--resume auto`` then says so and
+falls back to the previous checkpoint.
 """
 
 from __future__ import annotations
 
 import csv
+import hashlib
+import io
 import json
+import math
 import re
 from pathlib import Path
 from typing import Any
@@ -23,7 +32,7 @@ from safetensors.torch import load_file, save_file
 
 from compass.utils.files import atomic_write, write_csv_atomic
 
-__all__ = ["CheckpointError", "checkpoint_steps", "cut_csv", "import_reference", "latest_step", "load_state",
+__all__ = ["CheckpointError", "non_finite", "resolve_checkpoint", "verify_files", "checkpoint_steps", "cut_csv", "import_reference", "latest_step", "load_state",
            "load_weights", "prune_checkpoints", "read_sidecar", "restore", "resume_latest", "save_checkpoint", "weights_path"]
 
 
@@ -62,16 +71,71 @@ def save_checkpoint(folder: Path, step: int, model: torch.nn.Module, sidecar: di
     # The reference registers each ConvGRU cell twice; safetensors refuses shared storage.
     weights = {k: v.clone() for k, v in weights.items()}
     weights_path, sidecar_path, state_path = _files(folder, step, unit)
-    meta = {**sidecar, unit: step, "keys": {k: list(v.shape) for k, v in weights.items()}}
+    state_bytes = io.BytesIO()
     try:
-        atomic_write(weights_path, lambda p: save_file(weights, str(p)))
+        torch.save(state, state_bytes)
+    except OSError as e:
+        raise OSError(e.errno, f"{state_path}: {e.strerror or e}") from e
+    digests: dict[str, str] = {}
+
+    def write_weights(tmp: Path) -> None:
+        save_file(weights, str(tmp))
+        digests["weights_sha256"] = _sha256(tmp.read_bytes())
+
+    try:
+        atomic_write(weights_path, write_weights)
+        meta = {**sidecar, unit: step, "keys": {k: list(v.shape) for k, v in weights.items()}, **digests,
+                "state_sha256": _sha256(state_bytes.getvalue())}
         atomic_write(sidecar_path, lambda p: p.write_text(json.dumps(meta, indent=1)))
-        atomic_write(state_path, lambda p: torch.save(state, p))
-    except BaseException:
+        atomic_write(state_path, lambda p: p.write_bytes(state_bytes.getvalue()))
+    except BaseException as e:
         for p in (weights_path, sidecar_path, state_path):
             p.unlink(missing_ok=True)
+        if isinstance(e, Exception) and not isinstance(e, OSError):  # safetensors' own error on a full disk
+            raise OSError(f"{weights_path}: cannot write the checkpoint: {e}") from e
         raise
     return weights_path
+
+
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def verify_files(folder: Path, step: int, unit: str = "step") -> None:
+    """Checks checkpoint `step`'s files against the digests its sidecar records (a checkpoint
+    of an older release, which recorded none, passes).
+
+    Raises:
+        CheckpointError: A file differs from what was written (a bit flip, a partial copy).
+    """
+    weights, _, state = _files(folder, step, unit)
+    meta = read_sidecar(weights) or {}
+    for path, key in ((weights, "weights_sha256"), (state, "state_sha256")):
+        want = meta.get(key)
+        if want is not None and _sha256(path.read_bytes()) != want:
+            raise CheckpointError(f"{path}: its SHA-256 is not the one its sidecar records: the file changed after "
+                                  "it was written")
+
+
+def non_finite(tensors: Any, where: str = "") -> str | None:
+    """The name of the first tensor (or number) in a nested state holding NaN or inf, or None."""
+    if isinstance(tensors, torch.Tensor):
+        if tensors.is_floating_point() and not bool(torch.isfinite(tensors).all()):
+            return where or "a tensor"
+        return None
+    if isinstance(tensors, float):
+        return None if math.isfinite(tensors) else (where or "a number")
+    if isinstance(tensors, dict):
+        items: Any = tensors.items()
+    elif isinstance(tensors, (list, tuple)):
+        items = enumerate(tensors)
+    else:
+        return None
+    for k, v in items:
+        bad = non_finite(v, f"{where}.{k}" if where else str(k))
+        if bad is not None:
+            return bad
+    return None
 
 
 def weights_path(folder: Path, step: int, unit: str = "step") -> Path:
@@ -169,15 +233,34 @@ def restore(folder: Path, step: int, model: torch.nn.Module, optimizer: torch.op
     Raises:
         CheckpointError: A file of the checkpoint cannot be read.
     """
-    weights = load_weights(_files(folder, step, unit)[0])
+    weights_file, _, state_file = _files(folder, step, unit)
+    weights = load_weights(weights_file)
     state = load_state(folder, step, unit)
     if check is not None:
         check(step, state)
-    model.load_state_dict(weights)
-    optimizer.load_state_dict(state["optimizer"])
-    torch.set_rng_state(state["torch_rng"])
-    if loader is not None:
-        loader.load_state_dict(state["loader"])
+    verify_files(folder, step, unit)
+    for name, tensors, path in (("weight", weights, weights_file), ("optimiser state", state.get("optimizer"), state_file)):
+        bad = non_finite(tensors)
+        if bad is not None:
+            raise CheckpointError(f"{path}: {name} {bad} holds NaN or inf")
+    # What the run had, put back if any part of the checkpoint does not fit: a refused checkpoint
+    # leaves the model, the optimiser and the RNG as they were.
+    before = ({k: v.clone() for k, v in model.state_dict().items()}, optimizer.state_dict(), torch.get_rng_state())
+    try:
+        model.load_state_dict(weights)
+    except RuntimeError as e:
+        model.load_state_dict(before[0])
+        raise CheckpointError(f"{weights_file}: does not fit the model ({str(e).splitlines()[0]} ...)") from None
+    try:
+        optimizer.load_state_dict(state["optimizer"])
+        torch.set_rng_state(state["torch_rng"])
+        if loader is not None:
+            loader.load_state_dict(state["loader"])
+    except (KeyError, ValueError, TypeError, RuntimeError) as e:
+        model.load_state_dict(before[0])
+        optimizer.load_state_dict(before[1])
+        torch.set_rng_state(before[2])
+        raise CheckpointError(f"{state_file}: its training state does not fit this run ({type(e).__name__}: {e})") from None
     return state
 
 
@@ -237,3 +320,28 @@ def import_reference(path: Path) -> dict[str, torch.Tensor]:
     if not out:
         raise ValueError(f"{path}: no key with a reference prefix ({', '.join(REFERENCE_PREFIXES)})")
     return out
+
+
+def resolve_checkpoint(path: str | Path) -> Path:
+    """A checkpoint file; a run folder gives its best epoch's (by ``best.json``), else its latest.
+
+    Raises:
+        FileNotFoundError: Nothing there, or a folder without checkpoints.
+    """
+    p = Path(path)
+    if p.is_file():
+        return p
+    if not p.is_dir():
+        raise FileNotFoundError(f"{p}: no such checkpoint file or run folder")
+    best = p / "best.json"
+    if best.is_file():
+        weights = p / str(json.loads(best.read_text()).get("weights", ""))
+        if weights.is_file():
+            return weights
+    folder = p / "checkpoints" if (p / "checkpoints").is_dir() else p
+    for unit in UNITS:
+        count = latest_step(folder, unit)
+        if count is not None:
+            return weights_path(folder, count, unit)
+    raise FileNotFoundError(f"{p}: no checkpoint in this folder (expected checkpoints/step_N.safetensors or "
+                            "epoch_N.safetensors)")

@@ -72,7 +72,8 @@ class PretrainConfig:
     compile: bool = False
     compile_backend: str = "inductor"  # torch.compile's backend ("aot_eager": traced, not code-generated)
     save_every: int = 0  # steps between checkpoints; 0: at the end of every epoch
-    keep_last: int = 0  # checkpoints kept, the newest (0: all)
+    keep_last: int = 3  # checkpoints kept, the newest (0: all)
+    init: str | None = None  # weights to start from (a checkpoint or a run folder): not a resume
     probe_every: int = 100  # steps between downstream probes (compass.probe); 0: none
 
     def to_json(self) -> str:
@@ -93,7 +94,7 @@ class PretrainConfig:
         return PretrainConfig(data=data, optim=optim, **rest)
 
 
-# `--preset-config`: the CPU default, and the authors' settings for GPUs (docs/reference.md, section 4).
+# `--scale`: the CPU default, and the authors' settings for GPUs (docs/reference.md, section 4).
 PRESET_CONFIGS = {
     "cpu": PretrainConfig(),
     "paper": PretrainConfig(

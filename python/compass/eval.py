@@ -4,7 +4,7 @@ RPE is the mean over frame pairs (i, j) of the translation (m) and rotation (deg
 ``inv(inv(G_i) G_j) inv(E_i) E_j``: consecutive frames by default (``--rpe-delta``), or 10,000
 random pairs with ``--protocol reference`` (what the authors' score files hold; their rotation is
 in radians). ATE is the RMSE (m) of positions after a rigid alignment, or a sim(3) one with
-``--scale sim3``; the output says which.
+``--align sim3``; the output says which.
 """
 
 from __future__ import annotations
@@ -13,15 +13,23 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from compass.errors import LoaderError
 from compass.metrics.kitti import evaluate
-from compass.metrics.trajectory import FORMATS, associate, read_times, read_trajectory, to_kitti_lines, to_tum_lines
+from compass.metrics.trajectory import FORMATS, MAX_RPE_PAIRS, associate, read_times, read_trajectory, to_kitti_lines, to_tum_lines
 from compass.plots import plot_trajectory
-from compass.utils.cli import nonneg_int, positive_float, positive_int
+from compass.utils.cli import Parser, Renamed, fail, nonneg_int, positive_float, positive_int
 from compass.utils.files import write_text_atomic
+
+
+def _rpe_pairs(text: str) -> int:
+    value = positive_int(text)
+    if value > MAX_RPE_PAIRS:
+        raise argparse.ArgumentTypeError(f"at most {MAX_RPE_PAIRS:,} pairs (about 100 bytes each), got {value:,}")
+    return value
 
 
 def pair_up(gt: np.ndarray, gt_stamps: np.ndarray | None, est: np.ndarray, est_stamps: np.ndarray | None,
@@ -59,7 +67,7 @@ def pair_up(gt: np.ndarray, gt_stamps: np.ndarray | None, est: np.ndarray, est_s
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m compass.eval", description="Evaluate trajectories.")
+    parser = Parser(prog="python -m compass.eval", description="Evaluate trajectories.")
     sub = parser.add_subparsers(dest="metric", required=True, metavar="METRIC")
     k = sub.add_parser("kitti", help="KITTI odometry metric (t_rel %%, r_rel deg/100 m over 100-800 m), ATE, RPE",
                        description="KITTI odometry metric over 100-800 m segments, ATE and RPE. Poses are paired by "
@@ -78,17 +86,20 @@ def main(argv: list[str] | None = None) -> int:
     k.add_argument("--protocol", default="devkit", choices=["devkit", "reference"],
                    help="devkit: a start every 10 frames, mean over segments (official); reference: a start at every "
                    "frame, mean over lengths of per-length means (the COMPASS/TartanVO evaluator)")
-    k.add_argument("--scale", default="none", choices=["none", "per-frame", "sim3"],
+    k.add_argument("--scale", dest="align", action=Renamed, new="--align", choices=["none", "per-frame", "sim3"])
+    k.add_argument("--align", default="none", choices=["none", "per-frame", "sim3"],
                    help="none; per-frame (each step set to the GT step length, as the reference test path); "
                    "sim3 (one 7-DoF Umeyama alignment; for monocular estimates)")
     k.add_argument("--first", type=nonneg_int, default=0,
                    help="GT frame of the estimate's first pose (an estimate without timestamps that starts late)")
     k.add_argument("--rpe-delta", type=positive_int, default=None,
                    help="RPE over pairs of frames this far apart (default: 1 with --protocol devkit)")
-    k.add_argument("--rpe-pairs", type=positive_int, default=None,
+    k.add_argument("--rpe-pairs", type=_rpe_pairs, default=None,
                    help="RPE over this many random frame pairs instead (default: 10000 with --protocol reference, as "
                    "the authors' score files)")
+    k.add_argument("--seed", type=nonneg_int, default=0, help="seed of the random RPE pairs (default 0)")
     k.add_argument("--json", action="store_true", help="print one JSON object instead of lines")
+    k.add_argument("--quiet", action="store_true", help="one line: t_rel, r_rel and ATE")
     k.add_argument("--out", "--write", dest="out", type=Path, default=None,
                    help="folder for the evaluated estimate (KITTI and TUM formats) and a PNG of GT against it")
     args = parser.parse_args(argv)
@@ -98,19 +109,35 @@ def main(argv: list[str] | None = None) -> int:
             stamps = read_times(args.gt_times)
         est, est_stamps = read_trajectory(args.est, args.est_format)
         gt, est, est_stamps, paired = pair_up(gt, stamps, est, est_stamps, args.first, args.max_diff)
-        result = evaluate(gt, est, args.protocol, args.scale, args.rpe_delta, args.rpe_pairs)
-    except (LoaderError, ValueError) as e:
-        print(f"compass.eval: error: {e}", file=sys.stderr)
-        return 2
+        result = evaluate(gt, est, args.protocol, args.align, args.rpe_delta, args.rpe_pairs, args.seed)
+    except (LoaderError, ValueError, OSError) as e:
+        return fail("compass.eval", e)
     result["paired"] = paired
     estimate = result.pop("estimate")
+    try:
+        _write(args, gt, estimate, est_stamps)
+    except OSError as e:
+        return fail("compass.eval", e)
+    if args.quiet and not args.json:
+        print(f"t_rel {result['t_rel']:.3f} % r_rel {result['r_rel']:.3f} deg/100m ATE {result['ate']:.4f} m "
+              f"[protocol={result['protocol']} scale={result['scale']}]")
+        return 0
+    _print(args, result, paired)
+    return 0
+
+
+def _write(args: argparse.Namespace, gt: np.ndarray, estimate: np.ndarray, est_stamps: np.ndarray | None) -> None:
+    """The evaluated estimate (KITTI and TUM) and its plot in ``--out``."""
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
         write_text_atomic(args.out / "estimate_kitti.txt", to_kitti_lines(estimate))
         times = est_stamps if est_stamps is not None else np.arange(len(estimate), dtype=float)
         write_text_atomic(args.out / "estimate_tum.txt", to_tum_lines(estimate, times))
         plot_trajectory(np.linalg.inv(gt[0]) @ gt, estimate, args.out / "trajectory.png",
-                        f"{args.est.name} [{args.protocol}, {args.scale}]", f"estimate ({args.scale})")
+                        f"{args.est.name} [{args.protocol}, {args.align}]", f"estimate ({args.align})")
+
+
+def _print(args: argparse.Namespace, result: dict[str, Any], paired: str) -> None:
     if args.json:
         print(json.dumps(result))
     else:
@@ -121,7 +148,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"segments {result['segments']}")
         print(f"ATE {result['ate']:.4f} m (RMSE of positions after a {result['ate_alignment']} alignment)")
         print(f"RPE-t {result['rpe_t']:.4f} m, RPE-R {result['rpe_r']:.4f} deg (mean over {result['rpe_pairs']})")
-    return 0
 
 
 if __name__ == "__main__":

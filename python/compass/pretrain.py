@@ -12,7 +12,9 @@ from __future__ import annotations
 import argparse
 import csv
 import hashlib
+import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -29,9 +31,10 @@ from compass.models.graph import GRAPH_OPTIONS, GRAPH_VARIANTS, GraphConfig, Mul
 from compass.plots import plot_curves
 from compass.probe import build_probe
 from compass.runs import RunFolder, parse_resume
-from compass.training import Precision, checkpoint_state, make_optimizer, optimiser_step
+from compass.training import GracefulStop, Precision, Stopped, checkpoint_state, make_optimizer, optimiser_step
 from compass.utils import dist
-from compass.utils.cli import image_size, nonneg_int, positive_float, positive_int
+from compass.errors import LoaderError
+from compass.utils.cli import Parser, Renamed, fail, image_size, nonneg_int, positive_float, positive_int
 
 __all__ = ["main", "train"]
 
@@ -153,6 +156,8 @@ class _Run:
     writer: Any = None
     bar: Any = None
     last_path: Path | None = None
+    stop: GracefulStop | None = None
+    skipped_logged: int = 0  # the loader's skipped-clip messages already in OUT/skipped.log
 
     @property
     def main_rank(self) -> bool:
@@ -169,9 +174,13 @@ def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool =
     r = _start(cfg, out, resume, progress)
     if isinstance(r, Path):  # scratch: nothing to train
         return r
-    while r.step < r.total:
-        train_one_epoch(r)
-    return _finish(r)
+    try:
+        with GracefulStop() as r.stop:
+            while r.step < r.total:
+                train_one_epoch(r)
+        return _finish(r)
+    finally:
+        r.folder.close()
 
 
 def _start(cfg: PretrainConfig, out: Path, resume: str, progress: bool) -> _Run | Path:
@@ -186,8 +195,9 @@ def _start(cfg: PretrainConfig, out: Path, resume: str, progress: bool) -> _Run 
     graph_cfg = graph_config(cfg)
     if main_rank:
         out.mkdir(parents=True, exist_ok=True)
-        print(f"compass.pretrain {cfg.preset} (git {git_commit()}, {world} process(es), {precision.device})")
-        print(cfg.to_json())
+        print(f"compass.pretrain {cfg.preset} (git {git_commit()}, {world} process(es), {precision.device}): "
+              f"{cfg.data.loader.size[1]}x{cfg.data.loader.size[0]}, width {cfg.width}, batch {cfg.data.loader.batch_size}, "
+              f"objectives {', '.join(graph_cfg.losses) or 'none'}; every setting in {out / 'config.json'}")
     model = MultimodalGraph(graph_cfg).to(precision.device)
     folder = RunFolder(out, "step", asdict(cfg), RUNTIME, cfg.keep_last, writer=main_rank,
                        log=print if main_rank else (lambda _: None), normalise=lambda d: asdict(PretrainConfig.from_dict(d)))
@@ -197,6 +207,7 @@ def _start(cfg: PretrainConfig, out: Path, resume: str, progress: bool) -> _Run 
     if not graph_cfg.losses:  # scratch: a random initialisation is the whole method
         folder.begin(0, fresh=True, extra={"graph": asdict(graph_cfg)})
         path = folder.save(0, model, sidecar, {"step": 0}) or folder.weights(0)
+        folder.close()
         if main_rank:
             print(f"final checkpoint: {path}")
         return path
@@ -210,6 +221,10 @@ def _start(cfg: PretrainConfig, out: Path, resume: str, progress: bool) -> _Run 
     step = int(state["step"]) if state is not None else 0
     if state is not None and main_rank:
         print(f"resumed from step {step} ({folder.checkpoints})")
+    elif cfg.init is not None:
+        _load_init(model, cfg.init)
+        if main_rank:
+            print(f"initialised from {cfg.init}")
     # Only once the run is known to start (a refused resume leaves the folder as it was).
     folder.begin(step, fresh=parse_resume(resume) == "none", extra={"graph": asdict(graph_cfg)})
     net: torch.nn.Module = model
@@ -221,6 +236,12 @@ def _start(cfg: PretrainConfig, out: Path, resume: str, progress: bool) -> _Run 
     if cfg.optim.max_steps is not None:
         total = min(total, cfg.optim.max_steps)
     r = _Run(cfg, out, precision, model, net, optimizer, loader, folder, sidecar, schedule, total, step)
+    left_out = loader.dataset.skipped if main_rank and cfg.data.loader.on_error == "skip" else []
+    if left_out:  # whole trajectories the index could not read
+        with (out / "skipped.log").open("a") as f:
+            f.writelines(f"trajectory {name}: {why}\n" for name, why in left_out)
+        print(f"--on-error skip: left out {len(left_out)} trajectory(ies) the index could not read; each is named in "
+              f"{out / 'skipped.log'}")
     if step >= total and main_rank:
         print(f"nothing to train: the run is at step {step} of {total} (raise --epochs or --max-steps to go on)")
     if main_rank and cfg.probe_every and step < total:
@@ -230,6 +251,23 @@ def _start(cfg: PretrainConfig, out: Path, resume: str, progress: bool) -> _Run 
     r.bar = folder.progress(total, step, "pretrain", progress)
     model.train()
     return r
+
+
+def _load_init(model: MultimodalGraph, init: str) -> None:
+    """Starts `model` from the weights of a checkpoint file or run folder (`--init`).
+
+    Raises:
+        ValueError: Its weights do not fit this run's graph; the message names the file.
+    """
+    from compass import checkpoint as ckpt
+
+    path = ckpt.resolve_checkpoint(init)
+    try:
+        model.load_state_dict(ckpt.load_weights(path))
+    except RuntimeError as e:
+        missing = str(e).splitlines()[0]
+        raise ValueError(f"{path}: --init weights do not fit this run's graph ({missing}); pass the preset and "
+                         "graph settings it was trained with") from None
 
 
 def _data_root(cfg: PretrainConfig, progress: bool, distributed: bool) -> str:
@@ -296,11 +334,35 @@ def train_one_epoch(r: _Run) -> None:
         _log_step(r, losses, batch, t_wait, waited)
         if (r.cfg.save_every and r.step % r.cfg.save_every == 0) or r.step == r.total:
             r.save()
+        elif r.stop is not None and r.stop.signal:
+            r.save()
+        if r.stop is not None and r.stop.signal:
+            if r.bar is not None:
+                r.bar.close()
+            raise Stopped(f"{r.stop.signal}: stopped after step {r.step} of {r.total}, checkpoint "
+                          f"{r.last_path or r.folder.weights(r.step)}; run the same command again to continue "
+                          "(--resume auto)")
         if r.step >= r.total:
             return
         t_wait = time.perf_counter()
+    _log_skipped(r)
     if not r.cfg.save_every:
         r.save()
+
+
+def _log_skipped(r: _Run) -> None:
+    """Appends what ``--on-error skip`` left out since the last call to ``OUT/skipped.log`` (one
+    line per broken clip, naming the file and the reason) and says how many on the console."""
+    if not r.main_rank or r.cfg.data.loader.on_error != "skip":
+        return
+    errors = list(r.loader.stats().get("errors", []))
+    new = errors[r.skipped_logged:]
+    if not new:
+        return
+    with (r.out / "skipped.log").open("a") as f:
+        f.writelines(f"epoch {r.loader.epoch} step {r.step}: {message}\n" for message in new)
+    r.skipped_logged = len(errors)
+    print(f"--on-error skip: left out {len(errors)} broken clip(s) so far; each is named in {r.out / 'skipped.log'}")
 
 
 def _log_step(r: _Run, losses: dict[str, torch.Tensor], batch: dict[str, Any], t_wait: float, waited: float) -> None:
@@ -336,6 +398,7 @@ def _finish(r: _Run) -> Path:
         r.bar.close()
     if r.writer is not None:
         r.writer.close()
+    _log_skipped(r)
     print(f"rank {dist.rank()} weights {weights_digest(r.model)}", flush=True)
     if not r.main_rank:
         return r.folder.weights(r.step)
@@ -346,16 +409,23 @@ def _finish(r: _Run) -> Path:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = Parser(
         prog="python -m compass.pretrain",
         description="COMPASS pretraining (or a baseline) on the built-in world or any dataset the loader reads. "
         "With no arguments: the compass preset, CPU-sized, on the built-in data (generated once, about 20 s).",
     )
     p.add_argument("--preset", default="compass", choices=sorted(METHODS),
                    help="method: compass (the paper), or a baseline: cpc, cmc, joint, disjoint, rgb, scratch (default compass)")
-    p.add_argument("--preset-config", default="cpu", choices=sorted(PRESET_CONFIGS),
+    p.add_argument("--scale", default="cpu", choices=sorted(PRESET_CONFIGS),
                    help="base settings: cpu (small images, width 0.25, a few epochs: minutes on a laptop) or "
                    "paper (the authors' run: 128x128, full width, batch 16, 600 epochs; for GPUs)")
+    p.add_argument("--preset-config", dest="scale", action=Renamed, new="--scale", choices=sorted(PRESET_CONFIGS))
+    p.add_argument("--config", type=Path, default=None,
+                   help="a run's config.json to repeat it: its settings are the base, and the flags given override them "
+                   "(instead of --scale)")
+    p.add_argument("--init", default=None,
+                   help="start from these weights (a checkpoint file or a run folder: its newest checkpoint) instead of a "
+                   "random initialisation; a fresh run, not a resume")
     p.add_argument("--data", default=None, help="dataset root (TartanAir, KITTI or a manifest); default: the built-in world")
     p.add_argument("--out", type=Path, default=Path("runs/pretrain"), help="where config.json, metrics.csv, checkpoints/ and loss_curves.png go")
     p.add_argument("--epochs", type=positive_int, default=None, help="epochs (overrides the preset config)")
@@ -401,18 +471,22 @@ def build_parser() -> argparse.ArgumentParser:
                    help="steps between downstream probes: a ridge head on frozen features, steering and depth layout "
                    "(RGB) and ego-motion (flow), logged as probe_* in metrics.csv, TensorBoard and loss_curves.png "
                    "(default 100; 0: off)")
-    p.add_argument("--keep-last", type=nonneg_int, default=None, help="checkpoints kept, the newest (default 0: all)")
+    p.add_argument("--keep-last", type=nonneg_int, default=None, help="checkpoints kept, the newest (default 3; 0: all)")
     p.add_argument("--resume", default="auto",
                    help="auto (default: the latest checkpoint in --out, if any, when it was trained with the same settings; "
                    "otherwise the run stops naming what differs), none (start afresh; removes the old run's checkpoints), "
                    "or a step number")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--quiet", action="store_true", help="a line at the start and the result only: no progress bar")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    cfg = PRESET_CONFIGS[args.preset_config]
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        cfg = _base_config(args)
+    except (OSError, ValueError, TypeError) as e:
+        return fail("compass.pretrain", ValueError(f"--config {args.config}: {e}"))
     loader: dict[str, Any] = {}
     for flag, name in (("batch_size", "batch_size"), ("size", "size"), ("blocks", "num_blocks"), ("threads", "num_threads"),
                        ("on_error", "on_error")):
@@ -445,7 +519,7 @@ def main(argv: list[str] | None = None) -> int:
     options = {name: getattr(args, name) for name in GRAPH_OPTIONS if getattr(args, name) is not None}
     if options:
         top["graph_options"] = options
-    for name in ("width", "seed", "device", "save_every", "keep_last", "probe_every"):
+    for name in ("width", "seed", "device", "save_every", "keep_last", "probe_every", "init"):
         if getattr(args, name) is not None:
             top[name] = getattr(args, name)
     if args.no_amp:
@@ -457,12 +531,23 @@ def main(argv: list[str] | None = None) -> int:
     if args.amp_cpu:
         top["amp_cpu"] = True
     cfg = replace(cfg, data=replace(cfg.data, **data), optim=replace(cfg.optim, **optim), **top)
+    if cfg.data.root is not None and not Path(cfg.data.root).exists():
+        return fail("compass.pretrain", FileNotFoundError(f"--data {cfg.data.root}: no such folder"))
     try:
         train(cfg, args.out, resume=args.resume, progress=not args.quiet)
-    except ValueError as e:
-        print(f"compass.pretrain: error: {e}", file=sys.stderr)
-        return 2
+    except Stopped as e:
+        print(f"compass.pretrain: {e}", file=sys.stderr)
+        return 128 + int(getattr(signal, str(e).split(":")[0], signal.SIGTERM))
+    except (ValueError, LoaderError, OSError) as e:
+        return fail("compass.pretrain", e)
     return 0
+
+
+def _base_config(args: argparse.Namespace) -> PretrainConfig:
+    """The settings the flags override: a run's config.json (``--config``) or the scale's."""
+    if args.config is None:
+        return PRESET_CONFIGS[args.scale]
+    return PretrainConfig.from_dict(json.loads(Path(args.config).read_text()))
 
 
 if __name__ == "__main__":

@@ -12,6 +12,11 @@ has), ``OUT/checkpoints/`` (named by what the run counts: ``step_N`` or ``epoch_
 - ``resume="none"`` starts afresh: the old run's checkpoints are removed once this one starts.
 - a number resumes that checkpoint (with the same check).
 
+One writer per folder: :meth:`RunFolder.begin` takes an advisory lock on ``OUT/.lock`` (held
+until the run's process exits or :meth:`RunFolder.close`; the kernel drops it when the holder
+dies, so a stale lock never blocks), and a second run on the same folder is refused with the
+holder's PID before it writes anything.
+
 Each task supplies its model, data, step and the names above; this module holds the rest.
 """
 
@@ -108,6 +113,44 @@ class RunFolder:
     log: Callable[[str], None] = print
     normalise: Callable[[dict[str, Any]], dict[str, Any]] | None = None
     _fields: list[str] | None = field(default=None, init=False, repr=False)
+    _lock: Any = field(default=None, init=False, repr=False)
+
+    def lock(self) -> None:
+        """Takes the folder's writer lock (idempotent).
+
+        Raises:
+            ValueError: Another live process holds it; the message names its PID.
+        """
+        if self._lock is not None or not self.writer:
+            return
+        import fcntl
+        import os
+
+        self.out.mkdir(parents=True, exist_ok=True)
+        path = self.out / ".lock"
+        handle = path.open("a+")
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            handle.seek(0)
+            holder = handle.read().strip() or "unknown"
+            handle.close()
+            raise ValueError(f"{self.out}: another run (PID {holder}) is writing this folder; wait for it to end, or "
+                             "pass another --out") from None
+        handle.seek(0)
+        handle.truncate()
+        handle.write(f"{os.getpid()}\n")
+        handle.flush()
+        self._lock = handle
+
+    def close(self) -> None:
+        """Releases the writer lock (the process's exit does too)."""
+        if self._lock is not None:
+            self._lock.close()
+            self._lock = None
+
+    def __del__(self) -> None:
+        self.close()
 
     @property
     def checkpoints(self) -> Path:
@@ -188,7 +231,7 @@ class RunFolder:
         settings and `extra`)."""
         if not self.writer:
             return
-        self.out.mkdir(parents=True, exist_ok=True)
+        self.lock()
         if fresh:
             dropped = ckpt.prune_checkpoints(self.checkpoints, 0, drop_all=True, unit=self.unit)
             if dropped:

@@ -11,11 +11,16 @@ inside it one :func:`optimiser_step` per batch.
 - :func:`checkpoint_state`: the training state a checkpoint holds besides the weights, the one
   layout :mod:`compass.checkpoint` restores.
 - :func:`progress`: the one progress bar (tqdm on stderr).
+- :class:`NonFiniteLoss` (raised by :func:`optimiser_step`): a loss that turned NaN or inf stops
+  the run at that step, before anything after it is saved.
+- :class:`GracefulStop`: SIGTERM, SIGINT and SIGHUP ask the loop to finish its step, write a
+  checkpoint and exit with a line saying how to resume.
 """
 
 from __future__ import annotations
 
 import contextlib
+import signal
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -26,7 +31,48 @@ from torch import nn
 
 from compass.utils.dist import pick_device
 
-__all__ = ["Precision", "checkpoint_state", "freeze", "make_optimizer", "optimiser_step", "progress", "train_mode"]
+__all__ = ["GracefulStop", "NonFiniteLoss", "Precision", "Stopped", "checkpoint_state", "freeze", "make_optimizer",
+           "optimiser_step", "progress", "train_mode"]
+
+
+class NonFiniteLoss(ValueError):
+    """The loss of a step is NaN or inf: the run stops there (nothing after it is saved)."""
+
+
+class Stopped(Exception):
+    """A signal stopped the run after a checkpoint was written; the message says how to resume."""
+
+
+class GracefulStop:
+    """While active (a ``with`` block in the main thread), SIGTERM, SIGINT and SIGHUP set
+    :attr:`signal` instead of killing the process; the training loop looks at it after each
+    step, writes a checkpoint and raises :class:`Stopped`. A second signal of the same kind
+    acts at once, as usual."""
+
+    SIGNALS = tuple(s for s in (getattr(signal, n, None) for n in ("SIGTERM", "SIGINT", "SIGHUP")) if s is not None)
+
+    def __init__(self) -> None:
+        self.signal: str | None = None
+        self._old: dict[int, Any] = {}
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.signal is not None:  # asked twice: do as the default would
+            signal.signal(signum, self._old.get(signum, signal.SIG_DFL))
+            signal.raise_signal(signum)
+        self.signal = signal.Signals(signum).name
+
+    def __enter__(self) -> GracefulStop:
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            for s in self.SIGNALS:
+                self._old[s] = signal.signal(s, self._handle)
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        for s, old in self._old.items():
+            signal.signal(s, old)
+        self._old.clear()
 
 
 @dataclass(frozen=True)
@@ -61,7 +107,7 @@ def make_optimizer(model: nn.Module, lr: float, weight_decay: float = 0.0) -> to
     """Adam over the parameters of `model` that train (a frozen encoder's are left out).
 
     The fused implementation updates every parameter in one kernel: on the CPU-sized default
-    pretraining it takes a quarter of the per-tensor loop's time (benches/RESULTS.md).
+    pretraining it takes a quarter of the per-tensor loop's time (benches/JOURNAL-2026-12.md).
     """
     params = [p for p in model.parameters() if p.requires_grad]
     return torch.optim.Adam(params, lr=lr, weight_decay=weight_decay, fused=True)
@@ -72,11 +118,17 @@ def optimiser_step(optimizer: torch.optim.Optimizer, precision: Precision, loss_
     """One training step: `loss_of()` (the forward pass and the loss) under the run's autocast,
     backward, and the optimiser's step; returns the loss, detached.
 
+    Raises:
+        NonFiniteLoss: The loss is NaN or inf (no update is made).
+
     `scaler` (float16 runs only; bfloat16 needs none) scales the loss and unscales the
     gradients before the step.
     """
     with precision.autocast():
         loss = loss_of()
+    if not bool(torch.isfinite(loss.detach()).all()):
+        raise NonFiniteLoss(f"the loss is {float(loss.detach())}: training stopped before this step's update (lower "
+                            "--lr, check the data with python -m compass.data.verify, or resume from an earlier checkpoint)")
     optimizer.zero_grad(set_to_none=True)
     if scaler is None:
         loss.backward()  # type: ignore[no-untyped-call]

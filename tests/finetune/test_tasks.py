@@ -159,14 +159,14 @@ def test_a_fine_tuned_model_is_an_artefact(tmp_path: Path, tiny_racing: Path, ca
     first = tmp_path / "first"
     assert main(["racing", "--data", str(tiny_racing), "--out", str(first), "--epochs", "2", "--split", "seen", *FAST]) == 0
     best = json.loads((first / "best.json").read_text())
-    scored = tmp_path / "score.json"
+    scored = tmp_path / "score"
     assert main(["evaluate", "--checkpoint", str(first), "--data", str(tiny_racing), "--out", str(scored)]) == 0
-    result = json.loads(scored.read_text())
+    result = json.loads((scored / "evaluation.json").read_text())
     assert result["metrics"]["l1"] == pytest.approx(best["test_l1"], abs=1e-6)  # the test file by default
     assert Path(result["checkpoint"]).name == Path(best["weights"]).name
-    preds = tmp_path / "preds.csv"
+    preds = tmp_path / "preds"
     assert main(["predict", "--checkpoint", str(first), "--data", str(tiny_racing), "--out", str(preds)]) == 0
-    table = list(csv.DictReader(preds.open()))
+    table = list(csv.DictReader((preds / "predictions.csv").open()))
     assert len(table) == result["clips"]
     errors = [abs(float(r["pred_steering"]) - float(r["true_steering"])) for r in table]
     assert np.mean(errors) == pytest.approx(result["metrics"]["l1"], abs=1e-5)
@@ -185,10 +185,15 @@ def test_a_fine_tuned_model_is_an_artefact(tmp_path: Path, tiny_racing: Path, ca
     again = tmp_path / "again"
     assert main(["racing", "--data", str(tiny_racing), "--out", str(again), "--epochs", "1", "--checkpoint", str(first), *FAST]) == 0
     # ... and exported: the encoder, and the whole model at its own input size.
-    assert main(["export", "--checkpoint", str(first), "--out", str(tmp_path / "rgb.onnx"), "--size", "32x32", "--frames", "2"]) == 0
-    assert main(["export", "--checkpoint", str(first), "--whole", "--out", str(tmp_path / "model.onnx")]) == 0
-    assert (tmp_path / "model.onnx").stat().st_size > 10_000
-    assert main(["export", "--checkpoint", str(first), "--out", str(tmp_path / "flow.onnx"), "--modality", "flow"]) == 2
+    assert main(["export", "--checkpoint", str(first), "--out", str(tmp_path / "onnx"), "--size", "32x32", "--frames", "2"]) == 0
+    assert main(["export", "--checkpoint", str(first), "--whole", "--out", str(tmp_path / "onnx")]) == 0
+    assert (tmp_path / "onnx" / "model.onnx").stat().st_size > 10_000
+    import onnx
+
+    meta = {p.key: p.value for p in onnx.load(str(tmp_path / "onnx" / "encoder_rgb.onnx")).metadata_props}
+    assert "mean [0.485" in meta["compass.input_normalisation"]
+    assert meta["compass.input_layout"].startswith("float32 [batch, channels, time")
+    assert main(["export", "--checkpoint", str(first), "--out", str(tmp_path / "flow"), "--modality", "flow"]) == 2
     assert main(["evaluate", "--checkpoint", str(tmp_path / "nothing"), "--data", str(tiny_racing)]) == 2
     assert "no such checkpoint" in capsys.readouterr().err
     # The first release's positional spelling still works, with a warning.
@@ -218,11 +223,11 @@ def test_a_folder_of_another_run_is_not_resumed(tmp_path: Path, tiny_racing: Pat
 def test_paper_settings_and_their_overrides(tmp_path: Path) -> None:
     data = write_drone(tmp_path / "drone", DroneSpec(runs=3, frames=4, size=(30, 40)), progress=False)
     parser = build_parser()
-    cfg = regression_config(parser.parse_args(["racing", "--data", "d", "--out", "o", "--paper"]))
+    cfg = regression_config(parser.parse_args(["racing", "--data", "d", "--out", "o", "--scale", "paper"]))
     assert (cfg.size, cfg.width, cfg.batch_size, cfg.epochs, cfg.lr, cfg.lr_milestones) == ((224, 224), 1.0, 32, 16, 1e-4, (8,))
-    cfg = regression_config(parser.parse_args(["racing", "--data", "d", "--out", "o", "--paper", "--size", "96x64"]))
+    cfg = regression_config(parser.parse_args(["racing", "--data", "d", "--out", "o", "--scale", "paper", "--size", "96x64"]))
     assert cfg.size == (64, 96) and cfg.width == 1.0
-    cfg = regression_config(parser.parse_args(["drone", "--data", str(data), "--out", "o", "--paper"]))
+    cfg = regression_config(parser.parse_args(["drone", "--data", str(data), "--out", "o", "--scale", "paper"]))
     assert cfg.size == (224, 299) and cfg.crop_scale == (0.08, 1.0) and cfg.loss == "mse"  # short side 224, 4:3 kept
     cfg = regression_config(parser.parse_args(["drone", "--data", str(data), "--out", "o"]))
     assert cfg.size == (64, 64) and cfg.crop_scale == (1.0, 1.0) and cfg.lr_milestones == ()

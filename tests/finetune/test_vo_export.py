@@ -50,7 +50,7 @@ def test_vo_trains_and_scores_the_test_sequence(kitti: Path, tmp_path: Path) -> 
         buf = io.StringIO()
         with contextlib.redirect_stdout(buf):
             code = evaluate_cli(["kitti", str(kitti / "poses/09.txt"), str(out / results["09"]["motions"]), "--est-format",
-                                 "motion", "--protocol", protocol, "--scale", "per-frame", "--json"])
+                                 "motion", "--protocol", protocol, "--align", "per-frame", "--json"])
         assert code == 0
         again = json.loads(buf.getvalue())
         for key in ("t_rel", "r_rel", "ate", "segments"):
@@ -127,5 +127,5 @@ def test_onnx_export_matches_torch(tmp_path: Path) -> None:
         assert diff < 1e-4
     model = MultimodalGraph(method_config("compass", width=0.125))
     path = ckpt.save_checkpoint(tmp_path / "c", 1, model, {"config": {"width": 0.125}}, {"step": 1})
-    assert main(["export", "--checkpoint", str(path), "--modality", "rgb", "--size", "32x32", "--out", str(tmp_path / "rgb.onnx")]) == 0
-    assert (tmp_path / "rgb.onnx").stat().st_size > 10_000
+    assert main(["export", "--checkpoint", str(path), "--modality", "rgb", "--size", "32x32", "--out", str(tmp_path / "out")]) == 0
+    assert (tmp_path / "out" / "encoder_rgb.onnx").stat().st_size > 10_000

@@ -1,4 +1,4 @@
-"""The batch schema is written once, in the README's "A batch" table; this holds a real batch
+"""The batch schema is written once, in docs/loader.md's "A batch" table; this holds a real batch
 to it (every key, its dtype and its number of dimensions) and the docstrings to pointing there."""
 
 from __future__ import annotations
@@ -10,12 +10,12 @@ import numpy as np
 
 from compass import _loader
 
-README = Path(__file__).resolve().parents[2] / "README.md"
+README = Path(__file__).resolve().parents[2] / "docs" / "loader.md"
 DTYPES = {"uint8": np.uint8, "int64": np.int64, "float32": np.float32, "float64": np.float64, "bool": np.bool_}
 
 
 def schema() -> list[tuple[list[str], str]]:
-    text = README.read_text().split("### A batch", 1)[1].split("\n\n", 2)[1]
+    text = README.read_text().split("## A batch", 1)[1].split("\n\n", 2)[1]
     rows = []
     for line in text.splitlines()[2:]:
         key, kind, _ = (c.strip() for c in line.strip("|").split("|"))

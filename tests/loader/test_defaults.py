@@ -45,3 +45,21 @@ def test_loader_config_takes_the_rust_defaults() -> None:
     for name, value in fields.items():
         assert _normal(value) == _normal(RUST[name]), name
     assert LoaderConfig().kwargs().keys() == set(RUST) - {"modalities"}
+
+
+def test_the_dataset_defaults_agree_in_the_extension_the_stub_and_open_dataset() -> None:
+    """`Dataset`'s keyword defaults are written in Rust (its signature), in the stub and in
+    `compass.data.open_dataset`; this fails when one drifts."""
+    from compass.data.loader import open_dataset
+
+    native = {k: p.default for k, p in inspect.signature(_loader.Dataset).parameters.items() if k != "root"}
+    ours = {k: p.default for k, p in inspect.signature(open_dataset).parameters.items() if k != "root"}
+    assert set(ours) == set(native) - {"manifest"}  # a manifest in memory is the clip batches' own path
+    for name, value in ours.items():
+        assert value == native[name], name
+    tree = ast.parse((Path(compass.__file__).parent / "_loader.pyi").read_text())
+    dataset = next(n for n in ast.walk(tree) if isinstance(n, ast.ClassDef) and n.name == "Dataset")
+    new = next(n for n in dataset.body if isinstance(n, ast.FunctionDef) and n.name == "__new__")
+    names = [a.arg for a in new.args.args][2:]  # after cls and root
+    stub = dict(zip(names, (ast.literal_eval(d) for d in new.args.defaults)))
+    assert stub == native

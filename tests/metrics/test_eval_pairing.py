@@ -100,7 +100,7 @@ def test_rpe_pairs_and_ate_alignment_are_stated(tmp_path: Path, capsys: pytest.C
     assert random_pairs == "100 random frame pairs (seed 0)"
     (tmp_path / "gt.txt").write_text(to_kitti_lines(gt))
     (tmp_path / "est.txt").write_text(to_kitti_lines(est))
-    code, out, _ = run(["kitti", str(tmp_path / "gt.txt"), str(tmp_path / "est.txt"), "--scale", "sim3"], capsys)
+    code, out, _ = run(["kitti", str(tmp_path / "gt.txt"), str(tmp_path / "est.txt"), "--align", "sim3"], capsys)
     assert code == 0 and "sim(3), 7-DoF Umeyama" in out and "mean over every pair 1 frame apart" in out
 
 
@@ -109,7 +109,7 @@ def test_rpe_pairs_and_ate_alignment_are_stated(tmp_path: Path, capsys: pytest.C
 def test_reference_rpe_is_what_the_authors_score_files_hold(seq: str, rpe_r_rad: float, rpe_t_m: float,
                                                              capsys: pytest.CaptureFixture[str]) -> None:
     code, out, _ = run(["kitti", str(REAL / f"gt_{seq}.txt"), str(REAL / f"compass_17_7_kitti_{seq}_motion.txt"),
-                        "--est-format", "motion", "--protocol", "reference", "--scale", "per-frame", "--json"], capsys)
+                        "--est-format", "motion", "--protocol", "reference", "--align", "per-frame", "--json"], capsys)
     result = json.loads(out)
     # 10,000 random pairs there (unseeded) and here (seeded): within the sampling spread.
     assert math.radians(result["rpe_r"]) == pytest.approx(rpe_r_rad, rel=0.05)
@@ -119,7 +119,7 @@ def test_reference_rpe_is_what_the_authors_score_files_hold(seq: str, rpe_r_rad:
 @pytest.mark.skipif(not REAL.is_dir(), reason="COMPASS_KITTI_REAL names no folder of real KITTI files")
 def test_orbslam_10_is_paired_by_its_timestamps(capsys: pytest.CaptureFixture[str]) -> None:
     code, out, _ = run(["kitti", str(REAL / "gt_10.txt"), str(REAL / "orbslam_wo_lc_10_tum.txt"), "--est-format", "tum",
-                        "--gt-times", str(REAL / "times_10.txt"), "--scale", "sim3", "--json"], capsys)
+                        "--gt-times", str(REAL / "times_10.txt"), "--align", "sim3", "--json"], capsys)
     result = json.loads(out)
     assert code == 0 and "GT frames 31..1200" in result["paired"]
     assert result["r_rel"] == pytest.approx(0.287, abs=5e-4)

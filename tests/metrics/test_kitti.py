@@ -131,7 +131,7 @@ def test_cli_json(tmp_path: Path) -> None:
     assert result["t_rel"] == pytest.approx(1.0, rel=1e-2) and result["protocol"] == "devkit"
     assert (tmp_path / "w/estimate_tum.txt").is_file() and (tmp_path / "w/trajectory.png").is_file()
     lines = subprocess.run([sys.executable, "-m", "compass.eval", "kitti", str(tmp_path / "gt.txt"), str(tmp_path / "est.txt"),
-                            "--scale", "sim3"], capture_output=True, text=True).stdout
+                            "--align", "sim3"], capture_output=True, text=True).stdout
     assert "[protocol=devkit scale=sim3]" in lines and "t_rel 0.000 %" in lines
     bad = subprocess.run([sys.executable, "-m", "compass.eval", "kitti", str(tmp_path / "none.txt"), str(tmp_path / "est.txt")],
                          capture_output=True, text=True)

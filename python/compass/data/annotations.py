@@ -60,6 +60,10 @@ def read_video_annotations(path: str | Path, target: str, require_target: bool =
         data = json.loads(path.read_text())
     except json.JSONDecodeError as e:
         raise ParseError(f"{path}:{e.lineno}: not JSON: {e.msg}") from None
+    except RecursionError:
+        raise ParseError(f"{path}: nested too deeply to be an annotation file") from None
+    except (UnicodeDecodeError, OSError) as e:
+        raise ParseError(f"{path}: cannot read it as text ({e})") from None
     if not isinstance(data, dict) or data.get("type") != "video" or not isinstance(data.get("ann"), dict):
         raise ParseError(f'{path}: expected {{"type": "video", "ann": {{video: [frames]}}}}')
     out: dict[str, list[Frame | None]] = {}

@@ -40,27 +40,93 @@ _ZIPS: dict[str, zipfile.ZipFile] = {}
 Batch = tuple[torch.Tensor, torch.Tensor, np.ndarray]
 
 
+# Bounds of the zip reader (the native loader's limits, and their environment variables): a
+# member's expanded size, a decoded frame's size, and the members an archive may list.
+DEFAULT_MAX_BYTES = 1 << 30
+MAX_ZIP_MEMBERS = 10_000_000
+
+
+def _limit(name: str) -> int:
+    import os
+
+    try:
+        return int(os.environ.get(name, DEFAULT_MAX_BYTES))
+    except ValueError:
+        return DEFAULT_MAX_BYTES
+
+
+def _open_zip(path: Path) -> zipfile.ZipFile:
+    """The archive at `path`, its member list bounded.
+
+    Raises:
+        MissingFileError, DecodeError: naming the archive.
+    """
+    if not path.is_file():
+        raise MissingFileError(f"{path}: archive not found")
+    try:
+        archive = zipfile.ZipFile(path)
+    except Exception as e:  # zipfile raises BadZipFile, NotImplementedError, EOFError, struct.error, ...
+        raise DecodeError(f"{path}: not a readable zip archive ({type(e).__name__}: {e})") from None
+    if len(archive.infolist()) > MAX_ZIP_MEMBERS:
+        raise DecodeError(f"{path}: {len(archive.infolist()):,} members, more than {MAX_ZIP_MEMBERS:,}")
+    return archive
+
+
+def _zip_member(root: Path, rel: str) -> tuple[bytes, str]:
+    """The bytes of ``archive.zip@member`` under `root`, within the byte limits."""
+    archive_rel, member = rel.split("@", 1)
+    path = root / archive_rel
+    _confined(root, path, rel)
+    if str(path) not in _ZIPS:
+        _ZIPS[str(path)] = _open_zip(path)
+    name = f"{path}@{member}"
+    try:
+        info = _ZIPS[str(path)].getinfo(member.strip("/"))
+    except KeyError:
+        raise MissingFileError(f"{name}: not in the archive") from None
+    limit = _limit("COMPASS_MAX_FILE_BYTES")
+    if info.file_size > limit or info.compress_size > limit:
+        raise DecodeError(f"{name}: {info.file_size} bytes expanded is over the limit of {limit} bytes per file "
+                          "(raise COMPASS_MAX_FILE_BYTES if the file is right)")
+    try:
+        with _ZIPS[str(path)].open(info) as f:
+            data = f.read(limit + 1)  # never more than the limit, whatever the header claims
+    except Exception as e:  # a damaged member: zipfile's errors, zlib's, a bad CRC
+        raise DecodeError(f"{name}: cannot read the member ({type(e).__name__}: {e})") from None
+    if len(data) > limit:
+        raise DecodeError(f"{name}: expands beyond the limit of {limit} bytes per file")
+    return data, name
+
+
+def _confined(root: Path, path: Path, rel: str) -> None:
+    """Refuses a path that leaves the set's folder (an absolute path, ``..``).
+
+    Raises:
+        MissingFileError: `rel` points outside `root`.
+    """
+    try:
+        path.resolve().relative_to(root.resolve())
+    except ValueError:
+        raise MissingFileError(f"{root}: {rel!r} points outside the set's folder") from None
+
+
 def read_image(root: Path, rel: str) -> np.ndarray:
-    """RGB uint8 (H, W, 3) of `rel` under `root`; ``archive.zip@member`` reads from a zip.
+    """RGB uint8 (H, W, 3) of `rel` under `root`; ``archive.zip@member`` reads from a zip. Paths
+    stay inside `root`; a zip member is bounded by ``COMPASS_MAX_FILE_BYTES`` expanded and its
+    image by ``COMPASS_MAX_FRAME_BYTES`` decoded (the native loader's limits).
 
     Raises:
         MissingFileError, DecodeError: naming the file.
     """
+    root = Path(root)
     if ".zip@" in rel:
-        archive, member = rel.split("@", 1)
-        path = root / archive
-        if str(path) not in _ZIPS:
-            if not path.is_file():
-                raise MissingFileError(f"{path}: archive not found")
-            _ZIPS[str(path)] = zipfile.ZipFile(path)
-        try:
-            data = np.frombuffer(_ZIPS[str(path)].read(member.strip("/")), np.uint8)
-        except KeyError:
-            raise MissingFileError(f"{path}@{member}: not in the archive") from None
-        img = cv2.imdecode(data, cv2.IMREAD_COLOR)
-        name = f"{path}@{member}"
+        data, name = _zip_member(root, rel)
+        buf = np.frombuffer(data, np.uint8)
+        _check_frame_size(buf, name)
+        img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
     else:
         path = root / rel
+        _confined(root, path, rel)
         if not path.is_file():
             raise MissingFileError(f"{path}: image not found")
         img = cv2.imread(str(path), cv2.IMREAD_COLOR)
@@ -68,6 +134,26 @@ def read_image(root: Path, rel: str) -> np.ndarray:
     if img is None:
         raise DecodeError(f"{name}: cannot decode the image")
     return np.asarray(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
+
+
+def _check_frame_size(encoded: np.ndarray, name: str) -> None:
+    """Refuses an image whose header declares more pixels than ``COMPASS_MAX_FRAME_BYTES``
+    allows, before it is decoded (a small file can declare a huge image). The header is read
+    by Pillow (matplotlib's dependency), which reads no pixel to find the size."""
+    import io as bytes_io
+
+    from PIL import Image, UnidentifiedImageError
+
+    limit = _limit("COMPASS_MAX_FRAME_BYTES")
+    try:
+        with Image.open(bytes_io.BytesIO(encoded.tobytes())) as image:
+            width, height = image.size
+    except (UnidentifiedImageError, OSError, ValueError, Image.DecompressionBombError) as e:
+        raise DecodeError(f"{name}: not a readable image ({e})") from None
+    size = width * height * 3
+    if size > limit:
+        raise DecodeError(f"{name}: a {width}x{height} image is {size} bytes decoded, over the limit of {limit} bytes "
+                          "per frame (raise COMPASS_MAX_FRAME_BYTES if the file is right)")
 
 
 def annotated_clips(root: Path, ann: str, target: str, clip_len: int, require_target: bool = True) -> list[Sequence[Frame]]:
@@ -176,6 +262,9 @@ class ClipBatches:
         self.native = not any(".zip@" in f.image for c in self.clips for f in c)
         self._epoch = 0
         self.shuffle, self.seed = shuffle, seed
+        # A training batch of one clip cannot be batch-normalised: that clip (another each epoch,
+        # as they are shuffled) waits for the next epoch.
+        self.drop_last = shuffle and len(self.clips) > 1 and len(self.clips) % batch_size == 1
         if self.native:
             dataset = _loader.Dataset(self.root, modalities=["rgb"], manifest=clip_manifest(self.clips))
             # Trajectory k of the index is clip int(id); the index keeps the manifest's order,
@@ -183,13 +272,14 @@ class ClipBatches:
             self._clip_of = np.array([int(t["id"]) for t in dataset.trajectories()], np.int64)
             config = LoaderConfig(modalities=("rgb",), batch_size=batch_size, num_blocks=1,
                                   block_len=len(self.clips[0]), start_step=0, size=size, shuffle=shuffle, seed=seed,
-                                  drop_last=False, allow_overlap=True, crop_scale=crop_scale, num_threads=threads)
+                                  drop_last=self.drop_last, allow_overlap=True, crop_scale=crop_scale,
+                                  num_threads=threads)
             self._loader: TorchClipLoader | None = TorchClipLoader(dataset, config)
         else:
             self._loader = None
 
     def __len__(self) -> int:
-        return -(-len(self.clips) // self.batch_size)
+        return len(self.clips) // self.batch_size if self.drop_last else -(-len(self.clips) // self.batch_size)
 
     def set_epoch(self, epoch: int) -> None:
         """The next pass is epoch `epoch` (its shuffle and augmentation)."""
@@ -212,7 +302,7 @@ class ClipBatches:
         if self.shuffle:
             order = np.random.default_rng([self.seed, self._epoch]).permutation(order)
         h, w = self.size
-        for start in range(0, len(order), self.batch_size):
+        for start in range(0, len(order) - (1 if self.drop_last else 0), self.batch_size):
             index = order[start:start + self.batch_size]
             xs = []
             for k in index:

@@ -14,7 +14,7 @@ Example:
 
 A batch is a dict: per modality a tensor ``[B, N, C, SL, H, W]`` (B clips, N time steps, C
 channels, SL frames per step; RGB uint8, normalise it with :func:`rgb_to_float`), and the clips'
-metadata. The README's table "A batch" is the one description of every key, dtype and shape (a
+metadata. The table "A batch" of docs/loader.md is the one description of every key, dtype and shape (a
 test holds real batches to it).
 """
 

@@ -27,6 +27,7 @@ import numpy as np
 
 from compass import _loader
 from compass.errors import LoaderError
+from compass.utils.cli import Parser
 
 __all__ = ["TrajectoryReport", "main", "verify"]
 
@@ -155,7 +156,7 @@ def _print(report: dict[str, Any]) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m compass.data.verify",
+    p = Parser(prog="python -m compass.data.verify",
                                 description="Check a dataset (TartanAir, KITTI or a manifest) before a long run: every stream's "
                                 "files, sizes, dtypes and values, pose and frame counts. Exits 1 if anything is wrong.")
     p.add_argument("root", help="the dataset folder (or a manifest .json)")

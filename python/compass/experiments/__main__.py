@@ -10,6 +10,7 @@ import os
 import platform
 import re
 import shlex
+import signal
 import sys
 import time
 from dataclasses import replace
@@ -19,12 +20,14 @@ from typing import Any
 from compass.experiments.settings import SCALES
 from compass.experiments.tables import EXPERIMENTS
 from compass.experiments.workspace import Workspace
-from compass.utils.cli import positive_int
+from compass.errors import LoaderError
+from compass.training import Stopped
+from compass.utils.cli import Parser, Renamed, fail, positive_int
 from compass.utils.files import write_text_atomic
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m compass.experiments", description=__doc__)
+    p = Parser(prog="python -m compass.experiments", description=__doc__)
     p.add_argument("name", choices=[*EXPERIMENTS, "all"],
                    help="steering-table (methods on seen/unseen tracks), rgb-ablation (train/val curves of COMPASS, "
                    "RGB-only, Scratch), drone-efficiency (10-100 %% of the drone data), vo (KITTI-layout 09/10), "
@@ -32,9 +35,11 @@ def build_parser() -> argparse.ArgumentParser:
                    "the evidence experiments, on a world built for the question with paired seeds and intervals: "
                    "evidence-world (its difficulty, Scratch alone), evidence-probe (linear probes), evidence-finetune "
                    "(fine-tuning); fingerprint (where build-to-build differences come from); or all")
-    scale = p.add_mutually_exclusive_group()
-    scale.add_argument("--quick", action="store_true", help="minutes: tiny sets and runs, every cell filled (the test suite's)")
-    scale.add_argument("--gpu", action="store_true", help="the paper's scale, for a CUDA machine (hours)")
+    p.add_argument("--scale", default="full", choices=sorted(SCALES),
+                   help="quick (minutes: tiny sets and runs, every cell filled; the test suite's), full (default: at most "
+                   "an hour per experiment on 2 CPU cores) or gpu (the paper's scale, for a CUDA machine)")
+    p.add_argument("--quick", dest="scale", action=Renamed, new="--scale", const="quick")
+    p.add_argument("--gpu", dest="scale", action=Renamed, new="--scale", const="gpu")
     p.add_argument("--out", type=Path, default=Path("results"), help="where NAME.md and the figures go (default results/)")
     p.add_argument("--work", type=Path, default=Path("runs/experiments"),
                    help="where data, checkpoints and runs are kept and reused (default runs/experiments/; a scale has "
@@ -66,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(args.threads or os.cpu_count() or 1)  # explicit, and recorded in every header
-    name = "quick" if args.quick else "gpu" if args.gpu else "full"
+    name = args.scale
     scale = SCALES[name]
     if args.repeats is not None:
         scale = replace(scale, repeats=args.repeats)
@@ -78,7 +83,13 @@ def main(argv: list[str] | None = None) -> int:
     names = list(EXPERIMENTS) if args.name == "all" else [args.name]
     for experiment in names:
         started = time.perf_counter()
-        report = EXPERIMENTS[experiment](ws)
+        try:
+            report = EXPERIMENTS[experiment](ws)
+        except (ValueError, OSError, LoaderError) as e:
+            return fail("compass.experiments", e)
+        except Stopped as e:
+            print(f"compass.experiments: {e}", file=sys.stderr)
+            return 128 + int(getattr(signal, str(e).split(":")[0], signal.SIGTERM))
         wall = time.perf_counter() - started
         args.out.mkdir(parents=True, exist_ok=True)
         for png, draw in report.figures.items():

@@ -13,9 +13,10 @@ Protocol
   method.
 - Seeds: pretraining seeds 0, 1, 2 per method (Scratch: its random initialisation of that seed,
   with batch-norm statistics from data in the probe); downstream seeds 0..9 per pretraining seed
-  for the probe, 0..4 for fine-tuning (a fine-tuning run costs what a thousand probe fits do:
-  the full scale holds each experiment to an hour on two cores). Downstream seed i gives every
-  method the same data subset, head initialisation and batch order, so scores pair cell by cell.
+  for the probe, where a fit takes milliseconds, and 0..4 for fine-tuning, where a run takes
+  seconds (the full scale holds each experiment to an hour on two cores). Downstream seed i
+  gives every method the same data subset, head initialisation and batch order, so scores pair
+  cell by cell.
 - Evaluations of every encoder: (a) ``evidence-probe``: a linear probe on frozen features
   (:mod:`compass.linear_probe`: batch-norm statistics re-estimated on the training images, ridge
   penalty chosen on validation), at every label regime; (b) ``evidence-finetune``: full
@@ -92,9 +93,9 @@ class Rows:
         self.rows.append(row)
 
     def grid(self, world_seed: int, method: str, regime: float, evaluation: str, pretrain_seeds: Sequence[int],
-             downstream_seeds: Sequence[int]) -> np.ndarray:
-        """Test scores as a (pretraining seed, downstream seed) grid."""
-        index = {(r["pretrain_seed"], r["seed"]): r["test_l1"] for r in self.rows
+             downstream_seeds: Sequence[int], score: str = "test_l1") -> np.ndarray:
+        """Scores (test, or ``val_l1``) as a (pretraining seed, downstream seed) grid."""
+        index = {(r["pretrain_seed"], r["seed"]): r[score] for r in self.rows
                  if r["world_seed"] == world_seed and r["method"] == method and r["regime"] == regime
                  and r["evaluation"] == evaluation}
         return np.array([[index[(p, i)] for i in downstream_seeds] for p in pretrain_seeds], np.float64)
@@ -361,6 +362,27 @@ def _summarise(report: Any, rows: Rows, protocol: Protocol, world_seeds: Sequenc
     report.sections.append("## Findings (the rule, on every world seed)\n\n"
                            + ("\n".join(findings) if findings else "- None: no comparison is decided the same way on "
                               "every world seed."))
+    _exploratory(report, rows, world_seeds, evaluation, methods, regimes, p_seeds, d_seeds)
+
+
+def _exploratory(report: Any, rows: Rows, world_seeds: Sequence[int], evaluation: str, methods: Sequence[str],
+                 regimes: Sequence[float], p_seeds: Sequence[int], d_seeds: Sequence[int]) -> None:
+    """The same comparisons on the validation track (the training appearance), labelled as what
+    they are: not the pre-registered test, and optimistic, since every choice was made there."""
+    lines = []
+    for w in world_seeds:
+        for regime in regimes:
+            means = {m: rows.grid(w, m, regime, evaluation, p_seeds, d_seeds, "val_l1").mean() for m in methods}
+            d = paired_difference(rows.grid(w, "compass", regime, evaluation, p_seeds, d_seeds, "val_l1"),
+                                  rows.grid(w, "scratch", regime, evaluation, p_seeds, d_seeds, "val_l1"))
+            lines.append([str(w), f"{100 * regime:g} %", *(f"{means[m]:.4f}" for m in methods),
+                          f"{d.mean:+.4f} [{d.lo:+.4f}, {d.hi:+.4f}]"])
+    report.table(["world seed", "labels", *(f"{LABELS[m]} validation L1" for m in methods),
+                  "COMPASS - Scratch (validation)"], lines,
+                 "## Exploratory, not the test: the validation track\n\nThe validation track has the training "
+                 "tracks' appearance, and every choice (penalty, learning rate, epoch) was made on it, so these figures "
+                 "are optimistic and answer a different question: how well each representation serves the task in the "
+                 "appearance it was fitted in. They were not part of the decision rule and decide nothing.")
 
 
 EVIDENCE_EXPERIMENTS = {"evidence-world": evidence_world, "evidence-probe": evidence_probe,

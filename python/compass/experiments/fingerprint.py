@@ -127,6 +127,11 @@ def _conclusion(results: dict[str, dict[str, Any]]) -> str:
              "(the loader's decoding and augmentation do not depend on torch's threads or instruction set).",
              f"- Final weights equal to one thread's: {', '.join(same)}.",
              f"- Final weights that differ: {', '.join(moved) or 'none'}."]
+    init_moved = [k for k, r in results.items() if r["initial"] != base["initial"] and "ulp" not in k]
+    if init_moved:
+        lines.append(f"- The initial weights already differ in: {', '.join(init_moved)}. The seed fixes the random "
+                     "numbers, but the head's orthogonal initialisation is a QR decomposition (LAPACK), whose last bits "
+                     "depend on the thread count and on the kernels the CPU's instruction set selects.")
     if moved:
         lines.append("- A different arithmetic (thread count or instruction set) changes the final weights the way a "
                      "one-ulp change of one initial weight does: training amplifies the last bit, so two builds or "

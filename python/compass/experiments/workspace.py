@@ -89,7 +89,7 @@ class Workspace:
         default to the scale's (``pretraining-study`` changes one at a time); `seed` is the
         pretraining seed (initialisation, sampling, augmentation). ``scratch`` writes its random
         initialisation of that seed."""
-        from compass.pretrain import train
+        from compass.pretrain import graph_config, train
 
         s = self.scale
         steps = s.pre_steps if steps is None else steps
@@ -103,7 +103,10 @@ class Workspace:
                                         cache_bytes=0 if steps < 50 else base.data.loader.cache_bytes)),
             optim=replace(base.optim, epochs=10_000, max_steps=steps),
         )
-        out = self.root / "pretrain" / f"{preset}-{variant}-{settings_key(asdict(cfg))}"
+        out = self.root / "pretrain" / f"{preset}-{variant}-{settings_key(_pretrain_key(cfg))}"
+        graph = asdict(graph_config(cfg))
+        if not _trained_with(out, graph):  # the code's defaults moved on: the old folder holds another graph
+            out = out.with_name(f"{out.name}-g{settings_key(graph)}")
         final = weights_path(out / "checkpoints", 0 if preset == "scratch" else steps)
         if final.is_file():
             return final
@@ -146,3 +149,25 @@ class Workspace:
         self.log(f"{name}: {task} {cfg.split} seed {seed}: test {key} {result[f'test_{key}']:.4f} at the epoch chosen "
                  f"on validation (constant {result[f'const_test_{key}']:.4f}) ({time.perf_counter() - started:.0f} s)")
         return result
+
+
+def _trained_with(out: Path, graph: dict[str, Any]) -> bool:
+    """Whether the run folder `out` is empty or its config.json records `graph` (a folder named by
+    the settings alone may hold a run of an older build whose graph defaults differed)."""
+    config = out / "config.json"
+    if not config.is_file():
+        return True
+    recorded = json.loads(config.read_text()).get("graph")
+    return recorded is None or json.loads(json.dumps(recorded)) == json.loads(json.dumps(graph))
+
+
+def _pretrain_key(cfg: PretrainConfig) -> dict[str, Any]:
+    """The settings a pretraining's folder is named by, as this workspace first recorded them:
+    fields added to ``PretrainConfig`` since (``init``) are left out while at their defaults, and
+    ``keep_last`` (which only prunes old checkpoints) is left at 0, so that a finished pretraining
+    is found again after a release adds a field or changes a runtime default."""
+    d = asdict(cfg)
+    if d.get("init") is None:
+        d.pop("init", None)
+    d["keep_last"] = 0
+    return d

@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 import csv
 import io
+import signal
 import sys
 import warnings
 from dataclasses import replace
@@ -18,11 +19,12 @@ from compass.errors import LoaderError
 from compass.data.clips import image_size as first_image_size
 from compass.finetune.task import RegressionConfig, annotated_clips, evaluate, predict, run
 from compass.tasks import RegressionTask, TrainingSettings, get_task
-from compass.utils.cli import fraction, image_size, nonneg_int, positive_float, positive_int
+from compass.training import Stopped
+from compass.utils.cli import Parser, Renamed, fail, fraction, given_flags, image_size, nonneg_int, positive_float, positive_int
 from compass.utils.files import write_json_atomic, write_text_atomic
 from compass.utils.stats import mean_std
 
-ERRORS = (LoaderError, CheckpointError, ValueError, FileNotFoundError)
+ERRORS = (LoaderError, CheckpointError, ValueError, OSError)
 
 
 def _wxh(size: tuple[int, int] | None, short_side: int) -> str:
@@ -91,14 +93,19 @@ def _take_checkpoint(args: argparse.Namespace, parser_error: Any) -> None:
 def _regression(sub: Any, task: RegressionTask, summary: str, description: str) -> argparse.ArgumentParser:
     d, paper = task.defaults, task.paper
     p: argparse.ArgumentParser = sub.add_parser(task.name, help=summary, description=description)
-    p.add_argument("--data", type=Path, required=True, help=f"the set's folder (python -m compass.synth {task.name} writes one)")
+    p.add_argument("--data", type=Path, default=None,
+                   help=f"the set's folder (python -m compass.synth {task.name} writes one); required unless --config gives it")
+    p.add_argument("--config", type=Path, default=None,
+                   help="a run's config.json to repeat it: its settings are the base, the flags given override them")
     p.add_argument("--out", type=Path, required=True, help="where config.json, metrics.csv, best.json, checkpoints/ and curves.png go")
     p.add_argument("--checkpoint", default=None,
                    help="starting weights: a pretraining checkpoint (OUT/checkpoints/step_S.safetensors), a fine-tuned "
                    "model or its run folder, or the reference .pth.tar (default: from scratch)")
     p.add_argument("--freeze", action="store_true", help="freeze the encoder and train the head only (default: fine-tune all)")
-    p.add_argument("--paper", action="store_true",
-                   help=f"the reference code's settings: {_wxh(paper.size, paper.short_side)}, width {paper.width}, batch "
+    p.add_argument("--paper", dest="scale", action=Renamed, new="--scale", const="paper")
+    p.add_argument("--scale", default="default", choices=["default", "paper"],
+                   help=f"default (CPU-sized: {_wxh(d.size, d.short_side)}, width {d.width}, {d.epochs} epochs) or paper, the "
+                   f"reference code's settings: {_wxh(paper.size, paper.short_side)}, width {paper.width}, batch "
                    f"{paper.batch_size}, {paper.epochs} epochs, lr {paper.lr:g} / 10 after epoch "
                    f"{','.join(map(str, paper.lr_milestones))}, loss {paper.loss}"
                    + (f", random-resized crops of {paper.crop_scale[0]:g}-1 of the area" if paper.crop_scale[0] < 1 else "")
@@ -130,13 +137,13 @@ def _regression(sub: Any, task: RegressionTask, summary: str, description: str) 
                    help="checkpoints kept besides the best epoch's (default 3; 0 keeps all)")
     p.add_argument("--no-amp", action="store_true", help="no bfloat16 autocast on CUDA")
     _resume(p, "an epoch")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--quiet", action="store_true", help="the start, each epoch's line and the result: no progress bars")
     _runtime(p)
     return p
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m compass.finetune", description=__doc__)
+    parser = Parser(prog="python -m compass.finetune", description=__doc__)
     sub = parser.add_subparsers(dest="task", required=True, metavar="TASK")
     r = _regression(sub, get_task("racing"), "steering in [0, 1] from 2-frame RGB clips (L1)",
                     "Vehicle steering: RGB encoder + MLP, the last frame's steering of 2-frame clips; L1 against the "
@@ -160,13 +167,21 @@ def build_parser() -> argparse.ArgumentParser:
         e.add_argument("--split", default=None, help="take the test file of this split instead (racing: seen, unseen)")
         e.add_argument("--batch-size", type=positive_int, default=16, help="clips per batch (default 16)")
         e.add_argument("--out", type=Path, default=None,
-                       help="write the result there: .json, or .csv (predict); default: predict prints CSV, evaluate a line")
+                       help="a folder: " + ("OUT/evaluation.json" if name == "evaluate" else
+                                            "OUT/predictions.csv (or .json with --format json)")
+                       + " (default: " + ("a line only" if name == "evaluate" else "CSV on stdout") + ")")
+        if name == "predict":
+            e.add_argument("--format", default="csv", choices=["csv", "json"], help="predictions.csv or .json (default csv)")
+        e.add_argument("--quiet", action="store_true", help="no progress line (" + name + " prints its result only)")
         _runtime(e)
     v = sub.add_parser("vo", help="visual odometry on flow: flow encoder + pose head, KITTI metric on test sequences",
                        description="Visual odometry: trains on flow of KITTI-layout sequences (python -m compass.synth kitti "
                        "writes them; image-only sequences get DIS flow), chains the predicted motions of the test sequences "
                        "and scores them with the KITTI metric (per-frame scale, devkit and reference protocols).")
-    v.add_argument("--data", type=Path, required=True, help="a KITTI-layout root (sequences/XX, poses/XX.txt)")
+    v.add_argument("--data", type=Path, default=None,
+                   help="a KITTI-layout root (sequences/XX, poses/XX.txt); required unless --config gives it")
+    v.add_argument("--config", type=Path, default=None,
+                   help="a run's config.json to repeat it: its settings are the base, the flags given override them")
     v.add_argument("--out", type=Path, required=True, help="where config.json, metrics.csv, checkpoints/ and results.json go")
     v.add_argument("--train", default="00,01,02,03,04,05,06,07", help="training sequences (default 00-07)")
     v.add_argument("--val", default="08", help="validation sequences: each checkpoint is scored on them and the best one "
@@ -194,13 +209,18 @@ def build_parser() -> argparse.ArgumentParser:
                    "own input size and clip length unless --size / --frames say otherwise")
     e.add_argument("--size", type=image_size, default=None, help="input WIDTHxHEIGHT of the exported graph (default 64x64)")
     e.add_argument("--frames", type=positive_int, default=None, help="frames (T) of the input clip (default 1)")
-    e.add_argument("--out", type=Path, required=True, help="the .onnx file to write")
+    e.add_argument("--out", type=Path, required=True,
+                   help="a folder: OUT/encoder_MODALITY.onnx, or OUT/model.onnx with --whole")
+    e.add_argument("--quiet", action="store_true", help="the written file's line only")
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    args.given = given_flags(parser, argv)
+    if args.task in ("racing", "drone", "vo") and args.data is None and args.config is None:
+        parser.error("--data is required (or --config, a run's config.json)")
     if args.task in ("evaluate", "predict", "export"):
         _take_checkpoint(args, parser.error)
     if args.task in ("evaluate", "predict"):
@@ -211,16 +231,21 @@ def main(argv: list[str] | None = None) -> int:
     handlers = {"export": _export, "vo": _vo, "evaluate": _evaluate, "predict": _predict}
     try:
         return handlers.get(args.task, _fine_tune)(args)
+    except Stopped as e:
+        print(f"compass.finetune: {e}", file=sys.stderr)
+        return 128 + int(getattr(signal, str(e).split(":")[0], signal.SIGTERM))
     except ERRORS as e:
-        print(f"compass.finetune: error: {e}", file=sys.stderr)
-        return 2
+        return fail("compass.finetune", e)
 
 
 def regression_config(args: argparse.Namespace) -> RegressionConfig:
-    """The run's configuration: the task's defaults (or, with --paper, the reference's), then
-    each flag given."""
+    """The run's configuration: the task's defaults (or, with --scale paper, the reference's),
+    or a run's config.json (--config); then each flag given."""
+    if args.config is not None:
+        cfg: RegressionConfig = _from_config(args, RegressionConfig, {"no_amp": ("amp", lambda v: not v)})
+        return cfg
     task = get_task(args.task)
-    s: TrainingSettings = task.paper if args.paper else task.defaults
+    s: TrainingSettings = task.paper if args.scale == "paper" else task.defaults
 
     def pick(value: Any, default: Any) -> Any:
         return default if value is None else value
@@ -240,6 +265,42 @@ def regression_config(args: argparse.Namespace) -> RegressionConfig:
         seed=args.seed, device=args.device, amp=not args.no_amp, threads=args.threads, keep_last=args.keep_last)
 
 
+# Flags whose destination is not the config's field of the same name.
+_NOT_SETTINGS = {"task", "config", "out", "resume", "no_resume", "quiet", "repeats", "runs", "scale", "given"}
+
+
+def _from_config(args: argparse.Namespace, kind: Any, renamed: dict[str, tuple[str, Any]]) -> Any:
+    """`kind` (a config dataclass) from a run's config.json, each flag the command line gives
+    overriding its field.
+
+    Raises:
+        ValueError: The file cannot be read or holds another kind of run.
+    """
+    import dataclasses
+    import json
+
+    try:
+        values = json.loads(Path(args.config).read_text())
+        fields = {f.name for f in dataclasses.fields(kind)}
+        base = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items() if k in fields}
+        for dest in args.given - _NOT_SETTINGS:
+            name, convert = renamed.get(dest, (dest, lambda v: v))
+            if name in fields:
+                value = convert(getattr(args, dest))
+                base[name] = str(value) if isinstance(value, Path) else value
+        if "task" in fields and base.get("task") not in (None, args.task):
+            raise ValueError(f"it is a {base.get('task')} run, not {args.task}")
+        return kind(**base)
+    except (OSError, TypeError, ValueError) as e:
+        raise ValueError(f"--config {args.config}: {e}") from None
+
+
+def _quiet_log(message: str) -> None:
+    """What ``--quiet`` still prints of a run's log: what it removed, skipped or resumed from."""
+    if message.startswith(("--resume none", "skipping checkpoint", "resumed")):
+        print(message)
+
+
 def _fine_tune(args: argparse.Namespace) -> int:
     if args.runs is not None:
         warnings.warn("--runs is now --repeats (--runs will go)", FutureWarning, stacklevel=1)
@@ -249,7 +310,12 @@ def _fine_tune(args: argparse.Namespace) -> int:
     results = []
     for k in range(args.repeats):
         out = args.out if args.repeats == 1 else args.out / f"run{k}"
-        results.append(run(replace(cfg, seed=cfg.seed + k), out, resume=_resume_mode(args), progress=not args.quiet))
+        if args.quiet:
+            mode = "frozen encoder, head trained" if cfg.freeze else "full fine-tuning"
+            print(f"compass.finetune {cfg.task} ({mode}; encoder from {cfg.checkpoint or 'scratch'}; seed {cfg.seed + k}): "
+                  f"{out}, every setting in {out / 'config.json'}")
+        results.append(run(replace(cfg, seed=cfg.seed + k), out, resume=_resume_mode(args), progress=not args.quiet,
+                           log=_quiet_log if args.quiet else print))
     key = task.primary
     mode = "frozen encoder" if cfg.freeze else "fine-tuned"
     summary: dict[str, Any] = {"task": cfg.task, "split": cfg.split, "mode": mode, "checkpoint": cfg.checkpoint or "scratch",
@@ -265,41 +331,69 @@ def _fine_tune(args: argparse.Namespace) -> int:
 
 def _evaluate(args: argparse.Namespace) -> int:
     result = evaluate(args.checkpoint, args.data, args.ann, args.split, args.device, args.threads, args.batch_size)
+    written = ""
     if args.out is not None:
-        write_json_atomic(args.out, result)
+        write_json_atomic(_folder(args.out) / "evaluation.json", result)
+        written = f"; written to {args.out / 'evaluation.json'}"
     print(f"{result['task']} on {result['clips']} clips of {args.data} ({result['checkpoint']}): "
-          + ", ".join(f"{k} {v:.4f}" for k, v in result["metrics"].items()))
+          + ", ".join(f"{k} {v:.4f}" for k, v in result["metrics"].items()) + written)
     return 0
+
+
+def _folder(out: Path) -> Path:
+    """`out` as a folder made for the result (an existing file there is an error, not a target).
+
+    Raises:
+        ValueError: `out` is a file.
+    """
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: is a file; --out names a folder (its result files go inside)")
+    out.mkdir(parents=True, exist_ok=True)
+    return out
 
 
 def _predict(args: argparse.Namespace) -> int:
     rows, weights = predict(args.checkpoint, args.data, args.ann, args.split, args.device, args.threads, args.batch_size)
-    if args.out is not None and args.out.suffix == ".json":
-        write_json_atomic(args.out, {"checkpoint": str(weights), "predictions": rows})
+    target = None if args.out is None else _folder(args.out) / f"predictions.{args.format}"
+    if target is not None and args.format == "json":
+        write_json_atomic(target, {"checkpoint": str(weights), "predictions": rows})
     else:
         text = io.StringIO()
         fields = list(dict.fromkeys(k for r in rows for k in r))
         writer = csv.DictWriter(text, fields, lineterminator="\n")
         writer.writeheader()
         writer.writerows(rows)
-        if args.out is None:
+        if target is None:
             sys.stdout.write(text.getvalue())
         else:
-            write_text_atomic(args.out, text.getvalue())
-    if args.out is not None:
-        print(f"wrote {len(rows)} predictions of {weights} to {args.out}")
+            write_text_atomic(target, text.getvalue())
+    if target is not None:
+        print(f"wrote {len(rows)} predictions of {weights} to {target}")
     return 0
 
 
 def _vo(args: argparse.Namespace) -> int:
     from compass.finetune.vo import VOConfig, run_vo
 
-    cfg = VOConfig(data=str(args.data), train=tuple(args.train.split(",")), test=tuple(args.test.split(",")),
-                   val=tuple(s for s in args.val.split(",") if s),
-                   checkpoint=args.checkpoint, freeze=args.freeze, width=args.width, size=args.size,
-                   steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed, save_every=args.save_every,
-                   keep_last=args.keep_last, device=args.device, threads=args.threads)
-    results = run_vo(cfg, args.out, resume=_resume_mode(args), progress=not args.quiet)
+    def seqs(text: str) -> tuple[str, ...]:
+        return tuple(s for s in text.split(",") if s)
+
+    if args.config is not None:
+        for name in ("train", "val", "test"):
+            setattr(args, name, seqs(getattr(args, name)))
+        cfg = _from_config(args, VOConfig, {})
+    else:
+        cfg = VOConfig(data=str(args.data), train=seqs(args.train), test=seqs(args.test), val=seqs(args.val),
+                       checkpoint=args.checkpoint, freeze=args.freeze, width=args.width, size=args.size,
+                       steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed, save_every=args.save_every,
+                       keep_last=args.keep_last, device=args.device, threads=args.threads)
+    if not (Path(cfg.data) / "sequences").is_dir():
+        raise ValueError(f"--data {cfg.data}: not a KITTI odometry layout (no sequences/ folder); vo reads sequences/XX "
+                         "and poses/XX.txt (python -m compass.synth kitti writes one)")
+    if args.quiet:
+        print(f"compass.finetune vo: {args.out} (every setting in {args.out / 'config.json'})")
+    results = run_vo(cfg, args.out, resume=_resume_mode(args), progress=not args.quiet,
+                     log=_quiet_log if args.quiet else print)
     for seq in cfg.test:
         for protocol in ("devkit", "reference"):
             r = results[seq][protocol]
@@ -316,18 +410,29 @@ def _export(args: argparse.Namespace) -> int:
     from compass.finetune.task import load_encoder, load_finetuned
     from compass.models.encoders import MODALITY_CHANNELS
 
+    from compass.checkpoint import read_sidecar, resolve_checkpoint
+    from compass.export import input_metadata
+
+    torch.manual_seed(0)  # the example input the export traces and checks with
+    folder = _folder(args.out)
     if args.whole:
         model, task, config, _ = load_finetuned(args.checkpoint)
         h, w = args.size or tuple(config.get("size", (64, 64)))
         example = torch.randn(1, 3, args.frames or task.clip_len, h, w)
-        diff = export_onnx(model, example, args.out)
+        target = folder / "model.onnx"
+        meta = input_metadata("rgb") | {"compass.task": task.name, "compass.outputs": ", ".join(task.columns)}
+        diff = export_onnx(model, example, target, metadata=meta)
     else:
         encoder, _ = load_encoder(args.checkpoint, args.modality, 1.0)
         h, w = args.size or (64, 64)
         example = torch.randn(1, MODALITY_CHANNELS[args.modality], args.frames or 1, h, w)
-        diff = export_onnx(encoder, example, args.out)
+        target = folder / f"encoder_{args.modality}.onnx"
+        sidecar = read_sidecar(resolve_checkpoint(args.checkpoint)) or {}
+        data = (sidecar.get("config") or {}).get("data")
+        loader = data.get("loader") if isinstance(data, dict) else None  # a pretraining run's loader settings
+        diff = export_onnx(encoder, example, target, metadata=input_metadata(args.modality, loader))
     check = "onnxruntime not installed: not checked" if diff is None else f"onnxruntime matches torch within {diff:.1e}"
-    print(f"wrote {args.out} ({check})")
+    print(f"wrote {target} ({check})")
     return 0
 
 

@@ -22,6 +22,7 @@ import torch
 from torch import nn
 
 from compass import checkpoint as ckpt
+from compass.checkpoint import resolve_checkpoint
 from compass.data.annotations import Frame
 from compass.data.clips import ClipBatches
 from compass.data.clips import annotated_clips as read_clips
@@ -30,7 +31,8 @@ from compass.models.encoders import create_encoder
 from compass.plots import plot_curves
 from compass.runs import RunFolder, parse_resume
 from compass.tasks import RegressionTask, get_task
-from compass.training import Precision, checkpoint_state, freeze, make_optimizer, optimiser_step, progress, train_mode
+from compass.training import (GracefulStop, Precision, Stopped, checkpoint_state, freeze, make_optimizer, optimiser_step,
+                              progress, train_mode)
 from compass.utils.dist import pick_device
 from compass.utils.files import write_json_atomic
 
@@ -115,10 +117,10 @@ def _meta(path: Path) -> dict[str, Any]:
     return ckpt.read_sidecar(path) or {}
 
 
-def load_encoder(path: str | None, modality: str, width: float) -> tuple[nn.Module, float]:
+def load_encoder(path: str | Path | None, modality: str = "rgb", width: float = 0.25) -> tuple[nn.Module, float]:
     """An encoder with the weights of `path` (a pretraining checkpoint, a fine-tuned one, both
-    with a sidecar that gives the width, or a reference ``.pth.tar``), or a random one; returns it
-    and its width."""
+    with a sidecar that gives the width, a run folder: its best or newest checkpoint, or a
+    reference ``.pth.tar``), in evaluation mode, or a random one; returns it and its width."""
     if path is None:
         return create_encoder("resnet18_2d3d", modality, width=width), width
     p = resolve_checkpoint(path)
@@ -140,32 +142,7 @@ def load_encoder(path: str | None, modality: str, width: float) -> tuple[nn.Modu
         raise ValueError(f"{p}: no {modality} encoder in the checkpoint")
     encoder = create_encoder("resnet18_2d3d", modality, width=width)
     encoder.load_state_dict(sub)
-    return encoder, width
-
-
-def resolve_checkpoint(path: str | Path) -> Path:
-    """A checkpoint file; a run folder gives its best epoch's (by ``best.json``), else its latest.
-
-    Raises:
-        FileNotFoundError: Nothing there, or a folder without checkpoints.
-    """
-    p = Path(path)
-    if p.is_file():
-        return p
-    if not p.is_dir():
-        raise FileNotFoundError(f"{p}: no such checkpoint file or run folder")
-    best = p / "best.json"
-    if best.is_file():
-        weights = p / str(json.loads(best.read_text()).get("weights", ""))
-        if weights.is_file():
-            return weights
-    folder = p / "checkpoints" if (p / "checkpoints").is_dir() else p
-    for unit in ckpt.UNITS:
-        count = ckpt.latest_step(folder, unit)
-        if count is not None:
-            return ckpt.weights_path(folder, count, unit)
-    raise FileNotFoundError(f"{p}: no checkpoint in this folder (expected checkpoints/step_N.safetensors or "
-                            "epoch_N.safetensors)")
+    return encoder.eval(), width  # ready for inference; a training loop sets its own mode
 
 
 def load_finetuned(path: str | Path) -> tuple[RegressionModel, RegressionTask, dict[str, Any], Path]:
@@ -257,32 +234,46 @@ def run(cfg: RegressionConfig, out: Path, resume: str | int | bool = "auto", log
     if fresh:
         (out / "best.json").unlink(missing_ok=True)
     rows: list[dict[str, Any]] = list(folder.metrics())  # the epochs up to `start`; later ones run again
-    sidecar = {"task": cfg.task, "modality": "rgb", "width": width}
-    loss_fn = nn.L1Loss() if cfg.loss == "l1" else nn.MSELoss()
     try:
-        losses: list[float] = []
-        for epoch in range(start + 1, cfg.epochs + 1):
-            lr = optimizer.param_groups[0]["lr"]
-            losses.append(train_one_epoch(model, data.train, optimizer, loss_fn, precision, cfg, epoch, progress))
-            scheduler.step()
-            if epoch % cfg.val_every and epoch != cfg.epochs:
-                continue  # validated, and saved, every val_every epochs and at the last
-            train_loss, losses = float(np.mean(losses)), []
-            result = task.score(predictions(model, data.val, precision), data.val.targets, "val")
-            rows.append({"epoch": epoch, "lr": lr, f"train_{cfg.loss}": train_loss, **result,
-                         **{k: v for k, v in data.baseline.items() if k.startswith("const_val_")}})
-            folder.log_metrics(rows[-1])
-            best = min(rows, key=lambda r: float(r[task.primary_metric]))
-            folder.save(epoch, model, {**sidecar, **result}, checkpoint_state(epoch, optimizer, scheduler),
-                        keep=(int(best["epoch"]),))
-            _write_best(folder, best, task.primary_metric)
-            log(f"epoch {epoch}: " + ", ".join(f"{k} {v:.4f}" for k, v in rows[-1].items()
-                                               if k != "epoch" and k not in data.baseline))
+        with GracefulStop() as stop:
+            _epochs(cfg, task, model, data, optimizer, scheduler, precision, folder, rows, start, width, stop, log, progress)
         summary = _summary(rows, out, task, data.baseline, cfg.epochs)
         summary |= _score_test(folder, model, data.test, precision, task, int(summary["best_epoch"]), log)
     finally:
         data.close()
+        folder.close()
     return summary
+
+
+def _epochs(cfg: RegressionConfig, task: RegressionTask, model: RegressionModel, data: _Data, optimizer: torch.optim.Optimizer,
+            scheduler: Any, precision: Precision, folder: RunFolder, rows: list[dict[str, Any]], start: int, width: float,
+            stop: GracefulStop, log: Callable[[str], None], progress: bool) -> None:
+    """The epochs after `start`: train, and every ``val_every`` epochs (and at the last) score
+    validation, log, checkpoint and record the best epoch; a signal stops the run at the next
+    checkpoint (fine-tuning checkpoints whole epochs)."""
+    sidecar = {"task": cfg.task, "modality": "rgb", "width": width}
+    loss_fn = nn.L1Loss() if cfg.loss == "l1" else nn.MSELoss()
+    losses: list[float] = []
+    for epoch in range(start + 1, cfg.epochs + 1):
+        lr = optimizer.param_groups[0]["lr"]
+        losses.append(train_one_epoch(model, data.train, optimizer, loss_fn, precision, cfg, epoch, progress))
+        scheduler.step()
+        if epoch % cfg.val_every and epoch != cfg.epochs:
+            continue  # validated, and saved, every val_every epochs and at the last
+        train_loss, losses = float(np.mean(losses)), []
+        result = task.score(predictions(model, data.val, precision), data.val.targets, "val")
+        rows.append({"epoch": epoch, "lr": lr, f"train_{cfg.loss}": train_loss, **result,
+                     **{k: v for k, v in data.baseline.items() if k.startswith("const_val_")}})
+        folder.log_metrics(rows[-1])
+        best = min(rows, key=lambda r: float(r[task.primary_metric]))
+        folder.save(epoch, model, {**sidecar, **result}, checkpoint_state(epoch, optimizer, scheduler),
+                    keep=(int(best["epoch"]),))
+        _write_best(folder, best, task.primary_metric)
+        log(f"epoch {epoch}: " + ", ".join(f"{k} {v:.4f}" for k, v in rows[-1].items()
+                                           if k != "epoch" and k not in data.baseline))
+        if stop.signal and epoch < cfg.epochs:
+            raise Stopped(f"{stop.signal}: stopped after epoch {epoch} of {cfg.epochs}, checkpoint "
+                          f"{folder.weights(epoch)}; run the same command again to continue (--resume auto)")
 
 
 def _score_test(folder: RunFolder, model: RegressionModel, test: ClipBatches, precision: Precision,

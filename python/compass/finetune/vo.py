@@ -33,7 +33,8 @@ from compass.geometry import matrix_to_rotvec, quat_to_matrix, rotvec_to_matrix
 from compass.metrics.trajectory import T, chain, to_kitti_lines, to_tum_lines
 from compass.plots import plot_trajectory
 from compass.runs import RunFolder, parse_resume
-from compass.training import Precision, checkpoint_state, freeze, make_optimizer, optimiser_step, train_mode
+from compass.training import (GracefulStop, Precision, Stopped, checkpoint_state, freeze, make_optimizer, optimiser_step,
+                              train_mode)
 from compass.utils.files import write_text_atomic
 
 __all__ = ["POSE_NORM", "PoseHead", "VOConfig", "dis_flow", "ensure_flow", "run_vo"]
@@ -154,6 +155,7 @@ class _Run:
     bar: Any = None
     val: TorchClipLoader | None = None  # the validation pairs
     val_motions: dict[int, np.ndarray] = field(default_factory=dict)
+    stop: GracefulStop | None = None
 
     def best(self) -> tuple[int, float] | None:
         """The step with the least validation loss so far, and that loss."""
@@ -204,11 +206,15 @@ def run_vo(cfg: VOConfig, out: Path, log: Any = print, resume: str | int | bool 
     if val_ds is not None:
         r.val = TorchClipLoader(val_ds, _pairs(cfg, batch_size=64, shuffle=False, drop_last=False), device=device)
         r.val_motions = {i: ned_motions(_poses(val_ds, i)) for i in range(len(val_ds))}
-    while r.step < cfg.steps:
-        train_one_epoch(r)
-    if r.bar is not None:
-        r.bar.close()
-    r.save()
+    try:
+        with GracefulStop() as r.stop:
+            while r.step < cfg.steps:
+                train_one_epoch(r)
+        if r.bar is not None:
+            r.bar.close()
+        r.save()
+    finally:
+        folder.close()
     best = r.best()
     chosen = best[0] if best else r.step
     if chosen != r.step:
@@ -248,6 +254,11 @@ def train_one_epoch(r: _Run) -> None:
             r.bar.update(1)
         if due and r.step < r.cfg.steps:
             r.save()
+        if r.stop is not None and r.stop.signal and r.step < r.cfg.steps:
+            if not due:
+                r.save()
+            raise Stopped(f"{r.stop.signal}: stopped after step {r.step} of {r.cfg.steps}, checkpoint "
+                          f"{r.folder.weights(r.step)}; run the same command again to continue (--resume auto)")
         if r.step >= r.cfg.steps:
             return
 
@@ -287,7 +298,7 @@ def _score_sequence(model: nn.Module, root: Path, seq: str, cfg: VOConfig, out: 
     ``tx ty tz rx ry rz`` per frame pair, up to scale) and the scored trajectory (per-frame scale,
     KITTI camera frame: ``estimate_SEQ_kitti.txt`` and ``estimate_SEQ_tum.txt``), plots it, and
     scores it in both protocols. ``python -m compass.eval kitti GT estimate_SEQ_motion.txt
-    --est-format motion --scale per-frame --protocol P`` gives the same numbers."""
+    --est-format motion --align per-frame --protocol P`` gives the same numbers."""
     ds = open_dataset(root, trajectories=[seq], modalities=["flow"])
     gt = _poses(ds, 0)
     test = TorchClipLoader(ds, _pairs(cfg, batch_size=1, shuffle=False), device=device)

@@ -99,7 +99,7 @@ def rpe(gt: np.ndarray, est: np.ndarray, delta: int | None = 1, pairs: int | Non
 
 
 def evaluate(gt: np.ndarray, est: np.ndarray, protocol: str = "devkit", scale: str = "none",
-             rpe_delta: int | None = None, rpe_pairs: int | None = None) -> dict[str, Any]:
+             rpe_delta: int | None = None, rpe_pairs: int | None = None, seed: int = 0) -> dict[str, Any]:
     """Scale handling, then the KITTI metric, ATE and RPE.
 
     Args:
@@ -136,6 +136,6 @@ def evaluate(gt: np.ndarray, est: np.ndarray, protocol: str = "devkit", scale: s
                             else "rigid, 6-DoF Umeyama (no scale)")
     if rpe_pairs is None and rpe_delta is None and protocol == "reference":
         rpe_pairs = 10_000
-    out["rpe_t"], out["rpe_r"], out["rpe_pairs"] = rpe(gt, est, rpe_delta, rpe_pairs)
+    out["rpe_t"], out["rpe_r"], out["rpe_pairs"] = rpe(gt, est, rpe_delta, rpe_pairs, seed)
     out["estimate"] = est
     return out

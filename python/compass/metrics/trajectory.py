@@ -3,6 +3,8 @@ conversion and alignment (Umeyama sim(3), per-frame scale)."""
 
 from __future__ import annotations
 
+import math
+
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +20,16 @@ FORMATS = ("kitti", "tum", "tartanair", "motion")
 T = np.array([[0.0, 0.0, 1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
 
 
-def _rows(path: Path, width: int) -> np.ndarray:
+# The largest magnitude a pose or time value may have: 1e7 m is beyond any trajectory (the
+# Earth's diameter is 1.3e7 m) and keeps products of poses far from overflow.
+MAX_ABS = 1e7
+# The most frame pairs RPE draws (memory: about 100 bytes each).
+MAX_RPE_PAIRS = 10_000_000
+
+
+def _rows(path: Path, width: int, stamps: int = 0) -> np.ndarray:
+    """The numbers of each pose line; the first `stamps` columns are times (finite, any size),
+    the rest pose values (finite, at most ``MAX_ABS`` in magnitude)."""
     if not path.is_file():
         raise MissingFileError(f"{path}: trajectory file not found")
     rows = []
@@ -31,6 +42,9 @@ def _rows(path: Path, width: int) -> np.ndarray:
             raise ParseError(f"{path}:{n}: not numbers") from None
         if len(values) != width:
             raise ParseError(f"{path}:{n}: expected {width} numbers, found {len(values)}")
+        bad = next((v for k, v in enumerate(values) if not math.isfinite(v) or (k >= stamps and abs(v) > MAX_ABS)), None)
+        if bad is not None:
+            raise ParseError(f"{path}:{n}: {bad!r} is not a pose value (NaN, inf, or beyond {MAX_ABS:g} in magnitude)")
         rows.append(values)
     if not rows:
         raise ParseError(f"{path}: no poses")
@@ -79,7 +93,7 @@ def read_trajectory(path: str | Path, fmt: str) -> tuple[np.ndarray, np.ndarray 
         rows = _rows(path, 12)
         return _poses(rows[:, [3, 7, 11]], rows.reshape(-1, 3, 4)[:, :, :3]), None
     if fmt == "tum":
-        rows = _rows(path, 8)
+        rows = _rows(path, 8, stamps=1)
         return _poses(rows[:, 1:4], quat_to_matrix(rows[:, 4:8])), rows[:, 0]
     if fmt == "tartanair":
         rows = _rows(path, 7)
@@ -96,7 +110,7 @@ def read_times(path: str | Path) -> np.ndarray:
     Raises:
         MissingFileError, ParseError: naming the file (and the line).
     """
-    return np.asarray(_rows(Path(path), 1)[:, 0])
+    return np.asarray(_rows(Path(path), 1, stamps=1)[:, 0])
 
 
 def associate(gt_stamps: np.ndarray, est_stamps: np.ndarray, max_diff: float = 0.01) -> tuple[np.ndarray, np.ndarray]:

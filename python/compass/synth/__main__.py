@@ -13,7 +13,7 @@ from compass.synth.drone import DroneSpec, write_drone
 from compass.synth.kitti import KittiSpec, write_kitti
 from compass.synth.racing import TRACKS, RacingSpec, write_racing
 from compass.synth.tartanair import TartanAirSpec, parse_envs, write_tartanair
-from compass.utils.cli import image_size, nonneg_int, positive_float, positive_int
+from compass.utils.cli import Parser, image_size, nonneg_int, positive_float, positive_int
 
 
 def _common(p: argparse.ArgumentParser, size: str) -> None:
@@ -25,7 +25,7 @@ def _common(p: argparse.ArgumentParser, size: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="python -m compass.synth",
         description="Generate a built-in data set in a real dataset's format, with exact ground "
         "truth, on this machine (no download).",

@@ -62,7 +62,7 @@ class Progress:
 
 
 def manifest_entry(video: str, images: list[str], poses: np.ndarray, size: tuple[int, int], dt: float) -> dict[str, Any]:
-    """A trajectory of the loader's manifest (README, "Manifest format") for an RGB video, so
+    """A trajectory of the loader's manifest (docs/loader.md, "Manifest format") for an RGB video, so
     that ``compass._loader.Dataset`` indexes the racing and drone sets too."""
     h, w = size
     times = [round(dt * t, 6) for t in range(len(images))]

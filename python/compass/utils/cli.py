@@ -5,8 +5,9 @@ from __future__ import annotations
 
 import argparse
 import math
+from typing import NoReturn
 
-__all__ = ["fraction", "image_size", "nonneg_int", "positive_float", "positive_int"]
+__all__ = ["Parser", "Renamed", "fail", "given_flags", "fraction", "image_size", "nonneg_int", "positive_float", "positive_int"]
 
 
 def _number(text: str, kind: type[int] | type[float]) -> float:
@@ -57,3 +58,66 @@ def image_size(text: str) -> tuple[int, int]:
     if w < 1 or h < 1:
         raise argparse.ArgumentTypeError(f"width and height must be at least 1, got {text!r}")
     return h, w
+
+
+class Renamed(argparse.Action):
+    """An old spelling of a flag: sets the new flag's destination (to `const` for a switch, else
+    to the value given) and warns that it will go. Hidden from ``--help``."""
+
+    def __init__(self, option_strings: list[str], dest: str, new: str = "", const: object = None,
+                 nargs: int | str | None = None, **kwargs: object) -> None:
+        self.new = new
+        kwargs.pop("default", None)  # the new flag's default stands, whichever is added first
+        super().__init__(option_strings, dest, nargs=0 if const is not None else nargs, const=const,
+                         default=argparse.SUPPRESS, help=argparse.SUPPRESS, **kwargs)  # type: ignore[arg-type]
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: object,
+                 option_string: str | None = None) -> None:
+        import warnings
+
+        value = self.const if self.const is not None else values
+        warnings.warn(f"{option_string} is now {self.new}" + ("" if self.const is None else f" {value}")
+                      + f" ({option_string} will go)", FutureWarning, stacklevel=2)
+        setattr(namespace, self.dest, value)
+
+
+def fail(prog: str, error: BaseException) -> int:
+    """Prints `error` as one line, ``PROG: error: ...`` on stderr, and returns the usage-error
+    exit code 2 (what argparse returns for a bad flag)."""
+    import sys
+
+    text = str(error).strip().splitlines()
+    message = text[0] if text else type(error).__name__
+    if isinstance(error, OSError) and error.filename is not None and str(error.filename) not in message:
+        message = f"{error.filename}: {message}"
+    print(f"{prog}: error: {message}", file=sys.stderr)
+    return 2
+
+
+def given_flags(parser: argparse.ArgumentParser, argv: list[str] | None) -> set[str]:
+    """The destinations of the flags `argv` gives explicitly (not those left at their
+    defaults): what overrides a run's ``--config``. Works through subcommands."""
+    import copy
+    import sys
+
+    quiet = copy.deepcopy(parser)
+    stack = [quiet]
+    while stack:
+        p = stack.pop()
+        for action in p._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                stack.extend(action.choices.values())
+            elif not action.required and action.dest != "help":
+                action.default = argparse.SUPPRESS
+    return set(vars(quiet.parse_args(sys.argv[1:] if argv is None else argv)))
+
+
+class Parser(argparse.ArgumentParser):
+    """The command lines' parser: a usage error is one line on stderr, ``PROG: error: ...
+    (PROG --help lists every flag)``, and exit code 2; subcommands get the same."""
+
+    def error(self, message: str) -> NoReturn:
+        import sys
+
+        print(f"{self.prog}: error: {message} ({self.prog} --help lists every flag)", file=sys.stderr)
+        raise SystemExit(2)

@@ -23,7 +23,7 @@ use super::{run_detached, to_pyerr};
 ///
 /// Each batch is a dict: per modality an array [B, N, C, SL, H, W] and the clips' metadata
 /// (trajectories, frames, times, poses, intrinsics, flips, which clips share a moment, hard
-/// negatives); the README's table "A batch" lists every key with its dtype and shape.
+/// negatives); the table "A batch" of docs/loader.md lists every key with its dtype and shape.
 #[pyclass(name = "ClipLoader", module = "compass._loader")]
 pub struct PyClipLoader {
     inner: ClipLoader,

@@ -1,7 +1,7 @@
 """The loader benchmark's first batch: in fresh processes, and for later loaders of one process
 (what a process pays once, against what every new loader pays). For example
 
-    python benches/first_batch.py --processes 3 --loaders 5
+    python benches/tools/first_batch.py --processes 3 --loaders 5
 
 prints one line per process: its loaders' first-batch times in seconds, the first one being the
 process's first batch. (``python benches/loader_vs_torch.py`` writes the set first.)
@@ -17,8 +17,9 @@ from pathlib import Path
 
 
 sys.path.insert(0, str(Path(__file__).parent))
+from common import loader_benchmark  # noqa: E402
 
-import loader_vs_torch as bench  # noqa: E402  (its numpy import is any training process's, not the loader's)
+bench = loader_benchmark()  # its numpy import is any training process's, not the loader's
 
 
 def loaders(data: Path, count: int) -> list[float]:

@@ -2,8 +2,8 @@
 minor page faults per batch (``getrusage``), which is what makes cached epochs differ from one
 another. Compare with glibc told to keep freed batches:
 
-    python benches/cache_epochs.py
-    MALLOC_MMAP_THRESHOLD_=67108864 MALLOC_TRIM_THRESHOLD_=268435456 python benches/cache_epochs.py
+    python benches/tools/cache_epochs.py
+    MALLOC_MMAP_THRESHOLD_=67108864 MALLOC_TRIM_THRESHOLD_=268435456 python benches/tools/cache_epochs.py
 
 (``python benches/loader_vs_torch.py`` writes the set first.)
 """

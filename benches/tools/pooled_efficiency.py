@@ -2,7 +2,7 @@
 back-to-back repeats of every run together, where each run reports only the median of its own.
 
     for i in 1 2 3; do python benches/loader_vs_torch.py --rounds 5 --frames 120 --json run$i.json; done
-    python benches/pooled_efficiency.py run*.json --bar 0.92
+    python benches/tools/pooled_efficiency.py run*.json --bar 0.92
 """
 
 from __future__ import annotations

@@ -9,7 +9,7 @@ offset, best of ``--passes`` passes; then the same for a 300 KB ``memcpy`` in us
 page; on the 2-core AMD EPYC machines of this project offsets 8-24 read about six times slower
 than the others.
 
-    python benches/read_alignment.py --files 20 --passes 3
+    python benches/tools/read_alignment.py --files 20 --passes 3
 """
 
 from __future__ import annotations

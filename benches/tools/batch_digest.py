@@ -2,8 +2,8 @@
 two builds of the extension give the same bits (a change meant to be faster only). Run it with
 each build's ``python/`` first on ``PYTHONPATH`` and compare the lines:
 
-    python benches/batch_digest.py
-    PYTHONPATH=/path/to/other/build/python python benches/batch_digest.py
+    python benches/tools/batch_digest.py
+    PYTHONPATH=/path/to/other/build/python python benches/tools/batch_digest.py
 
 Reads the loader benchmark's set (``python benches/loader_vs_torch.py`` writes it).
 """

@@ -4,7 +4,7 @@ The reason ``benches/loader_vs_torch.py`` warms every configuration up for three
 counts a DataLoader's batches in whole groups of its workers (its workers start together, so
 its batches come in groups). For example
 
-    python benches/warm_up.py --kind dataloader --workers 2 --pairs 1/5,3/5,4/5,2/6,4/6,4/12
+    python benches/tools/warm_up.py --kind dataloader --workers 2 --pairs 1/5,3/5,4/5,2/6,4/6,4/12
 
 (``python benches/loader_vs_torch.py`` writes the set first.)
 """
@@ -16,8 +16,9 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
+from common import loader_benchmark  # noqa: E402
 
-import loader_vs_torch as bench  # noqa: E402
+bench = loader_benchmark()  # its numpy import is any training process's, not the loader's
 
 
 def rate(kind: str, root: Path, workers: int, warm: int, timed: int) -> float:

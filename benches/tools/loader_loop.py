@@ -1,7 +1,7 @@
 """The loader benchmark's compass configuration alone, uncached, for a profiler: clips/s and CPU
 seconds per clip over a few timed stretches. For example
 
-    perf record -g python benches/loader_loop.py --threads 1
+    perf record -g python benches/tools/loader_loop.py --threads 1
     perf report --no-children --sort symbol
 
 (``python benches/loader_vs_torch.py`` writes the set first.)
@@ -14,8 +14,9 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
+from common import loader_benchmark  # noqa: E402
 
-import loader_vs_torch as bench  # noqa: E402
+bench = loader_benchmark()  # its numpy import is any training process's, not the loader's
 
 
 def main() -> None:

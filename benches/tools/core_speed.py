@@ -2,7 +2,7 @@
 alone, then in two processes at once, ``--times`` times in turn. No memory traffic, no I/O: what
 varies is the core itself (on a shared VM, another tenant on the host's sibling hyperthread).
 
-    python benches/core_speed.py --times 6
+    python benches/tools/core_speed.py --times 6
 
 Read a parallel efficiency (``benches/loader_vs_torch.py``) against it: if one process's time
 swings from run to run, short timed stretches of the loader swing as much, and if two processes

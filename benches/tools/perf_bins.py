@@ -1,8 +1,8 @@
 """Which thread ran on which CPU, in short time bins: a timeline of a ``perf record --sample-cpu``
 profile. For example, cached epochs of the loader benchmark's set:
 
-    perf record --sample-cpu -F 10000 -o cached.data python benches/cache_epochs.py --epochs 60
-    perf script -i cached.data -F comm,tid,cpu,time | python benches/perf_bins.py --at 0.6 --bins 48
+    perf record --sample-cpu -F 10000 -o cached.data python benches/tools/cache_epochs.py --epochs 60
+    perf script -i cached.data -F comm,tid,cpu,time | python benches/tools/perf_bins.py --at 0.6 --bins 48
 
 Each line is one bin: per CPU, the threads sampled there (renumbered t0, t1, ... in order of
 appearance) and their samples. A CPU fully busy for a bin gets frequency x bin samples (10 kHz
