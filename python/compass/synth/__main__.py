@@ -24,7 +24,8 @@ def _common(p: argparse.ArgumentParser, size: str) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> Parser:
+    """The command line: one subcommand per built-in set."""
     parser = Parser(
         prog="python -m compass.synth",
         description="Generate a built-in data set in a real dataset's format, with exact ground "
@@ -76,6 +77,11 @@ def main(argv: list[str] | None = None) -> int:
     k.add_argument("--sequences", type=positive_int, default=11, help="sequences 00.. (default 11: 00-10)")
     k.add_argument("--frames", type=positive_int, default=300, help="frames per sequence (default 300); 09 and 10 get at least --long-m metres")
     k.add_argument("--long-m", type=positive_float, default=1000.0, help="least length of sequences 09 and 10 in metres (default 1000)")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
     args = parser.parse_args(argv)
 
     run: Callable[[], Path]
