@@ -7,6 +7,10 @@ Protocol
 - Question: COMPASS against Scratch (the same network from a random initialisation) on steering
   in an unseen appearance with few labels. Secondary: RGB-only COMPASS against Scratch, and
   COMPASS against RGB-only (multimodal pretraining against RGB alone).
+- Baselines (added after the first three methods' results, under the same world, seeds and rule,
+  with nothing else changed): the paper's CPC, CMC, JOINT and DISJOINT, each against Scratch and
+  COMPASS against each. With eleven comparisons per regime, one decided by chance is to be
+  expected now and then; the two-world-seed requirement is what guards against it.
 - Data: the evidence world of the scale; racing split ``unseen``: training tracks, one
   validation track, test tracks in the held-out appearance. Label regimes: the world's (5 %,
   20 %, 100 % of the training clips); a downstream seed draws the subset, the same for every
@@ -52,10 +56,12 @@ from compass.utils.stats import DECISION_RULE, decide, hierarchical_bootstrap, p
 __all__ = ["EVIDENCE_EXPERIMENTS", "FT_LRS", "Protocol", "evidence_finetune", "evidence_probe", "evidence_world"]
 
 FT_LRS = (3e-4, 1e-3, 3e-3)
-METHODS = ("scratch", "compass", "rgb")
-LABELS = {"scratch": "Scratch", "compass": "COMPASS", "rgb": "RGB-only COMPASS", "supervised": "Supervised (labels)",
-          "constant": "Constant predictor"}
-COMPARISONS = (("compass", "scratch"), ("rgb", "scratch"), ("compass", "rgb"))
+METHODS = ("scratch", "compass", "rgb", "cpc", "cmc", "joint", "disjoint")
+BASELINES = ("cpc", "cmc", "joint", "disjoint")  # the paper's pretraining baselines, added to the protocol second
+LABELS = {"scratch": "Scratch", "compass": "COMPASS", "rgb": "RGB-only COMPASS", "cpc": "CPC", "cmc": "CMC",
+          "joint": "JOINT", "disjoint": "DISJOINT", "supervised": "Supervised (labels)", "constant": "Constant predictor"}
+COMPARISONS = (("compass", "scratch"), ("rgb", "scratch"), ("compass", "rgb"),
+               *((m, "scratch") for m in BASELINES), *(("compass", m) for m in BASELINES))
 
 
 @dataclass(frozen=True)
