@@ -65,7 +65,7 @@ def make(module: ModuleType, data: Path, threads: int, cache_bytes: int = 0) -> 
     """The loader benchmark's configuration (`loader_vs_torch.make_rust`) from `module`."""
     ds = module.Dataset(data, modalities=["rgb", "depth", "flow"])
     return module.ClipLoader(
-        ds, ["rgb", "depth", "flow"], batch_size=bench.BATCH, num_blocks=bench.STEPS, size=bench.SIZE,
+        ds, modalities=["rgb", "depth", "flow"], batch_size=bench.BATCH, num_blocks=bench.STEPS, size=bench.SIZE,
         num_threads=threads, prefetch=2, cache_bytes=cache_bytes, start_step=1, allow_overlap=True,
     )
 

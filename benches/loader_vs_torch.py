@@ -167,7 +167,7 @@ def make_rust(root: Path, threads: int, cache_bytes: int = 0) -> Any:
 
     ds = _loader.Dataset(root, modalities=["rgb", "depth", "flow"])
     return _loader.ClipLoader(
-        ds, ["rgb", "depth", "flow"], batch_size=BATCH, num_blocks=STEPS, size=SIZE,
+        ds, modalities=["rgb", "depth", "flow"], batch_size=BATCH, num_blocks=STEPS, size=SIZE,
         num_threads=threads, prefetch=2, cache_bytes=cache_bytes,
         # A clip at every start, as the DataLoader peer: the decode work per clip is the same.
         start_step=1, allow_overlap=True,

@@ -144,7 +144,7 @@ def test_an_error_in_a_loader_thread_reaches_the_consumer_and_the_loader_starts_
     good = path.read_bytes()
     path.write_bytes(b"not a png")
     ds = _loader.Dataset(tartanair_copy, trajectories=["office/Easy/P000"])
-    loader = _loader.ClipLoader(ds, ["rgb"], batch_size=1, num_blocks=2, shuffle=False, size=(8, 8), num_threads=2)
+    loader = _loader.ClipLoader(ds, modalities=["rgb"], batch_size=1, num_blocks=2, shuffle=False, size=(8, 8), num_threads=2)
     seen = []
     with pytest.raises(LoaderError, match="000003_left.png"):
         for batch in loader:

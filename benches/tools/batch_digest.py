@@ -30,7 +30,7 @@ def main() -> None:
     args = p.parse_args()
     ds = _loader.Dataset(args.data, modalities=["rgb", "depth", "flow"])
     for name, extra in CONFIGS.items():
-        loader = _loader.ClipLoader(ds, ["rgb", "depth", "flow"], batch_size=4, num_blocks=4, size=(args.size, args.size),
+        loader = _loader.ClipLoader(ds, modalities=["rgb", "depth", "flow"], batch_size=4, num_blocks=4, size=(args.size, args.size),
                                     num_threads=2, seed=7, **extra)
         digest = hashlib.sha256()
         for i, batch in enumerate(loader):

@@ -25,7 +25,7 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2, help="loader threads (default 2)")
     args = p.parse_args()
     ds = _loader.Dataset(args.data, modalities=["rgb", "depth", "flow"])
-    loader = _loader.ClipLoader(ds, ["rgb", "depth", "flow"], batch_size=8, num_blocks=8, size=(128, 128),
+    loader = _loader.ClipLoader(ds, modalities=["rgb", "depth", "flow"], batch_size=8, num_blocks=8, size=(128, 128),
                                 num_threads=args.threads, prefetch=2, start_step=1, allow_overlap=True,
                                 cache_bytes=4 << 30)
     for _ in loader:  # fills the cache

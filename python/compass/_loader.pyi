@@ -1,5 +1,6 @@
 # Hand-written stubs for the Rust extension `compass._loader` (rust/src/python/). They mirror
 # every definition made there; tests/loader/test_stubs.py checks them with mypy.stubtest.
+from collections.abc import Mapping
 from os import PathLike
 from typing import Any, final
 
@@ -7,8 +8,8 @@ import numpy as np
 import numpy.typing as npt
 
 __version__: str
-__all__ = ["ClipLoader", "Dataset", "__version__", "decode_file", "load_frame", "loader_defaults", "probe_file", "synth_render",
-           "synth_write_frames"]
+__all__ = ["ClipLoader", "Dataset", "__version__", "check_settings", "decode_file", "load_frame", "loader_defaults", "probe_file",
+           "synth_render", "synth_write_frames"]
 
 _Path = str | PathLike[str]
 
@@ -49,39 +50,9 @@ class ClipLoader:
     def __new__(
         cls,
         dataset: Dataset,
-        modalities: list[str],
-        *,
-        batch_size: int = 8,
-        num_blocks: int = 4,
-        block_len: int = 1,
-        frame_stride: int = 1,
-        start_step: int = 0,
-        size: tuple[int, int] = (128, 128),
-        shuffle: bool = True,
-        seed: int = 0,
-        rank: int = 0,
-        world_size: int = 1,
-        drop_last: bool = True,
-        allow_overlap: bool = False,
-        hard_negatives: int = 0,
-        min_gap: int = 0,
-        anchor: str | None = None,
-        align: str = "nearest",
-        tolerance: float | None = None,
-        crop_scale: tuple[float, float] = (1.0, 1.0),
-        crop_ratio: tuple[float, float] = (0.75, 1.3333333333333333),
-        hflip: float = 0.0,
-        color_jitter: tuple[float, float, float] = (0.0, 0.0, 0.0),
-        depth_mode: str = "nearest",
-        depth_scale: float = 1.0,
-        depth_max: float | None = None,
-        flow_scale: float = 1.0,
-        check_finite: bool = True,
-        num_threads: int = 0,
-        prefetch: int = 2,
-        on_error: str = "raise",
-        cache_bytes: int = 0,
-        cache_dir: _Path | None = None,
+        settings: Mapping[str, Any] | None = None,
+        /,
+        **overrides: Any,
     ) -> ClipLoader: ...
     def __len__(self) -> int: ...
     def __iter__(self) -> ClipLoader: ...
@@ -100,6 +71,7 @@ class ClipLoader:
 
 def decode_file(path: _Path) -> npt.NDArray[Any]: ...
 def loader_defaults() -> dict[str, Any]: ...
+def check_settings(settings: Mapping[str, Any] | None = None, /, **overrides: Any) -> None: ...
 def probe_file(path: _Path) -> dict[str, Any]: ...
 def load_frame(
     path: _Path,

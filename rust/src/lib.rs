@@ -12,7 +12,6 @@ pub mod error;
 pub mod index;
 pub mod page_buf;
 pub mod pipeline;
-mod png_fast;
 pub mod pose;
 pub mod sample;
 pub mod synth;

@@ -45,7 +45,7 @@ def make_streams(tmp_path: Path, frames: int = 12) -> dict[str, dict[str, object
 def loader(path: Path, **kw: object) -> _loader.ClipLoader:
     args: dict[str, object] = dict(batch_size=1, num_blocks=2, size=(8, 8), shuffle=False, num_threads=1, start_step=1)
     args.update(kw)
-    return _loader.ClipLoader(_loader.Dataset(path), ["rgb", "depth", "flow"], **args)  # type: ignore[arg-type]
+    return _loader.ClipLoader(_loader.Dataset(path), modalities=["rgb", "depth", "flow"], **args)  # type: ignore[arg-type]
 
 
 def test_previous_policy_takes_the_last_half_rate_sample(tmp_path: Path) -> None:
@@ -103,7 +103,7 @@ def test_poses_are_interpolated_at_frame_times(tmp_path: Path) -> None:
     poses = {"timestamps": [0.0, 2.0], "values": [[0, 0, 0, 0, 0, 0, 1], [2, 0, 0, 0, 0, h, h]]}
     path = write_manifest(tmp_path, [{"id": "t", "streams": streams, "poses": poses}])
     ds = _loader.Dataset(path)
-    b = next(iter(_loader.ClipLoader(ds, ["rgb", "flow"], batch_size=1, num_blocks=1, size=(8, 8), shuffle=False, start_step=5)))
+    b = next(iter(_loader.ClipLoader(ds, modalities=["rgb", "flow"], batch_size=1, num_blocks=1, size=(8, 8), shuffle=False, start_step=5)))
     t = b["timestamps"][0, 0, 0]
     p = b["poses"][0, 0, 0]
     assert p[0] == pytest.approx(t)  # linear translation

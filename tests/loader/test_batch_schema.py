@@ -25,7 +25,7 @@ def schema() -> list[tuple[list[str], str]]:
 
 def test_a_real_batch_matches_the_readme_table(tartanair: Path) -> None:
     ds = _loader.Dataset(tartanair)
-    loader = _loader.ClipLoader(ds, ["rgb", "depth", "flow", "seg"], batch_size=2, num_blocks=2, size=(8, 8),
+    loader = _loader.ClipLoader(ds, modalities=["rgb", "depth", "flow", "seg"], batch_size=2, num_blocks=2, size=(8, 8),
                                 hard_negatives=1, start_step=1, allow_overlap=True)
     batch = next(iter(loader))
     listed: set[str] = set()
@@ -52,7 +52,7 @@ def test_a_real_batch_matches_the_readme_table(tartanair: Path) -> None:
 
 
 def test_the_modality_dtypes_are_as_listed(tartanair: Path) -> None:
-    batch = next(iter(_loader.ClipLoader(_loader.Dataset(tartanair), ["rgb", "depth", "flow", "seg"], batch_size=2,
+    batch = next(iter(_loader.ClipLoader(_loader.Dataset(tartanair), modalities=["rgb", "depth", "flow", "seg"], batch_size=2,
                                          size=(8, 8))))
     assert batch["rgb"].dtype == batch["seg"].dtype == np.uint8
     assert batch["depth"].dtype == batch["flow"].dtype == np.float32

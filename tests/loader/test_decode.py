@@ -58,6 +58,32 @@ class TestJpeg:
         assert diff.mean() < 1.0
         assert np.percentile(diff, 99) <= 8
 
+    @pytest.mark.parametrize("progressive", [False, True])
+    def test_a_truncated_file_is_a_decode_error_in_the_loader_and_in_verify(self, tmp_path: Path, progressive: bool) -> None:
+        """Cut short, a JPEG would decode with its lost part grey; it is refused, naming the file."""
+        import json
+
+        from compass.data.verify import verify
+        from compass.errors import DecodeError
+
+        data = tmp_path / "data"
+        data.mkdir()
+        for i in range(3):
+            cv2.imwrite(str(data / f"{i}.jpg"), cv2.cvtColor(smooth_image(48, 64, 3, seed=i), cv2.COLOR_RGB2BGR),
+                        [cv2.IMWRITE_JPEG_QUALITY, 90, cv2.IMWRITE_JPEG_PROGRESSIVE, int(progressive)])
+        whole = (data / "1.jpg").read_bytes()
+        (data / "1.jpg").write_bytes(whole[: len(whole) * 2 // 3])
+        assert _loader.decode_file(data / "0.jpg").shape == (48, 64, 3)
+        for read in (_loader.decode_file, _loader.probe_file):
+            with pytest.raises(DecodeError, match=r"1\.jpg.*truncated"):
+                read(data / "1.jpg")
+        manifest = {"version": 1, "trajectories": [{"id": "t", "streams": {
+            "rgb": {"kind": "image", "files": ["0.jpg", "1.jpg", "2.jpg"], "timestamps": [0.0, 0.1, 0.2]}}}]}
+        (data / "manifest.json").write_text(json.dumps(manifest))
+        report = verify(data, values=False)
+        assert report["damaged"] == ["t"]
+        assert "1.jpg" in " ".join(report["trajectories"][0]["problems"])
+
 
 class TestNpy:
     @pytest.mark.parametrize("dtype", [np.float32, np.float16, np.uint8, np.uint16])
@@ -110,8 +136,8 @@ class TestClipTransform:
     def test_flip_negates_u_and_mirrors_every_modality(self, tartanair: Path) -> None:
         ds = _loader.Dataset(tartanair, trajectories=["office/Easy/P000"])
         kw = dict(batch_size=1, num_blocks=2, size=(24, 32), shuffle=False, num_threads=1)
-        plain = next(iter(_loader.ClipLoader(ds, ["rgb", "depth", "flow"], **kw)))
-        flipped = next(iter(_loader.ClipLoader(ds, ["rgb", "depth", "flow"], hflip=1.0, **kw)))
+        plain = next(iter(_loader.ClipLoader(ds, modalities=["rgb", "depth", "flow"], **kw)))
+        flipped = next(iter(_loader.ClipLoader(ds, modalities=["rgb", "depth", "flow"], hflip=1.0, **kw)))
         assert flipped["flipped"].all() and not plain["flipped"].any()
         np.testing.assert_array_equal(flipped["rgb"], plain["rgb"][..., ::-1])
         np.testing.assert_array_equal(flipped["depth"], plain["depth"][..., ::-1])
@@ -123,7 +149,7 @@ class TestClipTransform:
     def test_crop_is_shared_by_all_modalities_of_a_clip(self, tartanair: Path) -> None:
         ds = _loader.Dataset(tartanair, trajectories=["office/Easy/P000"])
         loader = _loader.ClipLoader(
-            ds, ["rgb", "depth"], batch_size=2, num_blocks=3, size=(12, 16), crop_scale=(0.3, 0.6), seed=5
+            ds, modalities=["rgb", "depth"], batch_size=2, num_blocks=3, size=(12, 16), crop_scale=(0.3, 0.6), seed=5
         )
         batch = next(iter(loader))
         # Depth is 1 + x + y + frame: within one clip, consecutive frames differ by exactly 1
@@ -133,7 +159,7 @@ class TestClipTransform:
 
     def test_rgb_output_matches_load_frame(self, tartanair: Path) -> None:
         ds = _loader.Dataset(tartanair, trajectories=["office/Easy/P000"])
-        batch = next(iter(_loader.ClipLoader(ds, ["rgb"], batch_size=1, size=(12, 16), shuffle=False)))
+        batch = next(iter(_loader.ClipLoader(ds, modalities=["rgb"], batch_size=1, size=(12, 16), shuffle=False)))
         frame = int(batch["frames"][0, 1, 0])
         expected = _loader.load_frame(ds.stream_files(0, "rgb")[frame], "image", (12, 16))
         np.testing.assert_array_equal(batch["rgb"][0, 1, :, 0], expected)

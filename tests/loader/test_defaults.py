@@ -1,6 +1,6 @@
-"""One loader configuration: the Rust core's defaults (``LoaderConfig::default()``) are those of
-``ClipLoader``'s keywords, of the stub and of ``compass.data.LoaderConfig``; this fails when one
-of them drifts."""
+"""One list of loader settings per language: the Rust table (rust/src/python/settings.rs) reads
+``ClipLoader``'s settings and writes ``loader_defaults()``; ``compass.data.LoaderConfig`` holds the
+same names and defaults; this fails when it drifts."""
 
 from __future__ import annotations
 
@@ -10,9 +10,12 @@ import inspect
 from pathlib import Path
 from typing import Any
 
+import pytest
+
 import compass
 from compass import _loader
 from compass.data import LoaderConfig
+from compass.errors import LoaderConfigError
 
 RUST = _loader.loader_defaults()
 
@@ -21,22 +24,23 @@ def _normal(value: Any) -> Any:
     return tuple(value) if isinstance(value, list) else value
 
 
-def test_the_keywords_of_clip_loader_are_the_rust_defaults() -> None:
+def test_clip_loader_takes_one_settings_mapping() -> None:
+    """The binding's signature lists no setting: they come as one mapping (and keywords), read
+    through the Rust table that `loader_defaults()` also writes."""
     params = inspect.signature(_loader.ClipLoader).parameters
-    keywords = {k: p.default for k, p in params.items() if p.kind is inspect.Parameter.KEYWORD_ONLY}
-    assert set(keywords) | {"modalities"} == set(RUST)
-    for name, value in keywords.items():
-        assert value == _normal(RUST[name]), name  # help() shows these: real values, no Ellipsis
+    assert [p.kind for p in params.values()] == [inspect.Parameter.POSITIONAL_ONLY, inspect.Parameter.POSITIONAL_ONLY,
+                                                 inspect.Parameter.VAR_KEYWORD]
+    assert RUST["modalities"] == ["rgb", "depth", "flow"] and "batch_size" in RUST
 
 
-def test_the_stub_states_the_rust_defaults() -> None:
-    tree = ast.parse((Path(compass.__file__).parent / "_loader.pyi").read_text())
-    loader = next(n for n in ast.walk(tree) if isinstance(n, ast.ClassDef) and n.name == "ClipLoader")
-    new = next(n for n in loader.body if isinstance(n, ast.FunctionDef) and n.name == "__new__")
-    stub = {a.arg: ast.literal_eval(d) for a, d in zip(new.args.kwonlyargs, new.args.kw_defaults) if d is not None}
-    assert set(stub) | {"modalities"} == set(RUST)
-    for name, value in stub.items():
-        assert value == _normal(RUST[name]), name
+def test_every_setting_the_table_writes_it_reads_back() -> None:
+    _loader.check_settings(RUST)
+    _loader.check_settings(LoaderConfig().settings())
+
+
+def test_an_unknown_setting_is_refused_with_the_known_ones() -> None:
+    with pytest.raises(LoaderConfigError, match="unknown loader setting .batchsize. .known: .*batch_size"):
+        _loader.check_settings({"batchsize": 8})
 
 
 def test_loader_config_takes_the_rust_defaults() -> None:
@@ -44,7 +48,7 @@ def test_loader_config_takes_the_rust_defaults() -> None:
     assert set(fields) == set(RUST)
     for name, value in fields.items():
         assert _normal(value) == _normal(RUST[name]), name
-    assert LoaderConfig().kwargs().keys() == set(RUST) - {"modalities"}
+    assert LoaderConfig().settings().keys() == set(RUST)
 
 
 def test_the_dataset_defaults_agree_in_the_extension_the_stub_and_open_dataset() -> None:

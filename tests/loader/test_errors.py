@@ -25,7 +25,7 @@ P0 = "office/Easy/P000"
 
 def first_error(root: Path, modalities: list[str], **kw: object) -> BaseException:
     ds = _loader.Dataset(root, trajectories=[P0])
-    loader = _loader.ClipLoader(ds, modalities, batch_size=1, num_blocks=2, shuffle=False, size=(8, 8), **kw)  # type: ignore[arg-type]
+    loader = _loader.ClipLoader(ds, modalities=modalities, batch_size=1, num_blocks=2, shuffle=False, size=(8, 8), **kw)  # type: ignore[arg-type]
     with pytest.raises(LoaderError) as info:
         for _ in loader:
             pass
@@ -55,7 +55,7 @@ def test_missing_frame(tartanair_copy: Path) -> None:
 def test_file_removed_after_indexing(tartanair_copy: Path) -> None:
     ds = _loader.Dataset(tartanair_copy, trajectories=[P0])
     (tartanair_copy / P0 / "image_left/000000_left.png").unlink()
-    loader = _loader.ClipLoader(ds, ["rgb"], batch_size=1, num_blocks=2, shuffle=False, size=(8, 8))
+    loader = _loader.ClipLoader(ds, modalities=["rgb"], batch_size=1, num_blocks=2, shuffle=False, size=(8, 8))
     with pytest.raises(MissingFileError) as info:
         list(loader)
     check(info.value, MissingFileError, FileNotFoundError, "000000_left.png")
@@ -95,7 +95,7 @@ def test_nan_depth(tartanair_copy: Path) -> None:
     assert "NaN" in str(err)
     # With the check off, NaN passes through.
     ds = _loader.Dataset(tartanair_copy, trajectories=[P0])
-    batches = list(_loader.ClipLoader(ds, ["depth"], batch_size=1, num_blocks=2, shuffle=False, size=(24, 32), check_finite=False))
+    batches = list(_loader.ClipLoader(ds, modalities=["depth"], batch_size=1, num_blocks=2, shuffle=False, size=(24, 32), check_finite=False))
     assert np.isnan(batches[0]["depth"]).any()
 
 
@@ -141,7 +141,7 @@ def test_unreadable_file(tartanair_copy: Path) -> None:
 def test_skip_mode_counts_and_reports(tartanair_copy: Path) -> None:
     (tartanair_copy / P0 / "image_left/000003_left.png").write_bytes(b"broken")
     ds = _loader.Dataset(tartanair_copy, trajectories=[P0])
-    loader = _loader.ClipLoader(ds, ["rgb"], batch_size=2, num_blocks=2, shuffle=False, size=(8, 8), on_error="skip")
+    loader = _loader.ClipLoader(ds, modalities=["rgb"], batch_size=2, num_blocks=2, shuffle=False, size=(8, 8), on_error="skip")
     batches = list(loader)
     stats = loader.stats()
     assert stats["skipped_errors"] == sum(b["skipped"] for b in batches) == 1
@@ -160,7 +160,7 @@ def test_skipped_clips_leave_the_others_and_their_negatives_intact(tmp_path: Pat
                               start_step=1, allow_overlap=True, on_error="skip", num_threads=2)
 
     def batches(root: Path) -> list[dict[str, Any]]:
-        return list(_loader.ClipLoader(_loader.Dataset(root, trajectories=[P0]), ["depth", "flow"], **kw))
+        return list(_loader.ClipLoader(_loader.Dataset(root, trajectories=[P0]), modalities=["depth", "flow"], **kw))
 
     moved = 0
     for broken, whole in zip(batches(tartanair_copy), batches(intact), strict=True):

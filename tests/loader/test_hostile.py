@@ -32,7 +32,7 @@ def lying_png(width: int, height: int) -> bytes:
 
 def loader(root: Path, modalities: list[str], **kw: object) -> _loader.ClipLoader:
     ds = _loader.Dataset(root, trajectories=[P0])
-    return _loader.ClipLoader(ds, modalities, batch_size=1, num_blocks=2, shuffle=False, size=(8, 8), **kw)  # type: ignore[arg-type]
+    return _loader.ClipLoader(ds, modalities=modalities, batch_size=1, num_blocks=2, shuffle=False, size=(8, 8), **kw)  # type: ignore[arg-type]
 
 
 def test_a_png_header_claiming_a_huge_image_is_an_error_not_an_abort(tartanair_copy: Path) -> None:
@@ -77,7 +77,7 @@ def test_a_named_pipe_or_a_link_to_dev_zero_is_refused_without_hanging(tartanair
         "ds = _loader.Dataset(sys.argv[1], trajectories=['office/Easy/P000'])\n"
         "for m in ('rgb', 'depth'):\n"
         "    try:\n"
-        "        list(_loader.ClipLoader(ds, [m], batch_size=1, num_blocks=2, shuffle=False, size=(8, 8)))\n"
+        "        list(_loader.ClipLoader(ds, modalities=[m], batch_size=1, num_blocks=2, shuffle=False, size=(8, 8)))\n"
         "    except Exception as e:\n"
         "        print(type(e).__name__, e)\n"
     )
@@ -114,24 +114,29 @@ def test_bad_values_are_refused_at_construction_with_their_name(tartanair: Path,
     ds = _loader.Dataset(tartanair)
     args = {"batch_size": 1, "num_blocks": 2, "size": (8, 8), **kwargs}
     with pytest.raises(LoaderConfigError, match=name):
-        _loader.ClipLoader(ds, ["rgb", "depth", "flow"], **args)  # type: ignore[arg-type]
+        _loader.ClipLoader(ds, modalities=["rgb", "depth", "flow"], **args)  # type: ignore[arg-type]
 
 
-def test_negative_integers_name_their_argument(tartanair: Path) -> None:
+@pytest.mark.parametrize(("name", "value", "what"), [
+    ("batch_size", -1, "an integer >= 0"), ("seed", -5, "an integer >= 0"), ("size", (8, -8), "pair"),
+    ("hflip", "half", "a number"), ("modalities", "rgb", "a list of stream names"), ("tolerance", "x", "None or a number"),
+    ("shuffle", 1, "True or False"), ("align", "closest", "'nearest'"),
+])
+def test_wrong_types_and_negative_integers_name_their_argument(tartanair: Path, name: str, value: object, what: str) -> None:
     ds = _loader.Dataset(tartanair)
-    with pytest.raises(OverflowError, match="batch_size"):
-        _loader.ClipLoader(ds, ["rgb"], batch_size=-1)
+    with pytest.raises(LoaderConfigError, match=f"{name} must be .*{what}"):
+        _loader.ClipLoader(ds, {name: value})
 
 
 def test_hard_negatives_must_be_distinct(tartanair: Path) -> None:
     ds = _loader.Dataset(tartanair)  # 13 frames per trajectory
     # Clips of 2 frames: each has at most 9 non-overlapping starts at distance >= 2.
-    ok = _loader.ClipLoader(ds, ["rgb"], batch_size=2, num_blocks=2, size=(8, 8), hard_negatives=3, shuffle=False)
+    ok = _loader.ClipLoader(ds, modalities=["rgb"], batch_size=2, num_blocks=2, size=(8, 8), hard_negatives=3, shuffle=False)
     for batch in ok:
         for negs in batch["neg_frames"][:, :, 0, 0]:
             assert len(set(negs.tolist())) == 3
     with pytest.raises(LoaderError, match="without a hard negative"):
-        _loader.ClipLoader(ds, ["rgb"], batch_size=2, num_blocks=2, size=(8, 8), hard_negatives=20)
+        _loader.ClipLoader(ds, modalities=["rgb"], batch_size=2, num_blocks=2, size=(8, 8), hard_negatives=20)
 
 
 @pytest.mark.parametrize(
@@ -140,11 +145,11 @@ def test_hard_negatives_must_be_distinct(tartanair: Path) -> None:
      ("hflip", 2.0), ("depth_scale", float("inf")), ("flow_scale", float("nan")), ("depth_max", -1.0),
      ("tolerance", -1.0), ("align", "closest"), ("on_error", "ignore"), ("rank", 3), ("modalities", ())],
 )
-def test_loader_config_names_the_bad_field_at_construction(field: str, value: object) -> None:
+def test_loader_config_check_names_the_bad_field_before_any_data(field: str, value: object) -> None:
     from compass.data import LoaderConfig
 
     with pytest.raises(LoaderConfigError, match=field):
-        LoaderConfig(**{field: value})  # type: ignore[arg-type]
+        LoaderConfig(**{field: value}).check()  # type: ignore[arg-type]
 
 
 def test_internal_errors_are_their_own_class() -> None:

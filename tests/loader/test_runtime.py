@@ -25,7 +25,7 @@ def test_a_held_batch_is_never_written_again(tartanair: Path) -> None:
     # Stream buffers go back to the loader only when numpy and torch let go of them: a batch
     # (or a tensor over it) kept while the loader runs on, closes and is gone keeps its values.
     ds = _loader.Dataset(tartanair)
-    loader = _loader.ClipLoader(ds, ["rgb", "depth"], batch_size=2, size=(8, 8), num_threads=2, prefetch=1)
+    loader = _loader.ClipLoader(ds, modalities=["rgb", "depth"], batch_size=2, size=(8, 8), num_threads=2, prefetch=1)
     it = iter(loader)
     held = next(it)
     tensor = torch.from_numpy(held["depth"])
@@ -43,7 +43,7 @@ def test_a_held_batch_is_never_written_again(tartanair: Path) -> None:
 
 def test_batch_arrays_own_rusts_buffer(tartanair: Path) -> None:
     ds = _loader.Dataset(tartanair)
-    batch = next(iter(_loader.ClipLoader(ds, ["rgb", "depth"], batch_size=2, size=(8, 8))))
+    batch = next(iter(_loader.ClipLoader(ds, modalities=["rgb", "depth"], batch_size=2, size=(8, 8))))
     # numpy did not allocate: the base is Rust's buffer, no ndarray in between (which would mean
     # a second buffer). A stream array's base hands its buffer back to the loader when freed;
     # the metadata's is the Vec wrapped by rust-numpy.
@@ -62,7 +62,7 @@ def test_the_gil_is_released_while_a_batch_decodes(tmp_path: Path) -> None:
 
     write_tartanair_trajectory(tmp_path / "e/Easy/P000", 40, 240, 320)
     ds = _loader.Dataset(tmp_path)
-    loader = _loader.ClipLoader(ds, ["rgb", "depth", "flow"], batch_size=8, num_blocks=4, num_threads=1, size=(64, 64))
+    loader = _loader.ClipLoader(ds, modalities=["rgb", "depth", "flow"], batch_size=8, num_blocks=4, num_threads=1, size=(64, 64))
     ticks: list[float] = []
     stop = threading.Event()
 
@@ -98,7 +98,7 @@ def _child(loader: Any, queue: Any) -> None:
 @pytest.mark.skipif(sys.platform != "linux", reason="fork start method")
 def test_use_after_fork_fails_at_once(tartanair: Path) -> None:
     ds = _loader.Dataset(tartanair)
-    loader = _loader.ClipLoader(ds, ["rgb"], batch_size=2, size=(8, 8))
+    loader = _loader.ClipLoader(ds, modalities=["rgb"], batch_size=2, size=(8, 8))
     next(iter(loader))  # the parent's threads are running
     ctx = mp.get_context("fork")
     queue = ctx.Queue()
@@ -113,14 +113,14 @@ def test_use_after_fork_fails_at_once(tartanair: Path) -> None:
 
 def _child_builds_its_own(root: str, queue: Any) -> None:
     ds = _loader.Dataset(root)
-    batch = next(iter(_loader.ClipLoader(ds, ["rgb"], batch_size=2, size=(8, 8))))
+    batch = next(iter(_loader.ClipLoader(ds, modalities=["rgb"], batch_size=2, size=(8, 8))))
     queue.put(batch["rgb"].shape)
 
 
 @pytest.mark.skipif(sys.platform != "linux", reason="fork start method")
 def test_a_loader_built_in_a_forked_child_works(tartanair: Path) -> None:
     ds = _loader.Dataset(tartanair)
-    list(_loader.ClipLoader(ds, ["rgb"], batch_size=2, size=(8, 8)))
+    list(_loader.ClipLoader(ds, modalities=["rgb"], batch_size=2, size=(8, 8)))
     ctx = mp.get_context("fork")
     queue = ctx.Queue()
     proc = ctx.Process(target=_child_builds_its_own, args=(str(tartanair), queue))
@@ -189,7 +189,7 @@ def large_rgb(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def slow_loader(root: Path) -> _loader.ClipLoader:
     ds = _loader.Dataset(root)
     return _loader.ClipLoader(
-        ds, ["rgb"], batch_size=16, num_blocks=8, start_step=1, allow_overlap=True, num_threads=1, size=(64, 64)
+        ds, modalities=["rgb"], batch_size=16, num_blocks=8, start_step=1, allow_overlap=True, num_threads=1, size=(64, 64)
     )
 
 
@@ -243,7 +243,7 @@ def test_close_releases_every_thread_and_iterating_again_starts_them(tartanair: 
 
     gc.collect()
     before = _loader_threads()
-    loader = _loader.ClipLoader(_loader.Dataset(tartanair), ["rgb"], batch_size=2, size=(8, 8), num_threads=16, shuffle=False)
+    loader = _loader.ClipLoader(_loader.Dataset(tartanair), modalities=["rgb"], batch_size=2, size=(8, 8), num_threads=16, shuffle=False)
     first = next(iter(loader))
     # A new thread names itself once it runs: on a loaded machine, give the last ones a moment.
     deadline = time.perf_counter() + 10
@@ -261,8 +261,8 @@ def test_close_releases_every_thread_and_iterating_again_starts_them(tartanair: 
 def test_file_backed_cache(tartanair: Path, tmp_path: Path) -> None:
     ds = _loader.Dataset(tartanair)
     kw: dict[str, Any] = dict(batch_size=2, size=(8, 8), hflip=0.5, crop_scale=(0.5, 1.0), seed=2)
-    plain = _loader.ClipLoader(ds, ["rgb", "flow"], **kw)
-    cached = _loader.ClipLoader(ds, ["rgb", "flow"], cache_bytes=64 << 20, cache_dir=str(tmp_path), **kw)
+    plain = _loader.ClipLoader(ds, modalities=["rgb", "flow"], **kw)
+    cached = _loader.ClipLoader(ds, modalities=["rgb", "flow"], cache_bytes=64 << 20, cache_dir=str(tmp_path), **kw)
     for _ in range(2):  # the second epoch is served from the cache, augmented afresh
         for a, b in zip(list(plain), list(cached), strict=True):
             np.testing.assert_array_equal(a["rgb"], b["rgb"])

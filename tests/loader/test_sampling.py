@@ -31,14 +31,14 @@ def assert_same(a: list[dict[str, Any]], b: list[dict[str, Any]]) -> None:
 def test_same_seed_same_batches_with_1_and_2_threads(tartanair: Path) -> None:
     ds = _loader.Dataset(tartanair)
     mods = ["rgb", "depth", "flow", "seg"]
-    one = _loader.ClipLoader(ds, mods, batch_size=3, seed=3, num_threads=1, **AUG)  # type: ignore[arg-type]
-    two = _loader.ClipLoader(ds, mods, batch_size=3, seed=3, num_threads=2, **AUG)  # type: ignore[arg-type]
+    one = _loader.ClipLoader(ds, modalities=mods, batch_size=3, seed=3, num_threads=1, **AUG)  # type: ignore[arg-type]
+    two = _loader.ClipLoader(ds, modalities=mods, batch_size=3, seed=3, num_threads=2, **AUG)  # type: ignore[arg-type]
     assert one.num_threads == 1 and two.num_threads == 2
     assert_same(epoch(one), epoch(two))
     # The next epoch is shuffled and augmented differently.
     e1 = epoch(one)
     assert e1[0]["epoch"] == 1
-    other = _loader.ClipLoader(ds, mods, batch_size=3, seed=3, num_threads=2, **AUG)  # type: ignore[arg-type]
+    other = _loader.ClipLoader(ds, modalities=mods, batch_size=3, seed=3, num_threads=2, **AUG)  # type: ignore[arg-type]
     e0 = epoch(other)
     assert any(not np.array_equal(x["rgb"], y["rgb"]) for x, y in zip(e0, e1))
 
@@ -49,7 +49,7 @@ def test_shards_are_disjoint_cover_and_have_equal_lengths(tartanair: Path) -> No
     lengths = []
     total = None
     for rank in range(3):
-        ld = _loader.ClipLoader(ds, ["rgb"], batch_size=2, start_step=1, rank=rank, world_size=3, size=(8, 8), seed=9)
+        ld = _loader.ClipLoader(ds, modalities=["rgb"], batch_size=2, start_step=1, rank=rank, world_size=3, size=(8, 8), seed=9)
         total = ld.num_clips
         batches = epoch(ld)
         lengths.append(len(batches))
@@ -65,7 +65,7 @@ def test_shards_are_disjoint_cover_and_have_equal_lengths(tartanair: Path) -> No
 def test_same_moment_mask_marks_overlapping_clips(tartanair: Path) -> None:
     ds = _loader.Dataset(tartanair, trajectories=["office/Easy/P000"])
     # One trajectory, overlapping starts, overlap allowed: the mask must mark the pairs.
-    ld = _loader.ClipLoader(ds, ["rgb"], batch_size=4, num_blocks=4, start_step=1, allow_overlap=True, size=(8, 8))
+    ld = _loader.ClipLoader(ds, modalities=["rgb"], batch_size=4, num_blocks=4, start_step=1, allow_overlap=True, size=(8, 8))
     for b in ld:
         starts = b["frames"][:, 0, 0]
         expected = np.abs(starts[:, None] - starts[None, :]) < 4
@@ -73,7 +73,7 @@ def test_same_moment_mask_marks_overlapping_clips(tartanair: Path) -> None:
         assert b["same_moment"].diagonal().all()
     # Without allow_overlap, no two clips of a batch share a moment.
     ds4 = _loader.Dataset(tartanair)
-    ld = _loader.ClipLoader(ds4, ["rgb"], batch_size=4, num_blocks=4, start_step=2, size=(8, 8))
+    ld = _loader.ClipLoader(ds4, modalities=["rgb"], batch_size=4, num_blocks=4, start_step=2, size=(8, 8))
     for b in epoch(ld)[:-1]:
         m = b["same_moment"].copy()
         np.fill_diagonal(m, False)
@@ -82,7 +82,7 @@ def test_same_moment_mask_marks_overlapping_clips(tartanair: Path) -> None:
 
 def test_hard_negatives_come_from_the_same_trajectory_far_away(tartanair: Path) -> None:
     ds = _loader.Dataset(tartanair)
-    ld = _loader.ClipLoader(ds, ["rgb", "flow"], batch_size=2, num_blocks=2, hard_negatives=2, min_gap=3, size=(8, 8))
+    ld = _loader.ClipLoader(ds, modalities=["rgb", "flow"], batch_size=2, num_blocks=2, hard_negatives=2, min_gap=3, size=(8, 8))
     b = next(iter(ld))
     assert b["neg_rgb"].shape == (2, 2, 2, 3, 1, 8, 8)
     assert b["neg_flow"].shape == (2, 2, 2, 2, 1, 8, 8)
@@ -96,15 +96,15 @@ def test_hard_negatives_come_from_the_same_trajectory_far_away(tartanair: Path) 
 def test_resume_continues_the_exact_sequence(tartanair: Path) -> None:
     ds = _loader.Dataset(tartanair)
     kw: dict[str, Any] = dict(batch_size=2, seed=4, start_step=1, **AUG)
-    full = epoch(_loader.ClipLoader(ds, ["rgb", "depth"], **kw))
-    first = _loader.ClipLoader(ds, ["rgb", "depth"], **kw)
+    full = epoch(_loader.ClipLoader(ds, modalities=["rgb", "depth"], **kw))
+    first = _loader.ClipLoader(ds, modalities=["rgb", "depth"], **kw)
     it = iter(first)
     next(it)
     next(it)
     state = first.state_dict()
     assert state == {"epoch": 0, "batch": 2}
     del first, it
-    resumed = _loader.ClipLoader(ds, ["rgb", "depth"], **kw)
+    resumed = _loader.ClipLoader(ds, modalities=["rgb", "depth"], **kw)
     resumed.load_state_dict(state)
     assert_same(full[2:], epoch(resumed))
     assert resumed.state_dict() == {"epoch": 1, "batch": 0}
@@ -113,8 +113,8 @@ def test_resume_continues_the_exact_sequence(tartanair: Path) -> None:
 def test_breaking_out_and_iterating_again_continues(tartanair: Path) -> None:
     ds = _loader.Dataset(tartanair)
     kw: dict[str, Any] = dict(batch_size=2, seed=1, size=(8, 8), start_step=1)
-    full = epoch(_loader.ClipLoader(ds, ["rgb"], **kw))
-    ld = _loader.ClipLoader(ds, ["rgb"], **kw)
+    full = epoch(_loader.ClipLoader(ds, modalities=["rgb"], **kw))
+    ld = _loader.ClipLoader(ds, modalities=["rgb"], **kw)
     got = []
     for b in ld:
         got.append(b)
@@ -128,8 +128,8 @@ def test_breaking_out_and_iterating_again_continues(tartanair: Path) -> None:
 def test_bad_arguments_are_value_errors(tartanair: Path) -> None:
     ds = _loader.Dataset(tartanair)
     with pytest.raises(ValueError, match="rank"):
-        _loader.ClipLoader(ds, ["rgb"], rank=2, world_size=2)
+        _loader.ClipLoader(ds, modalities=["rgb"], rank=2, world_size=2)
     with pytest.raises(ValueError, match="make no batch"):
-        _loader.ClipLoader(ds, ["rgb"], batch_size=1000)
+        _loader.ClipLoader(ds, modalities=["rgb"], batch_size=1000)
     with pytest.raises(ValueError, match="depth_mode"):
-        _loader.ClipLoader(ds, ["rgb"], depth_mode="bilinear")
+        _loader.ClipLoader(ds, modalities=["rgb"], depth_mode="bilinear")

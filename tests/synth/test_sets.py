@@ -86,7 +86,7 @@ def test_the_loader_indexes_the_set(which: str, request: pytest.FixtureRequest) 
     root = request.getfixturevalue(which)
     ds = _loader.Dataset(root)
     assert ds.layout == "manifest" and len(ds) >= 3
-    batch = next(iter(_loader.ClipLoader(ds, ["rgb"], batch_size=2, num_blocks=2, size=(24, 32))))
+    batch = next(iter(_loader.ClipLoader(ds, modalities=["rgb"], batch_size=2, num_blocks=2, size=(24, 32))))
     assert batch["rgb"].shape == (2, 2, 3, 1, 24, 32) and np.isfinite(batch["poses"]).all()
 
 
@@ -134,7 +134,7 @@ class TestKitti:
         # 25 m at no less than 0.85 m per frame (the car's slowest): 31 frames, 30 flows.
         assert t["streams"]["rgb"]["count"] == 31 and t["streams"]["flow"]["count"] == 30
         assert t["intrinsics"] == (24.0, 24.0, 24.0, 8.0) and t["pose_frame"] == "camera"
-        loader = _loader.ClipLoader(ds, ["rgb", "flow"], batch_size=2, num_blocks=2, size=(16, 48))
+        loader = _loader.ClipLoader(ds, modalities=["rgb", "flow"], batch_size=2, num_blocks=2, size=(16, 48))
         assert next(iter(loader))["flow"].shape == (2, 2, 2, 1, 16, 48)
 
     def test_poses_chain_to_the_trajectory_length(self, kitti: Path) -> None:

@@ -49,7 +49,7 @@ def test_layout_and_loader(world: Path) -> None:
     t = ds.trajectories()[0]
     assert t["streams"]["rgb"]["count"] == 6 and t["streams"]["flow"]["count"] == 5
     assert t["intrinsics"] == (32.0, 32.0, 32.0, 24.0)  # W/2, W/2, W/2, H/2
-    loader = _loader.ClipLoader(ds, ["rgb", "depth", "flow", "flow_mask", "seg"], batch_size=2, num_blocks=2, size=(24, 32))
+    loader = _loader.ClipLoader(ds, modalities=["rgb", "depth", "flow", "flow_mask", "seg"], batch_size=2, num_blocks=2, size=(24, 32))
     batch = next(iter(loader))
     assert batch["rgb"].shape == (2, 2, 3, 1, 24, 32)
     assert json.loads((world / "synth-complete.json").read_text())["frames"] == 6

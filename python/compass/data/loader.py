@@ -103,9 +103,7 @@ class TorchClipLoader:
         self.config = config or LoaderConfig()
         self.dataset = (dataset if isinstance(dataset, _loader.Dataset)
                         else open_dataset(dataset, on_error=self.config.on_error))
-        self._loader = _loader.ClipLoader(
-            self.dataset, list(self.config.modalities), **self.config.kwargs()
-        )
+        self._loader = _loader.ClipLoader(self.dataset, self.config.settings())
         self.device = torch.device(device) if device is not None else None
         self.pin_memory = pin_memory and torch.cuda.is_available()
 

@@ -1,20 +1,16 @@
 """The settings of a clip loader, as a frozen dataclass that configs hold and save.
 
 Pure Python: importing it (and :mod:`compass.config`, which holds one) does not load the
-native extension. The defaults are the Rust core's (``LoaderConfig::default()``);
-tests/loader/test_defaults.py fails when this class, ``ClipLoader``'s keywords or the stub
-drift from them.
+native extension. The names and defaults are the Rust core's table of settings
+(``compass._loader.loader_defaults()``), and so are the checks (:meth:`LoaderConfig.check`, and
+``ClipLoader`` itself); tests/loader/test_defaults.py fails when this class drifts from them.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
-
-from compass.errors import LoaderConfigError
 
 __all__ = ["LoaderConfig"]
 
@@ -92,41 +88,18 @@ class LoaderConfig:
     cache_bytes: int = 0
     cache_dir: str | None = None
 
-    def __post_init__(self) -> None:
-        """Checks every value as the native loader will, so that a bad one fails here, at
-        construction, with the field's name (not later, or as a bare ``OverflowError``)."""
-        for name in ("batch_size", "num_blocks", "block_len", "frame_stride", "world_size"):
-            _require(name, getattr(self, name), lambda v: isinstance(v, int) and v >= 1, "an integer >= 1")
-        for name in ("start_step", "seed", "rank", "hard_negatives", "min_gap", "num_threads", "prefetch", "cache_bytes"):
-            _require(name, getattr(self, name), lambda v: isinstance(v, int) and v >= 0, "an integer >= 0")
-        _require("rank", self.rank, lambda v: v < self.world_size, f"below world_size ({self.world_size})")
-        _require("size", self.size, lambda v: len(v) == 2 and all(isinstance(x, int) and x >= 1 for x in v),
-                 "(height, width), positive integers")
-        _require("modalities", self.modalities, lambda v: len(v) >= 1, "at least one stream")
-        _require("crop_scale", self.crop_scale, lambda v: 0 < v[0] <= v[1] <= 1, "0 < min <= max <= 1")
-        _require("crop_ratio", self.crop_ratio, lambda v: 0 < v[0] <= v[1] and math.isfinite(v[1]), "0 < min <= max")
-        _require("hflip", self.hflip, lambda v: 0 <= v <= 1, "a probability in [0, 1]")
-        _require("color_jitter", self.color_jitter, lambda v: len(v) == 3 and all(0 <= x <= 1 for x in v),
-                 "three strengths in [0, 1]")
-        _require("depth_scale", self.depth_scale, lambda v: math.isfinite(v) and v > 0, "finite and positive")
-        _require("flow_scale", self.flow_scale, lambda v: math.isfinite(v) and v != 0, "finite and non-zero")
-        _require("depth_max", self.depth_max, lambda v: v is None or (math.isfinite(v) and v > 0), "None, or finite and positive")
-        _require("tolerance", self.tolerance, lambda v: v is None or (math.isfinite(v) and v >= 0), "None, or finite and >= 0 seconds")
-        for name, allowed in (("align", ("nearest", "exact", "previous")), ("depth_mode", ("nearest", "min")),
-                              ("on_error", ("raise", "skip"))):
-            _require(name, getattr(self, name), lambda v: v in allowed, " or ".join(allowed))
+    def settings(self) -> dict[str, Any]:
+        """The settings as ``compass._loader.ClipLoader`` takes them: one mapping by name."""
+        return dataclasses.asdict(self)
 
-    def kwargs(self) -> dict[str, Any]:
-        """The keyword arguments of ``compass._loader.ClipLoader`` (without ``modalities``)."""
-        out = dataclasses.asdict(self)
-        out.pop("modalities")
-        return out
+    def check(self) -> LoaderConfig:
+        """Checks every value as the native loader will, before any data is read, and returns
+        the settings. The checks are the Rust core's (this class holds no second copy of them).
 
+        Raises:
+            compass.LoaderConfigError: naming the setting and what it must be.
+        """
+        from compass import _loader  # here, so that importing the settings leaves the extension unloaded
 
-def _require(name: str, value: Any, ok: Callable[[Any], bool], what: str) -> None:
-    try:
-        good = ok(value)
-    except (TypeError, ValueError, IndexError):
-        good = False
-    if not good:
-        raise LoaderConfigError(f"invalid argument: {name} must be {what}, got {value!r}")
+        _loader.check_settings(self.settings())
+        return self

@@ -88,6 +88,21 @@ pub struct LoaderConfig {
     pub cache_dir: Option<PathBuf>,
 }
 
+impl LoaderConfig {
+    /// Checks every setting that does not depend on a dataset, naming the setting: what
+    /// `ClipLoader::new` checks first, and what a front end may check before it reads data.
+    pub fn validate(&self) -> Result<()> {
+        if self.modalities.is_empty() {
+            return Err(LoaderError::config(
+                "modalities must name at least one stream",
+            ));
+        }
+        self.sample.validate()?;
+        self.transform.validate()?;
+        validate_runtime(self)
+    }
+}
+
 impl Default for LoaderConfig {
     /// The defaults of every front end (`compass._loader.ClipLoader`'s keywords, the stub,
     /// `compass.data.LoaderConfig`), which a test holds to these: RGB, depth and flow; every
@@ -412,14 +427,7 @@ impl ClipLoader {
     /// `Config` for inconsistent settings (or too few clips for one batch per rank),
     /// `Alignment` when no trajectory has all requested streams.
     pub fn new(dataset: Arc<Dataset>, config: LoaderConfig) -> Result<ClipLoader> {
-        config.sample.validate()?;
-        config.transform.validate()?;
-        validate_runtime(&config)?;
-        if config.modalities.is_empty() {
-            return Err(LoaderError::config(
-                "modalities must name at least one stream",
-            ));
-        }
+        config.validate()?;
         let anchor = match &config.anchor {
             Some(a) => a.clone(),
             None if config.modalities.iter().any(|m| m == "rgb") => "rgb".into(),

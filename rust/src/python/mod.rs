@@ -6,6 +6,7 @@ mod arrays;
 mod dataset;
 mod errors;
 mod loader;
+mod settings;
 mod synth;
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
@@ -118,7 +119,8 @@ fn loader_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<dataset::PyDataset>()?;
     m.add_class::<loader::PyClipLoader>()?;
     m.add_function(wrap_pyfunction!(decode_file, m)?)?;
-    m.add_function(wrap_pyfunction!(loader::loader_defaults, m)?)?;
+    m.add_function(wrap_pyfunction!(settings::loader_defaults, m)?)?;
+    m.add_function(wrap_pyfunction!(settings::check_settings, m)?)?;
     m.add_function(wrap_pyfunction!(load_frame, m)?)?;
     m.add_function(wrap_pyfunction!(probe_file, m)?)?;
     m.add_function(wrap_pyfunction!(synth::synth_render, m)?)?;

@@ -102,10 +102,10 @@ impl TransformConfig {
             )));
         }
         let (rlo, rhi) = self.crop_ratio;
-        if !(0.0 < rlo && rlo <= rhi) {
-            return Err(LoaderError::config(
-                "crop_ratio must satisfy 0 < min <= max",
-            ));
+        if !(0.0 < rlo && rlo <= rhi && rhi.is_finite()) {
+            return Err(LoaderError::config(format!(
+                "crop_ratio must satisfy 0 < min <= max (finite), got ({rlo}, {rhi})"
+            )));
         }
         if !(0.0..=1.0).contains(&self.hflip) {
             return Err(LoaderError::config("hflip is a probability in [0, 1]"));
