@@ -32,6 +32,62 @@ enum Entry {
     },
 }
 
+/// Gives the cache file its `bytes` up front, so that a write through the mapping can never
+/// find the disk full: a mapped page the filesystem cannot back is SIGBUS, not an error. The
+/// free space is checked first (a budget larger than the disk fails at once, touching nothing),
+/// then the blocks are allocated (`posix_fallocate`, where the filesystem supports it: another
+/// writer may take the space in between).
+///
+/// # Errors
+/// `Io` naming `dir` when the space is not there or cannot be reserved.
+fn reserve(file: &std::fs::File, dir: &Path, bytes: u64) -> Result<()> {
+    let fail = |reason: String| {
+        LoaderError::Io {
+        path: dir.to_path_buf(),
+        source: std::io::Error::other(format!(
+            "cannot reserve {bytes} bytes for the frame cache: {reason}; free space there, or lower \
+             cache_bytes (or leave cache_dir unset for a cache in memory)"
+        )),
+    }
+    };
+    if let Some(free) = free_bytes(file) {
+        if free < bytes {
+            return Err(fail(format!("{free} bytes are free")));
+        }
+    }
+    #[cfg(target_os = "linux")]
+    {
+        use std::os::fd::AsRawFd;
+        let len = libc::off_t::try_from(bytes).map_err(|_| fail("too large a file".into()))?;
+        // SAFETY: the descriptor belongs to `file`, open for writing, for this whole call.
+        match unsafe { libc::posix_fallocate(file.as_raw_fd(), 0, len) } {
+            0 => return Ok(()),
+            // The filesystem cannot preallocate: the free-space check above is what is left.
+            libc::EOPNOTSUPP | libc::EINVAL => {}
+            errno => return Err(fail(std::io::Error::from_raw_os_error(errno).to_string())),
+        }
+    }
+    file.set_len(bytes).map_err(|e| fail(e.to_string()))
+}
+
+/// Bytes an unprivileged writer may still use on the filesystem of `file` (None if unknown).
+fn free_bytes(file: &std::fs::File) -> Option<u64> {
+    #[cfg(unix)]
+    {
+        use std::os::fd::AsRawFd;
+        let mut st = std::mem::MaybeUninit::<libc::statvfs>::uninit();
+        // SAFETY: `st` is written by fstatvfs before it is read, and only when it returns 0.
+        if unsafe { libc::fstatvfs(file.as_raw_fd(), st.as_mut_ptr()) } == 0 {
+            // SAFETY: fstatvfs returned 0, so it filled `st`.
+            let st = unsafe { st.assume_init() };
+            #[allow(clippy::unnecessary_cast)] // 32-bit on some platforms
+            return Some((st.f_bavail as u64).saturating_mul(st.f_frsize as u64));
+        }
+    }
+    let _ = file;
+    None
+}
+
 /// A sharded map from frame to its stage-1 planes.
 pub struct FrameCache {
     budget: usize,
@@ -46,7 +102,8 @@ impl FrameCache {
     /// A cache of at most `budget_bytes`, in memory, or in a file created in `dir`.
     ///
     /// # Errors
-    /// `Io`/`NotFound` when the cache file cannot be created or mapped.
+    /// `Io`/`NotFound` when the cache file cannot be created, its space reserved (a full disk)
+    /// or mapped; the error names `dir`.
     pub fn new(budget_bytes: usize, dir: Option<&Path>) -> Result<FrameCache> {
         let file = match dir {
             None => None,
@@ -64,8 +121,7 @@ impl FrameCache {
                     .map_err(|e| LoaderError::io(&path, e))?;
                 // Nothing is left on disk, even after a crash: the open file keeps the space.
                 let _ = std::fs::remove_file(&path);
-                file.set_len(budget_bytes as u64)
-                    .map_err(|e| LoaderError::io(&path, e))?;
+                reserve(&file, dir, budget_bytes as u64)?;
                 // SAFETY: the file was just created by this process (create_new) and unlinked,
                 // so no other process or handle can change it under the mapping.
                 let map = unsafe { memmap2::MmapMut::map_mut(&file) }
@@ -191,6 +247,25 @@ impl FrameCache {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_cache_file_larger_than_the_free_space_is_an_error_naming_the_folder() {
+        let dir = tempfile::tempdir().unwrap();
+        // More than any disk: refused by the free-space check before a byte is allocated.
+        let err = FrameCache::new(1 << 60, Some(dir.path()))
+            .err()
+            .expect("a cache larger than the disk");
+        let msg = err.to_string();
+        assert!(matches!(err, LoaderError::Io { .. }), "{msg}");
+        assert!(
+            msg.contains(&dir.path().display().to_string()) && msg.contains("cannot reserve"),
+            "{msg}"
+        );
+        // Nothing is left in the folder.
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
+        // A budget that fits is reserved and mapped.
+        assert!(FrameCache::new(1 << 20, Some(dir.path())).is_ok());
+    }
 
     fn frame(float: bool) -> Arc<PlanarFrame> {
         let data = if float {

@@ -13,6 +13,7 @@ pub mod index;
 pub mod page_buf;
 pub mod pipeline;
 pub mod pose;
+pub mod rng;
 pub mod sample;
 pub mod synth;
 pub mod transform;

@@ -10,50 +10,7 @@ use std::collections::VecDeque;
 
 use crate::align::AlignedTrajectory;
 use crate::error::{LoaderError, Result};
-
-/// A small, fast, well-mixed generator (SplitMix64). Streams are keyed by what they draw for
-/// (seed, epoch, clip), never by thread order.
-#[derive(Debug, Clone)]
-pub struct Rng(u64);
-
-impl Rng {
-    pub fn new(key: u64) -> Rng {
-        Rng(key)
-    }
-
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        mix(self.0)
-    }
-
-    /// Uniform in `[0, n)`; `n > 0`.
-    pub fn below(&mut self, n: usize) -> usize {
-        ((self.next_u64() as u128 * n as u128) >> 64) as usize
-    }
-
-    /// Uniform in `[0, 1)`.
-    pub fn unit(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
-    }
-
-    /// Uniform in `[lo, hi)`.
-    pub fn uniform(&mut self, lo: f64, hi: f64) -> f64 {
-        lo + (hi - lo) * self.unit()
-    }
-}
-
-fn mix(mut z: u64) -> u64 {
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
-
-/// A key for an RNG stream from a list of integers.
-pub fn key(parts: &[u64]) -> u64 {
-    parts.iter().fold(0x5EED_C0DE_u64, |acc, &p| {
-        mix(acc ^ mix(p.wrapping_add(0x632B_E59B_D9B4_E019)))
-    })
-}
+use crate::rng::{key, Rng};
 
 /// The shape of a clip in anchor frames.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

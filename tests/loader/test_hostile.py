@@ -62,6 +62,25 @@ def test_an_rgb_frame_of_another_size_mid_sequence(tartanair_copy: Path) -> None
         list(loader(tartanair_copy, ["rgb"]))
 
 
+def test_a_depth_frame_of_another_size_than_the_rgb_is_refused(tartanair_copy: Path) -> None:
+    np.save(tartanair_copy / P0 / "depth_left/000002_left_depth.npy", np.ones((12, 16), np.float32))
+    with pytest.raises(InvalidDataError, match=r"000002_left_depth\.npy.*depth frame is 12x16.*24x32"):
+        list(loader(tartanair_copy, ["rgb", "depth"]))
+
+
+def test_manifest_rgb_of_another_size_is_refused_without_intrinsics(tmp_path: Path) -> None:
+    import cv2
+
+    for i, (h, w) in enumerate([(24, 32), (24, 32), (48, 64)]):
+        cv2.imwrite(str(tmp_path / f"{i}.png"), np.zeros((h, w, 3), np.uint8))
+    manifest = {"version": 1, "trajectories": [{"id": "t", "streams": {
+        "rgb": {"kind": "image", "files": ["0.png", "1.png", "2.png"], "timestamps": [0.0, 0.1, 0.2]}}}]}
+    (tmp_path / "manifest.json").write_text(json.dumps(manifest))
+    ds = _loader.Dataset(tmp_path)
+    with pytest.raises(InvalidDataError, match=r"2\.png.*48x64.*24x32"):
+        list(_loader.ClipLoader(ds, modalities=["rgb"], batch_size=1, num_blocks=1, shuffle=False, size=(8, 8)))
+
+
 @pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="needs named pipes")
 def test_a_named_pipe_or_a_link_to_dev_zero_is_refused_without_hanging(tartanair_copy: Path) -> None:
     traj = tartanair_copy / P0
@@ -158,3 +177,37 @@ def test_internal_errors_are_their_own_class() -> None:
 
     assert issubclass(InternalError, LoaderError) and issubclass(InternalError, RuntimeError)
     assert compass.InternalError is InternalError
+
+
+def test_a_cache_folder_without_the_space_is_an_error_naming_it_not_sigbus(tartanair: Path, tmp_path: Path) -> None:
+    """The mapped cache file is reserved up front: a budget the disk cannot hold fails at
+    construction (a sparse file would have been SIGBUS at the first write past the free space)."""
+    from compass.errors import LoaderIOError
+
+    ds = _loader.Dataset(tartanair)
+    with pytest.raises(LoaderIOError, match=f"{tmp_path}.*cannot reserve {1 << 60} bytes for the frame cache"):
+        _loader.ClipLoader(ds, modalities=["rgb"], batch_size=1, size=(8, 8), cache_bytes=1 << 60, cache_dir=str(tmp_path))
+    assert list(tmp_path.iterdir()) == []
+    ok = _loader.ClipLoader(ds, modalities=["rgb"], batch_size=1, size=(8, 8), cache_bytes=1 << 20, cache_dir=str(tmp_path))
+    assert sum(1 for _ in ok) == len(ok)
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="RLIMIT_AS")
+def test_a_batch_that_cannot_be_allocated_is_an_error_naming_its_size_not_an_abort(tartanair: Path) -> None:
+    """Under an address-space limit of 2 GiB, a batch of 2500x2500 frames (3 GB, within every setting's
+    limits) is refused with its size instead of the allocator aborting the process."""
+    script = (
+        "import resource, sys\n"
+        "from compass import _loader\n"
+        "from compass.errors import LoaderConfigError\n"
+        f"ds = _loader.Dataset({str(tartanair)!r})\n"
+        "resource.setrlimit(resource.RLIMIT_AS, (2 << 30, 2 << 30))\n"
+        "try:\n"
+        "    _loader.ClipLoader(ds, modalities=['rgb', 'depth', 'flow'], batch_size=8, num_blocks=4, size=(2500, 2500), num_threads=1)\n"
+        "except LoaderConfigError as e:\n"
+        "    print(e)\n"
+        "    sys.exit(3)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 3, (out.returncode, out.stderr[-2000:])
+    assert "cannot allocate a batch array of" in out.stdout and "out of memory" in out.stdout

@@ -263,10 +263,8 @@ fn build(
         }
         None => (Vec::new(), Arc::from(Vec::new()), ned()),
     };
-    let size = match t.intrinsics {
-        Some(_) => probe_trajectory_size(&streams)?,
-        None => None,
-    };
+    // Probed with or without intrinsics: the loader holds every RGB and depth frame to it.
+    let size = probe_trajectory_size(&streams)?;
     Ok(Trajectory {
         size,
         id: t.id,

@@ -15,7 +15,9 @@ use super::{ArrayData, Batch, NamedArray, OnError, Shared};
 use crate::align::pose_at;
 use crate::decode::{decode_file_into, Scratch};
 use crate::error::{LoaderError, Result};
-use crate::sample::{same_moment, ClipRef, EpochPlan, PlannedClip, Rng};
+use crate::index::StreamKind;
+use crate::rng::{key, Rng};
+use crate::sample::{same_moment, ClipRef, EpochPlan, PlannedClip};
 use crate::transform::{
     augment_shared, draw_augment, output_intrinsics, to_base, Augment, PlanarFrame,
 };
@@ -60,13 +62,17 @@ fn load_frame(
                 let mut scratch = scratch.borrow_mut();
                 let frame = decode_file_into(&path, &mut scratch)?;
                 // The trajectory's intrinsics describe the size of its first RGB frame: an RGB
-                // frame of another size would be resized with the wrong camera.
-                if let (Some((h, w)), "rgb") = (traj.size, s.name.as_str()) {
+                // frame of another size would be resized with the wrong camera, and a depth
+                // frame of another size is not registered to the camera (stretched onto the
+                // RGB, its pixels would land on the wrong surfaces).
+                let held = s.name == "rgb" || s.kind == StreamKind::Depth;
+                if let (Some((h, w)), true) = (traj.size, held) {
                     if (frame.height, frame.width) != (h, w) {
+                        let what = if s.name == "rgb" { "frame" } else { "depth frame" };
                         return Err(LoaderError::content(
                             &path,
                             format!(
-                                "frame is {}x{}, but the trajectory's first frame is {h}x{w} (one camera size per trajectory)",
+                                "{what} is {}x{}, but the trajectory's first frame is {h}x{w} (one camera size per trajectory)",
                                 frame.height, frame.width
                             ),
                         ));
@@ -121,7 +127,7 @@ pub(super) fn submit(
     plan: &Arc<EpochPlan>,
     index: usize,
     stop: &Arc<AtomicBool>,
-) -> PendingBatch {
+) -> Result<PendingBatch> {
     let cfg = &shared.config;
     let spec = cfg.sample.clip;
     let per_item = spec.frames_per_clip();
@@ -134,10 +140,7 @@ pub(super) fn submit(
     }
     for p in planned {
         for (k, neg) in p.negatives.iter().enumerate() {
-            let aug = draw_augment(
-                &mut Rng::new(crate::sample::key(&[p.key, 1 + k as u64])),
-                &cfg.transform,
-            );
+            let aug = draw_augment(&mut Rng::new(key(&[p.key, 1 + k as u64])), &cfg.transform);
             items.push(Item { clip: *neg, aug });
         }
     }
@@ -153,7 +156,7 @@ pub(super) fn submit(
         k_neg,
         (spec.num_blocks, spec.block_len),
         oh * ow,
-    ));
+    )?);
     let tasks = items.len() * per_item;
     let (result_tx, results) = bounded(tasks);
     for task in 0..tasks {
@@ -195,13 +198,13 @@ pub(super) fn submit(
             break;
         }
     }
-    PendingBatch {
+    Ok(PendingBatch {
         index,
         items,
         out,
         results,
         tasks,
-    }
+    })
 }
 
 impl PendingBatch {

@@ -13,6 +13,7 @@ use std::sync::Arc;
 use super::recycle::{BufferPool, Recycled, Reusable};
 use super::stream_copy;
 use super::ArrayData;
+use crate::error::Result;
 use crate::transform::{PlanarFrame, Planes};
 
 /// Where the planes of clip frame `(slot, j)` go in a `[count, N, C, SL, H, W]` array.
@@ -58,10 +59,10 @@ unsafe impl<T: Send> Sync for SharedBuf<T> {}
 
 impl<T: Reusable + Default> SharedBuf<T> {
     /// `capacity` values, in a buffer from `pool`.
-    fn new(pool: &BufferPool, capacity: usize) -> SharedBuf<T> {
-        let mut buf = pool.take(capacity);
+    fn new(pool: &BufferPool, capacity: usize) -> Result<SharedBuf<T>> {
+        let mut buf = pool.take(capacity)?;
         let ptr = buf.as_mut_ptr();
-        SharedBuf { buf, ptr, capacity }
+        Ok(SharedBuf { buf, ptr, capacity })
     }
 
     /// Writes `src` (or zeros, where `None`) at `[at, at + len)`.
@@ -114,12 +115,12 @@ enum StreamBuf {
 }
 
 impl StreamBuf {
-    fn new(pool: &BufferPool, float: bool, capacity: usize) -> StreamBuf {
-        if float {
-            StreamBuf::F32(SharedBuf::new(pool, capacity))
+    fn new(pool: &BufferPool, float: bool, capacity: usize) -> Result<StreamBuf> {
+        Ok(if float {
+            StreamBuf::F32(SharedBuf::new(pool, capacity)?)
         } else {
-            StreamBuf::U8(SharedBuf::new(pool, capacity))
-        }
+            StreamBuf::U8(SharedBuf::new(pool, capacity)?)
+        })
     }
 
     /// Copies the planes of `frame` for clip frame `(slot, j)`; zeros where the frame's values
@@ -170,6 +171,9 @@ impl BatchOut {
     /// Unwritten arrays for `positives` clips with `negatives_per_clip` hard negatives each;
     /// `streams` gives each stream's channels and whether its values are floats; the buffers
     /// come from `pool`.
+    ///
+    /// # Errors
+    /// `Config` naming the size when an array cannot be allocated.
     pub fn new(
         pool: &Arc<BufferPool>,
         streams: impl IntoIterator<Item = (usize, bool)>,
@@ -177,7 +181,7 @@ impl BatchOut {
         negatives_per_clip: usize,
         (num_blocks, block_len): (usize, usize),
         plane: usize,
-    ) -> BatchOut {
+    ) -> Result<BatchOut> {
         let streams = streams
             .into_iter()
             .map(|(channels, float)| {
@@ -189,17 +193,17 @@ impl BatchOut {
                     plane,
                 };
                 let (pos, neg) = (layout(positives), layout(positives * negatives_per_clip));
-                let pos_buf = StreamBuf::new(pool, float, pos.count * pos.per_slot());
-                let neg_buf = StreamBuf::new(pool, float, neg.count * neg.per_slot());
-                (pos, pos_buf, neg, neg_buf)
+                let pos_buf = StreamBuf::new(pool, float, pos.count * pos.per_slot())?;
+                let neg_buf = StreamBuf::new(pool, float, neg.count * neg.per_slot())?;
+                Ok((pos, pos_buf, neg, neg_buf))
             })
-            .collect();
-        BatchOut {
+            .collect::<Result<_>>()?;
+        Ok(BatchOut {
             streams,
             positives,
             negatives_per_clip,
             pool: pool.clone(),
-        }
+        })
     }
 
     /// Writes the frames (one per stream) of frame `j` of item `item`: a positive below
@@ -266,7 +270,7 @@ mod tests {
         // 1-channel byte stream whose frames are floats (zeros), planes of 5 values.
         let (b, k, n, sl, plane) = (4, 1, 2, 3, 5);
         let pool = BufferPool::new(1 << 20);
-        let out = BatchOut::new(&pool, [(2, true), (1, false)], b, k, (n, sl), plane);
+        let out = BatchOut::new(&pool, [(2, true), (1, false)], b, k, (n, sl), plane).unwrap();
         let items = b * (1 + k);
         let frames: Vec<Vec<Arc<PlanarFrame>>> = (0..items * n * sl)
             .map(|t| vec![frame(t, 2, plane), frame(t, 1, plane)])
@@ -320,7 +324,7 @@ mod tests {
 
     #[test]
     fn a_batch_without_negatives_has_empty_negative_arrays() {
-        let out = BatchOut::new(&BufferPool::new(0), [(1, true)], 2, 0, (1, 1), 4);
+        let out = BatchOut::new(&BufferPool::new(0), [(1, true)], 2, 0, (1, 1), 4).unwrap();
         for item in 0..2 {
             // SAFETY: one thread, each frame once.
             unsafe { out.write(item, 0, &[frame(item, 1, 4)]) };

@@ -1,6 +1,10 @@
 //! The loader: its own worker threads, a bounded prefetch queue, batches in plan order, clean
 //! shutdown.
 //!
+//! This file holds the loader's lifecycle (built, started, stopped, closed) and what it shares
+//! with its threads; its settings are `config.rs`, its batches `batch.rs`, the scheduling of an
+//! epoch `coordinator.rs`.
+//!
 //! One coordinator thread per running epoch walks the epoch plan. Each batch becomes one task
 //! per clip frame (all modalities of that frame) in a FIFO queue that the workers drain; the
 //! coordinator keeps two batches queued, so workers never idle at the end of a batch, and FIFO
@@ -12,191 +16,33 @@
 //! side can check for Ctrl-C.
 
 mod assemble;
+mod batch;
 mod batch_out;
+mod config;
+mod coordinator;
+mod memory;
 mod pool;
 mod recycle;
 mod stream_copy;
 
-use std::collections::VecDeque;
-use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
-use std::thread::JoinHandle;
 use std::time::Duration;
 
-use crossbeam_channel::{bounded, Receiver, RecvTimeoutError};
+use crossbeam_channel::RecvTimeoutError;
 
-use crate::align::{align_trajectory, AlignOptions, AlignedTrajectory};
+use crate::align::{align_trajectory, AlignedTrajectory};
 use crate::cache::FrameCache;
 use crate::error::{LoaderError, Result};
 use crate::index::{Dataset, StreamKind};
-use crate::sample::{batches_per_epoch, candidates, plan_epoch, Candidates, Cursor, SampleConfig};
-use crate::transform::TransformConfig;
-use assemble::{submit, PendingBatch};
+use crate::sample::{batches_per_epoch, candidates, plan_epoch, Candidates, Cursor};
+pub use batch::{ArrayData, Batch, LoaderStats, NamedArray, Recv};
+pub use config::{LoaderConfig, OnError, MAX_THREADS};
+use coordinator::{Running, BATCHES_IN_FLIGHT};
+use memory::{largest_array_bytes, stream_batch_bytes, warm_allocator};
 use pool::WorkerPool;
 use recycle::BufferPool;
 pub use recycle::{Recycled, Reusable};
-
-/// Batches whose frame tasks are queued at the same time.
-const BATCHES_IN_FLIGHT: usize = 2;
-
-/// What to do when a clip's file is missing or broken.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum OnError {
-    /// Stop the epoch and report the error.
-    Raise,
-    /// Leave the clip out of its batch (the batch is smaller), count it, go on.
-    Skip,
-}
-
-impl OnError {
-    pub fn parse(name: &str) -> Option<OnError> {
-        match name {
-            "raise" => Some(OnError::Raise),
-            "skip" => Some(OnError::Skip),
-            _ => None,
-        }
-    }
-
-    pub fn name(self) -> &'static str {
-        match self {
-            OnError::Raise => "raise",
-            OnError::Skip => "skip",
-        }
-    }
-}
-
-/// Everything a loader is configured with.
-#[derive(Debug, Clone)]
-pub struct LoaderConfig {
-    /// Streams to return, by name (`rgb`, `depth`, `flow`, ...).
-    pub modalities: Vec<String>,
-    /// The stream whose clock the clip follows; `None` picks `rgb` if requested, else the first
-    /// requested stream.
-    pub anchor: Option<String>,
-    pub sample: SampleConfig,
-    pub transform: TransformConfig,
-    pub align: AlignOptions,
-    /// Worker threads; 0 means the available cores.
-    pub num_threads: usize,
-    /// Batches decoded ahead of the consumer.
-    pub prefetch: usize,
-    pub on_error: OnError,
-    /// Byte budget of the decoded-frame cache; 0 turns it off.
-    pub cache_bytes: usize,
-    /// Keep the cache in a memory-mapped file in this folder instead of process memory.
-    pub cache_dir: Option<PathBuf>,
-}
-
-impl LoaderConfig {
-    /// Checks every setting that does not depend on a dataset, naming the setting: what
-    /// `ClipLoader::new` checks first, and what a front end may check before it reads data.
-    pub fn validate(&self) -> Result<()> {
-        if self.modalities.is_empty() {
-            return Err(LoaderError::config(
-                "modalities must name at least one stream",
-            ));
-        }
-        self.sample.validate()?;
-        self.transform.validate()?;
-        validate_runtime(self)
-    }
-}
-
-impl Default for LoaderConfig {
-    /// The defaults of every front end (`compass._loader.ClipLoader`'s keywords, the stub,
-    /// `compass.data.LoaderConfig`), which a test holds to these: RGB, depth and flow; every
-    /// core; two batches ahead; errors raised; no cache.
-    fn default() -> Self {
-        LoaderConfig {
-            modalities: vec!["rgb".into(), "depth".into(), "flow".into()],
-            anchor: None,
-            sample: SampleConfig::default(),
-            transform: TransformConfig::default(),
-            align: AlignOptions::default(),
-            num_threads: 0,
-            prefetch: 2,
-            on_error: OnError::Raise,
-            cache_bytes: 0,
-            cache_dir: None,
-        }
-    }
-}
-
-/// A named array of a batch, row-major.
-#[derive(Debug, PartialEq)]
-pub struct NamedArray {
-    pub name: String,
-    pub shape: Vec<usize>,
-    pub data: ArrayData,
-}
-
-/// The element buffer of a batch array; the Python side hands it to numpy without a copy.
-#[derive(Debug, PartialEq)]
-pub enum ArrayData {
-    /// Stream arrays, whose buffers go back to their loader when dropped.
-    U8(Recycled<u8>),
-    F32(Recycled<f32>),
-    F64(Vec<f64>),
-    I64(Vec<i64>),
-    Bool(Vec<bool>),
-}
-
-impl ArrayData {
-    pub fn nbytes(&self) -> usize {
-        match self {
-            ArrayData::U8(v) => v.len(),
-            ArrayData::F32(v) => v.len() * 4,
-            ArrayData::F64(v) => v.len() * 8,
-            ArrayData::I64(v) => v.len() * 8,
-            ArrayData::Bool(v) => v.len(),
-        }
-    }
-}
-
-/// One batch: arrays per modality and metadata, plus the trajectory id of each clip.
-#[derive(Debug)]
-pub struct Batch {
-    pub arrays: Vec<NamedArray>,
-    pub trajectories: Vec<String>,
-    pub epoch: u64,
-    pub index: usize,
-    /// Clips of this batch left out under `on_error = skip`.
-    pub skipped: usize,
-}
-
-impl Batch {
-    pub fn get(&self, name: &str) -> Option<&NamedArray> {
-        self.arrays.iter().find(|a| a.name == name)
-    }
-
-    pub fn nbytes(&self) -> usize {
-        self.arrays.iter().map(|a| a.data.nbytes()).sum()
-    }
-}
-
-/// What `ClipLoader::recv` found.
-#[derive(Debug)]
-pub enum Recv {
-    Batch(Batch),
-    EndOfEpoch,
-    Timeout,
-}
-
-/// Counters a loader keeps.
-#[derive(Debug, Clone, Default)]
-pub struct LoaderStats {
-    pub batches: usize,
-    pub clips: usize,
-    pub skipped_errors: usize,
-    pub skipped_unaligned: usize,
-    pub skipped_no_negative: usize,
-    pub skipped_trajectories: Vec<String>,
-    pub cache_hits: usize,
-    pub cache_misses: usize,
-    pub cache_bytes: usize,
-    pub errors: Vec<String>,
-}
 
 /// A stream the loader returns.
 #[derive(Debug, Clone)]
@@ -224,23 +70,6 @@ struct Shared {
     buffers: Arc<BufferPool>,
 }
 
-struct Running {
-    rx: Receiver<Result<Batch>>,
-    stop: Arc<AtomicBool>,
-    handle: Option<JoinHandle<()>>,
-}
-
-impl Running {
-    fn shutdown(mut self) {
-        self.stop.store(true, Ordering::Relaxed);
-        // Dropping the receiver unblocks a coordinator waiting to send.
-        drop(std::mem::replace(&mut self.rx, bounded(0).1));
-        if let Some(h) = self.handle.take() {
-            let _ = h.join();
-        }
-    }
-}
-
 /// Iterates batches of clips of a dataset, epoch after epoch.
 pub struct ClipLoader {
     shared: Arc<Shared>,
@@ -251,115 +80,6 @@ pub struct ClipLoader {
     pool: Option<WorkerPool>,
     threads: usize,
     pid: u32,
-}
-
-/// Most worker threads a loader starts: more than this only adds contention (and a typo such as
-/// 1000 would start a thread each).
-pub const MAX_THREADS: usize = 256;
-
-/// Checks the settings that are the pipeline's own (threads, tolerance, batch size in bytes)
-/// before anything is started or allocated.
-fn validate_runtime(config: &LoaderConfig) -> Result<()> {
-    if config.num_threads > MAX_THREADS {
-        return Err(LoaderError::config(format!(
-            "num_threads must be at most {MAX_THREADS} (0: one per core), got {}",
-            config.num_threads
-        )));
-    }
-    if let Some(t) = config.align.tolerance {
-        if !(t.is_finite() && t >= 0.0) {
-            return Err(LoaderError::config(format!(
-                "tolerance must be finite and >= 0 seconds, got {t}"
-            )));
-        }
-    }
-    // A batch holds batch_size x (1 + hard negatives) clips of num_blocks x block_len frames per
-    // modality, at most 4 float channels each; it and the prefetched ones must fit the limit.
-    let (h, w) = config.transform.size;
-    let s = &config.sample;
-    let frames = [
-        s.batch_size,
-        1 + s.hard_negatives,
-        s.clip.num_blocks,
-        s.clip.block_len,
-        config.modalities.len(),
-        h,
-        w,
-        16,
-    ]
-    .iter()
-    .try_fold(1usize, |acc, &d| acc.checked_mul(d));
-    let limit = crate::decode::Limits::get()
-        .max_frame_bytes
-        .saturating_mul(16);
-    match frames {
-        Some(bytes) if bytes <= limit => Ok(()),
-        _ => Err(LoaderError::config(format!(
-            "a batch of {} clips ({} hard negatives each) of {}x{} frames of {:?} at {h}x{w} is over the limit of {limit} bytes \
-             (16 x COMPASS_MAX_FRAME_BYTES); use a smaller batch or size",
-            s.batch_size, s.hard_negatives, s.clip.num_blocks, s.clip.block_len, config.modalities
-        ))),
-    }
-}
-
-/// Bytes of each stream's array `[B, copies, N, C, SL, H, W]`, in the order of `streams`.
-fn stream_array_bytes<'a>(
-    config: &LoaderConfig,
-    streams: &'a [OutStream],
-    copies: usize,
-) -> impl Iterator<Item = usize> + 'a {
-    let s = &config.sample;
-    let (h, w) = config.transform.size;
-    let per_channel = [
-        s.batch_size,
-        copies,
-        s.clip.num_blocks,
-        s.clip.block_len,
-        h,
-        w,
-    ]
-    .iter()
-    .fold(1usize, |acc, &d| acc.saturating_mul(d));
-    streams.iter().map(move |st| {
-        per_channel.saturating_mul(st.kind.channels() * if st.kind.is_float() { 4 } else { 1 })
-    })
-}
-
-/// Bytes of a batch's stream arrays, negatives included.
-fn stream_batch_bytes(config: &LoaderConfig, streams: &[OutStream]) -> usize {
-    stream_array_bytes(config, streams, 1 + config.sample.hard_negatives)
-        .fold(0usize, usize::saturating_add)
-}
-
-/// Bytes of the largest stream array of a batch: `[B, N, C, SL, H, W]`, or its negatives'
-/// `[B, K, N, C, SL, H, W]` when K > 1.
-fn largest_array_bytes(config: &LoaderConfig, streams: &[OutStream]) -> usize {
-    stream_array_bytes(config, streams, config.sample.hard_negatives.max(1))
-        .max()
-        .unwrap_or(0)
-}
-
-/// Largest block glibc's dynamic mmap threshold follows (`DEFAULT_MMAP_THRESHOLD_MAX` on 64-bit).
-const MMAP_THRESHOLD_MAX: usize = 32 << 20;
-
-/// Allocates and frees one block of `bytes` (at most 32 MiB) before the first batch.
-///
-/// glibc serves a block above its mmap threshold (128 KiB when a process starts) with a fresh
-/// mapping, and raises the threshold to the size of the first such block freed. Until a batch's
-/// arrays are freed, the workers' per-frame buffers of 128 KiB and more (a frame's resized RGB
-/// before rounding, its flow) are mapped and unmapped frame after frame, and the heap is trimmed
-/// under them: the first batch of a process took 0.14-0.17 s where a later loader's takes 0.10 s
-/// (`benches/first_batch.py`, benches/RESULTS.md). Freeing one block of a batch array's size here
-/// moves the threshold where freed batches would have left it; since batch arrays go back to the
-/// loader's pool (`recycle.rs`), not to glibc, nothing else moves it. Other allocators ignore this.
-fn warm_allocator(bytes: usize) {
-    let bytes = bytes.min(MMAP_THRESHOLD_MAX);
-    if bytes < 1 << 17 {
-        return; // under glibc's starting threshold: nothing to move
-    }
-    let mut block: Vec<u8> = Vec::with_capacity(bytes);
-    block.push(1); // one page touched, and the allocation not optimised away
-    drop(std::hint::black_box(block));
 }
 
 /// The trajectories a loader reads (those with every stream it needs), aligned to the anchor.
@@ -449,6 +169,13 @@ impl ClipLoader {
             0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
             n => n,
         };
+        // One batch's arrays, allocated once and freed: a batch that cannot be allocated (under
+        // a memory limit) is refused here, naming its size, rather than aborting the process at
+        // the first batch. Later batches are allocated fallibly too (`recycle::allocate`).
+        drop(recycle::allocate::<u8>(stream_batch_bytes(
+            &config,
+            &used.streams,
+        ))?);
         warm_allocator(largest_array_bytes(&config, &used.streams));
         // Free buffers kept for the batches that can be written or waiting at once.
         let buffers = BufferPool::new(
@@ -580,39 +307,7 @@ impl ClipLoader {
             .as_ref()
             .and_then(WorkerPool::sender)
             .ok_or_else(|| LoaderError::internal("", "the loader's workers have stopped"))?;
-        // The queue holds what `prefetch` leaves beyond the batches in flight.
-        let (tx, rx) = bounded(shared.config.prefetch.saturating_sub(1).max(1));
-        let stop = Arc::new(AtomicBool::new(false));
-        let stop_flag = stop.clone();
-        let handle = std::thread::Builder::new()
-            .name("compass-loader-coordinator".into())
-            .spawn(move || {
-                let mut inflight: VecDeque<PendingBatch> = VecDeque::new();
-                let mut next = cursor.batch;
-                loop {
-                    while inflight.len() < BATCHES_IN_FLIGHT
-                        && next < plan.batches.len()
-                        && !stop_flag.load(Ordering::Relaxed)
-                    {
-                        inflight.push_back(submit(&shared, &tasks, &plan, next, &stop_flag));
-                        next += 1;
-                    }
-                    let Some(pending) = inflight.pop_front() else {
-                        return;
-                    };
-                    let batch = pending.finish(&shared, cursor.epoch, &plan);
-                    let failed = batch.is_err();
-                    if stop_flag.load(Ordering::Relaxed) || tx.send(batch).is_err() || failed {
-                        return;
-                    }
-                }
-            })
-            .map_err(|e| LoaderError::config(format!("cannot start the loader thread: {e}")))?;
-        self.running = Some(Running {
-            rx,
-            stop,
-            handle: Some(handle),
-        });
+        self.running = Some(Running::start(shared, tasks, plan, cursor)?);
         Ok(())
     }
 
@@ -676,8 +371,8 @@ mod tests {
     use super::*;
     use crate::index::testutil::write_tartanair_trajectory;
     use crate::index::IndexOptions;
-    use crate::sample::ClipSpec;
-    use crate::transform::DepthMode;
+    use crate::sample::{ClipSpec, SampleConfig};
+    use crate::transform::{DepthMode, TransformConfig};
 
     fn fixture() -> (tempfile::TempDir, Arc<Dataset>) {
         let dir = tempfile::tempdir().unwrap();

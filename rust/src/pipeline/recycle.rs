@@ -15,6 +15,8 @@
 use std::ops::Deref;
 use std::sync::{Arc, Mutex, Weak};
 
+use crate::error::{LoaderError, Result};
+
 /// A loader's free buffers of each element type, up to a byte budget.
 #[derive(Debug)]
 pub struct BufferPool {
@@ -49,6 +51,22 @@ impl Reusable for f32 {
     }
 }
 
+/// A new, empty `Vec` with room for `capacity` values, or an error naming its size.
+///
+/// # Errors
+/// `Config` when the allocation fails.
+pub fn allocate<T>(capacity: usize) -> Result<Vec<T>> {
+    let mut buf = Vec::new();
+    buf.try_reserve_exact(capacity).map_err(|_| {
+        LoaderError::config(format!(
+            "cannot allocate a batch array of {} bytes: out of memory (use a smaller batch_size, size, \
+             hard_negatives or prefetch)",
+            capacity.saturating_mul(std::mem::size_of::<T>())
+        ))
+    })?;
+    Ok(buf)
+}
+
 impl BufferPool {
     /// A pool that keeps up to `budget` bytes of free buffers.
     pub fn new(budget: usize) -> Arc<BufferPool> {
@@ -64,9 +82,13 @@ impl BufferPool {
     /// An empty `Vec` with room for at least `capacity` values: the smallest free buffer that
     /// has it, or a new one. For no values, no buffer: an empty array (a batch's negatives
     /// without `hard_negatives`) would otherwise hold a whole array's buffer for nothing.
-    pub fn take<T: Reusable>(&self, capacity: usize) -> Vec<T> {
+    ///
+    /// # Errors
+    /// `Config` naming the size when a new buffer cannot be allocated (under a memory limit),
+    /// where the allocator would otherwise abort the process.
+    pub fn take<T: Reusable>(&self, capacity: usize) -> Result<Vec<T>> {
         if capacity == 0 {
-            return Vec::new();
+            return Ok(Vec::new());
         }
         if let Ok(mut state) = self.state.lock() {
             let list = T::free_list(&mut state);
@@ -76,10 +98,10 @@ impl BufferPool {
             if let Some(i) = best {
                 let buf = list.swap_remove(i);
                 state.kept -= bytes(&buf);
-                return buf;
+                return Ok(buf);
             }
         }
-        Vec::with_capacity(capacity)
+        allocate(capacity)
     }
 
     /// Keeps `buf` for a later `take`, unless the pool is closed or would go over its budget.
@@ -176,32 +198,44 @@ mod tests {
     use super::*;
 
     #[test]
+    fn an_allocation_that_cannot_be_made_is_an_error_naming_its_size() {
+        let err = allocate::<f32>(usize::MAX / 8).unwrap_err();
+        assert!(matches!(err, LoaderError::Config(_)));
+        assert!(
+            err.to_string()
+                .contains(&format!("{} bytes", (usize::MAX / 8) * 4)),
+            "{err}"
+        );
+        assert_eq!(allocate::<u8>(10).unwrap().capacity(), 10);
+    }
+
+    #[test]
     fn a_dropped_array_gives_its_buffer_back_for_the_next_take() {
         let pool = BufferPool::new(1 << 20);
-        let first: Vec<f32> = pool.take(1000);
+        let first: Vec<f32> = pool.take(1000).unwrap();
         let address = first.as_ptr();
         drop(Recycled::new(first, &pool));
         assert_eq!(pool.kept_bytes(), 4000);
         // An empty array takes nothing.
-        assert_eq!(pool.take::<f32>(0).capacity(), 0);
+        assert_eq!(pool.take::<f32>(0).unwrap().capacity(), 0);
         assert_eq!(pool.kept_bytes(), 4000);
         // A byte buffer is another list; the float one comes back, empty, same memory.
-        assert_eq!(pool.take::<u8>(10).capacity(), 10);
-        let again: Vec<f32> = pool.take(900);
+        assert_eq!(pool.take::<u8>(10).unwrap().capacity(), 10);
+        let again: Vec<f32> = pool.take(900).unwrap();
         assert!(again.is_empty() && again.as_ptr() == address);
         assert_eq!(pool.kept_bytes(), 0);
         // Too small for what is asked: a new buffer, the small one stays.
         drop(Recycled::new(again, &pool));
-        assert_eq!(pool.take::<f32>(2000).capacity(), 2000);
+        assert_eq!(pool.take::<f32>(2000).unwrap().capacity(), 2000);
         assert_eq!(pool.kept_bytes(), 4000);
     }
 
     #[test]
     fn the_budget_a_closed_pool_and_a_dropped_one_free_what_comes_back() {
         let pool = BufferPool::new(1000);
-        drop(Recycled::new(pool.take::<u8>(600), &pool));
-        drop(Recycled::new(pool.take::<u8>(600), &pool)); // the first, taken back and given again
-        let (a, b) = (pool.take::<u8>(600), pool.take::<u8>(600));
+        drop(Recycled::new(pool.take::<u8>(600).unwrap(), &pool));
+        drop(Recycled::new(pool.take::<u8>(600).unwrap(), &pool)); // the first, taken back and given again
+        let (a, b) = (pool.take::<u8>(600).unwrap(), pool.take::<u8>(600).unwrap());
         drop(Recycled::new(a, &pool));
         drop(Recycled::new(b, &pool)); // over the budget: freed
         assert_eq!(pool.kept_bytes(), 600);

@@ -17,7 +17,7 @@ use std::arch::x86_64::{
     _mm256_setzero_ps, _mm256_shuffle_ps, _mm256_storeu_ps, _mm256_unpackhi_ps, _mm256_unpacklo_ps,
 };
 
-use super::{Taps, Window};
+use super::resample::{Taps, Window};
 
 /// Resamples the first `TAKE` of `C` interleaved channels of `src` to planar `out`
 /// (`TAKE x dh x dw`, `dh`/`dw` the lengths of `ty`/`tx`). `block`, `cols` and `sums` are
@@ -183,7 +183,7 @@ unsafe fn transpose(r: [__m256; 8]) -> [__m256; 8] {
 
 #[cfg(test)]
 mod tests {
-    use super::super::{filter, filter_portable, Taps, Window};
+    use super::super::resample::{filter, filter_portable, Taps, Window};
 
     fn check<T: Copy + Into<f32>>(
         data: &[T],
