@@ -189,3 +189,21 @@ def test_config_json_round_trips(tmp_path: Path) -> None:
     for cfg in PRESET_CONFIGS.values():
         cfg.save(tmp_path / "config.json")
         assert PretrainConfig.from_dict(json.loads((tmp_path / "config.json").read_text())) == cfg
+
+
+def test_data_without_a_stream_the_preset_needs_is_refused_before_any_folder(tartanair_copy: Path, tmp_path: Path,
+                                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    """Images, depth and poses but no flow (as many TartanAir downloads): one line naming the
+    missing stream and the remedies, exit 2, and no run folder left behind."""
+    import shutil
+
+    for flow in tartanair_copy.glob("*/*/*/flow"):
+        shutil.rmtree(flow)
+    out = tmp_path / "run"
+    assert main(["--data", str(tartanair_copy), "--out", str(out), "--max-steps", "1", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "flow missing" in err[0] and "--spatial" in err[0], err
+    assert not out.exists()
+    # A preset whose streams the data has trains on it.
+    assert main(["--data", str(tartanair_copy), "--out", str(out), "--preset", "rgb", "--max-steps", "1", "--size", "32x32",
+                 "--width", "0.125", "--blocks", "3", "--batch-size", "2", "--probe-every", "0", "--quiet"]) == 0

@@ -102,3 +102,21 @@ def test_each_loop_steps_saves_and_freezes_through_the_shared_helpers(loop: str)
             if isinstance(n, ast.FunctionDef) and n.end_lineno is not None and n.end_lineno - n.lineno + 1 > 65
             and any(isinstance(m, (ast.For, ast.While)) for m in ast.walk(n))]
     assert not long, f"{loop}: loop functions over about 60 lines: {long}"
+
+
+def test_the_paper_schedule_counts_epochs_as_memdpc_and_decays_in_steps() -> None:
+    """The paper scale: 600 epochs of one clip per trajectory. TartanAir's 1,037 trajectories in
+    batches of 16 on one GPU are 65 steps an epoch, 39,000 steps in all, the learning rate x0.1
+    after epochs 300 and 400; counted in clips (250,000 of 4 frames, 15,625 batches) it would be
+    9.4 million steps."""
+    from compass.config import PRESET_CONFIGS
+    from compass.training import Schedule
+
+    o = PRESET_CONFIGS["paper"].optim
+    plan = Schedule.of(o.epochs, o.epoch_unit, 15_625, 1_037, 16, 1, o.max_steps, o.lr_milestones, o.lr_gamma)
+    assert (plan.steps_per_epoch, plan.total, plan.milestones) == (65, 39_000, (19_500, 26_000))
+    assert plan.lr_at(0, 1e-3) == 1e-3 and plan.lr_at(19_500, 1e-3) == pytest.approx(1e-4)
+    assert plan.lr_at(26_000, 1e-3) == pytest.approx(1e-5)
+    assert Schedule.of(o.epochs, "clips", 15_625, 1_037, 16).total == 9_375_000
+    assert Schedule.of(600, "trajectories", 0, 1_037, 16, world_size=4).steps_per_epoch == 17
+    assert "39000 steps" in plan.describe(o.epochs, o.epoch_unit)

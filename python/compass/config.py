@@ -41,14 +41,46 @@ class DataConfig:
         return DataConfig(root=d.get("root"), loader=replace(PRETRAIN_LOADER, **fields))
 
 
+EPOCH_UNITS = ("clips", "trajectories")
+
+
 @dataclass(frozen=True)
 class OptimConfig:
-    """Adam, as DPC/MemDPC (docs/reference.md, section 4)."""
+    """Adam, as DPC/MemDPC, and the schedule of a run.
+
+    Attributes:
+        lr: Adam's learning rate.
+        weight_decay: Adam's weight decay.
+        epochs: Epochs, in ``epoch_unit``.
+        max_steps: A cap on the steps (None: the epochs decide).
+        epoch_unit: What one epoch is: ``clips`` (every clip of every trajectory, as the loader
+            tiles them) or ``trajectories`` (one clip per trajectory, as MemDPC counts an epoch:
+            its data set draws one random clip of each video).
+        lr_milestones: Epochs (in ``epoch_unit``) after which the learning rate is multiplied by
+            ``lr_gamma``, as MemDPC's step decay.
+        lr_gamma: The factor of each decay.
+    """
 
     lr: float = 1e-3
     weight_decay: float = 1e-5
     epochs: int = 4
     max_steps: int | None = None
+    epoch_unit: str = "clips"
+    lr_milestones: tuple[int, ...] = ()
+    lr_gamma: float = 0.1
+
+    def __post_init__(self) -> None:
+        if self.epoch_unit not in EPOCH_UNITS:
+            raise ValueError(f"epoch_unit must be one of {', '.join(EPOCH_UNITS)}, got {self.epoch_unit!r}")
+        if list(self.lr_milestones) != sorted(set(self.lr_milestones)) or any(m < 1 for m in self.lr_milestones):
+            raise ValueError(f"lr_milestones must be increasing epochs >= 1, got {list(self.lr_milestones)}")
+        if not 0 < self.lr_gamma <= 1:
+            raise ValueError(f"lr_gamma must be in (0, 1], got {self.lr_gamma}")
+
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> OptimConfig:
+        values: dict[str, Any] = {k: tuple(v) if k == "lr_milestones" else v for k, v in d.items()}
+        return OptimConfig(**values)
 
 
 @dataclass(frozen=True)
@@ -88,7 +120,7 @@ class PretrainConfig:
     @staticmethod
     def from_dict(d: dict[str, Any]) -> PretrainConfig:
         data = DataConfig.from_dict(d.get("data", {}))
-        optim = OptimConfig(**d.get("optim", {}))
+        optim = OptimConfig.from_dict(d.get("optim", {}))
         rest: dict[str, Any] = {k: tuple(v) if k in ("spatial", "temporal") and v is not None else v
                                 for k, v in d.items() if k not in ("data", "optim", "graph")}
         return PretrainConfig(data=data, optim=optim, **rest)
@@ -100,6 +132,9 @@ PRESET_CONFIGS = {
     "paper": PretrainConfig(
         width=1.0,
         data=DataConfig(loader=replace(PRETRAIN_LOADER, size=(128, 128), num_blocks=4, batch_size=16, cache_bytes=0)),
-        optim=OptimConfig(lr=1e-3, weight_decay=1e-5, epochs=600),
+        # 600 epochs as the authors' checkpoint name says, in MemDPC's unit (one clip per video),
+        # with MemDPC's step decay (x0.1 after epochs 300 and 400, its UCF101 schedule; the
+        # COMPASS authors' own decay is not released).
+        optim=OptimConfig(lr=1e-3, weight_decay=1e-5, epochs=600, epoch_unit="trajectories", lr_milestones=(300, 400)),
     ),
 }

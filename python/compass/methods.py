@@ -6,14 +6,16 @@ preset     modalities                 heads               losses and scoring
 =========  =========================  ==================  ======================================
 compass    RGB, depth (spatial);      F_s, F_m, G, P      L_m + L_s + L_sm (Eq. 1-2), raw dot
            flow (temporal)                                products, no temperature
-rgb        RGB                        F_m, G, P           COMPASS on RGB alone: L_s and L_m
-                                                          vanish (one spatial modality, no
-                                                          temporal one); L_sm becomes
-                                                          intra-modal: P(F_m(G(E_rgb))) picks
-                                                          out F_m(E_rgb) of the next step
-cpc        RGB                        G, P (no F)         CPC/DPC: P(G(E_rgb)) picks out
-                                                          E_rgb of the next step; the same as
-                                                          ``rgb`` without the projection F_m
+rgb        RGB                        F_m, G, P           COMPASS on RGB alone: exactly the
+                                                          terms of ``compass`` that need no
+                                                          second modality, its L_sm of RGB's
+                                                          own future (P(F_m(G(E_rgb))) picks
+                                                          out F_m(E_rgb)); the pair differs in
+                                                          modalities only
+cpc        RGB                        G, P (no F)         CPC: P(G(E_rgb)) picks out E_rgb of
+                                                          the next step, forward in time only
+                                                          (as CPC; ``bidirectional=True`` adds
+                                                          MemDPC's backward direction)
 cmc        RGB, depth, flow           one per modality    CMC (Tian et al.), full graph: every
                                       (128-d)             pair of modalities at the same step,
                                                           both directions, L2-normalised,
@@ -24,6 +26,13 @@ disjoint   RGB, depth, flow           one per pair        as CMC, but each pair 
                                       (2 x 128-d)         its own
 scratch    RGB                        none                none: random initialisation
 =========  =========================  ==================  ======================================
+
+COMPASS's L_sm includes each anchor's own future beside the temporal modalities (Eq. 1's
+positives are "the true future observations of anchor modality, its own, and the remaining
+m-1 modalities"; ``sm_targets="temporal"`` drops it), which is what lets ``rgb`` be COMPASS
+minus the cross-modal terms. The instance baselines take their negatives from other clips
+only (``instance_negatives``): the other steps of a clip are adjacent, near-duplicate frames
+that CMC, sampling its negatives from other moments, never contrasts.
 
 The three instance baselines share CMC's scoring, so that they differ only by the topology of
 their latent spaces, which is what the paper compares (Sec. IV-A: one joint space, one space per
@@ -40,7 +49,7 @@ from typing import Any
 from compass.checkpoint import load_weights, read_sidecar
 from compass.models.graph import GRAPH_VARIANTS, GraphConfig, MultimodalGraph
 
-__all__ = ["METHODS", "config_from_sidecar", "legacy_config", "load_graph", "method_config"]
+__all__ = ["METHODS", "config_from_sidecar", "legacy_config", "load_graph", "method_config", "variant_config"]
 
 # CMC's scoring (Tian et al. 2019): cosine scores at temperature 0.07, the loss summed over the
 # two directions of each pair.
@@ -49,8 +58,8 @@ _MULTIMODAL: dict[str, Any] = {"spatial": ("rgb", "depth"), "temporal": ("flow",
 
 METHODS: dict[str, GraphConfig] = {
     "compass": GraphConfig(),
-    "rgb": GraphConfig(spatial=("rgb",), temporal=(), losses=("sm_intra",)),
-    "cpc": GraphConfig(spatial=("rgb",), temporal=(), losses=("sm_intra",), projection="none"),
+    "rgb": GraphConfig(spatial=("rgb",), temporal=(), losses=("sm",)),
+    "cpc": GraphConfig(spatial=("rgb",), temporal=(), losses=("sm_intra",), projection="none", bidirectional=False),
     "cmc": GraphConfig(**_MULTIMODAL, projection="per_modality", **_INSTANCE_SCORING),
     "joint": GraphConfig(**_MULTIMODAL, projection="shared", **_INSTANCE_SCORING),
     "disjoint": GraphConfig(**_MULTIMODAL, projection="per_pair", **_INSTANCE_SCORING),
@@ -58,11 +67,14 @@ METHODS: dict[str, GraphConfig] = {
 }
 
 # What the presets of compass 0.1.0 differed in, beyond the graph options of GRAPH_VARIANTS:
-# CMC contrasted one way; JOINT and DISJOINT scored raw dot products of encoder-wide heads.
-_LEGACY_SCORING: dict[str, dict[str, Any]] = {
+# CMC contrasted one way; JOINT and DISJOINT scored raw dot products of encoder-wide heads; the
+# RGB ablation trained the intra-modal term; CPC predicted both ways.
+_LEGACY_PRESETS: dict[str, dict[str, Any]] = {
     "cmc": {"symmetric": False},
     "joint": {"proj_dim": None, "normalize": False, "temperature": 1.0, "symmetric": False},
     "disjoint": {"proj_dim": None, "normalize": False, "temperature": 1.0, "symmetric": False},
+    "rgb": {"losses": ("sm_intra",)},
+    "cpc": {"bidirectional": True},
 }
 
 
@@ -78,9 +90,21 @@ def method_config(name: str, **overrides: object) -> GraphConfig:
 
 
 def legacy_config(name: str, **overrides: object) -> GraphConfig:
-    """The preset `name` as compass 0.1.0 built it (checkpoints written before graphs were
-    recorded were trained with it)."""
-    return method_config(name, **{**GRAPH_VARIANTS["legacy"], **_LEGACY_SCORING.get(name, {}), **overrides})
+    """The preset `name` as compass 0.1.0 built it, every graph option and the preset's own
+    settings (checkpoints written before graphs were recorded were trained with it)."""
+    return method_config(name, **{**GRAPH_VARIANTS["legacy"], **_LEGACY_PRESETS.get(name, {}), **overrides})
+
+
+def variant_config(name: str, variant: str, **overrides: object) -> GraphConfig:
+    """The preset `name` in graph variant `variant`: ``paper`` (the defaults) or ``legacy``
+    (:func:`legacy_config`, the first release entirely), with fields replaced.
+
+    Raises:
+        ValueError: An unknown variant or preset, or a bad field value.
+    """
+    if variant not in GRAPH_VARIANTS:
+        raise ValueError(f"unknown graph variant {variant!r} (known: {', '.join(GRAPH_VARIANTS)})")
+    return legacy_config(name, **overrides) if variant == "legacy" else method_config(name, **overrides)
 
 
 def config_from_sidecar(sidecar: dict[str, Any]) -> GraphConfig:

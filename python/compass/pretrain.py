@@ -24,14 +24,15 @@ from typing import Any
 
 import torch
 
-from compass.config import PRESET_CONFIGS, PretrainConfig
-from compass.data.loader import TorchClipLoader
-from compass.methods import METHODS, config_from_sidecar, method_config
+from compass.config import EPOCH_UNITS, PRESET_CONFIGS, PretrainConfig
+from compass.data.loader import TorchClipLoader, open_dataset
+from compass.methods import METHODS, config_from_sidecar, method_config, variant_config
 from compass.models.graph import GRAPH_OPTIONS, GRAPH_VARIANTS, GraphConfig, MultimodalGraph
 from compass.plots import plot_curves
 from compass.probe import build_probe
 from compass.runs import RunFolder, parse_resume
-from compass.training import GracefulStop, Precision, Stopped, checkpoint_state, make_optimizer, optimiser_step
+from compass.training import (GracefulStop, Precision, Schedule, Stopped, checkpoint_state, make_optimizer,
+                              optimiser_step, set_lr)
 from compass.utils import dist
 from compass.errors import LoaderError
 from compass.utils.cli import Parser, Renamed, fail, image_size, nonneg_int, positive_float, positive_int
@@ -73,16 +74,14 @@ def graph_config(cfg: PretrainConfig) -> GraphConfig:
     Raises:
         ValueError: An unknown variant or option value.
     """
-    if cfg.graph_variant not in GRAPH_VARIANTS:
-        raise ValueError(f"unknown graph variant {cfg.graph_variant!r} (known: {', '.join(GRAPH_VARIANTS)})")
-    overrides: dict[str, Any] = {"width": cfg.width, **GRAPH_VARIANTS[cfg.graph_variant], **(cfg.graph_options or {})}
+    overrides: dict[str, Any] = {"width": cfg.width, **(cfg.graph_options or {})}
     if cfg.spatial is not None:
         overrides["spatial"] = cfg.spatial
     if cfg.temporal is not None:
         overrides["temporal"] = cfg.temporal
     if cfg.loss_weights is not None:
         overrides["weights"] = {**method_config(cfg.preset).weights, **cfg.loss_weights}
-    return method_config(cfg.preset, **overrides)
+    return variant_config(cfg.preset, cfg.graph_variant, **overrides)
 
 
 # Settings a resumed run may change: where and how fast it runs and reads, how long it goes on,
@@ -151,6 +150,7 @@ class _Run:
     schedule: dict[str, int]
     total: int
     step: int
+    plan: Schedule
     probe: Any = None
     probe_refs: dict[str, float] = field(default_factory=dict)
     writer: Any = None
@@ -194,6 +194,10 @@ def _start(cfg: PretrainConfig, out: Path, resume: str, progress: bool) -> _Run 
     if precision.device.type == "cuda":
         torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
     graph_cfg = graph_config(cfg)
+    loader: TorchClipLoader | None = None
+    if graph_cfg.losses:  # scratch reads no data; otherwise the data is checked before a folder is made
+        root = _data_root(cfg, progress, distributed)
+        loader = _open_loader(cfg, graph_cfg, root, world)
     if main_rank:
         out.mkdir(parents=True, exist_ok=True)
         print(f"compass.pretrain {cfg.preset} (git {git_commit()}, {world} process(es), {precision.device}): "
@@ -213,9 +217,7 @@ def _start(cfg: PretrainConfig, out: Path, resume: str, progress: bool) -> _Run 
             print(f"final checkpoint: {path}")
         return path
 
-    root = _data_root(cfg, progress, distributed)
-    loader = TorchClipLoader(root, replace(cfg.data.loader, modalities=graph_cfg.modalities, seed=cfg.seed,
-                                           rank=dist.rank(), world_size=world))
+    assert loader is not None
     optimizer = make_optimizer(model, cfg.optim.lr, cfg.optim.weight_decay)
     schedule = {"steps_per_epoch": len(loader), "world_size": world, "batch_size": cfg.data.loader.batch_size}
     state = resume_run(folder, parse_resume(resume), model, optimizer, loader, graph_cfg, schedule)
@@ -233,10 +235,13 @@ def _start(cfg: PretrainConfig, out: Path, resume: str, progress: bool) -> _Run 
         net = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
     if cfg.compile:
         net = torch.compile(net, backend=cfg.compile_backend)  # type: ignore[assignment]
-    total = cfg.optim.epochs * len(loader)
-    if cfg.optim.max_steps is not None:
-        total = min(total, cfg.optim.max_steps)
-    r = _Run(cfg, out, precision, model, net, optimizer, loader, folder, sidecar, schedule, total, step)
+    o = cfg.optim
+    plan = Schedule.of(o.epochs, o.epoch_unit, len(loader), len(loader.dataset), cfg.data.loader.batch_size, world,
+                       o.max_steps, o.lr_milestones, o.lr_gamma)
+    total = plan.total
+    if main_rank:
+        print(f"schedule: {plan.describe(o.epochs, o.epoch_unit)}")
+    r = _Run(cfg, out, precision, model, net, optimizer, loader, folder, sidecar, schedule, total, step, plan)
     left_out = loader.dataset.skipped if main_rank and cfg.data.loader.on_error == "skip" else []
     if left_out:  # whole trajectories the index could not read
         with (out / "skipped.log").open("a") as f:
@@ -269,6 +274,26 @@ def _load_init(model: MultimodalGraph, init: str) -> None:
         missing = str(e).splitlines()[0]
         raise ValueError(f"{path}: --init weights do not fit this run's graph ({missing}); pass the preset and "
                          "graph settings it was trained with") from None
+
+
+def _open_loader(cfg: PretrainConfig, graph_cfg: GraphConfig, root: str, world: int) -> TorchClipLoader:
+    """The run's loader, once the data is known to hold every stream the graph trains on.
+
+    Raises:
+        ValueError: No trajectory has them all; the message names what is missing and the remedies.
+    """
+    dataset = open_dataset(root, on_error=cfg.data.loader.on_error)
+    need = graph_cfg.modalities
+    have = [set(t["streams"]) for t in dataset.trajectories()]
+    if have and not any(set(need) <= h for h in have):
+        missing = sorted({m for h in have for m in need if m not in h})
+        raise ValueError(
+            f"--data {root}: no trajectory has every stream that preset {cfg.preset!r} trains on ({', '.join(need)}): "
+            f"{', '.join(missing)} missing (in {sum(1 for h in have if not set(need) <= h)} of {len(have)} "
+            "trajectories); choose a preset whose streams the data has (rgb and cpc need RGB alone), or name the "
+            "streams it has with --spatial and --temporal")
+    return TorchClipLoader(dataset, replace(cfg.data.loader, modalities=need, seed=cfg.seed, rank=dist.rank(),
+                                            world_size=world))
 
 
 def _data_root(cfg: PretrainConfig, progress: bool, distributed: bool) -> str:
@@ -330,6 +355,7 @@ def train_one_epoch(r: _Run) -> None:
             losses.update(r.net(batch))
             return losses["loss"]
 
+        set_lr(r.optimizer, r.plan.lr_at(r.step, r.cfg.optim.lr))
         optimiser_step(r.optimizer, r.precision, loss_of)
         r.step += 1
         _log_step(r, losses, batch, t_wait, waited)
@@ -409,6 +435,23 @@ def _finish(r: _Run) -> Path:
     return final
 
 
+# The help of each graph option's flag (`--aggregate` for ``aggregate``, ...): one per GRAPH_OPTIONS entry.
+GRAPH_OPTION_HELP = {
+    "aggregate": ("where G sits: before_projection (P(F_m(G(E))), the paper) or after_projection (P(G(F_m(E))))"),
+    "st_anchors": ("L_sm anchors: all_spatial (every spatial modality, the paper) or anchor (RGB alone)"),
+    "spatial_loss": ("L_s: instance (one instance per clip step, the paper) or dense (one per spatial cell)"),
+    "reduction": ("terms of one objective (modalities, anchors, directions): sum (the paper) or mean"),
+    "predictive_negatives": ("L_m's and L_sm's negatives: steps (Eq. 1: the other time steps of the clip and of other clips) "
+                             "or cells (DPC: the other cells of the frame and of other clips)"),
+    "motion_query": ("L_m's query: aggregated (P(F_m(G(E))), as the authors' VO code feeds flow through its GRU) or "
+                     "literal (P(F_m(E)) of the last step, Eq. 1's text)"),
+    "sm_targets": ("L_sm's positives: own_and_temporal (the anchor's own future too, Eq. 1's 'its own') or "
+                   "temporal (the temporal modalities only)"),
+    "instance_negatives": ("CMC, JOINT, DISJOINT: other_moments (negatives from other clips, as CMC) or all (other steps of "
+                           "the same clip too)"),
+}
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = Parser(
         prog="python -m compass.pretrain",
@@ -431,6 +474,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("runs/pretrain"), help="where config.json, metrics.csv, checkpoints/ and loss_curves.png go")
     p.add_argument("--epochs", type=positive_int, default=None, help="epochs (overrides the preset config)")
     p.add_argument("--max-steps", type=positive_int, default=None, help="stop after this many optimiser steps (short runs, tests)")
+    p.add_argument("--epoch-unit", default=None, choices=EPOCH_UNITS,
+                   help="what an epoch is: clips (every clip of every trajectory; the cpu scale) or trajectories (one clip "
+                   "per trajectory, as MemDPC counts epochs; the paper scale); the step count is printed at the start")
+    p.add_argument("--lr-milestones", default=None,
+                   help="epochs after which the learning rate is multiplied by 0.1, comma-separated (the paper scale: "
+                   "300,400, MemDPC's step decay; empty: none)")
     p.add_argument("--batch-size", type=positive_int, default=None, help="clips per batch per process")
     p.add_argument("--size", type=image_size, default=None, help="input WIDTHxHEIGHT, e.g. 128x128 (more pixels: slower, better features; default 64x64)")
     p.add_argument("--blocks", type=positive_int, default=None, help="time steps per clip (N; one is predicted)")
@@ -442,16 +491,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="objective weights, e.g. m=1,s=0.5,sm=1 (default all 1: L = L_m + L_s + L_sm)")
     p.add_argument("--graph-variant", default=None, choices=sorted(GRAPH_VARIANTS),
                    help="the graph's reading of the paper: paper (default: G on encoder features before F_m, every spatial "
-                   "modality an L_sm anchor, instance-level L_s, terms summed) or legacy (compass 0.1.0: G after F_m, "
-                   "RGB the only L_sm anchor, dense L_s, terms averaged); the four flags below change one setting each")
-    p.add_argument("--aggregate", default=None, choices=GRAPH_OPTIONS["aggregate"],
-                   help="where G sits: before_projection (P(F_m(G(E))), the paper) or after_projection (P(G(F_m(E))))")
-    p.add_argument("--st-anchors", default=None, choices=GRAPH_OPTIONS["st_anchors"],
-                   help="L_sm anchors: all_spatial (every spatial modality, the paper) or anchor (RGB alone)")
-    p.add_argument("--spatial-loss", default=None, choices=GRAPH_OPTIONS["spatial_loss"],
-                   help="L_s: instance (one instance per clip step, the paper) or dense (one per spatial cell)")
-    p.add_argument("--reduction", default=None, choices=GRAPH_OPTIONS["reduction"],
-                   help="terms of one objective (modalities, anchors, directions): sum (the paper) or mean")
+                   "modality an L_sm anchor, instance-level L_s, terms summed, Eq. 1's other-step negatives, L_sm with "
+                   "the anchor's own future, instance baselines' negatives from other clips) or legacy (compass 0.1.0 "
+                   "entirely, the baselines' scoring included); the flags below change one setting each")
+    for name, values in GRAPH_OPTIONS.items():
+        p.add_argument(f"--{name.replace('_', '-')}", default=None, choices=values, help=GRAPH_OPTION_HELP[name])
     p.add_argument("--lr", type=positive_float, default=None, help="Adam learning rate (default 1e-3)")
     p.add_argument("--threads", type=nonneg_int, default=None, help="loader threads (default: every core)")
     p.add_argument("--cache-mb", type=nonneg_int, default=None, help="decoded-frame cache in MB (0: off); epochs after the first skip decoding")
@@ -488,6 +532,37 @@ def main(argv: list[str] | None = None) -> int:
         cfg = _base_config(args)
     except (OSError, ValueError, TypeError) as e:
         return fail("compass.pretrain", ValueError(f"--config {args.config}: {e}"))
+    try:
+        cfg = _with_flags(cfg, args)
+    except ValueError as e:
+        return fail("compass.pretrain", e)
+    if cfg.data.root is not None and not Path(cfg.data.root).exists():
+        return fail("compass.pretrain", FileNotFoundError(f"--data {cfg.data.root}: no such folder"))
+    try:
+        train(cfg, args.out, resume=args.resume, progress=not args.quiet)
+    except Stopped as e:
+        print(f"compass.pretrain: {e}", file=sys.stderr)
+        return 128 + int(getattr(signal, str(e).split(":")[0], signal.SIGTERM))
+    except (ValueError, LoaderError, OSError) as e:
+        return fail("compass.pretrain", e)
+    return 0
+
+
+def _base_config(args: argparse.Namespace) -> PretrainConfig:
+    """The settings the flags override: a run's config.json (``--config``) or the scale's."""
+    if args.config is None:
+        return PRESET_CONFIGS[args.scale]
+    return PretrainConfig.from_dict(json.loads(Path(args.config).read_text()))
+
+
+
+def _with_flags(cfg: PretrainConfig, args: argparse.Namespace) -> PretrainConfig:
+    """`cfg` with every flag given on the command line applied (a flag left out keeps the
+    scale's or the ``--config`` file's value).
+
+    Raises:
+        ValueError: A value the settings refuse (the message names it).
+    """
     loader: dict[str, Any] = {}
     for flag, name in (("batch_size", "batch_size"), ("size", "size"), ("blocks", "num_blocks"), ("threads", "num_threads"),
                        ("on_error", "on_error")):
@@ -505,6 +580,13 @@ def main(argv: list[str] | None = None) -> int:
         optim["max_steps"] = args.max_steps
     if args.lr is not None:
         optim["lr"] = args.lr
+    if args.epoch_unit is not None:
+        optim["epoch_unit"] = args.epoch_unit
+    if args.lr_milestones is not None:
+        try:
+            optim["lr_milestones"] = tuple(int(m) for m in args.lr_milestones.split(",") if m.strip())
+        except ValueError:
+            build_parser().error(f"--lr-milestones must be epochs such as 300,400, got {args.lr_milestones!r}")
     top: dict[str, Any] = {"preset": args.preset}
     if args.spatial is not None:
         top["spatial"] = tuple(m for m in args.spatial.split(",") if m)
@@ -531,24 +613,7 @@ def main(argv: list[str] | None = None) -> int:
         top["compile_backend"] = args.compile_backend
     if args.amp_cpu:
         top["amp_cpu"] = True
-    cfg = replace(cfg, data=replace(cfg.data, **data), optim=replace(cfg.optim, **optim), **top)
-    if cfg.data.root is not None and not Path(cfg.data.root).exists():
-        return fail("compass.pretrain", FileNotFoundError(f"--data {cfg.data.root}: no such folder"))
-    try:
-        train(cfg, args.out, resume=args.resume, progress=not args.quiet)
-    except Stopped as e:
-        print(f"compass.pretrain: {e}", file=sys.stderr)
-        return 128 + int(getattr(signal, str(e).split(":")[0], signal.SIGTERM))
-    except (ValueError, LoaderError, OSError) as e:
-        return fail("compass.pretrain", e)
-    return 0
-
-
-def _base_config(args: argparse.Namespace) -> PretrainConfig:
-    """The settings the flags override: a run's config.json (``--config``) or the scale's."""
-    if args.config is None:
-        return PRESET_CONFIGS[args.scale]
-    return PretrainConfig.from_dict(json.loads(Path(args.config).read_text()))
+    return replace(cfg, data=replace(cfg.data, **data), optim=replace(cfg.optim, **optim), **top)
 
 
 if __name__ == "__main__":

@@ -20,6 +20,7 @@ inside it one :func:`optimiser_step` per batch.
 from __future__ import annotations
 
 import contextlib
+import math
 import signal
 import sys
 from collections.abc import Callable
@@ -31,7 +32,7 @@ from torch import nn
 
 from compass.utils.dist import pick_device
 
-__all__ = ["GracefulStop", "NonFiniteLoss", "Precision", "Stopped", "checkpoint_state", "freeze", "make_optimizer",
+__all__ = ["GracefulStop", "NonFiniteLoss", "Precision", "Schedule", "Stopped", "checkpoint_state", "freeze", "make_optimizer", "set_lr",
            "optimiser_step", "progress", "train_mode"]
 
 
@@ -101,6 +102,51 @@ class Precision:
         if not self.bf16:
             return contextlib.nullcontext()
         return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16)
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """A run's length and learning rate in optimiser steps, from epochs in either unit.
+
+    Attributes:
+        steps_per_epoch: Steps of one epoch.
+        total: Steps of the run.
+        milestones: Steps after which the learning rate decays.
+        gamma: The factor of each decay.
+    """
+
+    steps_per_epoch: int
+    total: int
+    milestones: tuple[int, ...] = ()
+    gamma: float = 0.1
+
+    @staticmethod
+    def of(epochs: int, unit: str, batches: int, trajectories: int, batch_size: int, world_size: int = 1,
+           max_steps: int | None = None, milestones: tuple[int, ...] = (), gamma: float = 0.1) -> Schedule:
+        """`epochs` of `unit`: ``clips`` (the loader's `batches` per epoch) or ``trajectories``
+        (one clip of each of `trajectories`, in batches of `batch_size` on each of `world_size`
+        processes, rounded up, as MemDPC's epoch of one clip per video)."""
+        per_epoch = batches if unit == "clips" else max(1, math.ceil(trajectories / (batch_size * world_size)))
+        total = epochs * per_epoch
+        if max_steps is not None:
+            total = min(total, max_steps)
+        return Schedule(per_epoch, total, tuple(m * per_epoch for m in milestones), gamma)
+
+    def lr_at(self, step: int, base: float) -> float:
+        """The learning rate of the step after `step` steps."""
+        return base * self.gamma ** sum(step >= m for m in self.milestones)
+
+    def describe(self, epochs: int, unit: str) -> str:
+        what = "every clip" if unit == "clips" else "one clip per trajectory"
+        decay = (f"; learning rate x{self.gamma:g} after steps {', '.join(map(str, self.milestones))}"
+                 if self.milestones else "")
+        return f"{epochs} epoch(s) of {what}, {self.steps_per_epoch} step(s) each: {self.total} steps{decay}"
+
+
+def set_lr(optimizer: torch.optim.Optimizer, lr: float) -> None:
+    for group in optimizer.param_groups:
+        if group["lr"] != lr:
+            group["lr"] = lr
 
 
 def make_optimizer(model: nn.Module, lr: float, weight_decay: float = 0.0) -> torch.optim.Adam:

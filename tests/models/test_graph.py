@@ -49,26 +49,53 @@ def manual_rollout(m: MultimodalGraph, gru: torch.nn.Module, context: torch.Tens
     return m.predict(h[:, -1]).unsqueeze(1)
 
 
+def score(c: graph_module.Contrast, same: torch.Tensor, **kw: Any) -> torch.Tensor:
+    """A contrast's loss as the graph scores it: Eq. 1's step negatives or DPC's cells."""
+    if c.steps is not None:
+        return losses_module.step_info_nce(c.query, c.key, c.steps, same, **kw)[0]
+    return losses_module.dense_info_nce(c.query, c.key, same, **kw)[0]
+
+
 @pytest.mark.parametrize("variant", ["paper", "legacy"])
 def test_st_targets_are_flow_features_and_backward_targets_follow_the_reversed_context(variant: str) -> None:
     m = model(**GRAPH_VARIANTS[variant])
+    paper = variant == "paper"
     with torch.no_grad():
         z = {k: m.encode(batch(), k) for k in ("rgb", "depth", "flow")}
         flow_m = m.project["m"](z["flow"])
         sm = by_name(m, "sm")
-        anchors = ("rgb", "depth") if variant == "paper" else ("rgb",)
-        assert set(sm) == {f"{a}->flow:{d}" for a in anchors for d in ("fwd", "bwd")}
+        anchors = ("rgb", "depth") if paper else ("rgb",)
+        targets = {a: (a, "flow") if paper else ("flow",) for a in anchors}
+        assert set(sm) == {f"{a}->{t}:{d}" for a in anchors for t in targets[a] for d in ("fwd", "bwd")}
         for a in anchors:
             fwd, bwd = sm[f"{a}->flow:fwd"], sm[f"{a}->flow:bwd"]
-            # Forward: steps 0..N-2 predict step N-1 of the flow features.
-            assert torch.allclose(fwd.key, flow_m[:, N - 1:])
+            if paper:  # Eq. 1: the key is every step of the flow features; the positive is named
+                assert torch.allclose(fwd.key, flow_m) and fwd.steps == (N - 1,)
+                assert torch.allclose(bwd.key, flow_m) and bwd.steps == (0,)
+                own = sm[f"{a}->{a}:fwd"]  # the anchor's own future, Eq. 1's "its own"
+                assert torch.allclose(own.key, m.project["m"](z[a])) and torch.equal(own.query, fwd.query)
+            else:  # DPC: the key is the predicted step alone
+                assert torch.allclose(fwd.key, flow_m[:, N - 1:]) and fwd.steps is None
+                assert torch.allclose(bwd.key, flow_m[:, :1])
+            # Forward: steps 0..N-2 predict step N-1; backward: steps N-1..1 (reversed) predict step 0.
             assert torch.allclose(fwd.query, manual_rollout(m, m.aggregate.agg_f, z[a][:, : N - 1]), atol=1e-6)
-            # Backward: steps N-1..1 (reversed) predict step 0.
-            assert torch.allclose(bwd.key, flow_m[:, :1])
             assert torch.allclose(bwd.query, manual_rollout(m, m.aggregate.agg_b, torch.flip(z[a][:, 1:], dims=[1])), atol=1e-6)
         lm = by_name(m, "m")
         assert set(lm) == {"flow->flow:fwd", "flow->flow:bwd"}
         assert torch.allclose(lm["flow->flow:fwd"].query, manual_rollout(m, m.aggregate.agg_f, z["flow"][:, : N - 1]), atol=1e-6)
+
+
+def test_the_literal_motion_query_skips_g() -> None:
+    m = model(motion_query="literal")
+    with torch.no_grad():
+        z = m.encode(batch(), "flow")
+        lm = by_name(m, "m")
+        sm = by_name(m, "sm")
+    # P(F_m(E)) of the last context step; L_sm still goes through G.
+    assert torch.allclose(lm["flow->flow:fwd"].query, m.predict(m.project["m"](z[:, N - 2])).unsqueeze(1), atol=1e-6)
+    assert torch.allclose(lm["flow->flow:bwd"].query, m.predict(m.project["m"](z[:, 1])).unsqueeze(1), atol=1e-6)
+    assert torch.allclose(sm["rgb->flow:fwd"].query, manual_rollout(m, m.aggregate.agg_f, m.encode(batch(), "rgb")[:, : N - 1]),
+                          atol=1e-6)
 
 
 def test_two_step_prediction_is_recursive_and_backward_steps_run_backwards() -> None:
@@ -79,14 +106,18 @@ def test_two_step_prediction_is_recursive_and_backward_steps_run_backwards() -> 
         flow_m = m.project["m"](m.encode(b, "flow"))
         sm = {c.name: c for c in m.contrasts(b) if c.objective == "sm"}
         # The backward GRU reads steps 3, 2 and predicts steps 1, then 0.
-        assert torch.allclose(sm["depth->flow:bwd"].key, flow_m[:, [1, 0]])
+        assert torch.allclose(sm["depth->flow:bwd"].key, flow_m) and sm["depth->flow:bwd"].steps == (1, 0)
         _, h = m.aggregate.agg_b(F.relu(z[:, [3, 2]]))
         h = h[:, -1]
         first = m.predict(m.project["m"](h))
         h = m.aggregate.agg_b.cell_list[0](F.relu(first), h)
         second = m.predict(m.project["m"](h))
         assert torch.allclose(sm["depth->flow:bwd"].query, torch.stack([first, second], dim=1), atol=1e-6)
-        assert torch.allclose(sm["depth->flow:fwd"].key, flow_m[:, [2, 3]])
+        assert sm["depth->flow:fwd"].steps == (2, 3)
+    legacy = model(pred_steps=2, predictive_negatives="cells")
+    with torch.no_grad():
+        cells = {c.name: c for c in legacy.contrasts(b) if c.objective == "sm"}
+        assert torch.allclose(cells["depth->flow:bwd"].key, legacy.project["m"](legacy.encode(b, "flow"))[:, [1, 0]])
 
 
 @pytest.mark.parametrize("aggregate", ["before_projection", "after_projection"])
@@ -123,21 +154,26 @@ def test_spatial_loss_instance_pools_each_step_and_dense_keeps_cells() -> None:
 
 
 def test_same_moment_reaches_every_loss(monkeypatch: pytest.MonkeyPatch) -> None:
-    calls: list[tuple[str, Any]] = []
-    real = losses_module.dense_info_nce
+    calls: list[Any] = []
+    dense, steps = losses_module.dense_info_nce, losses_module.step_info_nce
 
-    def recording(pred: torch.Tensor, target: torch.Tensor, same: Any = None, *args: Any) -> Any:
-        calls.append(("call", same))
-        return real(pred, target, same, *args)
+    def recording_dense(pred: torch.Tensor, target: torch.Tensor, same: Any = None, *args: Any, **kw: Any) -> Any:
+        calls.append(same)
+        return dense(pred, target, same, *args, **kw)
 
-    monkeypatch.setattr(graph_module, "dense_info_nce", recording)
+    def recording_steps(pred: torch.Tensor, target: torch.Tensor, at: Any, same: Any = None, *args: Any) -> Any:
+        calls.append(same)
+        return steps(pred, target, at, same, *args)
+
+    monkeypatch.setattr(graph_module, "dense_info_nce", recording_dense)
+    monkeypatch.setattr(graph_module, "step_info_nce", recording_steps)
     for preset in METHODS:
         if preset == "scratch":
             continue
         calls.clear()
         b = batch()
         model(preset)(b)
-        assert calls and all(same is b["same_moment"] for _, same in calls), preset
+        assert calls and all(same is b["same_moment"] for same in calls), preset
 
 
 @pytest.mark.parametrize("reduction", ["sum", "mean"])
@@ -148,9 +184,9 @@ def test_objectives_sum_their_terms_and_the_total_sums_objectives(reduction: str
         out = m(b)
         terms: dict[str, list[float]] = {}
         for c in m.contrasts(b):
-            loss, _ = losses_module.dense_info_nce(c.query, c.key, b["same_moment"])
-            terms.setdefault(c.objective, []).append(float(loss))
-    assert {k: len(v) for k, v in terms.items()} == {"s": 1, "m": 2, "sm": 4}
+            terms.setdefault(c.objective, []).append(float(score(c, b["same_moment"])))
+    # L_sm: two anchors, each against its own future and flow's, in two directions.
+    assert {k: len(v) for k, v in terms.items()} == {"s": 1, "m": 2, "sm": 8}
     for objective, values in terms.items():
         expected = sum(values) if reduction == "sum" else sum(values) / len(values)
         assert float(out[f"loss_{objective}"]) == pytest.approx(expected, rel=1e-5)
@@ -160,10 +196,11 @@ def test_objectives_sum_their_terms_and_the_total_sums_objectives(reduction: str
 # preset -> (projection heads, objectives, contrast names, normalize, temperature)
 PRESETS: dict[str, tuple[set[str], set[str], set[str], bool, float]] = {
     "compass": ({"s", "m"}, {"m", "s", "sm"},
-                {"rgb->depth", "flow->flow:fwd", "flow->flow:bwd", "rgb->flow:fwd", "rgb->flow:bwd", "depth->flow:fwd", "depth->flow:bwd"},
+                {"rgb->depth", "flow->flow:fwd", "flow->flow:bwd", "rgb->flow:fwd", "rgb->flow:bwd", "depth->flow:fwd",
+                 "depth->flow:bwd", "rgb->rgb:fwd", "rgb->rgb:bwd", "depth->depth:fwd", "depth->depth:bwd"},
                 False, 1.0),
-    "rgb": ({"s", "m"}, {"sm_intra"}, {"rgb->rgb:fwd", "rgb->rgb:bwd"}, False, 1.0),
-    "cpc": (set(), {"sm_intra"}, {"rgb->rgb:fwd", "rgb->rgb:bwd"}, False, 1.0),
+    "rgb": ({"s", "m"}, {"sm"}, {"rgb->rgb:fwd", "rgb->rgb:bwd"}, False, 1.0),
+    "cpc": (set(), {"sm_intra"}, {"rgb->rgb:fwd"}, False, 1.0),
     "cmc": ({"rgb", "depth", "flow"}, {"instance"},
             {"rgb->depth", "depth->rgb", "rgb->flow", "flow->rgb", "depth->flow", "flow->depth"}, True, 0.07),
     "joint": ({"joint"}, {"instance"},
@@ -194,10 +231,10 @@ def test_each_preset_builds_its_heads_losses_and_scoring(preset: str) -> None:
     if preset == "rgb":  # the rgb preset differs from cpc by F_m: its targets are projected
         with torch.no_grad():
             own = m.project["m"](m.encode(batch(), "rgb"))
-        assert torch.allclose(contrasts[0].key, own[:, N - 1:])
+        assert torch.allclose(contrasts[0].key, own) and contrasts[0].steps == (N - 1,)
     if preset == "cpc":
         with torch.no_grad():
-            assert torch.allclose(contrasts[0].key, m.encode(batch(), "rgb")[:, N - 1:])
+            assert torch.allclose(contrasts[0].key, m.encode(batch(), "rgb")) and contrasts[0].steps == (N - 1,)
 
 
 def test_cmc_is_symmetric_and_instance_scoring_uses_the_temperature() -> None:
@@ -210,8 +247,13 @@ def test_cmc_is_symmetric_and_instance_scoring_uses_the_temperature() -> None:
         ba = losses_module.dense_info_nce(cs["depth->rgb"].query, cs["depth->rgb"].key, b["same_moment"], True, 0.07)[0]
     assert torch.equal(cs["rgb->depth"].query, cs["depth->rgb"].key)
     assert float(ab) != pytest.approx(float(ba))
-    total = sum(float(losses_module.dense_info_nce(c.query, c.key, b["same_moment"], True, 0.07)[0]) for c in cs.values())
+    total = sum(float(losses_module.dense_info_nce(c.query, c.key, b["same_moment"], True, 0.07, other_clips_only=True)[0])
+                for c in cs.values())
     assert float(out["loss_instance"]) == pytest.approx(total, rel=1e-5)
+    # Negatives from other moments only: the other steps of a clip are not contrasted.
+    everything = model("cmc", instance_negatives="all")
+    with torch.no_grad():
+        assert float(everything(b)["loss_instance"]) > float(out["loss_instance"])
 
 
 def test_options_are_validated_with_their_name() -> None:

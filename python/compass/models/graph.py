@@ -17,8 +17,11 @@ The paper's symbols (Ma et al. 2022, Sec. III) and the modules that hold them:
 - ``P``: the prediction head, ``self.predict`` (the "two-layer CNN"), shared.
 
 The default graph follows the paper's text; each place where this package once read it
-differently is an option of :class:`GraphConfig`, and ``GRAPH_VARIANTS["legacy"]`` restores the
-graph of the first release (compass 0.1.0) in one step:
+differently is an option of :class:`GraphConfig` (``GRAPH_OPTIONS``, whose first values are the
+defaults of the library and of the command line alike), and ``GRAPH_VARIANTS["legacy"]`` sets
+every option as the first release (compass 0.1.0) had it; ``compass.methods.legacy_config``
+(``--graph-variant legacy``) adds what the first release's presets differed in (the instance
+baselines' scoring, the RGB ablation's intra-modal term, CPC's backward direction):
 
 ``aggregate`` -- where G sits.
     ``"before_projection"`` (default): G aggregates the encoder's embeddings and ``F_m`` maps the
@@ -44,6 +47,28 @@ graph of the first release (compass 0.1.0) in one step:
     + L_sm`` (Sec. III-B), so the terms of each objective (target modalities, anchors, the two
     directions of G) are summed. The sum over time steps ``t`` is a mean over rows, as DPC's
     cross-entropy (a constant factor). ``"mean"`` (legacy): the terms are averaged.
+``predictive_negatives`` -- L_m's and L_sm's negatives.
+    ``"steps"`` (default): Eq. 1, "``sum_{j != t} exp(z_hat_t,a . z_j,i)``": a prediction of step
+    t, pooled over space, picks out the target at t among the targets of every other step j of
+    its own clip and of every other clip (same-moment clips masked). ``"cells"`` (legacy): DPC's
+    dense scoring, the predicted steps alone, every other (clip, step, cell) a negative; with
+    one predicted step a clip then contributes no other-step negative.
+``motion_query`` -- L_m's query.
+    ``"aggregated"`` (default): ``P(F_m(G(E)))``, as the authors' released VO code feeds flow
+    features through its flow GRU and as Sec. III-A writes ``F_m(G(...))``. ``"literal"``: the
+    text after Eq. 2, "``P(F_m(E(M_a))) -> z_hat_a``": P applied to the projection of the last
+    context step, no G (a second step applies P to the first prediction).
+``sm_targets`` -- L_sm's positives.
+    ``"own_and_temporal"`` (default): the anchor's own future and every temporal modality's:
+    L_sm "again utilize[s]" Eq. 1, whose positives are "the true future observations of anchor
+    modality, its own, and the remaining m-1 modalities". ``"temporal"`` (legacy): the temporal
+    modalities alone. The RGB ablation is then COMPASS minus its cross-modal terms.
+``instance_negatives`` -- the instance baselines' negatives (CMC, JOINT, DISJOINT).
+    ``"other_moments"`` (default): other clips only, as CMC draws negatives from other moments;
+    the other steps of a clip are adjacent, near-identical frames. ``"all"`` (legacy): those too.
+
+``bidirectional`` (a field, not a reading of the paper): MemDPC predicts backward in time too;
+CPC, following its paper, predicts forward only.
 
 Where the paper is silent, this module chooses and says so here:
 
@@ -76,7 +101,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from compass.utils.images import rgb_to_float
-from compass.losses import dense_info_nce
+from compass.losses import dense_info_nce, step_info_nce
 from compass.models.aggregator import BidirectionalConvGRU, ConvGRU
 from compass.models.encoders import create_encoder
 from compass.models.heads import PredictionHead, ProjectionHead
@@ -86,17 +111,29 @@ __all__ = ["GRAPH_OPTIONS", "GRAPH_VARIANTS", "Contrast", "GraphConfig", "Multim
 LOSSES = ("m", "s", "sm", "sm_intra", "instance")
 PROJECTIONS = ("compass", "none", "shared", "per_modality", "per_pair")
 # The graph options and their allowed values; the first is the paper's reading (the default).
+# This table is the one source of the defaults: GraphConfig's fields and the CLI's `paper` variant
+# both read its first values.
 GRAPH_OPTIONS: dict[str, tuple[str, ...]] = {
     "aggregate": ("before_projection", "after_projection"),
     "st_anchors": ("all_spatial", "anchor"),
     "spatial_loss": ("instance", "dense"),
     "reduction": ("sum", "mean"),
+    "predictive_negatives": ("steps", "cells"),
+    "motion_query": ("aggregated", "literal"),
+    "sm_targets": ("own_and_temporal", "temporal"),
+    "instance_negatives": ("other_moments", "all"),
 }
 # Named sets of the options: the paper's graph, and the first release's (compass 0.1.0).
 GRAPH_VARIANTS: dict[str, dict[str, str]] = {
     "paper": {name: values[0] for name, values in GRAPH_OPTIONS.items()},
-    "legacy": {"aggregate": "after_projection", "st_anchors": "anchor", "spatial_loss": "dense", "reduction": "mean"},
+    "legacy": {"aggregate": "after_projection", "st_anchors": "anchor", "spatial_loss": "dense", "reduction": "mean",
+               "predictive_negatives": "cells", "motion_query": "aggregated", "sm_targets": "temporal",
+               "instance_negatives": "all"},
 }
+
+
+def _default(option: str) -> str:
+    return GRAPH_OPTIONS[option][0]
 
 
 @dataclass(frozen=True)
@@ -120,10 +157,20 @@ class GraphConfig:
         symmetric: Instance contrasts in both directions (a picks b, and b picks a), as CMC.
         gather: Under DDP, take negatives from every rank's batch (no effect in one process).
         encoder: The encoder family (``compass.models.list_encoders()``).
+        bidirectional: Predict backward in time too (MemDPC), with G's second direction; False
+            predicts forward only, as CPC.
         aggregate: Where G sits: ``before_projection`` (the paper) or ``after_projection``.
         st_anchors: L_sm anchors: ``all_spatial`` (the paper) or ``anchor``.
         spatial_loss: L_s granularity: ``instance`` (the paper) or ``dense``.
         reduction: How an objective's terms combine: ``sum`` (the paper) or ``mean``.
+        predictive_negatives: L_m's and L_sm's negatives: ``steps`` (Eq. 1: the other time
+            steps of the same clip and of other clips) or ``cells`` (DPC: other cells and clips).
+        motion_query: L_m's query: ``aggregated`` (``P(F_m(G(E)))``) or ``literal``
+            (``P(F_m(E))`` of the last context step, Eq. 1's text).
+        sm_targets: L_sm's positives: ``own_and_temporal`` (the anchor's own future too, Eq. 1's
+            "its own") or ``temporal`` (the temporal modalities only).
+        instance_negatives: The instance baselines' negatives: ``other_moments`` (other clips
+            only, as CMC samples them) or ``all`` (other steps of the same clip too).
     """
 
     spatial: tuple[str, ...] = ("rgb", "depth")
@@ -140,10 +187,15 @@ class GraphConfig:
     symmetric: bool = False
     gather: bool = True
     encoder: str = "resnet18_2d3d"
-    aggregate: str = "before_projection"
-    st_anchors: str = "all_spatial"
-    spatial_loss: str = "instance"
-    reduction: str = "sum"
+    bidirectional: bool = True
+    aggregate: str = _default("aggregate")
+    st_anchors: str = _default("st_anchors")
+    spatial_loss: str = _default("spatial_loss")
+    reduction: str = _default("reduction")
+    predictive_negatives: str = _default("predictive_negatives")
+    motion_query: str = _default("motion_query")
+    sm_targets: str = _default("sm_targets")
+    instance_negatives: str = _default("instance_negatives")
 
     def __post_init__(self) -> None:
         for name, allowed in GRAPH_OPTIONS.items():
@@ -160,6 +212,14 @@ class GraphConfig:
             raise ValueError(f"pred_steps must be at least 1, got {self.pred_steps}")
         if not self.temperature > 0:
             raise ValueError(f"temperature must be positive, got {self.temperature}")
+        # An objective that cannot be formed would train nothing while the run looks fine.
+        if "m" in self.losses and not self.temporal:
+            raise ValueError("L_m (loss 'm') needs a temporal modality (flow): give --temporal, or drop 'm'")
+        if "s" in self.losses and len(self.spatial) < 2:
+            raise ValueError(f"L_s (loss 's') needs two spatial modalities, got {list(self.spatial)}: add one (depth), "
+                             "or drop 's'")
+        if "sm" in self.losses and not self.temporal and self.sm_targets == "temporal":
+            raise ValueError("L_sm (loss 'sm') with sm_targets='temporal' needs a temporal modality (flow)")
 
     @property
     def modalities(self) -> tuple[str, ...]:
@@ -167,12 +227,17 @@ class GraphConfig:
 
     @staticmethod
     def from_dict(d: dict[str, Any]) -> GraphConfig:
-        """The inverse of ``dataclasses.asdict`` after a JSON round trip (lists -> tuples)."""
+        """The inverse of ``dataclasses.asdict`` after a JSON round trip (lists -> tuples); an
+        option the record lacks takes the value the code had before the option existed."""
         known = {f.name for f in fields(GraphConfig)}
         unknown = set(d) - known
         if unknown:
             raise ValueError(f"unknown graph settings {sorted(unknown)}")
         values: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        # A graph recorded before an option existed was trained as the code then did, which is
+        # the first release's reading of every option (and both directions of prediction).
+        for name, value in {**GRAPH_VARIANTS["legacy"], "bidirectional": True}.items():
+            values.setdefault(name, value)
         return GraphConfig(**values)
 
 
@@ -184,13 +249,18 @@ class Contrast:
         objective: ``m``, ``s``, ``sm``, ``sm_intra`` or ``instance``.
         name: What is contrasted, e.g. ``depth->flow:fwd`` (anchor, target, direction).
         query: (B, P, D, h, w) predictions or anchor features.
-        key: (B, P, D, h, w) the features they must pick out.
+        key: (B, P, D, h, w) the features they must pick out; with ``steps``, (B, N, D, h, w):
+            every step of the target sequence, the negatives of Eq. 1.
+        steps: With Eq. 1's negatives, the step of ``key`` that each of the P query steps must
+            pick out (the other steps of the clip are its negatives); None: key step p for query
+            step p, DPC's cells.
     """
 
     objective: str
     name: str
     query: torch.Tensor
     key: torch.Tensor
+    steps: tuple[int, ...] | None = None
 
 
 def _pool(x: torch.Tensor) -> torch.Tensor:
@@ -255,6 +325,16 @@ class MultimodalGraph(nn.Module):
     def _proj(self, name: str, z: torch.Tensor) -> torch.Tensor:
         return self.project[name](z) if name in self.project else z
 
+    def _literal_rollout(self, context: torch.Tensor, steps: int) -> torch.Tensor:
+        """Eq. 1's text, ``z_hat = P(F_m(E(M_a)))``: P applied to the last context step's
+        projection, no G; a further step applies P to the previous prediction."""
+        p = self.predict(self._proj("m", context[:, -1]))
+        preds = [p]
+        for _ in range(steps - 1):
+            p = self.predict(p)
+            preds.append(p)
+        return torch.stack(preds, dim=1)
+
     def _rollout(self, gru: ConvGRU, context: torch.Tensor, steps: int) -> torch.Tensor:
         """P's recursive prediction, in O_m, of `steps` steps after `context` (B, T, D, s, s) of
         encoder features; where F_m applies depends on ``config.aggregate``."""
@@ -273,18 +353,34 @@ class MultimodalGraph(nn.Module):
 
     def _predictive(self, objective: str, anchor: str, context: torch.Tensor,
                     targets: dict[str, torch.Tensor]) -> list[Contrast]:
-        """Forward and backward future prediction from `context` (encoder features of `anchor`)
-        against each target sequence (already in O_m)."""
-        k = self.config.pred_steps
+        """Forward (and, bidirectional, backward) future prediction from `context` (encoder
+        features of `anchor`) against each target sequence (already in O_m). With Eq. 1's
+        negatives the key is the whole target sequence and ``steps`` says which step each
+        prediction must pick out; with DPC's, the key is the predicted steps alone."""
+        cfg = self.config
+        k = cfg.pred_steps
         n = context.shape[1]
         if n <= k:
             raise ValueError(f"clips of {n} steps cannot predict {k}: use more blocks")
-        fwd = self._rollout(self.aggregate.agg_f, context[:, : n - k], k)
-        bwd = self._rollout(self.aggregate.agg_b, torch.flip(context[:, k:], dims=[1]), k)
+        literal = objective == "m" and cfg.motion_query == "literal"
+        fwd = (self._literal_rollout(context[:, : n - k], k) if literal
+               else self._rollout(self.aggregate.agg_f, context[:, : n - k], k))
+        bwd = None
+        if cfg.bidirectional:
+            back = torch.flip(context[:, k:], dims=[1])
+            bwd = self._literal_rollout(back, k) if literal else self._rollout(self.aggregate.agg_b, back, k)
+        steps = cfg.predictive_negatives == "steps"
         out = []
         for name, t in targets.items():
-            out.append(Contrast(objective, f"{anchor}->{name}:fwd", fwd, t[:, n - k:]))
-            out.append(Contrast(objective, f"{anchor}->{name}:bwd", bwd, torch.flip(t[:, :k], dims=[1])))
+            if steps:
+                out.append(Contrast(objective, f"{anchor}->{name}:fwd", fwd, t, tuple(range(n - k, n))))
+            else:
+                out.append(Contrast(objective, f"{anchor}->{name}:fwd", fwd, t[:, n - k:]))
+            if bwd is not None:
+                if steps:
+                    out.append(Contrast(objective, f"{anchor}->{name}:bwd", bwd, t, tuple(range(k - 1, -1, -1))))
+                else:
+                    out.append(Contrast(objective, f"{anchor}->{name}:bwd", bwd, torch.flip(t[:, :k], dims=[1])))
         return out
 
     def _instance_heads(self, a: str, b: str, z: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -313,13 +409,13 @@ class MultimodalGraph(nn.Module):
                 else:
                     out.append(Contrast("s", f"{cfg.anchor}->{m}", anchor, key))
         anchors = cfg.spatial if cfg.st_anchors == "all_spatial" else (cfg.anchor,)
-        if cfg.temporal and ("m" in cfg.losses or "sm" in cfg.losses):
-            motion_targets = {m: self._proj("m", z[m]) for m in cfg.temporal}
-            if "m" in cfg.losses:
-                out += self._predictive("m", cfg.temporal[0], z[cfg.temporal[0]], motion_targets)
-            if "sm" in cfg.losses:
-                for a in anchors:
-                    out += self._predictive("sm", a, z[a], motion_targets)
+        motion_targets = {m: self._proj("m", z[m]) for m in cfg.temporal}
+        if "m" in cfg.losses:
+            out += self._predictive("m", cfg.temporal[0], z[cfg.temporal[0]], motion_targets)
+        if "sm" in cfg.losses:
+            for a in anchors:
+                own = {a: self._proj("m", z[a])} if cfg.sm_targets == "own_and_temporal" else {}
+                out += self._predictive("sm", a, z[a], {**own, **motion_targets})
         if "sm_intra" in cfg.losses:
             for a in anchors:
                 out += self._predictive("sm_intra", a, z[a], {a: self._proj("m", z[a])})
@@ -336,9 +432,14 @@ class MultimodalGraph(nn.Module):
         cfg = self.config
         same = batch.get("same_moment")
         scored: dict[str, list[tuple[torch.Tensor, torch.Tensor]]] = {}
+        own_clip_only = cfg.instance_negatives == "other_moments"
         for c in self.contrasts(batch):
-            scored.setdefault(c.objective, []).append(
-                dense_info_nce(c.query, c.key, same, cfg.normalize, cfg.temperature, cfg.gather))
+            if c.steps is not None:
+                part = step_info_nce(c.query, c.key, c.steps, same, cfg.normalize, cfg.temperature, cfg.gather)
+            else:
+                part = dense_info_nce(c.query, c.key, same, cfg.normalize, cfg.temperature, cfg.gather,
+                                      other_clips_only=own_clip_only and c.objective == "instance")
+            scored.setdefault(c.objective, []).append(part)
         out: dict[str, torch.Tensor] = {}
         for objective, parts in scored.items():
             losses = torch.stack([p[0] for p in parts])
