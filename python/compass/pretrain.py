@@ -452,6 +452,12 @@ GRAPH_OPTION_HELP = {
 }
 
 
+def _add_graph_option_flags(p: argparse.ArgumentParser) -> None:
+    """A flag per graph option (``--aggregate`` for ``aggregate``, ...), its choices the option's."""
+    for name, values in GRAPH_OPTIONS.items():
+        p.add_argument(f"--{name.replace('_', '-')}", default=None, choices=values, help=GRAPH_OPTION_HELP[name])
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = Parser(
         prog="python -m compass.pretrain",
@@ -494,8 +500,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "modality an L_sm anchor, instance-level L_s, terms summed, Eq. 1's other-step negatives, L_sm with "
                    "the anchor's own future, instance baselines' negatives from other clips) or legacy (compass 0.1.0 "
                    "entirely, the baselines' scoring included); the flags below change one setting each")
-    for name, values in GRAPH_OPTIONS.items():
-        p.add_argument(f"--{name.replace('_', '-')}", default=None, choices=values, help=GRAPH_OPTION_HELP[name])
+    _add_graph_option_flags(p)
     p.add_argument("--lr", type=positive_float, default=None, help="Adam learning rate (default 1e-3)")
     p.add_argument("--threads", type=nonneg_int, default=None, help="loader threads (default: every core)")
     p.add_argument("--cache-mb", type=nonneg_int, default=None, help="decoded-frame cache in MB (0: off); epochs after the first skip decoding")
