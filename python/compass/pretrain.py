@@ -186,7 +186,9 @@ def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool =
 def _start(cfg: PretrainConfig, out: Path, resume: str, progress: bool) -> _Run | Path:
     """Builds the model, resumes it where asked, opens the data, the probes and the logs;
     returns the run, or the checkpoint of a method with nothing to train (scratch)."""
-    cfg.data.loader.check()  # a bad loader setting is refused before the run folder is touched
+    # A bad loader setting is refused before the built-in world is generated or the data indexed
+    # (the loader checks again when it is built; this costs microseconds).
+    cfg.data.loader.check()
     precision = Precision.choose(cfg.device, cfg.amp, cfg.amp_cpu)
     distributed = dist.init_from_env(precision.device)
     main_rank, world = dist.rank() == 0, dist.world_size()

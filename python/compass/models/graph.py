@@ -369,19 +369,15 @@ class MultimodalGraph(nn.Module):
         if cfg.bidirectional:
             back = torch.flip(context[:, k:], dims=[1])
             bwd = self._literal_rollout(back, k) if literal else self._rollout(self.aggregate.agg_b, back, k)
+        # The target step each prediction must pick out: the last k forward, the first k backward
+        # (in the reversed order the backward GRU predicts them).
+        directions = [("fwd", fwd, tuple(range(n - k, n)))]
+        if bwd is not None:
+            directions.append(("bwd", bwd, tuple(range(k - 1, -1, -1))))
         steps = cfg.predictive_negatives == "steps"
-        out = []
-        for name, t in targets.items():
-            if steps:
-                out.append(Contrast(objective, f"{anchor}->{name}:fwd", fwd, t, tuple(range(n - k, n))))
-            else:
-                out.append(Contrast(objective, f"{anchor}->{name}:fwd", fwd, t[:, n - k:]))
-            if bwd is not None:
-                if steps:
-                    out.append(Contrast(objective, f"{anchor}->{name}:bwd", bwd, t, tuple(range(k - 1, -1, -1))))
-                else:
-                    out.append(Contrast(objective, f"{anchor}->{name}:bwd", bwd, torch.flip(t[:, :k], dims=[1])))
-        return out
+        return [Contrast(objective, f"{anchor}->{name}:{d}", query, t, at) if steps
+                else Contrast(objective, f"{anchor}->{name}:{d}", query, t[:, list(at)])
+                for name, t in targets.items() for d, query, at in directions]
 
     def _instance_heads(self, a: str, b: str, z: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         p = self.config.projection
@@ -432,13 +428,13 @@ class MultimodalGraph(nn.Module):
         cfg = self.config
         same = batch.get("same_moment")
         scored: dict[str, list[tuple[torch.Tensor, torch.Tensor]]] = {}
-        own_clip_only = cfg.instance_negatives == "other_moments"
+        other_clips_only = cfg.instance_negatives == "other_moments"
         for c in self.contrasts(batch):
             if c.steps is not None:
                 part = step_info_nce(c.query, c.key, c.steps, same, cfg.normalize, cfg.temperature, cfg.gather)
             else:
                 part = dense_info_nce(c.query, c.key, same, cfg.normalize, cfg.temperature, cfg.gather,
-                                      other_clips_only=own_clip_only and c.objective == "instance")
+                                      other_clips_only=other_clips_only and c.objective == "instance")
             scored.setdefault(c.objective, []).append(part)
         out: dict[str, torch.Tensor] = {}
         for objective, parts in scored.items():

@@ -48,6 +48,8 @@ plain_setting! {
     f64 => "a number",
     f32 => "a number",
     String => "a string",
+    // A bare str is refused: PyO3 does not read a str as a list of names.
+    Vec<String> => "a list of stream names",
 }
 
 /// Tuples are read from any sequence of their length (a config read back from JSON holds lists).
@@ -72,18 +74,6 @@ tuple_setting! {
     (usize, usize) => (usize; 2), "a pair (height, width) of integers >= 0";
     (f64, f64) => (f64; 2), "a pair (min, max) of numbers";
     (f64, f64, f64) => (f64; 3), "three numbers";
-}
-
-impl Setting for Vec<String> {
-    fn expected() -> String {
-        "a list of stream names".into()
-    }
-    fn read(value: &Bound<'_, PyAny>) -> Option<Self> {
-        value.extract().ok() // a bare str is refused (it is not a list of names)
-    }
-    fn write<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
-        self.clone().into_bound_py_any(py)
-    }
 }
 
 impl Setting for PathBuf {
