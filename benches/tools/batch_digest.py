@@ -12,9 +12,13 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import sys
 from pathlib import Path
 
 from compass import _loader
+
+sys.path.insert(0, str(Path(__file__).parent))
+from common import add_data_flag  # noqa: E402
 
 CONFIGS = {
     "plain": {},
@@ -24,7 +28,7 @@ CONFIGS = {
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--data", type=Path, default=Path("bench-data/loader_vs_torch"), help="the loader benchmark's data")
+    add_data_flag(p)
     p.add_argument("--batches", type=int, default=4, help="batches hashed per configuration")
     p.add_argument("--size", type=int, default=96, help="output size (square)")
     args = p.parse_args()

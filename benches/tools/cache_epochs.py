@@ -12,15 +12,19 @@ from __future__ import annotations
 
 import argparse
 import resource
+import sys
 import time
 from pathlib import Path
 
 from compass import _loader
 
+sys.path.insert(0, str(Path(__file__).parent))
+from common import add_data_flag  # noqa: E402
+
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--data", type=Path, default=Path("bench-data/loader_vs_torch"), help="the loader benchmark's data")
+    add_data_flag(p)
     p.add_argument("--epochs", type=int, default=8, help="warm epochs timed (default 8)")
     p.add_argument("--threads", type=int, default=2, help="loader threads (default 2)")
     args = p.parse_args()

@@ -3,12 +3,20 @@ configurations, its timing helpers), imported from the benchmark suite one folde
 
 from __future__ import annotations
 
+import argparse
 import importlib
 import sys
 from pathlib import Path
 from types import ModuleType
 
 BENCHES = Path(__file__).resolve().parents[1]
+# Where `benches/loader_vs_torch.py` writes its data set (relative to the repository root).
+DATA = Path("bench-data/loader_vs_torch")
+
+
+def add_data_flag(parser: argparse.ArgumentParser) -> None:
+    """``--data``: the loader benchmark's data set, which every tool reads."""
+    parser.add_argument("--data", type=Path, default=DATA, help="the loader benchmark's data")
 
 
 def loader_benchmark() -> ModuleType:

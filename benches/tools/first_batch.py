@@ -17,7 +17,7 @@ from pathlib import Path
 
 
 sys.path.insert(0, str(Path(__file__).parent))
-from common import loader_benchmark  # noqa: E402
+from common import add_data_flag, loader_benchmark  # noqa: E402
 
 bench = loader_benchmark()  # its numpy import is any training process's, not the loader's
 
@@ -36,7 +36,7 @@ def loaders(data: Path, count: int) -> list[float]:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--data", type=Path, default=Path("bench-data/loader_vs_torch"), help="the loader benchmark's data")
+    add_data_flag(p)
     p.add_argument("--processes", type=int, default=3, help="fresh processes (default 3)")
     p.add_argument("--loaders", type=int, default=5, help="loaders built one after the other in each (default 5)")
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)

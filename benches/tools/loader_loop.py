@@ -14,14 +14,14 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
-from common import loader_benchmark  # noqa: E402
+from common import add_data_flag, loader_benchmark  # noqa: E402
 
 bench = loader_benchmark()  # its numpy import is any training process's, not the loader's
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--data", type=Path, default=Path("bench-data/loader_vs_torch"), help="the loader benchmark's data")
+    add_data_flag(p)
     p.add_argument("--threads", type=int, default=1, help="loader threads (default 1: a profile of one core's work)")
     p.add_argument("--batches", type=int, default=6, help="batches per timed stretch")
     p.add_argument("--stretches", type=int, default=3, help="timed stretches")

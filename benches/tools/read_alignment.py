@@ -15,10 +15,14 @@ than the others.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).parent))
+from common import add_data_flag  # noqa: E402
 
 PAGE = 4096
 
@@ -55,7 +59,7 @@ def memcpy_us(nbytes: int, offset: int, repeats: int = 20) -> float:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--data", type=Path, default=Path("bench-data/loader_vs_torch"), help="the loader benchmark's data")
+    add_data_flag(p)
     p.add_argument("--files", type=int, default=20, help="flow files read per pass")
     p.add_argument("--passes", type=int, default=3, help="passes over the files; the best is reported")
     p.add_argument("--offsets", default="0,8,16,24,32,64,128,2048", help="destination offsets from a page boundary, comma-separated")

@@ -16,7 +16,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
-from common import loader_benchmark  # noqa: E402
+from common import add_data_flag, loader_benchmark  # noqa: E402
 
 bench = loader_benchmark()  # its numpy import is any training process's, not the loader's
 
@@ -35,7 +35,7 @@ def rate(kind: str, root: Path, workers: int, warm: int, timed: int) -> float:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--data", type=Path, default=Path("bench-data/loader_vs_torch"), help="the loader benchmark's data")
+    add_data_flag(p)
     p.add_argument("--kind", choices=["compass", "dataloader"], default="dataloader", help="which side to time")
     p.add_argument("--workers", type=int, default=2, help="DataLoader workers, or compass loader threads")
     p.add_argument("--pairs", default="1/5,3/5,4/5,2/6,4/6,4/12", help="warm-up/timed batch counts, comma-separated")
