@@ -69,6 +69,10 @@ bench-train-step: setup ## The default pretraining step on the CPU (synthetic ba
 	$(PY) benches/train_step.py --rounds 2
 	$(PY) benches/step_flops.py
 
+.PHONY: bench-flow
+bench-flow: setup ## Flow derived from depth and poses against reading the flow files (clips/s, CPU, disk)
+	$(PY) benches/derived_flow.py
+
 .PHONY: bench-decode
 bench-decode: setup ## Decoding one PNG / .npy file through the native loader
 	$(PY) benches/decode_speed.py --files 40 --passes 5

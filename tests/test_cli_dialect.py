@@ -20,7 +20,7 @@ COMMANDS = [
     ("compass.finetune", ["vo"]), ("compass.finetune", ["evaluate"]), ("compass.finetune", ["predict"]),
     ("compass.finetune", ["export"]), ("compass.export", []), ("compass.eval", ["kitti"]),
     ("compass.experiments", []), ("compass.synth", ["tartanair"]), ("compass.synth", ["racing"]),
-    ("compass.data.verify", []),
+    ("compass.data.verify", []), ("compass.data.flow", []),
 ]
 # A call of each with a path that does not exist (the flags each needs besides).
 BAD_PATH = {
@@ -34,6 +34,7 @@ BAD_PATH = {
     "compass.export": ["--checkpoint", "/nonexistent/x", "--out", "{tmp}/o"],
     "compass.eval kitti": ["/nonexistent/gt.txt", "/nonexistent/est.txt"],
     "compass.data.verify": ["/nonexistent/x"],
+    "compass.data.flow": ["/nonexistent/x"],
 }
 # A call of each with a bad value.
 BAD_VALUE = {
@@ -43,13 +44,14 @@ BAD_VALUE = {
     "compass.eval kitti": ["a", "b", "--max-diff", "-1"],
     "compass.experiments": ["evidence-probe", "--world-seed", "x"],
     "compass.synth tartanair": ["--out", "o", "--frames", "-2"],
+    "compass.data.flow": ["d", "--threads", "-1"],
 }
 
 
 MAINS = {"compass.pretrain": "compass.pretrain", "compass.finetune": "compass.finetune.__main__",
          "compass.export": "compass.export", "compass.eval": "compass.eval",
          "compass.experiments": "compass.experiments.__main__", "compass.synth": "compass.synth.__main__",
-         "compass.data.verify": "compass.data.verify"}
+         "compass.data.verify": "compass.data.verify", "compass.data.flow": "compass.data.flow"}
 
 
 @dataclass

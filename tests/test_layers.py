@@ -16,9 +16,10 @@ PACKAGE = Path(__file__).resolve().parents[1] / "python" / "compass"
 # Lowest first. A module may import its own layer and those below it.
 LAYERS: tuple[tuple[str, ...], ...] = (
     ("compass", "compass.errors", "compass._loader", "compass.__version__", "compass.utils", "compass.geometry"),
+    # The presets (compass.methods) are a table of graphs: the data checks read which streams each needs.
     ("compass.data", "compass.checkpoint", "compass.metrics", "compass.synth", "compass.plots", "compass.tasks",
-     "compass.losses", "compass.models", "compass.linear_probe"),
-    ("compass.config", "compass.training", "compass.runs", "compass.methods", "compass.probe"),
+     "compass.losses", "compass.models", "compass.linear_probe", "compass.methods"),
+    ("compass.config", "compass.training", "compass.runs", "compass.probe"),
     ("compass.pretrain", "compass.finetune", "compass.eval", "compass.export"),
     ("compass.experiments",),
 )

@@ -191,19 +191,56 @@ def test_config_json_round_trips(tmp_path: Path) -> None:
         assert PretrainConfig.from_dict(json.loads((tmp_path / "config.json").read_text())) == cfg
 
 
-def test_data_without_a_stream_the_preset_needs_is_refused_before_any_folder(tartanair_copy: Path, tmp_path: Path,
-                                                                            capsys: pytest.CaptureFixture[str]) -> None:
-    """Images, depth and poses but no flow (as many TartanAir downloads): one line naming the
-    missing stream and the remedies, exit 2, and no run folder left behind."""
+def test_data_without_flow_trains_on_flow_derived_from_depth_and_poses(tartanair_copy: Path, tmp_path: Path,
+                                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    """Images, depth and poses but no flow (as many TartanAir downloads): the default preset
+    trains on flow derived from depth and poses; without depth (or with --flow-source files)
+    one line names the missing stream and the remedies, exit 2, and no run folder is left."""
+    import json
     import shutil
 
     for flow in tartanair_copy.glob("*/*/*/flow"):
         shutil.rmtree(flow)
     out = tmp_path / "run"
-    assert main(["--data", str(tartanair_copy), "--out", str(out), "--max-steps", "1", "--quiet"]) == 2
+    assert main(["--data", str(tartanair_copy), "--out", str(out), "--max-steps", "1", *TINY]) == 0
+    assert json.loads((out / "config.json").read_text())["graph"]["losses"] == ["m", "s", "sm"]
+    refused = tmp_path / "refused"
+    assert main(["--data", str(tartanair_copy), "--out", str(refused), "--max-steps", "1", "--flow-source", "files",
+                 "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "flow missing" in err[0] and "--spatial" in err[0], err
-    assert not out.exists()
+    assert len(err) == 1 and "flow missing" in err[0] and "--flow-source auto" in err[0], err
+    for depth in tartanair_copy.glob("*/*/*/depth_left"):
+        shutil.rmtree(depth)
+    assert main(["--data", str(tartanair_copy), "--out", str(refused), "--max-steps", "1", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "compass.data.flow" in err[0] and "--spatial" in err[0], err
+    assert not refused.exists()
     # A preset whose streams the data has trains on it.
-    assert main(["--data", str(tartanair_copy), "--out", str(out), "--preset", "rgb", "--max-steps", "1", "--size", "32x32",
-                 "--width", "0.125", "--blocks", "3", "--batch-size", "2", "--probe-every", "0", "--quiet"]) == 0
+    assert main(["--data", str(tartanair_copy), "--out", str(refused), "--preset", "rgb", "--max-steps", "1", *TINY]) == 0
+
+
+@pytest.mark.parametrize("flags, reason", [
+    (["--objectives", ""], "trains nothing"),
+    (["--loss-weights", "m=0,s=0,sm=0"], "cannot depend on the weights"),
+    (["--spatial", "rgb", "--temporal", ""], "needs a temporal modality"),
+    (["--objectives", "s", "--spatial", "rgb"], "needs two spatial modalities"),
+])
+def test_runs_that_would_train_nothing_are_refused_at_the_start(flags: list[str], reason: str, tmp_path: Path,
+                                                               capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "run"
+    assert main(["--out", str(out), "--max-steps", "1", "--quiet", *flags]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and reason in err[0], err
+    assert not out.exists()
+
+
+def test_config_json_lists_the_objectives_trained(tartanair: Path, tmp_path: Path) -> None:
+    import json
+
+    out = tmp_path / "run"
+    assert main(["--data", str(tartanair), "--out", str(out), "--max-steps", "1", "--loss-weights", "sm=0",
+                 "--objectives", "m,s,sm", *TINY]) == 0
+    recorded = json.loads((out / "config.json").read_text())
+    assert recorded["graph"]["losses"] == ["m", "s"] and recorded["objectives"] == ["m", "s", "sm"]
+    rows = list(csv.DictReader((out / "metrics.csv").open()))
+    assert "loss_sm" not in rows[0] and "loss_m" in rows[0]

@@ -85,8 +85,9 @@ class OptimConfig:
 
 @dataclass(frozen=True)
 class PretrainConfig:
-    """A whole run. `spatial`, `temporal`, `loss_weights`, `graph_variant` and `graph_options`
-    override the preset's graph (``compass.models.graph.GRAPH_VARIANTS`` and ``GRAPH_OPTIONS``)."""
+    """A whole run. `spatial`, `temporal`, `objectives`, `loss_weights`, `graph_variant` and
+    `graph_options` override the preset's graph (``compass.models.graph.GRAPH_VARIANTS`` and
+    ``GRAPH_OPTIONS``); `objectives` names the losses trained (``m``, ``s``, ``sm``, ...)."""
 
     preset: str = "compass"
     graph_variant: str = "paper"
@@ -94,6 +95,7 @@ class PretrainConfig:
     width: float = 0.25
     spatial: tuple[str, ...] | None = None
     temporal: tuple[str, ...] | None = None
+    objectives: tuple[str, ...] | None = None
     loss_weights: dict[str, float] | None = None
     data: DataConfig = field(default_factory=DataConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
@@ -121,7 +123,7 @@ class PretrainConfig:
     def from_dict(d: dict[str, Any]) -> PretrainConfig:
         data = DataConfig.from_dict(d.get("data", {}))
         optim = OptimConfig.from_dict(d.get("optim", {}))
-        rest: dict[str, Any] = {k: tuple(v) if k in ("spatial", "temporal") and v is not None else v
+        rest: dict[str, Any] = {k: tuple(v) if k in ("spatial", "temporal", "objectives") and v is not None else v
                                 for k, v in d.items() if k not in ("data", "optim", "graph")}
         return PretrainConfig(data=data, optim=optim, **rest)
 

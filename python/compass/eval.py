@@ -4,7 +4,10 @@ RPE is the mean over frame pairs (i, j) of the translation (m) and rotation (deg
 ``inv(inv(G_i) G_j) inv(E_i) E_j``: consecutive frames by default (``--rpe-delta``), or 10,000
 random pairs with ``--protocol reference`` (what the authors' score files hold; their rotation is
 in radians). ATE is the RMSE (m) of positions after a rigid alignment, or a sim(3) one with
-``--align sim3``; the output says which.
+``--align sim3`` (the output says which), with its mean, median and maximum. The KITTI errors are
+printed per segment length as the devkit does; a path under 100 m has none, and still gets ATE
+and RPE. An estimate whose path is far from the ground truth's length, scored without
+``--align``, gets a hint: an up-to-scale estimate needs ``--align per-frame`` or ``sim3``.
 """
 
 from __future__ import annotations
@@ -35,8 +38,9 @@ def _rpe_pairs(text: str) -> int:
 def pair_up(gt: np.ndarray, gt_stamps: np.ndarray | None, est: np.ndarray, est_stamps: np.ndarray | None,
             first: int, max_diff: float) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, str]:
     """The ground-truth and estimated poses that belong together: by timestamp when both sides
-    have them, else frame by frame from GT frame `first`. Returns both, the stamps of the pairs
-    (or None) and a sentence saying how they were paired.
+    have them, else frame by frame from GT frame `first`. Returns both, the times of the pairs
+    (the ground truth's where it has them, else the estimate's, else None) and a sentence
+    saying how they were paired.
 
     Raises:
         ValueError: Nothing can be paired, or the lengths disagree; the message says what to pass.
@@ -53,7 +57,7 @@ def pair_up(gt: np.ndarray, gt_stamps: np.ndarray | None, est: np.ndarray, est_s
                              f"{gt_stamps.min():.3f}..{gt_stamps.max():.3f} s): check --gt-times or raise --max-diff")
         how = (f"paired by timestamp: {len(gi)} of {len(est)} estimated poses within {max_diff} s of a ground-truth pose "
                f"(GT frames {gi.min()}..{gi.max()})")
-        return gt[gi], est[ei], est_stamps[ei], how
+        return gt[gi], est[ei], gt_stamps[gi], how
     if not 0 <= first < len(gt):
         raise ValueError(f"--first {first} is beyond the ground truth's {len(gt)} poses")
     rest = len(gt) - first
@@ -63,7 +67,8 @@ def pair_up(gt: np.ndarray, gt_stamps: np.ndarray | None, est: np.ndarray, est_s
         stamps = (" or, for a TUM estimate, the ground truth's times (--gt-times times.txt) to pair by timestamp"
                   if est_stamps is not None and gt_stamps is None else "")
         raise ValueError(f"the estimate has {len(est)} poses, the ground truth {rest} from frame {first}: {hint}{stamps}")
-    return gt[first:], est, est_stamps, f"paired frame by frame from GT frame {first} ({len(est)} poses)"
+    times = gt_stamps[first:] if gt_stamps is not None else est_stamps
+    return gt[first:], est, times, f"paired frame by frame from GT frame {first} ({len(est)} poses)"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -101,40 +106,56 @@ def main(argv: list[str] | None = None) -> int:
     k.add_argument("--json", action="store_true", help="print one JSON object instead of lines")
     k.add_argument("--quiet", action="store_true", help="one line: t_rel, r_rel and ATE")
     k.add_argument("--out", "--write", dest="out", type=Path, default=None,
-                   help="folder for the evaluated estimate (KITTI and TUM formats) and a PNG of GT against it")
+                   help="folder for the scored estimate and its ground truth (estimate_/groundtruth_ kitti.txt and "
+                   "tum.txt, the TUM files with the sequence's times) and a PNG of one against the other")
     args = parser.parse_args(argv)
     try:
         gt, stamps = read_trajectory(args.gt, args.gt_format)
         if args.gt_times is not None:
             stamps = read_times(args.gt_times)
         est, est_stamps = read_trajectory(args.est, args.est_format)
-        gt, est, est_stamps, paired = pair_up(gt, stamps, est, est_stamps, args.first, args.max_diff)
+        gt, est, pair_stamps, paired = pair_up(gt, stamps, est, est_stamps, args.first, args.max_diff)
         result = evaluate(gt, est, args.protocol, args.align, args.rpe_delta, args.rpe_pairs, args.seed)
     except (LoaderError, ValueError, OSError) as e:
         return fail("compass.eval", e)
     result["paired"] = paired
-    estimate = result.pop("estimate")
+    estimate, scored_gt = result.pop("estimate"), result.pop("gt")
     try:
-        _write(args, gt, estimate, est_stamps)
+        _write(args, scored_gt, estimate, pair_stamps)
     except OSError as e:
         return fail("compass.eval", e)
+    if args.out is not None and pair_stamps is None:
+        result["hint_times"] = ("the TUM files' times are frame numbers: pass --gt-times (the sequence's times.txt) "
+                                "for its real times")
+    for key in ("hint", "hint_times"):
+        if key in result and not args.json:
+            print(f"compass.eval: hint: {result[key]}", file=sys.stderr)
     if args.quiet and not args.json:
-        print(f"t_rel {result['t_rel']:.3f} % r_rel {result['r_rel']:.3f} deg/100m ATE {result['ate']:.4f} m "
+        print(f"t_rel {_pct(result['t_rel'])} r_rel {_pct(result['r_rel'], ' deg/100m')} ATE {result['ate']:.4f} m "
               f"[protocol={result['protocol']} scale={result['scale']}]")
         return 0
     _print(args, result, paired)
     return 0
 
 
-def _write(args: argparse.Namespace, gt: np.ndarray, estimate: np.ndarray, est_stamps: np.ndarray | None) -> None:
-    """The evaluated estimate (KITTI and TUM) and its plot in ``--out``."""
-    if args.out is not None:
-        args.out.mkdir(parents=True, exist_ok=True)
-        write_text_atomic(args.out / "estimate_kitti.txt", to_kitti_lines(estimate))
-        times = est_stamps if est_stamps is not None else np.arange(len(estimate), dtype=float)
-        write_text_atomic(args.out / "estimate_tum.txt", to_tum_lines(estimate, times))
-        plot_trajectory(np.linalg.inv(gt[0]) @ gt, estimate, args.out / "trajectory.png",
-                        f"{args.est.name} [{args.protocol}, {args.align}]", f"estimate ({args.align})")
+def _pct(value: float | None, unit: str = " %") -> str:
+    return "n/a" if value is None else f"{value:.3f}{unit}"
+
+
+def _write(args: argparse.Namespace, gt: np.ndarray, estimate: np.ndarray, stamps: np.ndarray | None) -> None:
+    """In ``--out``: the scored estimate and the ground truth it was scored against, both from
+    the identity, in KITTI and TUM formats (the TUM files with the pairs' real times, so that a
+    devkit or evo reads them as they are), and a plot of the two."""
+    if args.out is None:
+        return
+    args.out.mkdir(parents=True, exist_ok=True)
+    # Without times on either side, the frame numbers are the times.
+    times = stamps if stamps is not None else np.arange(len(estimate), dtype=float)
+    for name, poses in (("estimate", estimate), ("groundtruth", gt)):
+        write_text_atomic(args.out / f"{name}_kitti.txt", to_kitti_lines(poses))
+        write_text_atomic(args.out / f"{name}_tum.txt", to_tum_lines(poses, times))
+    plot_trajectory(gt, estimate, args.out / "trajectory.png",
+                    f"{args.est.name} [{args.protocol}, {args.align}]", f"estimate ({args.align})")
 
 
 def _print(args: argparse.Namespace, result: dict[str, Any], paired: str) -> None:
@@ -143,10 +164,17 @@ def _print(args: argparse.Namespace, result: dict[str, Any], paired: str) -> Non
     else:
         tag = f"[protocol={result['protocol']} scale={result['scale']}]"
         print(paired)
-        print(f"t_rel {result['t_rel']:.3f} % {tag}")
-        print(f"r_rel {result['r_rel']:.3f} deg/100m {tag}")
-        print(f"segments {result['segments']}")
-        print(f"ATE {result['ate']:.4f} m (RMSE of positions after a {result['ate_alignment']} alignment)")
+        if result["t_rel"] is None:
+            print(f"t_rel, r_rel n/a: {result['note']}")
+        else:
+            print(f"t_rel {result['t_rel']:.3f} % {tag}")
+            print(f"r_rel {result['r_rel']:.3f} deg/100m {tag}")
+            print(f"segments {result['segments']}")
+            print("length (m)  t_rel (%)  r_rel (deg/100m)  segments")
+            for row in result["per_length"]:
+                print(f"{row['length']:>10}  {row['t_rel']:>9.3f}  {row['r_rel']:>16.3f}  {row['segments']:>8}")
+        print(f"ATE {result['ate']:.4f} m RMSE, mean {result['ate_mean']:.4f}, median {result['ate_median']:.4f}, "
+              f"max {result['ate_max']:.4f} (positions after a {result['ate_alignment']} alignment)")
         print(f"RPE-t {result['rpe_t']:.4f} m, RPE-R {result['rpe_r']:.4f} deg (mean over {result['rpe_pairs']})")
 
 

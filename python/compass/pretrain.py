@@ -25,6 +25,7 @@ from typing import Any
 import torch
 
 from compass.config import EPOCH_UNITS, PRESET_CONFIGS, PretrainConfig
+from compass.data.flow import available_streams
 from compass.data.loader import TorchClipLoader, open_dataset
 from compass.methods import METHODS, config_from_sidecar, method_config, variant_config
 from compass.models.graph import GRAPH_OPTIONS, GRAPH_VARIANTS, GraphConfig, MultimodalGraph
@@ -79,9 +80,20 @@ def graph_config(cfg: PretrainConfig) -> GraphConfig:
         overrides["spatial"] = cfg.spatial
     if cfg.temporal is not None:
         overrides["temporal"] = cfg.temporal
+    if cfg.objectives is not None:
+        overrides["losses"] = cfg.objectives
     if cfg.loss_weights is not None:
         overrides["weights"] = {**method_config(cfg.preset).weights, **cfg.loss_weights}
-    return variant_config(cfg.preset, cfg.graph_variant, **overrides)
+    graph = variant_config(cfg.preset, cfg.graph_variant, **overrides)
+    # An objective of weight 0 is not trained (config.json then lists what is); a run of a
+    # method that trains must keep one, or its loss could not depend on the weights.
+    trained = tuple(l for l in graph.losses if graph.weights.get(l, 1.0) != 0)
+    if method_config(cfg.preset).losses and not trained:
+        given = f" (weights {dict(graph.weights)})" if graph.losses else ""
+        raise ValueError(f"preset {cfg.preset!r} with objectives {list(graph.losses)}{given} trains nothing: its loss "
+                         "cannot depend on the weights; name one with --objectives (m, s, sm) and a non-zero weight, "
+                         "or use --preset scratch for an untrained network")
+    return graph if trained == graph.losses else replace(graph, losses=trained)
 
 
 # Settings a resumed run may change: where and how fast it runs and reads, how long it goes on,
@@ -279,23 +291,34 @@ def _load_init(model: MultimodalGraph, init: str) -> None:
 
 
 def _open_loader(cfg: PretrainConfig, graph_cfg: GraphConfig, root: str, world: int) -> TorchClipLoader:
-    """The run's loader, once the data is known to hold every stream the graph trains on.
+    """The run's loader, once the data is known to hold (or derive) every stream the graph trains on.
 
     Raises:
         ValueError: No trajectory has them all; the message names what is missing and the remedies.
     """
     dataset = open_dataset(root, on_error=cfg.data.loader.on_error)
     need = graph_cfg.modalities
-    have = [set(t["streams"]) for t in dataset.trajectories()]
+    source = cfg.data.loader.flow_source
+    have = [available_streams(t, source) for t in dataset.trajectories()]
     if have and not any(set(need) <= h for h in have):
         missing = sorted({m for h in have for m in need if m not in h})
         raise ValueError(
             f"--data {root}: no trajectory has every stream that preset {cfg.preset!r} trains on ({', '.join(need)}): "
             f"{', '.join(missing)} missing (in {sum(1 for h in have if not set(need) <= h)} of {len(have)} "
-            "trajectories); choose a preset whose streams the data has (rgb and cpc need RGB alone), or name the "
-            "streams it has with --spatial and --temporal")
+            f"trajectories); {_remedies(missing, dataset.trajectories(), source, root)}choose a preset whose streams "
+            "the data has (rgb and cpc need RGB alone), or name the streams it has with --spatial and --temporal")
     return TorchClipLoader(dataset, replace(cfg.data.loader, modalities=need, seed=cfg.seed, rank=dist.rank(),
                                             world_size=world))
+
+
+def _remedies(missing: list[str], trajectories: list[dict[str, Any]], flow_source: str, root: str) -> str:
+    """How to get the missing flow, when flow is what is missing."""
+    if "flow" not in missing:
+        return ""
+    if flow_source == "files" and any(t["derivable"] for t in trajectories):
+        return "derive flow from the data's depth and poses with --flow-source auto, or "
+    return (f"write flow with python -m compass.data.flow {root} --method dis (from the images; depth and poses give "
+            "exact flow), or ")
 
 
 def _data_root(cfg: PretrainConfig, progress: bool, distributed: bool) -> str:
@@ -495,6 +518,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--spatial", default=None,
                    help="spatial modalities, comma-separated (the preset's by default; compass: rgb,depth; add seg for segmentation)")
     p.add_argument("--temporal", default=None, help="temporal modalities, comma-separated (compass: flow)")
+    p.add_argument("--objectives", default=None,
+                   help="the objectives trained, comma-separated: m (L_m, temporal: each spatial modality predicts the "
+                   "next flow step), s (L_s, spatial: the spatial modalities of one moment agree), sm (L_sm, "
+                   "spatio-temporal: the future across modalities), sm_intra, instance (the baselines'); default the "
+                   "preset's (compass: m,s,sm). Refused at the start when one cannot be formed from the modalities "
+                   "(m needs --temporal, s two spatial modalities) or none would train")
     p.add_argument("--loss-weights", default=None,
                    help="objective weights, e.g. m=1,s=0.5,sm=1 (default all 1: L = L_m + L_s + L_sm)")
     p.add_argument("--graph-variant", default=None, choices=sorted(GRAPH_VARIANTS),
@@ -506,6 +535,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=positive_float, default=None, help="Adam learning rate (default 1e-3)")
     p.add_argument("--threads", type=nonneg_int, default=None, help="loader threads (default: every core)")
     p.add_argument("--cache-mb", type=nonneg_int, default=None, help="decoded-frame cache in MB (0: off); epochs after the first skip decoding")
+    p.add_argument("--flow-source", default=None, choices=["auto", "files", "depth_pose"],
+                   help="where flow comes from: auto (default: the flow files where a trajectory has them, else derived "
+                   "from its depth and poses as TartanAir derives its own), files, or depth_pose (always derived); "
+                   "python -m compass.data.flow writes flow files once instead")
     p.add_argument("--on-error", default=None, choices=["raise", "skip"],
                    help="a damaged trajectory or a broken frame: raise (stop with the file named; default) or skip "
                    "(leave it out, count it in the log; python -m compass.data.verify finds them before a long run)")
@@ -572,7 +605,7 @@ def _with_flags(cfg: PretrainConfig, args: argparse.Namespace) -> PretrainConfig
     """
     loader: dict[str, Any] = {}
     for flag, name in (("batch_size", "batch_size"), ("size", "size"), ("blocks", "num_blocks"), ("threads", "num_threads"),
-                       ("on_error", "on_error")):
+                       ("on_error", "on_error"), ("flow_source", "flow_source")):
         if getattr(args, flag) is not None:
             loader[name] = getattr(args, flag)
     if args.cache_mb is not None:
@@ -599,6 +632,8 @@ def _with_flags(cfg: PretrainConfig, args: argparse.Namespace) -> PretrainConfig
         top["spatial"] = tuple(m for m in args.spatial.split(",") if m)
     if args.temporal is not None:
         top["temporal"] = tuple(m for m in args.temporal.split(",") if m)
+    if args.objectives is not None:
+        top["objectives"] = tuple(m for m in args.objectives.split(",") if m)
     if args.loss_weights is not None:
         try:
             top["loss_weights"] = {k: float(v) for k, v in (item.split("=") for item in args.loss_weights.split(","))}

@@ -9,6 +9,7 @@ pub mod align;
 pub mod cache;
 pub mod decode;
 pub mod error;
+pub mod flow;
 pub mod index;
 pub mod page_buf;
 pub mod pipeline;

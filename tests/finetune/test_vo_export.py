@@ -15,7 +15,8 @@ import torch
 
 from compass.eval import main as evaluate_cli
 from compass.finetune.__main__ import main
-from compass.finetune.vo import dis_flow, ensure_flow, ned_motions
+from compass.data.flow import dis_flow
+from compass.finetune.vo import ensure_flow, ned_motions
 from compass.synth.kitti import KittiSpec, ned_to_kitti, write_kitti
 
 
@@ -108,7 +109,7 @@ def test_dis_flow_agrees_with_the_exact_flow(kitti: Path, tmp_path: Path) -> Non
     (only / "image_2").mkdir(parents=True)
     for i in range(3):
         (only / "image_2" / f"{i:06d}.png").write_bytes((seq / f"image_2/{i:06d}.png").read_bytes())
-    assert ensure_flow(only) == 2 and ensure_flow(only) == 0
+    assert ensure_flow(tmp_path, "00") == 2 and ensure_flow(tmp_path, "00") == 0
     assert np.load(only / "flow/000000_000001_flow.npy").shape == (32, 96, 2)
 
 

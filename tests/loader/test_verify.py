@@ -73,3 +73,49 @@ def test_damaged_trajectories_can_be_left_out(tartanair_copy: Path, tmp_path: Pa
 def test_a_missing_root_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main([str(tmp_path / "nowhere")]) == 2
     assert "nowhere" in capsys.readouterr().err
+
+
+def test_five_kinds_of_damage_in_one_trajectory_are_all_named(tartanair_copy: Path,
+                                                              capsys: pytest.CaptureFixture[str]) -> None:
+    """A missing flow file makes the streams disagree, so the index refuses the trajectory; the
+    folder is still walked and every other problem in it is named too."""
+    t = tartanair_copy / "office/Easy/P000"
+    png = t / "image_left/000003_left.png"
+    png.write_bytes(png.read_bytes()[:1000])  # truncated: the header is intact
+    (t / "depth_left/000001_left_depth.npy").write_bytes(b"")  # empty
+    np.save(t / "depth_left/000002_left_depth.npy", np.ones((24, 32), np.float64))  # float64
+    lying = t / "depth_left/000004_left_depth.npy"
+    lying.write_bytes(lying.read_bytes()[:300])  # the header promises 24x32 float32
+    (t / "flow/000005_000006_flow.npy").unlink()  # missing
+    assert main([str(tartanair_copy), "--json"]) == 1
+    report = json.loads(capsys.readouterr().out)
+    assert report["damaged"] == ["office/Easy/P000"]
+    problems = next(x for x in report["trajectories"] if x["id"] == "office/Easy/P000")["problems"]
+    found = " | ".join(problems)
+    for name in ("000003_left.png", "000001_left_depth.npy", "000002_left_depth.npy", "000004_left_depth.npy",
+                 "000005_000006_flow.npy"):
+        assert name in found, (name, problems)
+    assert "000005_000006_flow.npy: missing" in found and "cannot be indexed" in found
+    assert "dtype float64" in found or "<f8" in found
+    # The others say what they hold, what can be derived and what can train on them.
+    clean = next(x for x in report["trajectories"] if x["id"] == "office/Hard/P001")
+    assert clean["ok"] and clean["frames"]["flow"] == 8 and "compass" in clean["presets"]
+
+
+def test_streams_that_can_be_derived_and_the_presets_they_allow(tartanair_copy: Path,
+                                                                capsys: pytest.CaptureFixture[str]) -> None:
+    import shutil
+
+    for flow in tartanair_copy.glob("*/*/*/flow"):
+        shutil.rmtree(flow)
+    for depth in tartanair_copy.glob("ocean/*/*/depth_left"):
+        shutil.rmtree(depth)
+    report = verify(tartanair_copy)
+    assert report["ok"]
+    by_id = {t["id"]: t for t in report["trajectories"]}
+    assert by_id["office/Easy/P000"]["derivable"] == ["flow", "flow_mask"]
+    assert "compass" in by_id["office/Easy/P000"]["presets"]
+    assert by_id["ocean/Easy/P000"]["derivable"] == [] and "compass" not in by_id["ocean/Easy/P000"]["presets"]
+    assert "rgb" in by_id["ocean/Easy/P000"]["presets"]
+    assert main([str(tartanair_copy), "--quiet"]) == 0
+    assert "derivable: flow, flow_mask; trains: " in capsys.readouterr().out

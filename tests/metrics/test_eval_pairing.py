@@ -123,3 +123,44 @@ def test_orbslam_10_is_paired_by_its_timestamps(capsys: pytest.CaptureFixture[st
     result = json.loads(out)
     assert code == 0 and "GT frames 31..1200" in result["paired"]
     assert result["r_rel"] == pytest.approx(0.287, abs=5e-4)
+
+
+def test_out_holds_tum_files_with_the_sequences_times_and_the_ground_truth(tmp_path: Path,
+                                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    n, start = 300, 20
+    gt, est = curve(n), curve(n, drift_deg_per_m=0.01)
+    times = 0.1034 * np.arange(n) + 5.0
+    (tmp_path / "gt.txt").write_text(to_kitti_lines(gt))
+    (tmp_path / "times.txt").write_text("".join(f"{t:.6e}\n" for t in times))
+    (tmp_path / "est.txt").write_text(to_tum_lines(est[start:], times[start:]))
+    out = tmp_path / "scored"
+    code, text, _ = run(["kitti", str(tmp_path / "gt.txt"), str(tmp_path / "est.txt"), "--est-format", "tum",
+                         "--gt-times", str(tmp_path / "times.txt"), "--out", str(out)], capsys)
+    assert code == 0
+    est_tum = np.loadtxt(out / "estimate_tum.txt")
+    gt_tum = np.loadtxt(out / "groundtruth_tum.txt")
+    np.testing.assert_allclose(est_tum[:, 0], times[start:], atol=1e-6)
+    np.testing.assert_array_equal(gt_tum[:, 0], est_tum[:, 0])
+    np.testing.assert_allclose(gt_tum[:, 1:4], (np.linalg.inv(gt[start]) @ gt[start:])[:, :3, 3], atol=1e-3)
+    assert len(np.loadtxt(out / "groundtruth_kitti.txt")) == n - start
+    # The devkit's table: one row per length the path allows, and ATE's spread beside its RMSE.
+    assert "length (m)  t_rel (%)" in text
+    assert all(f"\n{length:>10}  " in text for length in (100, 200))
+    assert "median" in text and "max" in text
+
+
+def test_a_short_path_gets_ate_and_rpe_and_an_unscaled_estimate_a_hint(tmp_path: Path,
+                                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    gt = curve(60)
+    est = gt.copy()
+    est[:, :3, 3] *= 0.3  # up to scale, as a monocular estimate
+    (tmp_path / "gt.txt").write_text(to_kitti_lines(gt))
+    (tmp_path / "est.txt").write_text(to_kitti_lines(est))
+    code, out, err = run(["kitti", str(tmp_path / "gt.txt"), str(tmp_path / "est.txt"), "--json"], capsys)
+    result = json.loads(out)
+    assert code == 0 and result["t_rel"] is None and "no 100 m segment" in result["note"]
+    assert result["ate"] > 0 and result["rpe_t"] > 0 and result["ate_max"] >= result["ate_median"]
+    assert "--align" in result["hint"] and result["path_ratio"] == pytest.approx(0.3, rel=1e-3)
+    code, out, err = run(["kitti", str(tmp_path / "gt.txt"), str(tmp_path / "est.txt"), "--align", "sim3"], capsys)
+    assert code == 0 and "t_rel, r_rel n/a" in out and "hint" not in err
+    assert "ATE 0.0000 m" in out

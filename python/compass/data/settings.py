@@ -53,6 +53,10 @@ class LoaderConfig:
         on_error: ``raise`` or ``skip`` (leave a broken clip out and count it).
         cache_bytes: Budget of the decoded-frame cache in bytes (0: off).
         cache_dir: Keep the cache in a memory-mapped file in this folder (None: in memory).
+        flow_source: Where ``flow`` and ``flow_mask`` come from: ``auto`` (the flow files where a
+            trajectory has them, else derived in the worker threads from its depth, poses and
+            intrinsics, as TartanAir derives its own flow for static scenes), ``files`` (files
+            only) or ``depth_pose`` (always derived).
     """
 
     modalities: tuple[str, ...] = ("rgb", "depth", "flow")
@@ -87,6 +91,7 @@ class LoaderConfig:
     on_error: str = "raise"
     cache_bytes: int = 0
     cache_dir: str | None = None
+    flow_source: str = "auto"
 
     def settings(self) -> dict[str, Any]:
         """The settings as ``compass._loader.ClipLoader`` takes them: one mapping by name."""

@@ -5,7 +5,7 @@ scored with the KITTI metric (``compass.metrics``).
 Targets: translation / 0.13 made unit-length (monocular scale is unobservable), rotation vector
 / 0.013; loss = (L1 of the unit translations + L1 of the rotations) / 2. Inputs: the loader's flow
 resized to the input size (its vectors scaled with the size, unlike the reference code) times
-0.05 (PWC-Net's scale). Sequences with images but no flow get OpenCV's DIS optical flow.
+0.05 (PWC-Net's scale). Sequences with images but no flow get OpenCV's DIS optical flow (``compass.data.flow``).
 
 Selection: with validation sequences (``val``, KITTI's 08 in the experiments), every checkpoint
 is scored by its loss on their frame pairs, the best one is kept, and the test sequences are
@@ -19,14 +19,13 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import torch
 from torch import nn
 
 from compass import checkpoint as ckpt
+from compass.data.flow import write_flow
 from compass.data.loader import LoaderConfig, TorchClipLoader, open_dataset
-from compass.errors import DecodeError
 from compass.finetune.task import load_encoder
 from compass.metrics.kitti import evaluate
 from compass.geometry import matrix_to_rotvec, quat_to_matrix, rotvec_to_matrix
@@ -37,38 +36,15 @@ from compass.training import (GracefulStop, Precision, Stopped, checkpoint_state
                               train_mode)
 from compass.utils.files import write_text_atomic
 
-__all__ = ["POSE_NORM", "PoseHead", "VOConfig", "dis_flow", "ensure_flow", "run_vo"]
+__all__ = ["POSE_NORM", "PoseHead", "VOConfig", "ensure_flow", "run_vo"]
 
 POSE_NORM = (0.13, 0.013)  # translation, rotation
 
 
-def dis_flow(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """OpenCV's DIS optical flow (medium preset) from RGB `a` to `b`: (H, W, 2), u right, v down."""
-    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)  # type: ignore[attr-defined]
-    ga, gb = (cv2.cvtColor(x, cv2.COLOR_RGB2GRAY) for x in (a, b))
-    return np.asarray(dis.calc(ga, gb, None), np.float32)
-
-
-def ensure_flow(sequence: Path) -> int:
-    """Writes ``flow/NNNNNN_MMMMMM_flow.npy`` with DIS flow for a KITTI-layout sequence that has
-    ``image_2`` but no flow; returns the number of files written."""
-    flow_dir = sequence / "flow"
-    if flow_dir.is_dir() and any(flow_dir.glob("*_flow.npy")):
-        return 0
-    images = sorted((sequence / "image_2").glob("*.png"))
-    flow_dir.mkdir(exist_ok=True)
-    prev = None
-    written = 0
-    for i, path in enumerate(images):
-        raw = cv2.imread(str(path))
-        if raw is None:
-            raise DecodeError(f"{path}: cannot decode the image")
-        img = cv2.cvtColor(raw, cv2.COLOR_BGR2RGB)
-        if prev is not None:
-            np.save(flow_dir / f"{i - 1:06d}_{i:06d}_flow.npy", dis_flow(prev, img))
-            written += 1
-        prev = img
-    return written
+def ensure_flow(root: Path, sequence: str) -> int:
+    """Writes DIS flow (:func:`compass.data.flow.dis_flow`) for the pairs of KITTI-layout
+    `sequence` under `root` that have images but no flow; returns the number of pairs written."""
+    return write_flow(root, "dis", [sequence], progress=False, log=lambda _: None)
 
 
 class PoseHead(nn.Module):
@@ -179,7 +155,7 @@ def run_vo(cfg: VOConfig, out: Path, log: Any = print, resume: str | int | bool 
     torch.manual_seed(cfg.seed)
     root = Path(cfg.data)
     for seq in (*cfg.train, *cfg.val, *cfg.test):
-        if ensure_flow(root / "sequences" / seq):
+        if ensure_flow(root, seq):
             log(f"sequence {seq}: no flow files, wrote DIS optical flow")
     train_ds = open_dataset(root, trajectories=list(cfg.train), modalities=["flow"])
     motions = {i: ned_motions(_poses(train_ds, i)) for i in range(len(train_ds))}
@@ -319,18 +295,12 @@ def _score_sequence(model: nn.Module, root: Path, seq: str, cfg: VOConfig, out: 
     times = np.append(starts, starts[-1] + period)
     seq_result: dict[str, Any] = {"frames": n, "motions": f"estimate_{seq}_motion.txt",
                                   "estimate": f"estimate_{seq}_kitti.txt", "estimate_tum": f"estimate_{seq}_tum.txt"}
-    scored = None
     for protocol in ("devkit", "reference"):
-        try:
-            r = evaluate(gt[:n], est_cam, protocol, "per-frame")
-            scored = r.pop("estimate")
-            seq_result[protocol] = r
-        except ValueError as e:  # a test sequence shorter than 100 m
-            seq_result[protocol] = {"error": str(e)}
-    if scored is None:  # too short to score: still write the scaled trajectory
-        from compass.metrics.trajectory import per_frame_scale
-
-        scored = per_frame_scale(np.linalg.inv(est_cam[0]) @ est_cam, np.linalg.inv(gt[0]) @ gt[:n])
+        # (A sequence under 100 m gets t_rel None with a note, and its ATE and RPE.)
+        r = evaluate(gt[:n], est_cam, protocol, "per-frame")
+        scored = r.pop("estimate")
+        r.pop("gt")
+        seq_result[protocol] = r
     write_text_atomic(out / f"estimate_{seq}_kitti.txt", to_kitti_lines(scored))
     write_text_atomic(out / f"estimate_{seq}_tum.txt", to_tum_lines(scored, times))
     plot_trajectory(np.linalg.inv(gt[0]) @ gt[:n], scored, out / f"trajectory_{seq}.png", f"sequence {seq}",

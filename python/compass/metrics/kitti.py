@@ -20,7 +20,7 @@ import numpy as np
 
 from compass.metrics.trajectory import align_sim3, per_frame_scale
 
-__all__ = ["LENGTHS", "evaluate", "kitti_errors", "rpe"]
+__all__ = ["LENGTHS", "evaluate", "kitti_errors", "path_length", "rpe"]
 
 LENGTHS = (100, 200, 300, 400, 500, 600, 700, 800)
 
@@ -31,7 +31,8 @@ def _rotation_angle(r: np.ndarray) -> np.ndarray:
 
 
 def kitti_errors(gt: np.ndarray, est: np.ndarray, protocol: str = "devkit") -> dict[str, Any]:
-    """t_rel (%), r_rel (deg / 100 m) and the number of segments.
+    """t_rel (%), r_rel (deg / 100 m), the number of segments and ``per_length``: for each
+    length with a segment, its t_rel, r_rel and segment count (the table the devkit prints).
 
     Raises:
         ValueError: For an unknown protocol, trajectories of different lengths, or a path
@@ -44,6 +45,7 @@ def kitti_errors(gt: np.ndarray, est: np.ndarray, protocol: str = "devkit") -> d
     step = 10 if protocol == "devkit" else 1
     dist = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1))])
     per_length: list[tuple[np.ndarray, np.ndarray]] = []
+    lengths: list[int] = []
     inv_gt, inv_est = np.linalg.inv(gt), np.linalg.inv(est)
     for length in LENGTHS:
         first = np.arange(0, len(gt), step)
@@ -56,6 +58,7 @@ def kitti_errors(gt: np.ndarray, est: np.ndarray, protocol: str = "devkit") -> d
         delta_est = inv_est[first] @ est[last]
         err = np.linalg.inv(delta_est) @ delta_gt
         per_length.append((np.linalg.norm(err[:, :3, 3], axis=1) / length, _rotation_angle(err[:, :3, :3]) / length))
+        lengths.append(length)
     if not per_length:
         raise ValueError(f"the ground-truth path is {dist[-1]:.1f} m long: no 100 m segment")
     if protocol == "devkit":
@@ -64,7 +67,15 @@ def kitti_errors(gt: np.ndarray, est: np.ndarray, protocol: str = "devkit") -> d
     else:
         t = float(np.mean([p[0].mean() for p in per_length]))
         r = float(np.mean([p[1].mean() for p in per_length]))
-    return {"t_rel": 100 * t, "r_rel": math.degrees(r) * 100, "segments": int(sum(len(p[0]) for p in per_length))}
+    table = [{"length": length, "t_rel": 100 * float(p[0].mean()), "r_rel": math.degrees(float(p[1].mean())) * 100,
+              "segments": len(p[0])} for length, p in zip(lengths, per_length, strict=True)]
+    return {"t_rel": 100 * t, "r_rel": math.degrees(r) * 100, "segments": int(sum(len(p[0]) for p in per_length)),
+            "per_length": table}
+
+
+def path_length(poses: np.ndarray) -> float:
+    """The length (m) of the path through the poses' positions."""
+    return float(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1).sum())
 
 
 def rpe(gt: np.ndarray, est: np.ndarray, delta: int | None = 1, pairs: int | None = None, seed: int = 0) -> tuple[float, float, str]:
@@ -111,9 +122,13 @@ def evaluate(gt: np.ndarray, est: np.ndarray, protocol: str = "devkit", scale: s
             for ``devkit`` and 10,000 random pairs for ``reference`` (as the authors' score files).
 
     Returns:
-        ``t_rel`` (%), ``r_rel`` (deg/100 m), ``segments``, ``ate`` (m, RMSE of positions after
-        the alignment ``ate_alignment`` names), ``rpe_t`` (m), ``rpe_r`` (deg), ``rpe_pairs``
-        (what they were), ``protocol``, ``scale``, ``frames`` and ``estimate`` (the poses scored).
+        ``t_rel`` (%), ``r_rel`` (deg/100 m), ``segments`` and ``per_length`` (None, 0 and [] for
+        a path under 100 m, with ``note`` saying so), ``ate`` (m, RMSE of positions after the
+        alignment ``ate_alignment`` names) with ``ate_mean``, ``ate_median`` and ``ate_max``,
+        ``rpe_t`` (m), ``rpe_r`` (deg), ``rpe_pairs`` (what they were), ``path_ratio`` (the
+        estimate's path length over the ground truth's) and ``hint`` when that ratio says an
+        up-to-scale estimate was scored without a scale alignment, ``protocol``, ``scale``,
+        ``frames``, ``gt`` and ``estimate`` (the poses scored, both from the identity).
     """
     if len(gt) != len(est):
         raise ValueError(f"ground truth has {len(gt)} poses, the estimate {len(est)}: pair them first")
@@ -127,15 +142,30 @@ def evaluate(gt: np.ndarray, est: np.ndarray, protocol: str = "devkit", scale: s
         est = per_frame_scale(est, gt)
     elif scale == "sim3":
         est, fitted = align_sim3(est, gt, with_scale=True)
-    out = {"protocol": protocol, "scale": scale, "frames": len(gt), **kitti_errors(gt, est, protocol)}
+    out: dict[str, Any] = {"protocol": protocol, "scale": scale, "frames": len(gt)}
+    try:
+        out |= kitti_errors(gt, est, protocol)
+    except ValueError as e:  # under 100 m: no KITTI segment, but ATE and RPE still mean something
+        if len(gt) != len(est) or protocol not in ("devkit", "reference"):
+            raise
+        out |= {"t_rel": None, "r_rel": None, "segments": 0, "per_length": [], "note": str(e)}
     with_scale = scale == "sim3"
     aligned, s = align_sim3(est, gt, with_scale=with_scale)
-    out["ate"] = float(np.sqrt(((aligned[:, :3, 3] - gt[:, :3, 3]) ** 2).sum(1).mean()))
+    errors = np.linalg.norm(aligned[:, :3, 3] - gt[:, :3, 3], axis=1)
+    out["ate"] = float(np.sqrt((errors**2).mean()))
+    out["ate_mean"], out["ate_median"], out["ate_max"] = (float(f(errors)) for f in (np.mean, np.median, np.max))
+    # An up-to-scale estimate (monocular, or motions of unit length) scored without a scale
+    # alignment gets errors of tens of per cent that say nothing about its shape.
+    ratio = path_length(est) / max(path_length(gt), 1e-12)
+    out["path_ratio"] = ratio
+    if scale == "none" and not 0.8 <= ratio <= 1.25:
+        out["hint"] = (f"the estimate's path is {ratio:.2f} times the ground truth's: if it is up to scale "
+                       "(monocular, or normalised motions), pass --align per-frame or --align sim3")
     # (Under sim3 the estimate is already aligned; the scale that alignment found is reported.)
     out["ate_alignment"] = (f"sim(3), 7-DoF Umeyama (scale {fitted * s:.4f})" if with_scale
                             else "rigid, 6-DoF Umeyama (no scale)")
     if rpe_pairs is None and rpe_delta is None and protocol == "reference":
         rpe_pairs = 10_000
     out["rpe_t"], out["rpe_r"], out["rpe_pairs"] = rpe(gt, est, rpe_delta, rpe_pairs, seed)
-    out["estimate"] = est
+    out["gt"], out["estimate"] = gt, est
     return out

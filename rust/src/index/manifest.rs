@@ -229,6 +229,7 @@ fn build(
                 files: FileList::Explicit(files),
                 times: s.timestamps.into(),
                 end_times: s.end_timestamps.map(Arc::from),
+                derived: None,
             },
         );
     }

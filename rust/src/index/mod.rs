@@ -2,6 +2,7 @@
 //! intrinsics. One file per on-disk layout; building an index costs directory listings and the
 //! small text files (poses, times, calibration), never a stat or an open per frame.
 
+mod derive;
 mod kitti;
 mod manifest;
 mod tartanair;
@@ -15,6 +16,7 @@ use std::time::Instant;
 
 use crate::error::{LoaderError, Result};
 use crate::pose::Pose;
+pub use derive::{derivable_flow, derived_flow_stream, with_derived_flow, Derived, FlowSource};
 
 /// What a stream's samples are, which decides how they are resized, flipped and returned.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -102,6 +104,26 @@ impl FileList {
         self.len() == 0
     }
 
+    /// The list of the first `n` samples.
+    pub fn first(&self, n: usize) -> FileList {
+        match self {
+            FileList::Numbered {
+                dir,
+                width,
+                suffix,
+                pair,
+                numbers,
+            } => FileList::Numbered {
+                dir: dir.clone(),
+                width: *width,
+                suffix: suffix.clone(),
+                pair: *pair,
+                numbers: numbers[..n.min(numbers.len())].to_vec(),
+            },
+            FileList::Explicit(paths) => FileList::Explicit(paths[..n.min(paths.len())].to_vec()),
+        }
+    }
+
     /// The path of sample `i` (`i < len()`).
     pub fn path(&self, i: usize) -> PathBuf {
         match self {
@@ -133,6 +155,9 @@ pub struct Stream {
     pub times: Arc<[f64]>,
     /// For interval samples (flow from t to t'), the end time t' of each sample.
     pub end_times: Option<Arc<[f64]>>,
+    /// Computed from other streams of the trajectory instead of read from `files` (which then
+    /// names the source files, for errors); see `derive.rs`.
+    pub derived: Option<Derived>,
 }
 
 /// Pinhole intrinsics of the stream images at their stored size.
@@ -181,6 +206,16 @@ pub(crate) fn probe_trajectory_size(
         Some(s) if !s.files.is_empty() => Ok(Some(crate::decode::probe_size(&s.files.path(0))?)),
         _ => Ok(None),
     }
+}
+
+/// The numbered streams of a TartanAir trajectory folder, as the index reads them: (name,
+/// folder, file suffix, kind, whether a file covers a pair of frames). What a check of a
+/// folder that cannot be indexed walks (`compass.data.verify`).
+pub fn tartanair_streams() -> Vec<(&'static str, &'static str, &'static str, &'static str, bool)> {
+    tartanair::STREAMS
+        .iter()
+        .map(|&(name, folder, suffix, kind, pair)| (name, folder, suffix, kind.name(), pair))
+        .collect()
 }
 
 /// The layouts the index reads.
@@ -531,7 +566,7 @@ pub(crate) fn numbered_streams(
             continue;
         }
         if contiguous {
-            check_contiguous(&folder_dir, &numbers, suffix)?;
+            check_contiguous(&folder_dir, &numbers, suffix, pair)?;
         }
         let times: Arc<[f64]> = numbers
             .iter()
@@ -562,6 +597,7 @@ pub(crate) fn numbered_streams(
                 },
                 times,
                 end_times,
+                derived: None,
             },
         );
     }
@@ -569,11 +605,16 @@ pub(crate) fn numbered_streams(
 }
 
 /// Frame numbers must run 0, 1, 2, ... without gaps: a gap is a missing file.
-fn check_contiguous(dir: &Path, numbers: &[u32], suffix: &str) -> Result<()> {
+fn check_contiguous(dir: &Path, numbers: &[u32], suffix: &str, pair: bool) -> Result<()> {
     for (i, &n) in numbers.iter().enumerate() {
         if n as usize != i {
+            let name = if pair {
+                format!("{i:06}_{:06}{suffix}", i + 1)
+            } else {
+                format!("{i:06}{suffix}")
+            };
             return Err(LoaderError::NotFound {
-                path: dir.join(format!("{i:06}{suffix}")),
+                path: dir.join(name),
                 reason: format!("frame {i} is missing from the sequence (next file is {n:06})"),
             });
         }

@@ -14,7 +14,8 @@ use super::{
 };
 use crate::error::{LoaderError, Result};
 
-const STREAMS: &[NumberedSpec] = &[
+/// The streams of a trajectory folder: (name, folder, file suffix, kind, pair of frames).
+pub(crate) const STREAMS: &[NumberedSpec] = &[
     ("rgb", "image_left", "_left.png", StreamKind::Image, false),
     (
         "depth",

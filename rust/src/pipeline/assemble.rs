@@ -10,6 +10,7 @@ use std::sync::Arc;
 use crossbeam_channel::{bounded, Receiver, Sender};
 
 use super::batch_out::BatchOut;
+use super::derived_frame::derive_frame;
 use super::pool::Task;
 use super::{ArrayData, Batch, NamedArray, OnError, Shared};
 use crate::align::pose_at;
@@ -60,7 +61,15 @@ fn load_frame(
             let path: PathBuf = stream.files.path(sample);
             let base = SCRATCH.with(|scratch| -> Result<PlanarFrame> {
                 let mut scratch = scratch.borrow_mut();
-                let frame = decode_file_into(&path, &mut scratch)?;
+                let derived;
+                let frame = match &stream.derived {
+                    None => decode_file_into(&path, &mut scratch)?,
+                    Some(how) => {
+                        let tolerance = shared.aligned[traj_pos].pose_tolerance;
+                        derived = derive_frame(traj, stream, how, sample, tolerance, &mut scratch)?;
+                        derived.as_ref()
+                    }
+                };
                 // The trajectory's intrinsics describe the size of its first RGB frame: an RGB
                 // frame of another size would be resized with the wrong camera, and a depth
                 // frame of another size is not registered to the camera (stretched onto the

@@ -5,6 +5,7 @@ use std::path::PathBuf;
 
 use crate::align::AlignOptions;
 use crate::error::{LoaderError, Result};
+use crate::index::FlowSource;
 use crate::sample::SampleConfig;
 use crate::transform::TransformConfig;
 
@@ -54,6 +55,8 @@ pub struct LoaderConfig {
     pub cache_bytes: usize,
     /// Keep the cache in a memory-mapped file in this folder instead of process memory.
     pub cache_dir: Option<PathBuf>,
+    /// Where `flow` and `flow_mask` come from: files, depth and poses, or files where present.
+    pub flow_source: FlowSource,
 }
 
 impl LoaderConfig {
@@ -87,6 +90,7 @@ impl Default for LoaderConfig {
             on_error: OnError::Raise,
             cache_bytes: 0,
             cache_dir: None,
+            flow_source: FlowSource::Auto,
         }
     }
 }

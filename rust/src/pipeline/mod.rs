@@ -20,6 +20,7 @@ mod batch;
 mod batch_out;
 mod config;
 mod coordinator;
+mod derived_frame;
 mod memory;
 mod pool;
 mod recycle;
@@ -34,11 +35,13 @@ use crossbeam_channel::RecvTimeoutError;
 use crate::align::{align_trajectory, AlignedTrajectory};
 use crate::cache::FrameCache;
 use crate::error::{LoaderError, Result};
-use crate::index::{Dataset, StreamKind};
+use crate::index::{derivable_flow, with_derived_flow, Dataset, FlowSource, StreamKind};
 use crate::sample::{batches_per_epoch, candidates, plan_epoch, Candidates, Cursor};
 pub use batch::{ArrayData, Batch, LoaderStats, NamedArray, Recv};
 pub use config::{LoaderConfig, OnError, MAX_THREADS};
 use coordinator::{Running, BATCHES_IN_FLIGHT};
+#[cfg(feature = "python")]
+pub(crate) use derived_frame::{derive_flow_and_mask, DerivedFlow};
 use memory::{largest_array_bytes, stream_batch_bytes, warm_allocator};
 use pool::WorkerPool;
 use recycle::BufferPool;
@@ -131,12 +134,38 @@ impl UsedTrajectories {
             return Err(LoaderError::Alignment {
                 path: dataset.root.clone(),
                 reason: format!(
-                    "no trajectory has all of the streams {needed:?} (skipped: {})",
-                    used.skipped.join(", ")
+                    "no trajectory has all of the streams {needed:?} (skipped: {}){}",
+                    used.skipped.join(", "),
+                    flow_remedy(dataset, config, &needed)
                 ),
             });
         }
         Ok(used)
+    }
+}
+
+/// What to do when flow is needed and missing: derive it, or write it.
+fn flow_remedy(dataset: &Dataset, config: &LoaderConfig, needed: &[String]) -> String {
+    let wants_flow = needed.iter().any(|m| m == "flow" || m == "flow_mask");
+    let lacking = |t: &&crate::index::Trajectory| needed.iter().any(|m| !t.streams.contains_key(m));
+    if !wants_flow
+        || !dataset
+            .trajectories
+            .iter()
+            .filter(lacking)
+            .any(|t| !t.streams.contains_key("flow"))
+    {
+        return String::new();
+    }
+    if config.flow_source == FlowSource::Files
+        && dataset
+            .trajectories
+            .iter()
+            .any(|t| derivable_flow(t).is_some())
+    {
+        "; flow can be derived from this data's depth and poses: set flow_source to 'auto'".into()
+    } else {
+        "; flow is derived from depth and poses (which these trajectories lack): write flow files with `python -m compass.data.flow ROOT --method dis`, or choose streams the data has".into()
     }
 }
 
@@ -152,6 +181,10 @@ impl ClipLoader {
             Some(a) => a.clone(),
             None if config.modalities.iter().any(|m| m == "rgb") => "rgb".into(),
             None => config.modalities[0].clone(),
+        };
+        let dataset = match with_derived_flow(&dataset, config.flow_source, &config.modalities) {
+            Some(d) => Arc::new(d),
+            None => dataset,
         };
         let used = UsedTrajectories::select(&dataset, &config, &anchor)?;
         let candidates = candidates(&used.aligned, &config.sample);

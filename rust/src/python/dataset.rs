@@ -6,10 +6,18 @@ use std::sync::Arc;
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList, PyTuple};
 
+use crate::decode::{Pixels, Scratch};
 use crate::error::LoaderError;
-use crate::index::{Dataset, IndexOptions, Layout, Stream, Trajectory};
+use crate::index::{
+    derivable_flow, derived_flow_stream, Dataset, IndexOptions, Layout, Stream, Trajectory,
+};
+use crate::pipeline::{derive_flow_and_mask, DerivedFlow};
 
-use super::{run_detached, to_pyerr};
+use super::{arrays, run_detached, to_pyerr};
+
+/// How far (seconds) a depth frame's time may lie outside the poses' span when flow is derived
+/// outside a loader: the poses of TartanAir and the built-in world are at the frame times.
+const POSE_TOLERANCE: f64 = 1e-6;
 
 /// Indexes a dataset: TartanAir (`ENV/{Easy,Hard}/PXXX/`), KITTI odometry (`sequences/XX/`) or
 /// a manifest (`.json`). Indexing costs directory listings, not a stat per file.
@@ -219,9 +227,72 @@ impl PyDataset {
             d.set_item("num_poses", t.poses.len())?;
             d.set_item("pose_frame", &t.pose_frame)?;
             d.set_item("intrinsics", t.intrinsics.map(|k| (k.fx, k.fy, k.cx, k.cy)))?;
+            // The streams the loader can compute when they are not on disk (`flow_source`).
+            let derivable: Vec<&str> = if derivable_flow(t).is_some() {
+                vec!["flow", "flow_mask"]
+            } else {
+                vec![]
+            };
+            d.set_item("derivable", derivable)?;
             list.append(d)?;
         }
         Ok(list)
+    }
+
+    /// Flow and its mask from depth sample `sample` to `sample + 1` of trajectory number
+    /// `trajectory`, derived from its depth, poses and intrinsics at the stored size, exactly as
+    /// the loader derives them (`flow_source`): a float32 (H, W, 2) array (u right, v down, in
+    /// pixels) and a uint8 (H, W) mask in TartanAir's values (0 valid, 10 occluded, 100 out of
+    /// view).
+    ///
+    /// Raises:
+    ///     LoaderConfigError: the trajectory cannot derive flow, or `sample` is past its last pair.
+    ///     MissingFileError, DecodeError, InvalidDataError: a depth file, named.
+    fn derive_flow<'py>(
+        &self,
+        py: Python<'py>,
+        trajectory: usize,
+        sample: usize,
+    ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
+        let t = self.trajectory(trajectory)?;
+        let stream = derived_flow_stream(t, false).ok_or_else(|| {
+            to_pyerr(LoaderError::config(format!(
+                "trajectory {} cannot derive flow: it needs depth (two frames or more), poses and intrinsics",
+                t.id
+            )))
+        })?;
+        if sample >= stream.files.len() {
+            return Err(to_pyerr(LoaderError::config(format!(
+                "trajectory {} has {} flow pairs; sample {sample} is past the last",
+                t.id,
+                stream.files.len()
+            ))));
+        }
+        let how = stream.derived.clone().ok_or_else(|| {
+            to_pyerr(LoaderError::Internal {
+                at: "Dataset.derive_flow".into(),
+                reason: "a derived stream without its derivation".into(),
+            })
+        })?;
+        let DerivedFlow {
+            flow,
+            mask,
+            height: h,
+            width: w,
+        } = run_detached(py, || {
+            derive_flow_and_mask(
+                t,
+                &stream,
+                &how,
+                sample,
+                POSE_TOLERANCE,
+                &mut Scratch::default(),
+            )
+        })?;
+        Ok((
+            arrays::pixels_to_numpy(py, &[h, w, 2], Pixels::F32(flow))?,
+            arrays::pixels_to_numpy(py, &[h, w], Pixels::U8(mask))?,
+        ))
     }
 
     /// The files of one stream of trajectory number `trajectory`, in sample order.

@@ -46,6 +46,14 @@ fn decode_file<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyAny
     arrays::pixels_to_numpy(py, &shape, frame.pixels)
 }
 
+/// The numbered streams of a TartanAir trajectory folder as the index reads them: a list of
+/// (name, folder, file suffix, kind, pair) where `pair` marks files that cover two frames
+/// (`NNNNNN_MMMMMM_flow.npy`).
+#[pyfunction]
+fn tartanair_streams() -> Vec<(&'static str, &'static str, &'static str, &'static str, bool)> {
+    crate::index::tartanair_streams()
+}
+
 /// Reads only a file's header and says what decoding it would return, checked as decoding
 /// would check it (a regular file, within the size limits, a .npy long enough for its shape).
 ///
@@ -123,6 +131,7 @@ fn loader_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(settings::check_settings, m)?)?;
     m.add_function(wrap_pyfunction!(load_frame, m)?)?;
     m.add_function(wrap_pyfunction!(probe_file, m)?)?;
+    m.add_function(wrap_pyfunction!(tartanair_streams, m)?)?;
     m.add_function(wrap_pyfunction!(synth::synth_render, m)?)?;
     m.add_function(wrap_pyfunction!(synth::synth_write_frames, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;

@@ -12,6 +12,7 @@ use pyo3::IntoPyObjectExt;
 
 use crate::align::AlignPolicy;
 use crate::error::LoaderError;
+use crate::index::FlowSource;
 use crate::pipeline::{LoaderConfig, OnError};
 use crate::transform::DepthMode;
 
@@ -128,6 +129,7 @@ named_setting! {
     AlignPolicy => "one of 'exact', 'nearest', 'previous'",
     DepthMode => "one of 'nearest', 'min'",
     OnError => "one of 'raise', 'skip'",
+    FlowSource => "one of 'auto', 'files', 'depth_pose'",
 }
 
 fn read<T: Setting>(name: &str, value: &Bound<'_, PyAny>) -> PyResult<T> {
@@ -199,6 +201,7 @@ loader_settings! {
     "on_error" => on_error;
     "cache_bytes" => cache_bytes;
     "cache_dir" => cache_dir;
+    "flow_source" => flow_source;
 }
 
 /// `LoaderConfig::default()` with `settings` (a mapping of names to values), then `overrides`,

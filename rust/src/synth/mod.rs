@@ -3,7 +3,6 @@
 //! and camera paths are built in Python (`compass.synth`); the pixels are made here, in
 //! parallel.
 
-pub mod flow;
 pub mod render;
 pub mod scene;
 
@@ -14,6 +13,7 @@ use std::sync::Mutex;
 
 use crate::decode::encode_npy;
 use crate::error::{LoaderError, Result};
+use crate::flow;
 use crate::pose::Pose;
 use render::{render_frame, Camera, Prepared, RenderedFrame};
 
@@ -159,7 +159,7 @@ pub fn write_frames(
         if layout.flow() && t + 1 < poses.len() {
             let next = &frames[i + 1];
             let (flow, mask) =
-                flow::flow_and_mask(cam, &f.depth, &next.depth, &poses[t], &poses[t + 1]);
+                flow::flow_and_mask(&cam.view(), &f.depth, &next.depth, &poses[t], &poses[t + 1]);
             let p = dir.join(format!("flow/{t:06}_{:06}_flow.npy", t + 1));
             write(&p, &encode_npy(&[h, w, 2], "<f4", f32_bytes(&flow)))?;
             let p = dir.join(format!("flow/{t:06}_{:06}_mask.npy", t + 1));
@@ -222,7 +222,7 @@ mod tests {
         let (a, b) = (pose(0.0, 0.0), pose(0.5, 0.0));
         let fa = render_frame(&scene, &cam, &a);
         let fb = render_frame(&scene, &cam, &b);
-        let (flow, mask) = flow::flow_and_mask(&cam, &fa.depth, &fb.depth, &a, &b);
+        let (flow, mask) = flow::flow_and_mask(&cam.view(), &fa.depth, &fb.depth, &a, &b);
         // Moving forward, ground pixels below the centre move down and out.
         let i = 47 * 64 + 5;
         assert!(flow[2 * i + 1] > 0.0 && flow[2 * i] < 0.0);

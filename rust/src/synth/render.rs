@@ -7,6 +7,8 @@
 //! pixel centres sit at integer coordinates, so reprojection is exact in the same convention.
 
 use super::scene::{Material, Object, Scene, Shape, Texture, V3};
+use crate::flow::{rotation, PoseFrame, View};
+use crate::index::Intrinsics;
 use crate::pose::Pose;
 
 /// The sky's depth, as TartanAir stores it.
@@ -35,6 +37,21 @@ impl Camera {
             cy: height as f64 / 2.0,
         }
     }
+
+    /// The camera as the flow geometry sees it (poses in TartanAir's NED body frame).
+    pub fn view(&self) -> View {
+        View {
+            width: self.width,
+            height: self.height,
+            k: Intrinsics {
+                fx: self.fx,
+                fy: self.fy,
+                cx: self.cx,
+                cy: self.cy,
+            },
+            frame: PoseFrame::Ned,
+        }
+    }
 }
 
 /// One rendered frame: RGB (H x W x 3, sRGB), z-depth and segmentation (H x W).
@@ -57,39 +74,8 @@ fn sub(a: V3, b: V3) -> V3 {
     [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
 }
 
-/// Rotation matrix (row-major) of a unit quaternion `[qx, qy, qz, qw]`.
-pub fn rotation(q: [f64; 4]) -> [[f64; 3]; 3] {
-    let [x, y, z, w] = q;
-    [
-        [
-            1.0 - 2.0 * (y * y + z * z),
-            2.0 * (x * y - z * w),
-            2.0 * (x * z + y * w),
-        ],
-        [
-            2.0 * (x * y + z * w),
-            1.0 - 2.0 * (x * x + z * z),
-            2.0 * (y * z - x * w),
-        ],
-        [
-            2.0 * (x * z - y * w),
-            2.0 * (y * z + x * w),
-            1.0 - 2.0 * (x * x + y * y),
-        ],
-    ]
-}
-
 pub fn mat_vec(m: &[[f64; 3]; 3], v: V3) -> V3 {
     [dot(m[0], v), dot(m[1], v), dot(m[2], v)]
-}
-
-/// The transpose (inverse) of a rotation applied to `v`.
-pub fn mat_t_vec(m: &[[f64; 3]; 3], v: V3) -> V3 {
-    [
-        m[0][0] * v[0] + m[1][0] * v[1] + m[2][0] * v[2],
-        m[0][1] * v[0] + m[1][1] * v[1] + m[2][1] * v[2],
-        m[0][2] * v[0] + m[1][2] * v[1] + m[2][2] * v[2],
-    ]
 }
 
 /// A ray hit: distance parameter, surface normal (facing the ray), object.
