@@ -69,6 +69,11 @@ bench-train-step: setup ## The default pretraining step on the CPU (synthetic ba
 	$(PY) benches/train_step.py --rounds 2
 	$(PY) benches/step_flops.py
 
+.PHONY: bench-loader-photos
+bench-loader-photos: setup ## The loader against a DataLoader on camera PNGs ($$COMPASS_TARTANAIR_REAL/image_left), with the prepared cache
+	@test -d "$$COMPASS_TARTANAIR_REAL/image_left" || { echo "set COMPASS_TARTANAIR_REAL to a folder with image_left/*.png (640x480 camera frames)"; exit 2; }
+	$(PY) benches/loader_vs_torch.py --rounds 5 --frames 120 --photos "$$COMPASS_TARTANAIR_REAL/image_left"
+
 .PHONY: bench-flow
 bench-flow: setup ## Flow derived from depth and poses against reading the flow files (clips/s, CPU, disk)
 	$(PY) benches/derived_flow.py

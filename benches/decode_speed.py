@@ -4,6 +4,7 @@ benchmark's data (``python benches/loader_vs_torch.py`` writes it). To compare t
 with each build's ``python/`` first on ``PYTHONPATH``, alternating.
 
     python benches/decode_speed.py --files 40 --passes 5
+    python benches/decode_speed.py --photos DIR/image_left   # camera PNGs (e.g. real TartanAir frames)
 """
 
 from __future__ import annotations
@@ -20,9 +21,13 @@ def main() -> None:
     p.add_argument("--data", type=Path, default=Path("bench-data/loader_vs_torch"), help="the loader benchmark's data")
     p.add_argument("--files", type=int, default=40, help="files of each kind")
     p.add_argument("--passes", type=int, default=5, help="passes; the best is reported")
+    p.add_argument("--photos", type=Path, default=None, help="time these camera PNGs instead of the benchmark's data")
     args = p.parse_args()
-    kinds = {"png": sorted(args.data.glob("**/image_left/*.png"))[: args.files],
-             "npy": sorted(args.data.glob("**/flow/*_flow.npy"))[: args.files]}
+    if args.photos is not None:
+        kinds = {"photo png": sorted(args.photos.glob("*.png"))[: args.files]}
+    else:
+        kinds = {"png": sorted(args.data.glob("**/image_left/*.png"))[: args.files],
+                 "npy": sorted(args.data.glob("**/flow/*_flow.npy"))[: args.files]}
     if not all(kinds.values()):
         raise SystemExit(f"{args.data}: no benchmark data (run benches/loader_vs_torch.py first)")
     best = {k: float("inf") for k in kinds}

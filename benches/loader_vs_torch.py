@@ -44,6 +44,7 @@ import shutil
 import statistics
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -81,8 +82,11 @@ def synth_frame(i: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return rgb, depth, flow
 
 
-def write_dataset(root: Path, frames: int) -> Path:
-    marker = root / f".complete-{frames}"
+def write_dataset(root: Path, frames: int, photos: list[Path] | None = None) -> Path:
+    """The benchmark's set. With `photos` (camera PNGs of 640x480), the RGB frames are their
+    bytes, cycled: photographs compress and decode unlike rendered frames (TartanAir's are
+    written at zlib's fastest level with mostly Paeth and Up rows)."""
+    marker = root / f".complete-{frames}{'-photos' if photos else ''}"
     if marker.exists():
         return root
     if root.exists():  # another --frames (or an interrupted write): start again, not on top of it
@@ -95,7 +99,10 @@ def write_dataset(root: Path, frames: int) -> Path:
         lines = []
         for i in range(per_traj):
             rgb, depth, flow = synth_frame(i, t)
-            cv2.imwrite(str(d / f"image_left/{i:06d}_left.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+            if photos:
+                shutil.copyfile(photos[(t * per_traj + i) % len(photos)], d / f"image_left/{i:06d}_left.png")
+            else:
+                cv2.imwrite(str(d / f"image_left/{i:06d}_left.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
             np.save(d / f"depth_left/{i:06d}_left_depth.npy", depth)
             if i + 1 < per_traj:
                 np.save(d / f"flow/{i:06d}_{i + 1:06d}_flow.npy", flow)
@@ -162,13 +169,14 @@ def make_dataloader(root: Path, workers: int) -> Any:
     )
 
 
-def make_rust(root: Path, threads: int, cache_bytes: int = 0) -> Any:
+def make_rust(root: Path, threads: int, cache_bytes: int = 0, prepared: Path | None = None) -> Any:
     from compass import _loader
 
     ds = _loader.Dataset(root, modalities=["rgb", "depth", "flow"])
     return _loader.ClipLoader(
         ds, modalities=["rgb", "depth", "flow"], batch_size=BATCH, num_blocks=STEPS, size=SIZE,
         num_threads=threads, prefetch=2, cache_bytes=cache_bytes,
+        prepared_dir=None if prepared is None else str(prepared),
         # A clip at every start, as the DataLoader peer: the decode work per clip is the same.
         start_step=1, allow_overlap=True,
     )
@@ -315,6 +323,9 @@ def main() -> None:
     parser.add_argument("--batches", type=int, default=5, help="batches timed per configuration and round (for a DataLoader with workers, rounded up to whole groups of its workers' batches)")
     parser.add_argument("--data", type=Path, default=Path("bench-data/loader_vs_torch"), help="where the set is written (reused if complete)")
     parser.add_argument("--json", type=Path, default=None, help="also write all figures to this JSON file")
+    parser.add_argument("--photos", type=Path, default=None,
+                        help="a folder of 640x480 camera PNGs (e.g. real TartanAir frames) to use as the RGB frames, cycled, "
+                        "instead of generated ones (then the set goes to --data with '-photos' appended)")
     parser.add_argument("--repeats", type=int, default=3,
                         help="times the loader's thread counts are timed in each round, back to back in alternate order "
                         "(the parallel efficiency is the median of the rounds x repeats ratios)")
@@ -330,8 +341,13 @@ def main() -> None:
         return
 
     t0 = time.perf_counter()
-    root = write_dataset(args.data, args.frames)
-    print(f"data: {root} ({args.frames} frames of {W}x{H}; written/checked in {time.perf_counter() - t0:.1f} s)")
+    photos = sorted(args.photos.glob("*.png")) if args.photos else None
+    if args.photos and not photos:
+        parser.error(f"--photos {args.photos}: no PNG there")
+    data = args.data.with_name(args.data.name + "-photos") if photos else args.data
+    root = write_dataset(data, args.frames, photos)
+    kind = f"RGB: {len(photos)} camera PNGs from {args.photos}, cycled" if photos else "RGB: generated (flat-shaded) frames"
+    print(f"data: {root} ({args.frames} frames of {W}x{H}; {kind}; written/checked in {time.perf_counter() - t0:.1f} s)")
     from compass import _loader
 
     ds = _loader.Dataset(root)
@@ -416,6 +432,26 @@ def main() -> None:
     stats = cached.stats()
     del cached
 
+    # The prepared cache: filled once (as `python -m compass.data.prepare` does), then each
+    # round a fresh loader reads it (no decoded-frame cache in memory): a second run's speed.
+    with tempfile.TemporaryDirectory() as prep_dir:
+        filler = make_rust(root, counts[-1], prepared=Path(prep_dir))
+        filler.prepare(0, filler.frame_count())
+        filler.close()
+        del filler
+        prepared_rates, prepared_cpus = [], []
+        for _ in range(args.rounds):
+            loader = make_rust(root, counts[-1], prepared=Path(prep_dir))
+            source = Endless(loader)
+            for _ in range(WARM_UP_BATCHES):
+                source.next()
+            rate, cpu = timed_batches(source, args.batches)
+            prepared_rates.append(rate)
+            prepared_cpus.append(cpu)
+            prepared_stats = loader.stats()
+            loader.close()
+            del source, loader
+
     best_dl = max((n for n in configs if n.startswith("DataLoader")), key=lambda n: statistics.median(rates[n]))
     mem_rust = fresh_processes(f"rust{min(counts[-1], 2)}", root, args.batches)
     mem_dl = fresh_processes(f"dataloader{min(int(best_dl.split('=')[1]), 2)}", root, args.batches)
@@ -450,6 +486,13 @@ def main() -> None:
     print(f"peak memory above baseline: compass {mem_rust['peak_extra_mb']:.0f} MB (bound {bound:.0f} MB for prefetch 2, "
           f"batch {mem_rust['batch_mb']:.1f} MB), {best_dl} {mem_dl['peak_extra_mb']:.0f} MB")
     print(f"cached epoch: {cached_rate / med[top]:.1f}x the uncached {counts[-1]}-thread rate")
+    prepared_rate = statistics.median(prepared_rates)
+    print(f"prepared cache (a fresh loader, frames read from disk): {prepared_rate:.1f} clips/s "
+          f"({' '.join(f'{x:.1f}' for x in prepared_rates)}), {statistics.median(prepared_cpus):.4f} CPU s/clip, "
+          f"{prepared_rate / med[top]:.1f}x the uncached rate; last round: {prepared_stats['prepared_hits']} hits, "
+          f"{prepared_stats['prepared_misses']} misses")
+    print(f"per core: {1 / statistics.median(cpus[top]):.1f} clips per CPU second uncached, "
+          f"{1 / statistics.median(prepared_cpus):.1f} from the prepared cache")
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}")
     result = {
         "ratio_vs_best_dataloader": ratio,
@@ -457,6 +500,8 @@ def main() -> None:
         "peak_extra_mb": mem_rust["peak_extra_mb"],
         "first_batch_s": mem_rust["first_batch_s"],
         "cached_speedup": cached_rate / med[top],
+        "prepared_speedup": prepared_rate / med[top],
+        "cpu_s_per_clip": statistics.median(cpus[top]),
     }
     if args.json:
         args.json.write_text(json.dumps({"median_clips_per_s": med, "rates": rates, "ratio_rounds": ratio_rounds,

@@ -100,7 +100,8 @@ def graph_config(cfg: PretrainConfig) -> GraphConfig:
 # what it logs and keeps (compass.runs). Everything else must match the checkpoint's.
 RUNTIME = ("device", "amp", "amp_cpu", "compile", "compile_backend", "save_every", "keep_last", "probe_every",
            "optim.epochs", "optim.max_steps",
-           *(f"data.loader.{k}" for k in ("num_threads", "prefetch", "cache_bytes", "cache_dir", "on_error", "rank",
+           *(f"data.loader.{k}" for k in ("num_threads", "prefetch", "cache_bytes", "cache_dir", "prepared_dir",
+                                          "prepared_bytes", "on_error", "rank",
                                           "world_size", "modalities")))
 
 
@@ -535,6 +536,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=positive_float, default=None, help="Adam learning rate (default 1e-3)")
     p.add_argument("--threads", type=nonneg_int, default=None, help="loader threads (default: every core)")
     p.add_argument("--cache-mb", type=nonneg_int, default=None, help="decoded-frame cache in MB (0: off); epochs after the first skip decoding")
+    p.add_argument("--prepared-dir", default=None,
+                   help="keep decoded frames at the training resolution in this folder between runs (off by default): "
+                   "later runs on the same data, and later epochs, read them instead of decoding; python -m "
+                   "compass.data.prepare fills it ahead of a run")
     p.add_argument("--flow-source", default=None, choices=["auto", "files", "depth_pose"],
                    help="where flow comes from: auto (default: the flow files where a trajectory has them, else derived "
                    "from its depth and poses as TartanAir derives its own), files, or depth_pose (always derived); "
@@ -610,6 +615,8 @@ def _with_flags(cfg: PretrainConfig, args: argparse.Namespace) -> PretrainConfig
             loader[name] = getattr(args, flag)
     if args.cache_mb is not None:
         loader["cache_bytes"] = args.cache_mb << 20
+    if args.prepared_dir is not None:
+        loader["prepared_dir"] = str(Path(args.prepared_dir).resolve())
     data: dict[str, Any] = {"loader": replace(cfg.data.loader, **loader)}
     if args.data is not None:
         data["root"] = str(args.data)

@@ -14,6 +14,7 @@ pub mod index;
 pub mod page_buf;
 pub mod pipeline;
 pub mod pose;
+pub mod prepared;
 pub mod rng;
 pub mod sample;
 pub mod synth;

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import cv2
@@ -19,7 +20,21 @@ def smooth_image(h: int, w: int, channels: int, seed: int = 0) -> np.ndarray:
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
+# Twelve real TartanAir RGB frames (camera-like PNGs, rows mostly Paeth- and Up-filtered).
+REAL_FRAMES = Path(os.environ.get("COMPASS_TARTANAIR_REAL", "/nonexistent")) / "image_left"
+
+
 class TestPng:
+    @pytest.mark.skipif(not REAL_FRAMES.is_dir(), reason="COMPASS_TARTANAIR_REAL names no folder of real TartanAir frames")
+    def test_real_tartanair_frames_are_bit_identical_to_opencv(self) -> None:
+        frames = sorted(REAL_FRAMES.glob("*.png"))
+        assert frames
+        for path in frames:
+            ours = _loader.decode_file(path)
+            theirs = cv2.cvtColor(cv2.imread(str(path), cv2.IMREAD_UNCHANGED), cv2.COLOR_BGR2RGB)
+            assert ours.shape == (480, 640, 3)
+            np.testing.assert_array_equal(ours, theirs, err_msg=str(path))
+
     @pytest.mark.parametrize("channels", [1, 3, 4])
     def test_8bit_is_bit_identical_to_opencv(self, tmp_path: Path, channels: int) -> None:
         img = smooth_image(37, 53, channels)

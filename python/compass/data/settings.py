@@ -57,6 +57,13 @@ class LoaderConfig:
             trajectory has them, else derived in the worker threads from its depth, poses and
             intrinsics, as TartanAir derives its own flow for static scenes), ``files`` (files
             only) or ``depth_pose`` (always derived).
+        prepared_dir: Keep decoded frames, resized to the training resolution, in this folder
+            between runs (None: off): a second run on the same data, and every epoch after the
+            first, reads small files instead of decoding (augmentation still varies per epoch).
+            Keyed by each source file's path, size and modification time and the resize
+            settings; a changed source or a damaged entry is decoded again; safe for several
+            runs at once. ``python -m compass.data.prepare`` fills it ahead of a run.
+        prepared_bytes: Bytes the prepared folder may hold; no entry is written beyond it.
     """
 
     modalities: tuple[str, ...] = ("rgb", "depth", "flow")
@@ -92,6 +99,8 @@ class LoaderConfig:
     cache_bytes: int = 0
     cache_dir: str | None = None
     flow_source: str = "auto"
+    prepared_dir: str | None = None
+    prepared_bytes: int = 16 << 30
 
     def settings(self) -> dict[str, Any]:
         """The settings as ``compass._loader.ClipLoader`` takes them: one mapping by name."""

@@ -1,9 +1,10 @@
 //! The common PNG, decoded fast: 8-bit, non-interlaced gray, gray+alpha, RGB or RGBA with no
 //! transparency chunk (what OpenCV, PIL and the built-in world write). The IDAT stream is
 //! inflated by libdeflate in one call into a buffer of the exact size the header implies, then
-//! unfiltered row by row with the left neighbour kept in registers. Measured on 640x480 RGB
-//! frames written by OpenCV, this takes about 60 % of the `png` crate's time, bit-exact
-//! (`benches/RESULTS.md`).
+//! unfiltered row by row with the left neighbour kept in registers (Sub and Paeth rows in SIMD).
+//! Measured on 640x480 RGB frames written by OpenCV, this takes about 60 % of the `png` crate's
+//! time, bit-exact. On TartanAir's own frames (zlib's fastest level, rows mostly Paeth and Avg)
+//! inflating is a tenth of the work and the Paeth rows most of the rest (`benches/RESULTS.md`).
 //!
 //! Anything else (palette, 16-bit or sub-byte samples, interlacing, `tRNS`, an unknown critical
 //! chunk) and anything malformed returns `None`: the caller then decodes with the `png` crate,
@@ -134,7 +135,7 @@ fn unfilter(raw: &[u8], out: &mut [u8], stride: usize, bpp: usize) -> bool {
 }
 
 #[inline(always)]
-fn paeth(a: u8, b: u8, c: u8) -> u8 {
+fn paeth_predictor(a: u8, b: u8, c: u8) -> u8 {
     let (a16, b16, c16) = (i16::from(a), i16::from(b), i16::from(c));
     let pa = (b16 - c16).abs();
     let pb = (a16 - c16).abs();
@@ -181,23 +182,100 @@ fn row<const N: usize>(filter: u8, src: &[u8], prev: Option<&[u8]>, cur: &mut [u
                 }
             }
         }
-        (4, Some(p)) => {
-            let (mut a, mut c) = ([0u8; N], [0u8; N]);
-            for ((d, s), b) in cur
-                .chunks_exact_mut(N)
-                .zip(src.chunks_exact(N))
-                .zip(p.chunks_exact(N))
-            {
-                for k in 0..N {
-                    a[k] = s[k].wrapping_add(paeth(a[k], b[k], c[k]));
-                    d[k] = a[k];
-                    c[k] = b[k];
-                }
-            }
-        }
+        (4, Some(p)) => paeth::<N>(src, p, cur),
         _ => return false,
     }
     true
+}
+
+/// The Paeth filter for 3- and 4-byte pixels, where the CPU has SSE4.1 (x86-64 CPUs since
+/// 2008); the scalar loop elsewhere.
+fn paeth<const N: usize>(src: &[u8], prev: &[u8], cur: &mut [u8]) {
+    #[cfg(target_arch = "x86_64")]
+    if N >= 3 && std::is_x86_feature_detected!("sse4.1") {
+        // SAFETY: the CPU supports SSE4.1 (and so SSSE3), checked just above.
+        unsafe { paeth_sse41::<N>(src, prev, cur) };
+        return;
+    }
+    let (mut a, mut c) = ([0u8; N], [0u8; N]);
+    for ((d, s), b) in cur
+        .chunks_exact_mut(N)
+        .zip(src.chunks_exact(N))
+        .zip(prev.chunks_exact(N))
+    {
+        for k in 0..N {
+            a[k] = s[k].wrapping_add(paeth_predictor(a[k], b[k], c[k]));
+            d[k] = a[k];
+            c[k] = b[k];
+        }
+    }
+}
+
+/// The Paeth filter one pixel per step in 16-bit lanes, without branches, as libpng and spng
+/// do: the scalar predictor branches on every byte, and on camera images (TartanAir's rows are
+/// mostly Paeth) those branches are unpredictable. Each pixel waits for the one to its left,
+/// so what counts is the length of that chain: the choice is made as two comparisons against
+/// min(pb, pc) (ties to a, then b, then c, as the specification breaks them), with SSSE3's abs,
+/// SSE4.1's blends, and a byte add that wraps without a mask.
+///
+/// # Safety
+/// The CPU must support SSE4.1.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "sse4.1")]
+unsafe fn paeth_sse41<const N: usize>(src: &[u8], prev: &[u8], cur: &mut [u8]) {
+    use std::arch::x86_64::{
+        __m128i, _mm_abs_epi16, _mm_add_epi16, _mm_add_epi8, _mm_blendv_epi8, _mm_cmpgt_epi16,
+        _mm_cvtsi128_si32, _mm_cvtsi32_si128, _mm_min_epi16, _mm_packus_epi16, _mm_setzero_si128,
+        _mm_sub_epi16, _mm_unpacklo_epi8,
+    };
+    let n = cur.len().min(src.len()).min(prev.len()) / N;
+    // Each step reads and writes four bytes: for 3-byte pixels the last pixel would reach past
+    // the row, so it is done below from the bytes already written.
+    let vector = if N == 3 { n.saturating_sub(1) } else { n };
+    let zero = _mm_setzero_si128();
+    let load = |p: *const u8| -> __m128i {
+        // SAFETY (of the callers): four bytes from `p` lie inside the slice.
+        _mm_unpacklo_epi8(
+            _mm_cvtsi32_si128(unsafe { p.cast::<i32>().read_unaligned() }),
+            zero,
+        )
+    };
+    let (mut a, mut c) = (zero, zero);
+    for i in 0..vector {
+        let at = i * N;
+        // Pixel i's four bytes at i * N lie inside each slice: for N = 4 by `i < n`; for N = 3,
+        // i < n - 1 gives 3 i + 4 <= 3 n - 2. The fourth byte written for N = 3 belongs to the
+        // next pixel, which is written after it.
+        let b = load(prev.as_ptr().add(at));
+        let x = load(src.as_ptr().add(at));
+        let b_c = _mm_sub_epi16(b, c);
+        let a_c = _mm_sub_epi16(a, c);
+        let pa = _mm_abs_epi16(b_c);
+        let pb = _mm_abs_epi16(a_c);
+        let pc = _mm_abs_epi16(_mm_add_epi16(b_c, a_c));
+        // b unless pb > pc; a unless pa > min(pb, pc).
+        let inner = _mm_blendv_epi8(b, c, _mm_cmpgt_epi16(pb, pc));
+        let nearest = _mm_blendv_epi8(a, inner, _mm_cmpgt_epi16(pa, _mm_min_epi16(pb, pc)));
+        // Both high bytes are zero, so a byte add is the sum modulo 256 in the low byte.
+        a = _mm_add_epi8(nearest, x);
+        let bytes = _mm_cvtsi128_si32(_mm_packus_epi16(a, a));
+        cur.as_mut_ptr()
+            .add(at)
+            .cast::<i32>()
+            .write_unaligned(bytes);
+        c = b;
+    }
+    for i in vector..n {
+        let at = i * N;
+        for k in at..at + N {
+            let (a, c) = if at == 0 {
+                (0, 0)
+            } else {
+                (cur[k - N], prev[k - N])
+            };
+            cur[k] = src[k].wrapping_add(paeth_predictor(a, prev[k], c));
+        }
+    }
 }
 
 /// The Sub filter (each byte plus the byte one pixel to its left): a running sum per channel.
@@ -353,6 +431,46 @@ mod tests {
                 assert_eq!(shape, (h as usize, w as usize, c));
                 assert_eq!(pixels, reference(&bytes), "{color:?} {filter:?}");
                 assert_eq!(pixels, data);
+            }
+        }
+    }
+
+    #[test]
+    fn paeth_rows_of_every_width_match_the_png_crate() {
+        // The SSE2 Paeth writes four bytes a pixel and leaves RGB's last pixel to the scalar
+        // predictor: every width, noise-like rows (every predictor choice and tie taken).
+        for (color, c) in [(png::ColorType::Rgb, 3), (png::ColorType::Rgba, 4)] {
+            for w in 1..=19u32 {
+                let data: Vec<u8> = (0..(w * 5) as usize * c)
+                    .map(|i| ((i * 7919 + i * i * 31 + i / 5) % 256) as u8)
+                    .collect();
+                let bytes = encoded(w, 5, color, png::Filter::Paeth, &data);
+                let (pixels, _) = fast(&bytes).expect("fast path");
+                assert_eq!(pixels, reference(&bytes), "{color:?} width {w}");
+                assert_eq!(pixels, data, "{color:?} width {w}");
+            }
+        }
+    }
+
+    #[test]
+    fn paeth_ties_decode_as_the_png_crate_does() {
+        // Values from a small range make pa, pb and pc tie often: every tie-break is taken.
+        let mut state = 0x9E37_79B9_7F4A_7C15u64;
+        let mut next = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        for (color, c) in [(png::ColorType::Rgb, 3), (png::ColorType::Rgba, 4)] {
+            for range in [4u64, 256] {
+                let (w, h) = (257u32, 48u32);
+                let data: Vec<u8> = (0..(w * h) as usize * c)
+                    .map(|_| (next() % range) as u8)
+                    .collect();
+                let bytes = encoded(w, h, color, png::Filter::Paeth, &data);
+                let (pixels, _) = fast(&bytes).expect("fast path");
+                assert_eq!(pixels, data, "{color:?} values below {range}");
             }
         }
     }

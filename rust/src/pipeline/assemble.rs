@@ -16,7 +16,7 @@ use super::{ArrayData, Batch, NamedArray, OnError, Shared};
 use crate::align::pose_at;
 use crate::decode::{decode_file_into, Scratch};
 use crate::error::{LoaderError, Result};
-use crate::index::StreamKind;
+use crate::index::{Stream, StreamKind, Trajectory};
 use crate::rng::{key, Rng};
 use crate::sample::{same_moment, ClipRef, EpochPlan, PlannedClip};
 use crate::transform::{
@@ -46,57 +46,146 @@ fn load_frame(
 ) -> Result<Arc<PlanarFrame>> {
     let s = &shared.streams[stream_pos];
     let traj = &shared.dataset.trajectories[shared.trajectories[traj_pos]];
-    let stream = &traj.streams[&s.name];
     let sample = shared.aligned[traj_pos].matches[stream_pos][anchor_frame].ok_or_else(|| {
         LoaderError::Alignment {
             path: traj.path.clone(),
             reason: format!("frame {anchor_frame} of stream {} has no sample", s.name),
         }
     })? as usize;
+    let base = base_frame(shared, traj_pos, stream_pos, sample)?;
+    Ok(augment_shared(&base, s.kind, aug, &shared.config.transform))
+}
+
+/// Sample `sample` of a stream at the base size (stage 1): from the decoded-frame cache, the
+/// prepared cache, or decoded (or derived) and then kept in both.
+pub(super) fn base_frame(
+    shared: &Shared,
+    traj_pos: usize,
+    stream_pos: usize,
+    sample: usize,
+) -> Result<Arc<PlanarFrame>> {
+    let s = &shared.streams[stream_pos];
+    let traj = &shared.dataset.trajectories[shared.trajectories[traj_pos]];
+    let stream = &traj.streams[&s.name];
     let key = (traj_pos as u32, stream_pos as u16, sample as u32);
-    let cfg = &shared.config.transform;
-    let base = match shared.cache.as_ref().and_then(|c| c.get(&key)) {
-        Some(hit) => hit,
+    if let Some(hit) = shared.cache.as_ref().and_then(|c| c.get(&key)) {
+        return Ok(hit);
+    }
+    let sources = prepared_sources(traj, stream, sample);
+    let extra = prepared_extra(
+        traj,
+        stream,
+        sample,
+        shared.aligned[traj_pos].pose_tolerance,
+    );
+    let prepared = shared
+        .prepared
+        .as_ref()
+        .and_then(|p| p.get(&sources, s.kind, &extra));
+    let base = match prepared {
+        Some(frame) => frame,
         None => {
-            let path: PathBuf = stream.files.path(sample);
-            let base = SCRATCH.with(|scratch| -> Result<PlanarFrame> {
-                let mut scratch = scratch.borrow_mut();
-                let derived;
-                let frame = match &stream.derived {
-                    None => decode_file_into(&path, &mut scratch)?,
-                    Some(how) => {
-                        let tolerance = shared.aligned[traj_pos].pose_tolerance;
-                        derived = derive_frame(traj, stream, how, sample, tolerance, &mut scratch)?;
-                        derived.as_ref()
-                    }
-                };
-                // The trajectory's intrinsics describe the size of its first RGB frame: an RGB
-                // frame of another size would be resized with the wrong camera, and a depth
-                // frame of another size is not registered to the camera (stretched onto the
-                // RGB, its pixels would land on the wrong surfaces).
-                let held = s.name == "rgb" || s.kind == StreamKind::Depth;
-                if let (Some((h, w)), true) = (traj.size, held) {
-                    if (frame.height, frame.width) != (h, w) {
-                        let what = if s.name == "rgb" { "frame" } else { "depth frame" };
-                        return Err(LoaderError::content(
-                            &path,
-                            format!(
-                                "{what} is {}x{}, but the trajectory's first frame is {h}x{w} (one camera size per trajectory)",
-                                frame.height, frame.width
-                            ),
-                        ));
-                    }
-                }
-                to_base(&path, &frame, s.kind, cfg)
+            let base = SCRATCH.with(|scratch| {
+                decode_base(
+                    shared,
+                    traj_pos,
+                    stream_pos,
+                    sample,
+                    &mut scratch.borrow_mut(),
+                )
             })?;
-            let base = Arc::new(base);
-            if let Some(c) = &shared.cache {
-                c.insert(key, base.clone());
+            if let Some(p) = &shared.prepared {
+                // A full disk costs the cache, not the run: the frame itself is sound.
+                let _ = p.put(&sources, s.kind, &extra, &base);
             }
             base
         }
     };
-    Ok(augment_shared(&base, s.kind, aug, cfg))
+    let base = Arc::new(base);
+    if let Some(c) = &shared.cache {
+        c.insert(key, base.clone());
+    }
+    Ok(base)
+}
+
+/// The files a sample is made from: its own, or for a derived sample the depth frames.
+fn prepared_sources(traj: &Trajectory, stream: &Stream, sample: usize) -> Vec<PathBuf> {
+    match &stream.derived {
+        None => vec![stream.files.path(sample)],
+        Some(how) => match traj.streams.get(&how.depth) {
+            Some(depth) => vec![depth.files.path(sample), depth.files.path(sample + 1)],
+            None => vec![stream.files.path(sample)],
+        },
+    }
+}
+
+/// What a derived sample depends on besides its files: the derivation, the two poses and the
+/// camera (as bits, so that any change is another key).
+fn prepared_extra(traj: &Trajectory, stream: &Stream, sample: usize, tolerance: f64) -> String {
+    let Some(how) = &stream.derived else {
+        return String::new();
+    };
+    let t0 = stream.times[sample];
+    let t1 = stream.end_times.as_ref().map_or(t0, |e| e[sample]);
+    let bits = |t: f64| {
+        pose_at(&traj.pose_times, &traj.poses, t, tolerance).map(|p| p.to_array().map(f64::to_bits))
+    };
+    format!(
+        "derived={}:{};poses={:x?},{:x?};camera={:x?},{:?},{}",
+        how.depth,
+        how.mask,
+        bits(t0),
+        bits(t1),
+        traj.intrinsics
+            .map(|k| [k.fx, k.fy, k.cx, k.cy].map(f64::to_bits)),
+        traj.size,
+        traj.pose_frame
+    )
+}
+
+/// Decodes (or derives) a sample and takes it to the base size.
+fn decode_base(
+    shared: &Shared,
+    traj_pos: usize,
+    stream_pos: usize,
+    sample: usize,
+    scratch: &mut Scratch,
+) -> Result<PlanarFrame> {
+    let s = &shared.streams[stream_pos];
+    let traj = &shared.dataset.trajectories[shared.trajectories[traj_pos]];
+    let stream = &traj.streams[&s.name];
+    let path: PathBuf = stream.files.path(sample);
+    let derived;
+    let frame = match &stream.derived {
+        None => decode_file_into(&path, scratch)?,
+        Some(how) => {
+            let tolerance = shared.aligned[traj_pos].pose_tolerance;
+            derived = derive_frame(traj, stream, how, sample, tolerance, scratch)?;
+            derived.as_ref()
+        }
+    };
+    // The trajectory's intrinsics describe the size of its first RGB frame: an RGB frame of
+    // another size would be resized with the wrong camera, and a depth frame of another size
+    // is not registered to the camera (stretched onto the RGB, its pixels would land on the
+    // wrong surfaces).
+    let held = s.name == "rgb" || s.kind == StreamKind::Depth;
+    if let (Some((h, w)), true) = (traj.size, held) {
+        if (frame.height, frame.width) != (h, w) {
+            let what = if s.name == "rgb" {
+                "frame"
+            } else {
+                "depth frame"
+            };
+            return Err(LoaderError::content(
+                &path,
+                format!(
+                    "{what} is {}x{}, but the trajectory's first frame is {h}x{w} (one camera size per trajectory)",
+                    frame.height, frame.width
+                ),
+            ));
+        }
+    }
+    to_base(&path, &frame, s.kind, &shared.config.transform)
 }
 
 /// The files of every stream at `anchor_frame` of a trajectory, for an error message.

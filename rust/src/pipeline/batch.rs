@@ -74,5 +74,7 @@ pub struct LoaderStats {
     pub cache_hits: usize,
     pub cache_misses: usize,
     pub cache_bytes: usize,
+    /// The prepared cache's hits, misses, entries written and damaged entries decoded again.
+    pub prepared: [usize; 4],
     pub errors: Vec<String>,
 }

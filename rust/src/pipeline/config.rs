@@ -57,6 +57,10 @@ pub struct LoaderConfig {
     pub cache_dir: Option<PathBuf>,
     /// Where `flow` and `flow_mask` come from: files, depth and poses, or files where present.
     pub flow_source: FlowSource,
+    /// Keep decoded, stage-1-resized frames in this folder between runs (`prepared.rs`).
+    pub prepared_dir: Option<PathBuf>,
+    /// Bytes the prepared folder may hold; no entry is written beyond it.
+    pub prepared_bytes: usize,
 }
 
 impl LoaderConfig {
@@ -91,6 +95,8 @@ impl Default for LoaderConfig {
             cache_bytes: 0,
             cache_dir: None,
             flow_source: FlowSource::Auto,
+            prepared_dir: None,
+            prepared_bytes: 16 << 30,
         }
     }
 }

@@ -36,6 +36,7 @@ use crate::align::{align_trajectory, AlignedTrajectory};
 use crate::cache::FrameCache;
 use crate::error::{LoaderError, Result};
 use crate::index::{derivable_flow, with_derived_flow, Dataset, FlowSource, StreamKind};
+use crate::prepared::PreparedCache;
 use crate::sample::{batches_per_epoch, candidates, plan_epoch, Candidates, Cursor};
 pub use batch::{ArrayData, Batch, LoaderStats, NamedArray, Recv};
 pub use config::{LoaderConfig, OnError, MAX_THREADS};
@@ -65,6 +66,7 @@ struct Shared {
     candidates: Candidates,
     skipped_trajectories: Vec<String>,
     cache: Option<FrameCache>,
+    prepared: Option<PreparedCache>,
     batches: AtomicUsize,
     clips: AtomicUsize,
     skipped_errors: AtomicUsize,
@@ -220,6 +222,14 @@ impl ClipLoader {
             0 => None,
             n => Some(FrameCache::new(n, config.cache_dir.as_deref())?),
         };
+        let prepared = match &config.prepared_dir {
+            None => None,
+            Some(dir) => Some(PreparedCache::open(
+                dir,
+                config.prepared_bytes as u64,
+                &config.transform,
+            )?),
+        };
         Ok(ClipLoader {
             shared: Arc::new(Shared {
                 dataset,
@@ -230,6 +240,7 @@ impl ClipLoader {
                 candidates,
                 skipped_trajectories: used.skipped,
                 cache,
+                prepared,
                 batches: AtomicUsize::new(0),
                 clips: AtomicUsize::new(0),
                 skipped_errors: AtomicUsize::new(0),
@@ -290,6 +301,73 @@ impl ClipLoader {
         self.shared.buffers.close();
     }
 
+    /// The frames `prepare` covers: every sample of every stream the loader returns, of every
+    /// trajectory it reads (a frame that no clip visits included).
+    pub fn frame_count(&self) -> usize {
+        self.frame_list().last().map_or(0, |&(_, _, end)| end)
+    }
+
+    /// (trajectory position, stream position, end of its samples in the flat numbering).
+    fn frame_list(&self) -> Vec<(usize, usize, usize)> {
+        let s = &self.shared;
+        let mut out = Vec::new();
+        let mut end = 0;
+        for (tp, &ti) in s.trajectories.iter().enumerate() {
+            let traj = &s.dataset.trajectories[ti];
+            for (sp, stream) in s.streams.iter().enumerate() {
+                end += traj
+                    .streams
+                    .get(&stream.name)
+                    .map_or(0, |st| st.files.len());
+                out.push((tp, sp, end));
+            }
+        }
+        out
+    }
+
+    /// Decodes frames `start..stop` of the `frame_count` numbering into the caches (the prepared
+    /// folder, and the decoded-frame cache if on), on as many threads as the loader has, while no
+    /// epoch runs; what is already prepared is only checked. Returns the frames done.
+    ///
+    /// # Errors
+    /// The first frame that cannot be read or decoded (named).
+    pub fn prepare(&mut self, start: usize, stop: usize) -> Result<usize> {
+        self.stop();
+        let list = self.frame_list();
+        let stop = stop.min(self.frame_count());
+        if start >= stop {
+            return Ok(0);
+        }
+        let next = AtomicUsize::new(start);
+        let failure: Mutex<Option<LoaderError>> = Mutex::new(None);
+        let shared = &self.shared;
+        std::thread::scope(|scope| {
+            for _ in 0..self.threads.min(stop - start) {
+                scope.spawn(|| loop {
+                    let i = next.fetch_add(1, Ordering::Relaxed);
+                    if i >= stop {
+                        break;
+                    }
+                    let at = list.partition_point(|&(_, _, end)| end <= i);
+                    let (tp, sp, end) = list[at];
+                    let first = if at == 0 { 0 } else { list[at - 1].2 };
+                    debug_assert!(i < end);
+                    if let Err(e) = assemble::base_frame(shared, tp, sp, i - first) {
+                        if let Ok(mut f) = failure.lock() {
+                            f.get_or_insert(e);
+                        }
+                        next.store(stop, Ordering::Relaxed);
+                        break;
+                    }
+                });
+            }
+        });
+        match failure.into_inner().ok().flatten() {
+            Some(e) => Err(e),
+            None => Ok(stop - start),
+        }
+    }
+
     pub fn stats(&self) -> LoaderStats {
         let s = &self.shared;
         LoaderStats {
@@ -308,6 +386,10 @@ impl ClipLoader {
                 .as_ref()
                 .map_or(0, |c| c.misses.load(Ordering::Relaxed)),
             cache_bytes: s.cache.as_ref().map_or(0, |c| c.used_bytes()),
+            prepared: s.prepared.as_ref().map_or([0; 4], |p| {
+                let st = &p.stats;
+                [&st.hits, &st.misses, &st.written, &st.damaged].map(|c| c.load(Ordering::Relaxed))
+            }),
             errors: s.errors.lock().map(|e| e.clone()).unwrap_or_default(),
         }
     }

@@ -93,6 +93,22 @@ impl PyClipLoader {
         self.inner.num_clips()
     }
 
+    /// Frames that `prepare` covers: every sample of every returned stream of every trajectory.
+    fn frame_count(&self) -> usize {
+        self.inner.frame_count()
+    }
+
+    /// Decodes frames `start..stop` (of `frame_count()`) into the prepared folder
+    /// (`prepared_dir`) and the decoded-frame cache, in parallel, with the GIL released; frames
+    /// already prepared are only checked. Returns the frames done.
+    ///
+    /// Raises:
+    ///     MissingFileError, DecodeError, InvalidDataError: a frame that cannot be read, named.
+    fn prepare(&mut self, py: Python<'_>, start: usize, stop: usize) -> PyResult<usize> {
+        let inner = &mut self.inner;
+        run_detached(py, || inner.prepare(start, stop))
+    }
+
     /// Worker threads in the pool.
     #[getter]
     fn num_threads(&self) -> usize {
@@ -138,7 +154,8 @@ impl PyClipLoader {
 
     /// Counters: batches, clips, skipped_errors, skipped_unaligned, skipped_no_negative,
     /// skipped_trajectories (ids without every requested stream), cache_hits, cache_misses,
-    /// cache_bytes, errors (messages of skipped clips).
+    /// cache_bytes, prepared_hits, prepared_misses, prepared_written, prepared_damaged (the
+    /// prepared cache's counters), errors (messages of skipped clips).
     fn stats<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let s = self.inner.stats();
         let d = PyDict::new(py);
@@ -151,6 +168,17 @@ impl PyClipLoader {
         d.set_item("cache_hits", s.cache_hits)?;
         d.set_item("cache_misses", s.cache_misses)?;
         d.set_item("cache_bytes", s.cache_bytes)?;
+        for (name, n) in [
+            "prepared_hits",
+            "prepared_misses",
+            "prepared_written",
+            "prepared_damaged",
+        ]
+        .into_iter()
+        .zip(s.prepared)
+        {
+            d.set_item(name, n)?;
+        }
         d.set_item("errors", s.errors)?;
         Ok(d)
     }

@@ -202,6 +202,8 @@ loader_settings! {
     "cache_bytes" => cache_bytes;
     "cache_dir" => cache_dir;
     "flow_source" => flow_source;
+    "prepared_dir" => prepared_dir;
+    "prepared_bytes" => prepared_bytes;
 }
 
 /// `LoaderConfig::default()` with `settings` (a mapping of names to values), then `overrides`,

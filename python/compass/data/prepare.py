@@ -1,0 +1,131 @@
+"""``python -m compass.data.prepare ROOT --size WxH --out DIR``: fills a prepared cache ahead of a run.
+
+Decodes every frame of the chosen streams of every trajectory, resizes it to the training
+resolution and keeps it in ``DIR`` (the loader's ``prepared_dir``): a run with the same
+``--size`` and resize settings then reads small files instead of decoding photographs, from
+its first epoch (crops, flips and colour jitter still vary per epoch, after the cache). Frames
+already prepared are only checked, so it resumes where it stopped, and several runs may fill
+one folder at once. An entry is tied to its source file's path, size and modification time and
+to the settings: a changed frame, or other settings, is a miss, never a wrong frame.
+
+The settings that decide what is prepared are the size and the smallest crop (a crop draws
+from a larger base frame) and the depth and flow scaling; they must be the run's.
+``--config RUN/config.json`` takes them from a pretraining run's settings (``python -m
+compass.pretrain`` writes that file; its CPU scale crops to 0.6 and scales depth and flow by
+0.1), and the flags override them. A run with ``--prepared-dir`` fills the folder during its
+first epoch as well.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from dataclasses import replace
+from typing import Any
+
+from compass import _loader
+from compass.data.settings import LoaderConfig
+from compass.errors import LoaderError
+from compass.utils.cli import Parser, fail, fraction, image_size, nonneg_int, positive_float
+
+__all__ = ["main", "prepare"]
+
+# Frames handed to the native loader per call: the unit of progress.
+CHUNK = 256
+
+
+def prepare(root: str, config: LoaderConfig, progress: bool = True) -> dict[str, Any]:
+    """Fills `config.prepared_dir` with every frame of `config.modalities` under `root`;
+    returns the frame count and the cache's counters (hits: already prepared).
+
+    Raises:
+        compass.LoaderError: the data cannot be indexed, or a frame cannot be read (named).
+        ValueError: `config` has no ``prepared_dir``.
+    """
+    if not config.prepared_dir:
+        raise ValueError("prepare needs a prepared_dir")
+    ds = _loader.Dataset(root)
+    # One clip of one step is enough to open the loader: prepare walks frames, not clips.
+    loader = _loader.ClipLoader(ds, replace(config, batch_size=1, num_blocks=1, block_len=1, hard_negatives=0,
+                                            shuffle=False).settings())
+    total = loader.frame_count()
+    bar: Any = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, desc=f"prepare {root}", unit="frame", file=sys.stderr)
+    try:
+        for start in range(0, total, CHUNK):
+            done = loader.prepare(start, min(start + CHUNK, total))
+            if bar is not None:
+                bar.update(done)
+    finally:
+        if bar is not None:
+            bar.close()
+    stats = loader.stats()
+    loader.close()
+    return {"frames": total, **{k.removeprefix("prepared_"): v for k, v in stats.items() if k.startswith("prepared_")}}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = Parser(prog="python -m compass.data.prepare",
+               description="Decode a dataset's frames once, at the training resolution, into a folder that the loader "
+               "(prepared_dir; python -m compass.pretrain --prepared-dir) reads instead of decoding.")
+    p.add_argument("root", help="the dataset folder (TartanAir, KITTI) or a manifest .json")
+    p.add_argument("--out", required=True, help="the prepared folder (created if needed; shared by runs)")
+    p.add_argument("--config", default=None,
+                   help="a run's config.json (python -m compass.pretrain writes it): its loader settings are used, "
+                   "the flags below override them")
+    p.add_argument("--size", type=image_size, default=None, help="the run's input WIDTHxHEIGHT, e.g. 64x64 (required "
+                   "without --config)")
+    p.add_argument("--modalities", default=None, help="streams to prepare, comma-separated (default rgb,depth,flow)")
+    p.add_argument("--crop-scale", type=fraction, default=None,
+                   help="the run's smallest random crop (a fraction of the frame; default: no crop, as the loader's "
+                   "default); a crop draws from a larger base frame, so it changes what is prepared")
+    p.add_argument("--depth-max", type=positive_float, default=None, help="the run's depth clamp (default none)")
+    p.add_argument("--depth-scale", type=positive_float, default=None, help="the run's depth scale (default 1)")
+    p.add_argument("--flow-scale", type=positive_float, default=None, help="the run's flow scale (default 1)")
+    p.add_argument("--flow-source", default=None, choices=["auto", "files", "depth_pose"],
+                   help="where flow comes from (default auto: files, else derived from depth and poses)")
+    p.add_argument("--max-gb", type=positive_float, default=16.0, help="most the folder may hold, GB (default 16)")
+    p.add_argument("--threads", type=nonneg_int, default=0, help="decoding threads (0, the default: every core)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar, only the summary line")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.config is None and args.size is None:
+        parser.error("--size is required without --config")
+    settings: dict[str, Any] = {"prepared_dir": args.out, "prepared_bytes": int(args.max_gb * 2**30),
+                                "num_threads": args.threads}
+    if args.modalities is not None:
+        settings["modalities"] = tuple(m for m in args.modalities.split(",") if m)
+    if args.size is not None:
+        settings["size"] = args.size
+    if args.crop_scale is not None:
+        settings["crop_scale"] = (args.crop_scale, 1.0)
+    for name in ("depth_max", "depth_scale", "flow_scale", "flow_source"):
+        if getattr(args, name) is not None:
+            settings[name] = getattr(args, name)
+    try:
+        base: dict[str, Any] = {}
+        if args.config is not None:
+            with open(args.config) as f:
+                base = json.load(f)["data"]["loader"]
+            base = {k: tuple(v) if isinstance(v, list) else v for k, v in base.items() if k in LoaderConfig.__dataclass_fields__}
+        config = LoaderConfig(**{**base, **settings}).check()
+        result = prepare(args.root, config, progress=not args.quiet)
+    except (LoaderError, ValueError, OSError, KeyError, TypeError) as e:
+        return fail("compass.data.prepare", ValueError(f"--config {args.config}: no loader settings ({e})")
+                    if isinstance(e, KeyError) else e)
+    print(f"{args.out}: {result['frames']} frames, {result['written']} written, {result['hits']} already prepared"
+          + (f", {result['damaged']} damaged entries decoded again" if result["damaged"] else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
