@@ -74,6 +74,10 @@ bench-loader-photos: setup ## The loader against a DataLoader on camera PNGs ($$
 	@test -d "$$COMPASS_TARTANAIR_REAL/image_left" || { echo "set COMPASS_TARTANAIR_REAL to a folder with image_left/*.png (640x480 camera frames)"; exit 2; }
 	$(PY) benches/loader_vs_torch.py --rounds 5 --frames 120 --photos "$$COMPASS_TARTANAIR_REAL/image_left"
 
+.PHONY: bench-step
+bench-step: setup ## The pretraining, racing and VO steps at 1 and 2 threads against the CPU's matmul rates (BASELINE=REF to compare)
+	$(PY) benches/step_speed.py --rounds 3 $(if $(BASELINE),--baseline $(BASELINE))
+
 .PHONY: bench-flow
 bench-flow: setup ## Flow derived from depth and poses against reading the flow files (clips/s, CPU, disk)
 	$(PY) benches/derived_flow.py

@@ -102,7 +102,8 @@ class PretrainConfig:
     seed: int = 0
     device: str = "auto"
     amp: bool = True  # bfloat16 autocast on CUDA
-    amp_cpu: bool = False  # ... and on the CPU too
+    amp_cpu: bool = False  # ... and on any CPU too
+    precision: str = "auto"  # auto (bf16 on CUDA and on CPUs with AMX or AVX-512 BF16), fp32 or bf16
     compile: bool = False
     compile_backend: str = "inductor"  # torch.compile's backend ("aot_eager": traced, not code-generated)
     save_every: int = 0  # steps between checkpoints; 0: at the end of every epoch

@@ -98,7 +98,7 @@ def graph_config(cfg: PretrainConfig) -> GraphConfig:
 
 # Settings a resumed run may change: where and how fast it runs and reads, how long it goes on,
 # what it logs and keeps (compass.runs). Everything else must match the checkpoint's.
-RUNTIME = ("device", "amp", "amp_cpu", "compile", "compile_backend", "save_every", "keep_last", "probe_every",
+RUNTIME = ("device", "amp", "amp_cpu", "precision", "compile", "compile_backend", "save_every", "keep_last", "probe_every",
            "optim.epochs", "optim.max_steps",
            *(f"data.loader.{k}" for k in ("num_threads", "prefetch", "cache_bytes", "cache_dir", "prepared_dir",
                                           "prepared_bytes", "on_error", "rank",
@@ -202,7 +202,7 @@ def _start(cfg: PretrainConfig, out: Path, resume: str, progress: bool) -> _Run 
     # A bad loader setting is refused before the built-in world is generated or the data indexed
     # (the loader checks again when it is built; this costs microseconds).
     cfg.data.loader.check()
-    precision = Precision.choose(cfg.device, cfg.amp, cfg.amp_cpu)
+    precision = Precision.choose(cfg.device, cfg.amp, cfg.amp_cpu, cfg.precision)
     distributed = dist.init_from_env(precision.device)
     main_rank, world = dist.rank() == 0, dist.world_size()
     torch.manual_seed(cfg.seed)
@@ -215,7 +215,8 @@ def _start(cfg: PretrainConfig, out: Path, resume: str, progress: bool) -> _Run 
         loader = _open_loader(cfg, graph_cfg, root, world)
     if main_rank:
         out.mkdir(parents=True, exist_ok=True)
-        print(f"compass.pretrain {cfg.preset} (git {git_commit()}, {world} process(es), {precision.device}): "
+        print(f"compass.pretrain {cfg.preset} (git {git_commit()}, {world} process(es), {precision.device}, "
+              f"{'bf16' if precision.bf16 else 'fp32'}): "
               f"{cfg.data.loader.size[1]}x{cfg.data.loader.size[0]}, width {cfg.width}, batch {cfg.data.loader.batch_size}, "
               f"objectives {', '.join(graph_cfg.losses) or 'none'}; every setting in {out / 'config.json'}")
     model = MultimodalGraph(graph_cfg).to(precision.device)
@@ -552,6 +553,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-amp", action="store_true", help="disable bfloat16 mixed precision on CUDA")
     p.add_argument("--amp-cpu", action="store_true",
                    help="bfloat16 autocast on the CPU as well (CPUs with AVX-512 BF16 or AMX run it faster; others slower)")
+    p.add_argument("--precision", default=None, choices=["auto", "fp32", "bf16"],
+                   help="auto (default): bfloat16 autocast on CUDA and on CPUs with AMX or AVX-512 BF16 (where it is "
+                   "faster), float32 on other CPUs; fp32: never; bf16: always")
     p.add_argument("--compile", action="store_true", help="torch.compile the model (slow first step, faster after)")
     p.add_argument("--compile-backend", default=None, choices=["inductor", "aot_eager", "eager"],
                    help="torch.compile's backend: inductor (generated kernels; a CPU's first step takes minutes) or "
@@ -651,7 +655,7 @@ def _with_flags(cfg: PretrainConfig, args: argparse.Namespace) -> PretrainConfig
     options = {name: getattr(args, name) for name in GRAPH_OPTIONS if getattr(args, name) is not None}
     if options:
         top["graph_options"] = options
-    for name in ("width", "seed", "device", "save_every", "keep_last", "probe_every", "init"):
+    for name in ("width", "seed", "device", "save_every", "keep_last", "probe_every", "init", "precision"):
         if getattr(args, name) is not None:
             top[name] = getattr(args, name)
     if args.no_amp:

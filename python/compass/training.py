@@ -76,26 +76,46 @@ class GracefulStop:
         self._old.clear()
 
 
+PRECISIONS = ("auto", "fp32", "bf16")
+
+
+def cpu_has_native_bf16() -> bool:
+    """Whether this CPU computes in bfloat16 natively (AMX or AVX-512 BF16, from the kernel's
+    CPU flags): only there does bfloat16 autocast make a CPU step faster; elsewhere oneDNN
+    emulates it, slower than float32."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((line.split(":", 1)[1].split() for line in f if line.startswith("flags")), [])
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
 @dataclass(frozen=True)
 class Precision:
     """The device a run computes on and whether it autocasts to bfloat16.
 
-    bfloat16 runs where it was asked for: on CUDA unless ``amp`` is off, on the CPU only with
-    ``amp_cpu`` as well (CPUs without AVX-512 BF16 or AMX run it slower than float32).
+    ``precision="auto"`` (the default) autocasts on CUDA unless ``amp`` is off, and on a CPU that
+    computes bfloat16 natively (AMX or AVX-512 BF16; ``amp_cpu`` asks for it on any CPU);
+    ``fp32`` never autocasts and ``bf16`` always does.
     """
 
     device: torch.device
     bf16: bool
 
     @classmethod
-    def choose(cls, device: str, amp: bool = True, amp_cpu: bool = False) -> Precision:
+    def choose(cls, device: str, amp: bool = True, amp_cpu: bool = False, precision: str = "auto") -> Precision:
         """The policy for a run's ``--device`` (``auto``, ``cpu``, ``cuda``) and precision flags.
 
         Raises:
-            ValueError: ``cuda`` without a CUDA device.
+            ValueError: ``cuda`` without a CUDA device, or an unknown `precision`.
         """
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
         dev = pick_device(device)
-        return cls(dev, amp and (dev.type == "cuda" or amp_cpu))
+        if precision != "auto":
+            return cls(dev, precision == "bf16")
+        return cls(dev, amp and (dev.type == "cuda" or amp_cpu or cpu_has_native_bf16()))
 
     def autocast(self) -> contextlib.AbstractContextManager[Any]:
         """The context a forward pass runs in."""

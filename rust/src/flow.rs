@@ -163,7 +163,14 @@ pub fn flow_and_mask(
         let y = (v as f64 - k.cy) / k.fy;
         let row = [0, 1, 2].map(|i| e_f[i] + y * e_d[i]);
         let depths = &depth_a[v * w..(v + 1) * w];
-        project_row_dispatch(&xs, depths, row, e_r, t, k, &mut lu, &mut lv, &mut lz);
+        project_row_dispatch(
+            &xs,
+            depths,
+            RowGeometry { row, e_r, t, k },
+            &mut lu,
+            &mut lv,
+            &mut lz,
+        );
         let flow_row = &mut flow[2 * v * w..2 * (v + 1) * w];
         let mask_row = &mut mask[v * w..(v + 1) * w];
         for u in 0..w {
@@ -180,20 +187,26 @@ pub fn flow_and_mask(
     (flow, mask)
 }
 
-/// The landing points (u', v') and depths in b of one row of pixels: p = z (row + x e_r) + t.
-#[allow(clippy::too_many_arguments)]
+/// One row's projection: a pixel's point in b is p = z (row + x e_r) + t.
+#[derive(Clone, Copy)]
+struct RowGeometry<'a> {
+    row: [f64; 3],
+    e_r: [f64; 3],
+    t: [f64; 3],
+    k: &'a Intrinsics,
+}
+
+/// The landing points (u', v') and depths in b of one row of pixels.
 #[inline(always)]
 fn project_row(
     xs: &[f64],
     depths: &[f32],
-    row: [f64; 3],
-    e_r: [f64; 3],
-    t: [f64; 3],
-    k: &Intrinsics,
+    g: RowGeometry<'_>,
     lu: &mut [f64],
     lv: &mut [f64],
     lz: &mut [f64],
 ) {
+    let RowGeometry { row, e_r, t, k } = g;
     for ((((&x, &z), u2), v2), fwd) in xs
         .iter()
         .zip(depths)
@@ -212,14 +225,10 @@ fn project_row(
 
 /// `project_row` in AVX2 (four lanes) where the CPU has it. FMA stays off, so both paths round
 /// alike: the built-in world writes the same bytes on every machine.
-#[allow(clippy::too_many_arguments)]
 fn project_row_dispatch(
     xs: &[f64],
     depths: &[f32],
-    row: [f64; 3],
-    e_r: [f64; 3],
-    t: [f64; 3],
-    k: &Intrinsics,
+    g: RowGeometry<'_>,
     lu: &mut [f64],
     lv: &mut [f64],
     lz: &mut [f64],
@@ -227,27 +236,23 @@ fn project_row_dispatch(
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         // SAFETY: the CPU has AVX2, the only feature the function is compiled for.
-        unsafe { project_row_avx2(xs, depths, row, e_r, t, k, lu, lv, lz) };
+        unsafe { project_row_avx2(xs, depths, g, lu, lv, lz) };
         return;
     }
-    project_row(xs, depths, row, e_r, t, k, lu, lv, lz);
+    project_row(xs, depths, g, lu, lv, lz);
 }
 
 #[cfg(target_arch = "x86_64")]
-#[allow(clippy::too_many_arguments)]
 #[target_feature(enable = "avx2")]
 unsafe fn project_row_avx2(
     xs: &[f64],
     depths: &[f32],
-    row: [f64; 3],
-    e_r: [f64; 3],
-    t: [f64; 3],
-    k: &Intrinsics,
+    g: RowGeometry<'_>,
     lu: &mut [f64],
     lv: &mut [f64],
     lz: &mut [f64],
 ) {
-    project_row(xs, depths, row, e_r, t, k, lu, lv, lz);
+    project_row(xs, depths, g, lu, lv, lz);
 }
 
 /// TartanAir's mask value of a point landing at (u2, v2) at depth `fwd` in frame b.
@@ -334,10 +339,11 @@ mod tests {
         let (row, e_r, t) = ([0.99, 0.01, -0.02], [0.03, 0.98, 0.01], [0.1, -0.2, 0.05]);
         let run = |avx2: bool| {
             let (mut u, mut v, mut z) = (vec![0.0; 37], vec![0.0; 37], vec![0.0; 37]);
+            let g = RowGeometry { row, e_r, t, k: &k };
             if avx2 {
-                project_row_dispatch(&xs, &depths, row, e_r, t, &k, &mut u, &mut v, &mut z);
+                project_row_dispatch(&xs, &depths, g, &mut u, &mut v, &mut z);
             } else {
-                project_row(&xs, &depths, row, e_r, t, &k, &mut u, &mut v, &mut z);
+                project_row(&xs, &depths, g, &mut u, &mut v, &mut z);
             }
             [u, v, z].map(|c| c.iter().map(|x| x.to_bits()).collect::<Vec<_>>())
         };

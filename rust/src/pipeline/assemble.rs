@@ -10,7 +10,7 @@ use std::sync::Arc;
 use crossbeam_channel::{bounded, Receiver, Sender};
 
 use super::batch_out::BatchOut;
-use super::derived_frame::derive_frame;
+use super::derived_frame::derive_flow_and_mask;
 use super::pool::Task;
 use super::{ArrayData, Batch, NamedArray, OnError, Shared};
 use crate::align::pose_at;
@@ -160,7 +160,8 @@ fn decode_base(
         None => decode_file_into(&path, scratch)?,
         Some(how) => {
             let tolerance = shared.aligned[traj_pos].pose_tolerance;
-            derived = derive_frame(traj, stream, how, sample, tolerance, scratch)?;
+            derived = derive_flow_and_mask(traj, stream, how, sample, tolerance, scratch)?
+                .into_frame(how.mask);
             derived.as_ref()
         }
     };

@@ -8,47 +8,29 @@ use crate::error::{LoaderError, Result};
 use crate::flow::{flow_and_mask, PoseFrame, View};
 use crate::index::{Derived, Stream, Trajectory};
 
-/// Sample `sample` of `stream` (derived as `how`) of `traj`, at the trajectory's stored size.
-///
-/// # Errors
-/// As `derive_flow_and_mask`.
-pub(super) fn derive_frame(
-    traj: &Trajectory,
-    stream: &Stream,
-    how: &Derived,
-    sample: usize,
-    pose_tolerance: f64,
-    scratch: &mut Scratch,
-) -> Result<Frame> {
-    let DerivedFlow {
-        flow,
-        mask,
-        height: h,
-        width: w,
-    } = derive_flow_and_mask(traj, stream, how, sample, pose_tolerance, scratch)?;
-    Ok(if how.mask {
-        Frame {
-            height: h,
-            width: w,
-            channels: 1,
-            pixels: Pixels::U8(mask),
-        }
-    } else {
-        Frame {
-            height: h,
-            width: w,
-            channels: 2,
-            pixels: Pixels::F32(flow),
-        }
-    })
-}
-
 /// One derived sample: flow (H x W x 2: u right, v down, pixels) and its mask (H x W).
 pub(crate) struct DerivedFlow {
     pub flow: Vec<f32>,
     pub mask: Vec<u8>,
     pub height: usize,
     pub width: usize,
+}
+
+impl DerivedFlow {
+    /// The frame a derived stream returns: its mask (with `mask`) or its flow.
+    pub(super) fn into_frame(self, mask: bool) -> Frame {
+        let (channels, pixels) = if mask {
+            (1, Pixels::U8(self.mask))
+        } else {
+            (2, Pixels::F32(self.flow))
+        };
+        Frame {
+            height: self.height,
+            width: self.width,
+            channels,
+            pixels,
+        }
+    }
 }
 
 /// The flow and mask of sample `sample` of the derived `stream`.

@@ -1,0 +1,84 @@
+"""The precision policy: bfloat16 only where it was asked for or the CPU computes it natively,
+``--precision fp32`` always honoured, and the bf16 step against the float32 reference; the step
+benchmark's smoke run."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from compass import training
+from compass.methods import method_config
+from compass.models.graph import MultimodalGraph
+from compass.pretrain import main
+from compass.training import Precision
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("native", [False, True])
+def test_bf16_is_chosen_only_where_the_cpu_computes_it(native: bool, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(training, "cpu_has_native_bf16", lambda: native)
+    assert Precision.choose("cpu").bf16 is native
+    assert Precision.choose("cpu", precision="fp32").bf16 is False
+    assert Precision.choose("cpu", amp=False).bf16 is False  # --no-amp turns the automatic choice off
+    assert Precision.choose("cpu", precision="bf16").bf16 is True
+    with pytest.raises(ValueError, match="precision must be one of"):
+        Precision.choose("cpu", precision="fp16")
+
+
+def test_precision_fp32_is_honoured_on_a_bf16_cpu(tartanair: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    import json
+
+    monkeypatch.setattr(training, "cpu_has_native_bf16", lambda: True)
+    tiny = ["--size", "32x32", "--width", "0.125", "--batch-size", "2", "--blocks", "3", "--threads", "1", "--quiet",
+            "--probe-every", "0", "--max-steps", "1"]
+    assert main(["--data", str(tartanair), "--out", str(tmp_path / "a"), "--precision", "fp32", *tiny]) == 0
+    assert ", fp32)" in capsys.readouterr().out
+    assert json.loads((tmp_path / "a/config.json").read_text())["precision"] == "fp32"
+    assert main(["--data", str(tartanair), "--out", str(tmp_path / "b"), *tiny]) == 0
+    assert ", bf16)" in capsys.readouterr().out
+
+
+def test_the_bf16_step_follows_the_fp32_reference_on_one_batch() -> None:
+    """bfloat16 keeps 8 bits of mantissa: on one batch of the tiny model the loss stays within
+    1 % of float32's, the whole gradient within a cosine of 0.85 of it (0.91 measured) and each
+    convolution's weight gradient within 0.8 (0.88 the worst measured); batch-norm scales and
+    shifts, whose gradients are sums over every pixel, agree less (0.5 the worst)."""
+    g = torch.Generator().manual_seed(0)
+    data = {"rgb": torch.randint(0, 255, (3, 3, 3, 1, 32, 32), dtype=torch.uint8, generator=g),
+            "depth": torch.rand(3, 3, 1, 1, 32, 32, generator=g) * 10, "flow": torch.randn(3, 3, 2, 1, 32, 32, generator=g),
+            "same_moment": torch.eye(3, dtype=torch.bool)}
+    results = []
+    for bf16 in (False, True):
+        torch.manual_seed(0)
+        model = MultimodalGraph(method_config("compass", width=0.125)).train()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            loss = model(data)["loss"]
+        loss.float().backward()
+        results.append((float(loss.detach()), {n: p.grad.flatten().float() for n, p in model.named_parameters()
+                                                if p.grad is not None}))
+    (l32, g32), (l16, g16) = results
+    assert abs(l16 - l32) <= 0.01 * abs(l32)
+
+    def cosine(a: torch.Tensor, b: torch.Tensor) -> float:
+        return float(torch.nn.functional.cosine_similarity(a, b, dim=0))
+
+    assert cosine(torch.cat(list(g32.values())), torch.cat([g16[n] for n in g32])) >= 0.85
+    convs = {n: cosine(g32[n], g16[n]) for n in g32
+             if n.endswith(".weight") and "conv" in n.split(".")[-2] and g32[n].norm() > 0}
+    assert convs and min(convs.values()) >= 0.8, min(convs.items(), key=lambda kv: kv[1])
+
+
+def test_the_step_benchmark_runs() -> None:
+    done = subprocess.run([sys.executable, str(REPO / "benches/step_speed.py"), "--smoke", "--threads", "1"],
+                          capture_output=True, text=True, timeout=300, check=False)
+    assert done.returncode == 0, done.stderr[-2000:]
+    for name in ("pretrain", "racing", "vo"):
+        assert f"  {name}" in done.stdout and "GFLOP/s" in done.stdout
+    assert "matmul" in done.stdout
