@@ -14,8 +14,9 @@ torch's flop counter and the GFLOP/s that makes; beside them the float32 and bfl
 2048x2048 matmul measured in the same process, so that a step's GFLOP/s reads as a share of
 what the cores can do. ``--precision`` runs the steps as the pretraining would
 (``compass.training.Precision``). ``--baseline REF`` times the same steps of another commit
-(a git worktree of REF, made under ``bench-data/``) in alternate rounds, in child processes of
-the same run, and prints the ratios.
+(a git worktree of REF, made under ``bench-data/``, given this build's native extension, which
+the steps do not call) in alternate rounds, in child processes of the same run, and prints the
+ratios.
 
     python benches/step_speed.py                       # make bench-step
     python benches/step_speed.py --baseline HEAD~3 --rounds 5
@@ -27,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import statistics
 import subprocess
 import sys
@@ -96,6 +98,12 @@ def make_step(name: str, smoke: bool, precision: str) -> tuple[Callable[[], None
 
         def loss() -> torch.Tensor:
             return vo_loss(model(x).float(), y)
+    from compass import training
+
+    # The layout the training loops use, where the build has one (an older baseline may not).
+    fast_layout = getattr(training, "fast_layout", None)
+    if fast_layout is not None:
+        fast_layout(model, torch.device("cpu"))
     opt = make_optimizer(model, 1e-3, 1e-5)
 
     def step() -> None:
@@ -163,6 +171,10 @@ def worktree(ref: str) -> Path:
     if not path.exists():
         subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(path), sha], check=True,
                        capture_output=True)
+    # The steps never call the native loader, but its modules import it: the worktree gets this
+    # build's extension (the timed code is the baseline's Python and torch's kernels).
+    for so in (REPO / "python" / "compass").glob("_loader*.so"):
+        shutil.copy2(so, path / "python" / "compass" / so.name)
     return path / "python"
 
 

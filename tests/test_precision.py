@@ -82,3 +82,37 @@ def test_the_step_benchmark_runs() -> None:
     for name in ("pretrain", "racing", "vo"):
         assert f"  {name}" in done.stdout and "GFLOP/s" in done.stdout
     assert "matmul" in done.stdout
+
+
+def test_the_channels_last_encoder_computes_what_the_contiguous_one_does() -> None:
+    """Against a float64 reference, a float32 encoder's gradients in either layout are off by
+    float32 rounding alone: here at most 0.075 % (contiguous) and 0.47 % (channels-last) of each
+    tensor's largest gradient, held to 1 % and ten times the contiguous error. (At the default
+    run's size, width 0.25 at 64x64, 5e-6 and 2e-5. The whole graph's gradients differ by a few
+    per cent between layouts; so they do when the depth input is scaled by 1 + 1e-6: the
+    contrastive loss amplifies rounding there, not the layout.)"""
+    from compass.models.encoders import create_encoder
+    from compass.training import fast_layout
+
+    torch.manual_seed(0)
+    x = torch.randn(2, 1, 4, 32, 32, dtype=torch.float64)
+    state = create_encoder("resnet18_2d3d", "depth", width=0.125).state_dict()
+    weights = torch.randn(2, 64, 1, 4, 4, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+
+    def gradients(dtype: torch.dtype, channels_last: bool) -> dict[str, torch.Tensor]:
+        enc = create_encoder("resnet18_2d3d", "depth", width=0.125).train()
+        enc.load_state_dict(state)
+        enc = enc.to(dtype)
+        if channels_last:
+            fast_layout(enc, torch.device("cpu"))
+            assert enc.conv1.weight.is_contiguous(memory_format=torch.channels_last_3d)
+        out = enc(x.to(dtype))
+        (out * weights[: out.shape[0], : out.shape[1], : out.shape[2], : out.shape[3], : out.shape[4]].to(dtype)).sum().backward()
+        return {n: p.grad.double() for n, p in enc.named_parameters()}
+
+    reference = gradients(torch.float64, False)
+    errors = []
+    for channels_last in (False, True):
+        grads = gradients(torch.float32, channels_last)
+        errors.append(max(float((grads[n] - reference[n]).abs().max() / (reference[n].abs().max() + 1e-30)) for n in grads))
+    assert max(errors) < 1e-2 and errors[1] <= 10 * errors[0] + 1e-5, errors

@@ -32,7 +32,7 @@ from compass.models.graph import GRAPH_OPTIONS, GRAPH_VARIANTS, GraphConfig, Mul
 from compass.plots import plot_curves
 from compass.probe import build_probe
 from compass.runs import RunFolder, parse_resume
-from compass.training import (GracefulStop, Precision, Schedule, Stopped, checkpoint_state, make_optimizer,
+from compass.training import (GracefulStop, Precision, Schedule, Stopped, checkpoint_state, fast_layout, make_optimizer,
                               optimiser_step, set_lr)
 from compass.utils import dist
 from compass.errors import LoaderError
@@ -219,7 +219,7 @@ def _start(cfg: PretrainConfig, out: Path, resume: str, progress: bool) -> _Run 
               f"{'bf16' if precision.bf16 else 'fp32'}): "
               f"{cfg.data.loader.size[1]}x{cfg.data.loader.size[0]}, width {cfg.width}, batch {cfg.data.loader.batch_size}, "
               f"objectives {', '.join(graph_cfg.losses) or 'none'}; every setting in {out / 'config.json'}")
-    model = MultimodalGraph(graph_cfg).to(precision.device)
+    model = fast_layout(MultimodalGraph(graph_cfg).to(precision.device), precision.device)
     folder = RunFolder(out, "step", asdict(cfg), RUNTIME, cfg.keep_last, writer=main_rank,
                        log=print if main_rank else (lambda _: None), normalise=lambda d: asdict(PretrainConfig.from_dict(d)))
     # The commit that trained it: a reused work folder may hold checkpoints of older builds.

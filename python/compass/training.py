@@ -25,7 +25,7 @@ import signal
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 import torch
 from torch import nn
@@ -77,6 +77,22 @@ class GracefulStop:
 
 
 PRECISIONS = ("auto", "fp32", "bf16")
+
+
+ModuleT = TypeVar("ModuleT", bound=nn.Module)
+
+
+def fast_layout(model: ModuleT, device: torch.device) -> ModuleT:
+    """`model` with its 3-D convolutions' weights channels-last on the CPU, the layout oneDNN's
+    kernels prefer (their outputs follow): the steps 1.1-1.3x faster (benches/RESULTS.md). The
+    same computation up to float32 rounding, which is a few times the contiguous layout's against
+    a float64 reference (``tests/test_precision.py``). CUDA keeps the default layout (not
+    measured there). Returns `model`, changed in place."""
+    if device.type == "cpu":
+        for m in model.modules():
+            if isinstance(m, nn.Conv3d):
+                m.to(memory_format=torch.channels_last_3d)
+    return model
 
 
 def cpu_has_native_bf16() -> bool:

@@ -31,8 +31,8 @@ from compass.models.encoders import create_encoder
 from compass.plots import plot_curves
 from compass.runs import RunFolder, parse_resume
 from compass.tasks import RegressionTask, get_task
-from compass.training import (GracefulStop, Precision, Stopped, checkpoint_state, freeze, make_optimizer, optimiser_step,
-                              progress, train_mode)
+from compass.training import (GracefulStop, Precision, Stopped, checkpoint_state, fast_layout, freeze, make_optimizer,
+                              optimiser_step, progress, train_mode)
 from compass.utils.dist import pick_device
 from compass.utils.files import write_json_atomic
 
@@ -212,7 +212,7 @@ def run(cfg: RegressionConfig, out: Path, resume: str | int | bool = "auto", log
     torch.manual_seed(cfg.seed)
     precision = Precision.choose(cfg.device, cfg.amp)
     encoder, width = load_encoder(cfg.checkpoint, "rgb", cfg.width)
-    model = RegressionModel(encoder, task.outputs).to(precision.device)
+    model = fast_layout(RegressionModel(encoder, task.outputs).to(precision.device), precision.device)
     if cfg.freeze:
         freeze(model.encoder)
     data = _open_data(cfg, task, log)

@@ -32,8 +32,8 @@ from compass.geometry import matrix_to_rotvec, quat_to_matrix, rotvec_to_matrix
 from compass.metrics.trajectory import T, chain, to_kitti_lines, to_tum_lines
 from compass.plots import plot_trajectory
 from compass.runs import RunFolder, parse_resume
-from compass.training import (GracefulStop, Precision, Stopped, checkpoint_state, freeze, make_optimizer, optimiser_step,
-                              train_mode)
+from compass.training import (GracefulStop, Precision, Stopped, checkpoint_state, fast_layout, freeze, make_optimizer,
+                              optimiser_step, train_mode)
 from compass.utils.files import write_text_atomic
 
 __all__ = ["POSE_NORM", "PoseHead", "VOConfig", "ensure_flow", "run_vo"]
@@ -165,7 +165,7 @@ def run_vo(cfg: VOConfig, out: Path, log: Any = print, resume: str | int | bool 
     loader = TorchClipLoader(train_ds, _pairs(cfg, batch_size=cfg.batch_size, seed=cfg.seed), device=device,
                              pin_memory=device.type == "cuda")
     encoder, width = load_encoder(cfg.checkpoint, "flow", cfg.width)
-    model = PoseHead(encoder).to(device)
+    model = fast_layout(PoseHead(encoder).to(device), device)
     if cfg.freeze:
         freeze(model.encoder)
     optimizer = make_optimizer(model, cfg.lr)
