@@ -32,8 +32,8 @@ from compass.models.graph import GRAPH_OPTIONS, GRAPH_VARIANTS, GraphConfig, Mul
 from compass.plots import plot_curves
 from compass.probe import build_probe
 from compass.runs import RunFolder, parse_resume
-from compass.training import (GracefulStop, Precision, Schedule, Stopped, checkpoint_state, fast_layout, make_optimizer,
-                              optimiser_step, set_lr)
+from compass.training import (PRECISIONS, GracefulStop, Precision, Schedule, Stopped, checkpoint_state, fast_layout,
+                              make_optimizer, optimiser_step, set_lr)
 from compass.utils import dist
 from compass.errors import LoaderError
 from compass.utils.cli import Parser, Renamed, fail, image_size, nonneg_int, positive_float, positive_int
@@ -485,6 +485,71 @@ def _add_graph_option_flags(p: argparse.ArgumentParser) -> None:
         p.add_argument(f"--{name.replace('_', '-')}", default=None, choices=values, help=GRAPH_OPTION_HELP[name])
 
 
+def _add_objective_flags(p: argparse.ArgumentParser) -> None:
+    """What the graph trains: its modalities, objectives, their weights and its reading of the paper."""
+    p.add_argument("--spatial", default=None,
+                   help="spatial modalities, comma-separated (the preset's by default; compass: rgb,depth; add seg for segmentation)")
+    p.add_argument("--temporal", default=None, help="temporal modalities, comma-separated (compass: flow)")
+    p.add_argument("--objectives", default=None,
+                   help="the objectives trained, comma-separated: m (L_m, temporal: each spatial modality predicts the "
+                   "next flow step), s (L_s, spatial: the spatial modalities of one moment agree), sm (L_sm, "
+                   "spatio-temporal: the future across modalities), sm_intra, instance (the baselines'); default the "
+                   "preset's (compass: m,s,sm). Refused at the start when one cannot be formed from the modalities "
+                   "(m needs --temporal, s two spatial modalities) or none would train")
+    p.add_argument("--loss-weights", default=None,
+                   help="objective weights, e.g. m=1,s=0.5,sm=1 (default all 1: L = L_m + L_s + L_sm)")
+    p.add_argument("--graph-variant", default=None, choices=sorted(GRAPH_VARIANTS),
+                   help="the graph's reading of the paper: paper (default: G on encoder features before F_m, every spatial "
+                   "modality an L_sm anchor, instance-level L_s, terms summed, Eq. 1's other-step negatives, L_sm with "
+                   "the anchor's own future, instance baselines' negatives from other clips) or legacy (compass 0.1.0 "
+                   "entirely, the baselines' scoring included); the flags below change one setting each")
+    _add_graph_option_flags(p)
+
+
+def _add_data_flags(p: argparse.ArgumentParser) -> None:
+    """How the loader reads: threads, caches, where flow comes from, what a damaged file does."""
+    p.add_argument("--threads", type=nonneg_int, default=None, help="loader threads (default: every core)")
+    p.add_argument("--cache-mb", type=nonneg_int, default=None, help="decoded-frame cache in MB (0: off); epochs after the first skip decoding")
+    p.add_argument("--prepared-dir", default=None,
+                   help="keep decoded frames at the training resolution in this folder between runs (off by default): "
+                   "later runs on the same data, and later epochs, read them instead of decoding; python -m "
+                   "compass.data.prepare fills it ahead of a run")
+    p.add_argument("--flow-source", default=None, choices=["auto", "files", "depth_pose"],
+                   help="where flow comes from: auto (default: the flow files where a trajectory has them, else derived "
+                   "from its depth and poses as TartanAir derives its own), files, or depth_pose (always derived); "
+                   "python -m compass.data.flow writes flow files once instead")
+    p.add_argument("--on-error", default=None, choices=["raise", "skip"],
+                   help="a damaged trajectory or a broken frame: raise (stop with the file named; default) or skip "
+                   "(leave it out, count it in the log; python -m compass.data.verify finds them before a long run)")
+
+
+def _add_runtime_flags(p: argparse.ArgumentParser) -> None:
+    """Where and how the run computes, what it keeps and logs, and whether it resumes."""
+    p.add_argument("--seed", type=nonneg_int, default=None, help="seed of initialisation, sampling and augmentation")
+    p.add_argument("--device", default=None, choices=["auto", "cpu", "cuda"], help="auto picks CUDA when available")
+    p.add_argument("--no-amp", action="store_true", help="disable bfloat16 mixed precision on CUDA")
+    p.add_argument("--amp-cpu", action="store_true",
+                   help="bfloat16 autocast on the CPU as well (CPUs with AVX-512 BF16 or AMX run it faster; others slower)")
+    p.add_argument("--precision", default=None, choices=PRECISIONS,
+                   help="auto (default): bfloat16 autocast on CUDA and on CPUs with AMX or AVX-512 BF16 (where it is "
+                   "faster), float32 on other CPUs; fp32: never; bf16: always")
+    p.add_argument("--compile", action="store_true", help="torch.compile the model (slow first step, faster after)")
+    p.add_argument("--compile-backend", default=None, choices=["inductor", "aot_eager", "eager"],
+                   help="torch.compile's backend: inductor (generated kernels; a CPU's first step takes minutes) or "
+                   "aot_eager (traced only: checks the graph compiles, quickly)")
+    p.add_argument("--save-every", type=nonneg_int, default=None, help="steps between checkpoints (default: every epoch)")
+    p.add_argument("--probe-every", type=nonneg_int, default=None,
+                   help="steps between downstream probes: a ridge head on frozen features, steering and depth layout "
+                   "(RGB) and ego-motion (flow), logged as probe_* in metrics.csv, TensorBoard and loss_curves.png "
+                   "(default 100; 0: off)")
+    p.add_argument("--keep-last", type=nonneg_int, default=None, help="checkpoints kept, the newest (default 3; 0: all)")
+    p.add_argument("--resume", default="auto",
+                   help="auto (default: the latest checkpoint in --out, if any, when it was trained with the same settings; "
+                   "otherwise the run stops naming what differs), none (start afresh; removes the old run's checkpoints), "
+                   "or a step number")
+    p.add_argument("--quiet", action="store_true", help="a line at the start and the result only: no progress bar")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = Parser(
         prog="python -m compass.pretrain",
@@ -517,60 +582,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--size", type=image_size, default=None, help="input WIDTHxHEIGHT, e.g. 128x128 (more pixels: slower, better features; default 64x64)")
     p.add_argument("--blocks", type=positive_int, default=None, help="time steps per clip (N; one is predicted)")
     p.add_argument("--width", type=positive_float, default=None, help="encoder width multiplier (1.0 is the paper's network)")
-    p.add_argument("--spatial", default=None,
-                   help="spatial modalities, comma-separated (the preset's by default; compass: rgb,depth; add seg for segmentation)")
-    p.add_argument("--temporal", default=None, help="temporal modalities, comma-separated (compass: flow)")
-    p.add_argument("--objectives", default=None,
-                   help="the objectives trained, comma-separated: m (L_m, temporal: each spatial modality predicts the "
-                   "next flow step), s (L_s, spatial: the spatial modalities of one moment agree), sm (L_sm, "
-                   "spatio-temporal: the future across modalities), sm_intra, instance (the baselines'); default the "
-                   "preset's (compass: m,s,sm). Refused at the start when one cannot be formed from the modalities "
-                   "(m needs --temporal, s two spatial modalities) or none would train")
-    p.add_argument("--loss-weights", default=None,
-                   help="objective weights, e.g. m=1,s=0.5,sm=1 (default all 1: L = L_m + L_s + L_sm)")
-    p.add_argument("--graph-variant", default=None, choices=sorted(GRAPH_VARIANTS),
-                   help="the graph's reading of the paper: paper (default: G on encoder features before F_m, every spatial "
-                   "modality an L_sm anchor, instance-level L_s, terms summed, Eq. 1's other-step negatives, L_sm with "
-                   "the anchor's own future, instance baselines' negatives from other clips) or legacy (compass 0.1.0 "
-                   "entirely, the baselines' scoring included); the flags below change one setting each")
-    _add_graph_option_flags(p)
+    _add_objective_flags(p)
     p.add_argument("--lr", type=positive_float, default=None, help="Adam learning rate (default 1e-3)")
-    p.add_argument("--threads", type=nonneg_int, default=None, help="loader threads (default: every core)")
-    p.add_argument("--cache-mb", type=nonneg_int, default=None, help="decoded-frame cache in MB (0: off); epochs after the first skip decoding")
-    p.add_argument("--prepared-dir", default=None,
-                   help="keep decoded frames at the training resolution in this folder between runs (off by default): "
-                   "later runs on the same data, and later epochs, read them instead of decoding; python -m "
-                   "compass.data.prepare fills it ahead of a run")
-    p.add_argument("--flow-source", default=None, choices=["auto", "files", "depth_pose"],
-                   help="where flow comes from: auto (default: the flow files where a trajectory has them, else derived "
-                   "from its depth and poses as TartanAir derives its own), files, or depth_pose (always derived); "
-                   "python -m compass.data.flow writes flow files once instead")
-    p.add_argument("--on-error", default=None, choices=["raise", "skip"],
-                   help="a damaged trajectory or a broken frame: raise (stop with the file named; default) or skip "
-                   "(leave it out, count it in the log; python -m compass.data.verify finds them before a long run)")
-    p.add_argument("--seed", type=nonneg_int, default=None, help="seed of initialisation, sampling and augmentation")
-    p.add_argument("--device", default=None, choices=["auto", "cpu", "cuda"], help="auto picks CUDA when available")
-    p.add_argument("--no-amp", action="store_true", help="disable bfloat16 mixed precision on CUDA")
-    p.add_argument("--amp-cpu", action="store_true",
-                   help="bfloat16 autocast on the CPU as well (CPUs with AVX-512 BF16 or AMX run it faster; others slower)")
-    p.add_argument("--precision", default=None, choices=["auto", "fp32", "bf16"],
-                   help="auto (default): bfloat16 autocast on CUDA and on CPUs with AMX or AVX-512 BF16 (where it is "
-                   "faster), float32 on other CPUs; fp32: never; bf16: always")
-    p.add_argument("--compile", action="store_true", help="torch.compile the model (slow first step, faster after)")
-    p.add_argument("--compile-backend", default=None, choices=["inductor", "aot_eager", "eager"],
-                   help="torch.compile's backend: inductor (generated kernels; a CPU's first step takes minutes) or "
-                   "aot_eager (traced only: checks the graph compiles, quickly)")
-    p.add_argument("--save-every", type=nonneg_int, default=None, help="steps between checkpoints (default: every epoch)")
-    p.add_argument("--probe-every", type=nonneg_int, default=None,
-                   help="steps between downstream probes: a ridge head on frozen features, steering and depth layout "
-                   "(RGB) and ego-motion (flow), logged as probe_* in metrics.csv, TensorBoard and loss_curves.png "
-                   "(default 100; 0: off)")
-    p.add_argument("--keep-last", type=nonneg_int, default=None, help="checkpoints kept, the newest (default 3; 0: all)")
-    p.add_argument("--resume", default="auto",
-                   help="auto (default: the latest checkpoint in --out, if any, when it was trained with the same settings; "
-                   "otherwise the run stops naming what differs), none (start afresh; removes the old run's checkpoints), "
-                   "or a step number")
-    p.add_argument("--quiet", action="store_true", help="a line at the start and the result only: no progress bar")
+    _add_data_flags(p)
+    _add_runtime_flags(p)
     return p
 
 

@@ -71,34 +71,33 @@ pub(super) fn base_frame(
     if let Some(hit) = shared.cache.as_ref().and_then(|c| c.get(&key)) {
         return Ok(hit);
     }
-    let sources = prepared_sources(traj, stream, sample);
-    let extra = prepared_extra(
-        traj,
-        stream,
-        sample,
-        shared.aligned[traj_pos].pose_tolerance,
-    );
-    let prepared = shared
-        .prepared
-        .as_ref()
-        .and_then(|p| p.get(&sources, s.kind, &extra));
-    let base = match prepared {
-        Some(frame) => frame,
-        None => {
-            let base = SCRATCH.with(|scratch| {
-                decode_base(
-                    shared,
-                    traj_pos,
-                    stream_pos,
-                    sample,
-                    &mut scratch.borrow_mut(),
-                )
-            })?;
-            if let Some(p) = &shared.prepared {
-                // A full disk costs the cache, not the run: the frame itself is sound.
-                let _ = p.put(&sources, s.kind, &extra, &base);
+    let decode = || {
+        SCRATCH.with(|scratch| {
+            decode_base(
+                shared,
+                traj_pos,
+                stream_pos,
+                sample,
+                &mut scratch.borrow_mut(),
+            )
+        })
+    };
+    let base = match &shared.prepared {
+        None => decode()?,
+        Some(p) => {
+            // Keyed only when the prepared cache is on: the key costs a few allocations.
+            let sources = prepared_sources(traj, stream, sample);
+            let tolerance = shared.aligned[traj_pos].pose_tolerance;
+            let extra = prepared_extra(traj, stream, sample, tolerance);
+            match p.get(&sources, s.kind, &extra) {
+                Some(frame) => frame,
+                None => {
+                    let base = decode()?;
+                    // A full disk costs the cache, not the run: the frame itself is sound.
+                    let _ = p.put(&sources, s.kind, &extra, &base);
+                    base
+                }
             }
-            base
         }
     };
     let base = Arc::new(base);
