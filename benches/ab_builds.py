@@ -11,7 +11,10 @@ With ``--keep``, each build keeps one loader for the whole run instead, and each
 takes the batches it made while the other build was timed, then times the next ``--batches``:
 the steady state of a long-lived loader, without a new loader's start-up (the first page faults
 of its fresh buffers, for one). With ``--cached``, each build keeps one loader whose decoded
-cache is filled first, and each round times whole epochs served from it for half a second.
+cache is filled first, and each round times whole epochs served from it for half a second. With
+``--prepared``, a prepared cache (on disk) is filled once by build A, and each round builds a
+fresh loader of each that reads it (no decoded cache in memory) and times it for two seconds:
+a second run's speed (the entry format is the same in both builds, or B re-decodes and says so).
 
 It prints each build's median clips/s and CPU seconds per clip, the mean minor page faults per
 timed batch, and the median of the rounds' own ratios ``B / A``. For example
@@ -61,12 +64,13 @@ def load_build(so: Path, tag: str, into: Path) -> ModuleType:
     return module
 
 
-def make(module: ModuleType, data: Path, threads: int, cache_bytes: int = 0) -> Any:
+def make(module: ModuleType, data: Path, threads: int, cache_bytes: int = 0, prepared: Path | None = None) -> Any:
     """The loader benchmark's configuration (`loader_vs_torch.make_rust`) from `module`."""
     ds = module.Dataset(data, modalities=["rgb", "depth", "flow"])
+    extra = {} if prepared is None else {"prepared_dir": str(prepared)}
     return module.ClipLoader(
         ds, modalities=["rgb", "depth", "flow"], batch_size=bench.BATCH, num_blocks=bench.STEPS, size=bench.SIZE,
-        num_threads=threads, prefetch=2, cache_bytes=cache_bytes, start_step=1, allow_overlap=True,
+        num_threads=threads, prefetch=2, cache_bytes=cache_bytes, start_step=1, allow_overlap=True, **extra,
     )
 
 
@@ -106,6 +110,20 @@ def cached_stretch(loader: Any) -> tuple[float, float, float]:
     return clips / (time.perf_counter() - t0), (bench.cpu_seconds() - cpu0) / clips, (minor_faults() - faults) / batches
 
 
+def prepared_stretch(module: ModuleType, data: Path, threads: int, prepared: Path) -> tuple[float, float, float]:
+    loader = make(module, data, threads, prepared=prepared)
+    source = bench.Endless(loader)
+    for _ in range(bench.WARM_UP_BATCHES):
+        source.next()
+    faults = minor_faults()
+    rate, cpu = bench.timed_for(source, bench.PREPARED_ROUND_S)
+    stats = loader.stats()
+    loader.close()
+    if stats["prepared_misses"]:
+        raise SystemExit(f"{stats['prepared_misses']} prepared misses: the builds' entry formats differ")
+    return rate, cpu, (minor_faults() - faults) / max(stats["batches"], 1)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("a", type=Path, help="the first build's extension (.so), e.g. the baseline")
@@ -116,14 +134,15 @@ def main() -> None:
     p.add_argument("--batches", type=int, default=5, help="batches timed per build and round (uncached)")
     p.add_argument("--keep", action="store_true", help="one loader per build for the whole run (steady state), not one per round")
     p.add_argument("--cached", action="store_true", help="time epochs served from a warm decoded cache instead")
+    p.add_argument("--prepared", action="store_true", help="time fresh loaders reading a prepared cache on disk (filled first) instead")
     args = p.parse_args()
     if args.rounds < 1 or args.batches < 1 or args.threads < 1:
         p.error("--rounds, --batches and --threads must be at least 1")
     for so in (args.a, args.b):
         if not so.is_file():
             p.error(f"{so}: no such file")
-    if args.keep and args.cached:
-        p.error("--keep and --cached: pick one (--cached keeps its loaders anyway)")
+    if args.keep + args.cached + args.prepared > 1:
+        p.error("--keep, --cached and --prepared: pick one")
     if not args.data.is_dir():
         p.error(f"{args.data}: no data (run python benches/loader_vs_torch.py first)")
 
@@ -132,6 +151,11 @@ def main() -> None:
         cached, kept = {}, {}
         if args.keep:
             kept = {name: bench.Endless(make(module, args.data, args.threads)) for name, module in builds.items()}
+        prepared = Path(tmp) / "prepared"
+        if args.prepared:
+            filler = make(builds["A"], args.data, args.threads, prepared=prepared)
+            filler.prepare(0, filler.frame_count())
+            filler.close()
         if args.cached:
             for name, module in builds.items():
                 cached[name] = make(module, args.data, args.threads, cache_bytes=4 << 30)
@@ -143,6 +167,8 @@ def main() -> None:
             for name in ("A", "B") if r % 2 == 0 else ("B", "A"):
                 if args.cached:
                     rate, cpu, fault = cached_stretch(cached[name])
+                elif args.prepared:
+                    rate, cpu, fault = prepared_stretch(builds[name], args.data, args.threads, prepared)
                 elif args.keep:
                     rate, cpu, fault = kept_stretch(kept[name], args.batches)
                 else:
@@ -155,6 +181,8 @@ def main() -> None:
         for source in kept.values():
             source.loader.close()
     what = "cached epochs" if args.cached else f"uncached, {args.batches} batches a stretch"
+    if args.prepared:
+        what = f"fresh loaders on a prepared cache, {bench.PREPARED_ROUND_S:.0f} s a stretch"
     if args.keep:
         what += ", one loader each for the run"
     print(f"{args.threads} thread(s), {what}, {args.rounds} rounds")

@@ -57,6 +57,7 @@ SIZE = (128, 128)
 STEPS = 8
 BATCH = 8
 CACHED_ROUND_S = 0.5  # seconds of cached epochs timed per round
+PREPARED_ROUND_S = 2.0  # seconds of a fresh loader on the prepared cache timed per round
 FRESH_PROCESSES = 3  # fresh processes timed to their first batch (the median is reported)
 # Batches each configuration delivers before it is timed, so that a short timed stretch sees the
 # steady state, not a pipeline filled during start-up (a DataLoader's workers all start at once;
@@ -215,6 +216,16 @@ def timed_batches(source: Endless, batches: int) -> tuple[float, float]:
         source.next()
     dt, dcpu = time.perf_counter() - t0, cpu_seconds() - cpu0
     clips = batches * BATCH
+    return clips / dt, dcpu / clips
+
+
+def timed_for(source: Endless, seconds: float) -> tuple[float, float]:
+    """(clips/s, CPU seconds per clip) over whole batches for about `seconds`."""
+    cpu0, t0 = cpu_seconds(), time.perf_counter()
+    clips = 0
+    while time.perf_counter() - t0 < seconds:
+        clips += source.next()["rgb"].shape[0]
+    dt, dcpu = time.perf_counter() - t0, cpu_seconds() - cpu0
     return clips / dt, dcpu / clips
 
 
@@ -445,7 +456,9 @@ def main() -> None:
             source = Endless(loader)
             for _ in range(WARM_UP_BATCHES):
                 source.next()
-            rate, cpu = timed_batches(source, args.batches)
+            # Timed over seconds, as the in-memory cache is: at over 2,000 clips/s the default
+            # few batches would be a few milliseconds of a thread pool's start.
+            rate, cpu = timed_for(source, PREPARED_ROUND_S)
             prepared_rates.append(rate)
             prepared_cpus.append(cpu)
             prepared_stats = loader.stats()

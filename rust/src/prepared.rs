@@ -11,11 +11,21 @@
 //! key) is decoded again rather than served. Entries are written to a temporary file and
 //! renamed, so concurrent runs filling one folder never see half an entry, and the folder's
 //! size is bounded: once it holds `budget` bytes, no new entry is written.
+//!
+//! A source file is stamped (its size and modification time read) once per cache, that is once
+//! per loader: a file rewritten while a run reads it is seen by the next run, as the in-memory
+//! cache of decoded frames sees it. The entry itself is read on every use, and its CRC checked
+//! on the first: an entry is only ever replaced by a rename (another inode), so one whose device,
+//! inode, size and times are those of an entry already checked holds the bytes that were
+//! checked. (Damage done to an entry on disk during a run, after its first use, is seen by the
+//! next run.)
 
+use std::collections::{HashMap, HashSet};
 use std::fs;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::{OnceLock, RwLock};
 use std::time::UNIX_EPOCH;
 
 use crate::error::{LoaderError, Result};
@@ -26,8 +36,6 @@ use crate::transform::{PlanarFrame, Planes, TransformConfig};
 const MAGIC: &[u8; 8] = b"CMPSPRP1";
 /// File name suffix of entries.
 const SUFFIX: &str = "prep";
-/// Bound on a key's length in a file (a longer one is damage, not a key).
-const MAX_KEY: usize = 1 << 16;
 
 /// Counters of one loader's use of the prepared cache.
 #[derive(Debug, Default)]
@@ -48,11 +56,22 @@ pub struct PreparedCache {
     used: AtomicU64,
     /// The stage-1 settings, part of every key.
     settings: String,
+    /// The 256 subfolders, opened once each as they are first found: entries are opened
+    /// relative to them (`openat`), not by a path walked from the root every time.
+    subdirs: Vec<OnceLock<fs::File>>,
+    /// Each source's stamp when this cache first looked (by a hash of its path): a stat is a
+    /// path walk, about a tenth of reading an entry.
+    stamps: RwLock<HashMap<u64, Option<Stamp>>>,
+    /// The entries whose CRC this cache has checked, by a hash of their file's identity.
+    checked: RwLock<HashSet<u64>>,
     pub stats: PreparedStats,
 }
 
 /// What identifies one source file's state: its size and modification time (ns).
-fn stamp(path: &Path) -> Option<(u64, i128)> {
+type Stamp = (u64, i128);
+
+/// The size and modification time of `path` now.
+fn stamp(path: &Path) -> Option<Stamp> {
     let meta = fs::metadata(path).ok()?;
     let mtime = meta.modified().ok()?;
     let ns = match mtime.duration_since(UNIX_EPOCH) {
@@ -137,8 +156,24 @@ impl PreparedCache {
             budget,
             used: AtomicU64::new(folder_bytes(dir)),
             settings,
+            subdirs: (0..256).map(|_| OnceLock::new()).collect(),
+            stamps: RwLock::default(),
+            checked: RwLock::default(),
             stats: PreparedStats::default(),
         })
+    }
+
+    /// `path`'s stamp as this cache first saw it (`None`: it could not be read).
+    fn stamp(&self, path: &Path) -> Option<Stamp> {
+        let id = fnv1a(path.as_os_str().as_encoded_bytes());
+        if let Some(&kept) = self.stamps.read().ok()?.get(&id) {
+            return kept;
+        }
+        let now = stamp(path);
+        if let Ok(mut map) = self.stamps.write() {
+            map.insert(id, now);
+        }
+        now
     }
 
     /// The key of a frame of kind `kind` made from `sources` (its files; a derived frame names
@@ -154,17 +189,51 @@ impl PreparedCache {
         key
     }
 
-    fn entry_path(&self, key: &str) -> PathBuf {
+    /// The entry's subfolder (the hash's top byte) and file name.
+    fn entry_name(key: &str) -> (usize, String) {
         let h = fnv1a(key.as_bytes());
-        self.dir
-            .join(format!("{:02x}", h >> 56))
-            .join(format!("{h:016x}.{SUFFIX}"))
+        ((h >> 56) as usize, format!("{h:016x}.{SUFFIX}"))
+    }
+
+    fn entry_path(&self, key: &str) -> PathBuf {
+        let (sub, name) = Self::entry_name(key);
+        self.dir.join(format!("{sub:02x}")).join(name)
+    }
+
+    /// The entry of `key`, opened for reading (`None`: there is none).
+    fn open_entry(&self, key: &str) -> Option<fs::File> {
+        use std::os::fd::{AsRawFd, FromRawFd};
+        let (sub, name) = Self::entry_name(key);
+        let slot = self.subdirs.get(sub)?;
+        let dir = match slot.get() {
+            Some(dir) => dir,
+            // Not kept until it exists: another run may create it later.
+            None => {
+                let dir = fs::File::open(self.dir.join(format!("{sub:02x}"))).ok()?;
+                slot.get_or_init(|| dir)
+            }
+        };
+        let name = std::ffi::CString::new(name).ok()?;
+        // SAFETY: a valid directory descriptor and a NUL-terminated name; the descriptor
+        // returned is owned by the File made from it.
+        let fd = unsafe {
+            libc::openat(
+                dir.as_raw_fd(),
+                name.as_ptr(),
+                libc::O_RDONLY | libc::O_CLOEXEC,
+            )
+        };
+        // SAFETY: `fd` is a descriptor just opened, owned by nothing else.
+        (fd >= 0).then(|| unsafe { fs::File::from_raw_fd(fd) })
     }
 
     /// The prepared frame, if a sound entry made from the sources as they are now exists.
     pub fn get(&self, sources: &[PathBuf], kind: StreamKind, extra: &str) -> Option<PlanarFrame> {
         let key = self.key(sources, kind, extra);
-        let outcome = read_entry(&self.entry_path(&key), &key, sources);
+        let outcome = match self.open_entry(&key) {
+            None => Err(Miss::Stale),
+            Some(file) => read_entry(file, &key, sources, kind, &self.checked, |s| self.stamp(s)),
+        };
         let counter = match &outcome {
             Ok(_) => &self.stats.hits,
             Err(Miss::Stale) => &self.stats.misses,
@@ -192,7 +261,7 @@ impl PreparedCache {
         frame: &PlanarFrame,
     ) -> Result<()> {
         let key = self.key(sources, kind, extra);
-        let stamps: Option<Vec<(u64, i128)>> = sources.iter().map(|s| stamp(s)).collect();
+        let stamps: Option<Vec<Stamp>> = sources.iter().map(|s| self.stamp(s)).collect();
         let Some(stamps) = stamps else {
             return Ok(()); // a source vanished: nothing to vouch for
         };
@@ -252,60 +321,143 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     })
 }
 
-/// Bytes read first: an entry's header (its key is a path and a few settings) and, for small
-/// frames, the whole entry.
-const HEAD: usize = 4096;
+/// The length of the header of an entry of `key` made from `sources` files.
+fn header_len(key: &str, sources: usize) -> usize {
+    // magic, key length, key, source count, (size, mtime) per source, c h w, float, length, CRC
+    MAGIC.len() + 4 + key.len() + 4 + 24 * sources + 12 + 1 + 8 + 4
+}
 
-/// The frame of the entry at `path`, if it is a sound entry of `key` made from `sources` as they
-/// are now. The pixels are read straight into the frame's buffer (one copy, the kernel's).
-fn read_entry(
-    path: &Path,
-    key: &str,
-    sources: &[PathBuf],
-) -> std::result::Result<PlanarFrame, Miss> {
-    use std::io::Read;
-    let mut file = fs::File::open(path).map_err(|_| Miss::Stale)?;
-    let mut head = vec![0u8; HEAD];
-    let mut got = 0;
-    while got < HEAD {
-        match file.read(&mut head[got..]) {
-            Ok(0) => break,
-            Ok(n) => got += n,
-            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
-            Err(_) => return Err(Miss::Damaged),
+/// Fills `parts` (each a pointer and a length) from `file` in order, in as few `readv` calls as
+/// the kernel allows (one, for a regular file read whole); false when the file ends first or a
+/// read fails.
+///
+/// # Safety
+/// Each part must be writable for its length, and no part may overlap another.
+unsafe fn read_parts(file: &fs::File, parts: &mut [(*mut u8, usize)]) -> bool {
+    use std::os::fd::AsRawFd;
+    let mut first = 0;
+    while first < parts.len() {
+        let iov: Vec<libc::iovec> = parts[first..]
+            .iter()
+            .map(|&(p, n)| libc::iovec {
+                iov_base: p.cast(),
+                iov_len: n,
+            })
+            .collect();
+        // SAFETY: the caller's promise; the kernel writes at most each part's length into it.
+        let got = unsafe { libc::readv(file.as_raw_fd(), iov.as_ptr(), iov.len() as libc::c_int) };
+        let mut got = match got {
+            n if n > 0 => n as usize,
+            0 => return false,
+            _ if std::io::Error::last_os_error().kind() == std::io::ErrorKind::Interrupted => 0,
+            _ => return false,
+        };
+        // Skip what was filled; a part filled in part goes on from where it stopped.
+        while first < parts.len() && got > 0 {
+            let (p, n) = parts[first];
+            if got >= n {
+                got -= n;
+                first += 1;
+            } else {
+                // SAFETY: `got < n`: still inside the part.
+                parts[first] = (unsafe { p.add(got) }, n - got);
+                got = 0;
+            }
+        }
+        while first < parts.len() && parts[first].1 == 0 {
+            first += 1;
         }
     }
-    head.truncate(got);
-    let h = parse_header(&head, key, sources)?;
-    let (c, hh, w) = h.shape;
-    let n = c * hh * w;
-    // The pixels in `head` already, then the rest from the file.
-    let already = head.len() - h.offset;
-    let mut fill = |dst: &mut [u8]| -> std::result::Result<(), Miss> {
-        if dst.len() < already {
-            return Err(Miss::Damaged); // more bytes than the header says: not this format
-        }
-        dst[..already].copy_from_slice(&head[h.offset..]);
-        file.read_exact(&mut dst[already..])
-            .map_err(|_| Miss::Damaged)?;
-        let mut probe = [0u8; 1];
-        if !matches!(file.read(&mut probe), Ok(0)) {
-            return Err(Miss::Damaged);
-        }
-        if crc32fast::hash(dst) != h.crc {
-            return Err(Miss::Damaged);
-        }
-        Ok(())
+    true
+}
+
+/// A buffer of `n` values whose bytes `file` gives after `head` (one `readv` for both), not
+/// zeroed first; `None` when the file has fewer.
+fn read_with_head<T: bytemuck::Pod>(file: &fs::File, head: &mut [u8], n: usize) -> Option<Vec<T>> {
+    let mut v = Vec::<T>::with_capacity(n);
+    let pixels = v.spare_capacity_mut().as_mut_ptr().cast::<u8>();
+    let mut parts = [
+        (head.as_mut_ptr(), head.len()),
+        (pixels, n * std::mem::size_of::<T>()),
+    ];
+    // SAFETY: `head` is borrowed mutably and `v` has room for `n` values: two writable,
+    // separate buffers of those lengths.
+    if !unsafe { read_parts(file, &mut parts) } {
+        return None;
+    }
+    // SAFETY: every byte of the `n` values was written by the read (any bit pattern is a
+    // value of a Pod type).
+    unsafe { v.set_len(n) };
+    Some(v)
+}
+
+/// The frame of the entry open in `file`, if it is a sound entry of `key` made from `sources`
+/// as they are now (`now` gives a source's stamp; the CRC is checked unless `checked` holds the
+/// file's identity, which is added once it is). The file's size says how many pixel bytes
+/// follow the header (whose length the key fixes), and `kind` whether they are float32, so the
+/// header and the pixels come in one read, the pixels straight into the frame's buffer (the
+/// kernel's copy, into memory not zeroed first).
+fn read_entry(
+    file: fs::File,
+    key: &str,
+    sources: &[PathBuf],
+    kind: StreamKind,
+    checked: &RwLock<HashSet<u64>>,
+    now: impl Fn(&Path) -> Option<Stamp>,
+) -> std::result::Result<PlanarFrame, Miss> {
+    use std::os::unix::fs::MetadataExt;
+    let meta = file.metadata().map_err(|_| Miss::Damaged)?;
+    let total = meta.len();
+    let identity = [
+        meta.dev(),
+        meta.ino(),
+        total,
+        meta.mtime() as u64,
+        meta.mtime_nsec() as u64,
+        meta.ctime() as u64,
+        meta.ctime_nsec() as u64,
+    ];
+    let identity = fnv1a(bytemuck::cast_slice(&identity));
+    let head_len = header_len(key, sources.len());
+    let Some(bytes) = usize::try_from(total)
+        .ok()
+        .and_then(|t| t.checked_sub(head_len))
+    else {
+        return Err(Miss::Damaged);
     };
-    let data = if h.float {
-        let mut v = vec![0f32; n];
-        fill(bytemuck::cast_slice_mut(&mut v))?;
-        Planes::F32(v)
+    let float = matches!(kind, StreamKind::Depth | StreamKind::Flow);
+    let size = if float { 4 } else { 1 };
+    if bytes % size != 0 || bytes > crate::decode::Limits::get().max_frame_bytes {
+        return Err(Miss::Damaged);
+    }
+    let n = bytes / size;
+    let mut head = vec![0u8; head_len];
+    let data = if float {
+        read_with_head::<f32>(&file, &mut head, n).map(Planes::F32)
     } else {
-        let mut v = vec![0u8; n];
-        fill(&mut v)?;
-        Planes::U8(v)
+        read_with_head::<u8>(&file, &mut head, n).map(Planes::U8)
     };
+    let data = data.ok_or(Miss::Damaged)?;
+    let h = parse_header(&head, key, sources, now)?;
+    let pixels: &[u8] = match &data {
+        Planes::U8(v) => v,
+        Planes::F32(v) => bytemuck::cast_slice(v),
+    };
+    let (c, hh, w) = h.shape;
+    let consistent = h.offset == head_len
+        && h.float == float
+        && c.checked_mul(hh).and_then(|x| x.checked_mul(w)) == Some(n);
+    if !consistent {
+        return Err(Miss::Damaged);
+    }
+    if !checked.read().is_ok_and(|c| c.contains(&identity)) {
+        if crc32fast::hash(pixels) != h.crc {
+            return Err(Miss::Damaged);
+        }
+        if let Ok(mut c) = checked.write() {
+            c.insert(identity);
+        }
+    }
     Ok(PlanarFrame {
         channels: c,
         height: hh,
@@ -323,18 +475,27 @@ struct Header {
     offset: usize,
 }
 
-/// The header at the start of `bytes`, if it is one of `key` made from `sources` as they are now.
-fn parse_header(bytes: &[u8], key: &str, sources: &[PathBuf]) -> std::result::Result<Header, Miss> {
+/// The header at the start of `bytes`, if it is one of `key` made from `sources` as they are now
+/// (`now` gives a source's stamp).
+fn parse_header(
+    bytes: &[u8],
+    key: &str,
+    sources: &[PathBuf],
+    now: impl Fn(&Path) -> Option<Stamp>,
+) -> std::result::Result<Header, Miss> {
     let mut f = Fields { bytes, at: 0 };
+    if f.take(8) != Some(MAGIC) {
+        return Err(Miss::Damaged);
+    }
+    let stored_key = f
+        .u32()
+        .and_then(|n| f.take(n as usize))
+        .ok_or(Miss::Damaged)?;
+    if stored_key != key.as_bytes() {
+        // Another key under the same name (a hash collision): not this frame's entry.
+        return Err(Miss::Stale);
+    }
     let fields = (|| {
-        if f.take(8)? != MAGIC {
-            return None;
-        }
-        let key_len = f.u32()? as usize;
-        if key_len > MAX_KEY {
-            return None;
-        }
-        let stored_key = f.take(key_len)?;
         let n = f.u32()? as usize;
         let mut stamps = Vec::with_capacity(n.min(16));
         for _ in 0..n {
@@ -344,23 +505,23 @@ fn parse_header(bytes: &[u8], key: &str, sources: &[PathBuf]) -> std::result::Re
         let float = f.take(1)?[0] != 0;
         let len = f.u64()? as usize;
         let crc = f.u32()?;
-        Some((stored_key, stamps, (c, h, w), float, len, crc))
+        Some((stamps, (c, h, w), float, len, crc))
     })();
-    let (stored_key, stamps, shape, float, len, crc) = fields.ok_or(Miss::Damaged)?;
-    if stored_key != key.as_bytes() {
-        // Another key under the same name (a hash collision): not this frame's entry.
-        return Err(Miss::Stale);
-    }
+    let (stamps, shape, float, len, crc) = fields.ok_or(Miss::Damaged)?;
     let expected = shape
         .0
         .checked_mul(shape.1)
         .and_then(|n| n.checked_mul(shape.2))
         .and_then(|n| n.checked_mul(if float { 4 } else { 1 }));
-    if expected != Some(len) || len > crate::decode::Limits::get().max_frame_bytes {
+    if expected != Some(len) {
         return Err(Miss::Damaged);
     }
-    let now: Option<Vec<(u64, i128)>> = sources.iter().map(|s| stamp(s)).collect();
-    if now.as_deref() != Some(&stamps[..]) {
+    let current = stamps.len() == sources.len()
+        && stamps
+            .iter()
+            .zip(sources)
+            .all(|(&kept, s)| now(s) == Some(kept));
+    if !current {
         return Err(Miss::Stale);
     }
     Ok(Header {
@@ -405,20 +566,82 @@ mod tests {
         assert!(cache.get(&sources, StreamKind::Gray, "").is_none());
         // A damaged entry: counted, not served.
         let entry = cache.entry_path(&cache.key(&sources, StreamKind::Image, ""));
+        // (Written beside it and renamed over it: another inode, as a replaced entry is. Damage
+        // in place is seen by the next run: see the test below.)
+        let replace = |bytes: &[u8]| {
+            let tmp = entry.with_extension("tmp");
+            fs::write(&tmp, bytes).unwrap();
+            fs::rename(&tmp, &entry).unwrap();
+        };
         let mut bytes = fs::read(&entry).unwrap();
         let last = bytes.len() - 1;
         bytes[last] ^= 0x55;
-        fs::write(&entry, &bytes).unwrap();
+        replace(&bytes);
         assert!(cache.get(&sources, StreamKind::Image, "").is_none());
         assert_eq!(cache.stats.damaged.load(Ordering::Relaxed), 1);
-        fs::write(&entry, &bytes[..20]).unwrap();
-        assert!(cache.get(&sources, StreamKind::Image, "").is_none());
-        // A source of another size: stale.
-        cache
-            .put(&sources, StreamKind::Image, "", &frame(3))
-            .unwrap();
+        // Cut short (in the header, in the pixels) or one byte too long: damaged.
+        let sound = {
+            bytes[last] ^= 0x55;
+            bytes
+        };
+        for cut in [
+            &sound[..20],
+            &sound[..sound.len() - 1],
+            &[&sound[..], &[0]].concat(),
+        ] {
+            replace(cut);
+            assert!(cache.get(&sources, StreamKind::Image, "").is_none());
+        }
+        assert_eq!(cache.stats.damaged.load(Ordering::Relaxed), 4);
+        replace(&sound);
+        assert_eq!(cache.get(&sources, StreamKind::Image, ""), Some(frame(3)));
+        // A source of another size: stale for the next loader (this one stamped it already).
         fs::write(&source, b"second version").unwrap();
-        assert!(cache.get(&sources, StreamKind::Image, "").is_none());
+        assert_eq!(cache.get(&sources, StreamKind::Image, ""), Some(frame(3)));
+        let next = PreparedCache::open(
+            &dir.path().join("prep"),
+            1 << 20,
+            &TransformConfig::default(),
+        )
+        .unwrap();
+        assert!(next.get(&sources, StreamKind::Image, "").is_none());
+        assert_eq!(next.stats.damaged.load(Ordering::Relaxed), 0);
+    }
+
+    #[test]
+    fn a_checked_entry_damaged_in_place_is_caught_by_the_next_run() {
+        let dir = tempfile::tempdir().unwrap();
+        let source = dir.path().join("a.npy");
+        fs::write(&source, b"x").unwrap();
+        let open = || {
+            PreparedCache::open(
+                &dir.path().join("prep"),
+                1 << 20,
+                &TransformConfig::default(),
+            )
+            .unwrap()
+        };
+        let float = PlanarFrame {
+            channels: 2,
+            height: 3,
+            width: 4,
+            data: Planes::F32((0..24).map(|i| i as f32 * 0.5 - 3.0).collect()),
+        };
+        let sources = [source];
+        let cache = open();
+        cache.put(&sources, StreamKind::Flow, "", &float).unwrap();
+        assert_eq!(
+            cache.get(&sources, StreamKind::Flow, ""),
+            Some(float.clone())
+        );
+        let entry = cache.entry_path(&cache.key(&sources, StreamKind::Flow, ""));
+        let mut bytes = fs::read(&entry).unwrap();
+        let last = bytes.len() - 1;
+        bytes[last] ^= 0x01;
+        fs::write(&entry, &bytes).unwrap();
+        let next = open();
+        assert!(next.get(&sources, StreamKind::Flow, "").is_none());
+        assert_eq!(next.stats.damaged.load(Ordering::Relaxed), 1);
     }
 
     #[test]

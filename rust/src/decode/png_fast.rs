@@ -1,7 +1,8 @@
 //! The common PNG, decoded fast: 8-bit, non-interlaced gray, gray+alpha, RGB or RGBA with no
 //! transparency chunk (what OpenCV, PIL and the built-in world write). The IDAT stream is
 //! inflated by libdeflate in one call into a buffer of the exact size the header implies, then
-//! unfiltered row by row with the left neighbour kept in registers (Sub and Paeth rows in SIMD).
+//! unfiltered row by row with the left neighbour kept in registers (Sub, Avg and Paeth rows in
+//! SIMD).
 //! Measured on 640x480 RGB frames written by OpenCV, this takes about 60 % of the `png` crate's
 //! time, bit-exact. On TartanAir's own frames (zlib's fastest level, rows mostly Paeth and Avg)
 //! inflating is a tenth of the work and the Paeth rows most of the rest (`benches/RESULTS.md`).
@@ -113,23 +114,46 @@ fn collect_idat(bytes: &[u8], idat: &mut Vec<u8>) -> bool {
 }
 
 /// Undoes the per-row filters of `raw` (each row: a filter byte, then `stride` bytes) into
-/// `out`; false for an unknown filter type.
+/// `out`; false for an unknown filter type. Two Paeth rows in a row go through
+/// [`paeth_pair`] together.
 fn unfilter(raw: &[u8], out: &mut [u8], stride: usize, bpp: usize) -> bool {
-    let mut prev: Option<&[u8]> = None;
-    for (line, cur) in raw
-        .chunks_exact(stride + 1)
-        .zip(out.chunks_exact_mut(stride))
-    {
+    let rows = raw.len() / (stride + 1);
+    if stride == 0 || out.len() != rows * stride {
+        return rows == 0 || out.len() == rows * stride;
+    }
+    let line = |r: usize| &raw[r * (stride + 1)..(r + 1) * (stride + 1)];
+    let mut r = 0;
+    while r < rows {
+        let (done, rest) = out.split_at_mut(r * stride);
+        let prev = r.checked_sub(1).map(|p| &done[p * stride..]);
+        if let Some(p) = prev {
+            if r + 1 < rows && line(r)[0] == 4 && line(r + 1)[0] == 4 {
+                let (l0, l1) = (&line(r)[1..], &line(r + 1)[1..]);
+                let pair = &mut rest[..2 * stride];
+                let ok = match bpp {
+                    3 => paeth_pair::<3>(l0, l1, p, pair),
+                    4 => paeth_pair::<4>(l0, l1, p, pair),
+                    _ => false,
+                };
+                if ok {
+                    r += 2;
+                    continue;
+                }
+            }
+        }
+        let cur = &mut rest[..stride];
+        let filter = line(r)[0];
+        let src = &line(r)[1..];
         let ok = match bpp {
-            1 => row::<1>(line[0], &line[1..], prev, cur),
-            2 => row::<2>(line[0], &line[1..], prev, cur),
-            3 => row::<3>(line[0], &line[1..], prev, cur),
-            _ => row::<4>(line[0], &line[1..], prev, cur),
+            1 => row::<1>(filter, src, prev, cur),
+            2 => row::<2>(filter, src, prev, cur),
+            3 => row::<3>(filter, src, prev, cur),
+            _ => row::<4>(filter, src, prev, cur),
         };
         if !ok {
             return false;
         }
-        prev = Some(cur);
+        r += 1;
     }
     true
 }
@@ -169,23 +193,89 @@ fn row<const N: usize>(filter: u8, src: &[u8], prev: Option<&[u8]>, cur: &mut [u
                 }
             }
         }
-        (3, Some(p)) => {
-            let mut a = [0u8; N];
-            for ((d, s), b) in cur
-                .chunks_exact_mut(N)
-                .zip(src.chunks_exact(N))
-                .zip(p.chunks_exact(N))
-            {
-                for k in 0..N {
-                    a[k] = s[k].wrapping_add(((u16::from(a[k]) + u16::from(b[k])) / 2) as u8);
-                    d[k] = a[k];
-                }
-            }
-        }
+        (3, Some(p)) => avg::<N>(src, p, cur),
         (4, Some(p)) => paeth::<N>(src, p, cur),
         _ => return false,
     }
     true
+}
+
+/// The Avg filter (each byte plus the floor of the mean of its left and upper neighbours), for
+/// 3- and 4-byte pixels in SSE4.1 where the CPU has it; the byte loop elsewhere.
+fn avg<const N: usize>(src: &[u8], prev: &[u8], cur: &mut [u8]) {
+    #[cfg(target_arch = "x86_64")]
+    if N >= 3 && std::is_x86_feature_detected!("sse4.1") {
+        // SAFETY: the CPU supports SSE4.1, checked just above.
+        unsafe { avg_sse41::<N>(src, prev, cur) };
+        return;
+    }
+    let mut a = [0u8; N];
+    for ((d, s), b) in cur
+        .chunks_exact_mut(N)
+        .zip(src.chunks_exact(N))
+        .zip(prev.chunks_exact(N))
+    {
+        for k in 0..N {
+            a[k] = s[k].wrapping_add(((u16::from(a[k]) + u16::from(b[k])) / 2) as u8);
+            d[k] = a[k];
+        }
+    }
+}
+
+/// The Avg filter one pixel per step in 16-bit lanes. The byte loop keeps three or four running
+/// values and their row pointers in registers it does not have (the compiler spills them: on
+/// TartanAir's frames, a third of whose rows are Avg, that loop was an eighth of the loader's
+/// time); here the chain from a pixel to the next is an add, a shift and a byte add.
+///
+/// # Safety
+/// The CPU must support SSE4.1.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "sse4.1")]
+unsafe fn avg_sse41<const N: usize>(src: &[u8], prev: &[u8], cur: &mut [u8]) {
+    use std::arch::x86_64::{
+        _mm_add_epi16, _mm_add_epi8, _mm_cvtsi128_si32, _mm_packus_epi16, _mm_setzero_si128,
+        _mm_srli_epi16,
+    };
+    let n = cur.len().min(src.len()).min(prev.len()) / N;
+    // As in `paeth_sse41`: four bytes a step, so RGB's last pixel is done below.
+    let vector = if N == 3 { n.saturating_sub(1) } else { n };
+    let mut a = _mm_setzero_si128();
+    for i in 0..vector {
+        let at = i * N;
+        // Four bytes from `at` lie inside each slice (see `paeth_sse41`).
+        let b = load4(prev.as_ptr().add(at));
+        let x = load4(src.as_ptr().add(at));
+        // Lanes hold bytes zero-extended: the sum cannot overflow, and after the shift the high
+        // bytes are zero, so a byte add wraps modulo 256 as the filter does.
+        a = _mm_add_epi8(_mm_srli_epi16(_mm_add_epi16(a, b), 1), x);
+        let bytes = _mm_cvtsi128_si32(_mm_packus_epi16(a, a));
+        cur.as_mut_ptr()
+            .add(at)
+            .cast::<i32>()
+            .write_unaligned(bytes);
+    }
+    for i in vector..n {
+        let at = i * N;
+        for k in at..at + N {
+            let left = if at == 0 { 0 } else { u16::from(cur[k - N]) };
+            cur[k] = src[k].wrapping_add(((left + u16::from(prev[k])) / 2) as u8);
+        }
+    }
+}
+
+/// Four bytes at `p`, zero-extended into the low four 16-bit lanes.
+///
+/// # Safety
+/// Four bytes from `p` must be readable; the CPU must support SSE4.1.
+#[cfg(target_arch = "x86_64")]
+#[inline]
+#[target_feature(enable = "sse4.1")]
+unsafe fn load4(p: *const u8) -> std::arch::x86_64::__m128i {
+    use std::arch::x86_64::{_mm_cvtsi32_si128, _mm_setzero_si128, _mm_unpacklo_epi8};
+    _mm_unpacklo_epi8(
+        _mm_cvtsi32_si128(p.cast::<i32>().read_unaligned()),
+        _mm_setzero_si128(),
+    )
 }
 
 /// The Paeth filter for 3- and 4-byte pixels, where the CPU has SSE4.1 (x86-64 CPUs since
@@ -211,6 +301,102 @@ fn paeth<const N: usize>(src: &[u8], prev: &[u8], cur: &mut [u8]) {
     }
 }
 
+/// Two consecutive Paeth rows (`src0`, `src1`, filtered bytes) under `prev` into `pair` (the
+/// two output rows, one after the other), where the CPU has SSE4.1; false elsewhere (the caller
+/// then does one row at a time).
+fn paeth_pair<const N: usize>(src0: &[u8], src1: &[u8], prev: &[u8], pair: &mut [u8]) -> bool {
+    let stride = prev.len();
+    if src0.len() != stride || src1.len() != stride || pair.len() != 2 * stride {
+        return false;
+    }
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("sse4.1") {
+        // SAFETY: the CPU supports SSE4.1 (checked just above); the lengths were checked.
+        unsafe { paeth_pair_sse41::<N>(src0, src1, prev, pair) };
+        return true;
+    }
+    false
+}
+
+/// Pixels `from..` of a Paeth row, one byte at a time (`cur`'s pixels before `from` are done).
+fn paeth_from<const N: usize>(src: &[u8], prev: &[u8], cur: &mut [u8], from: usize) {
+    for k in from * N..cur.len().min(src.len()).min(prev.len()) {
+        let (a, c) = if k < N {
+            (0, 0)
+        } else {
+            (cur[k - N], prev[k - N])
+        };
+        cur[k] = src[k].wrapping_add(paeth_predictor(a, prev[k], c));
+    }
+}
+
+/// Two Paeth rows in one register, the second a pixel behind the first: row r's pixel j in the
+/// low four lanes, row r + 1's pixel j - 1 in the high four. Each row's chain (a pixel waits for
+/// the one to its left) is as long as in [`paeth_sse41`], but the two run side by side, so a
+/// pair of rows costs about what one did. Row r + 1's upper neighbours are row r's outputs of
+/// the step before, already in the register: nothing is read back from memory.
+///
+/// # Safety
+/// The CPU must support SSE4.1; `src0`, `src1` and `prev` hold `stride` bytes and `pair`
+/// twice that.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "sse4.1")]
+unsafe fn paeth_pair_sse41<const N: usize>(src0: &[u8], src1: &[u8], prev: &[u8], pair: &mut [u8]) {
+    use std::arch::x86_64::{
+        _mm_abs_epi16, _mm_add_epi16, _mm_add_epi8, _mm_blendv_epi8, _mm_cmpgt_epi16,
+        _mm_cvtsi128_si32, _mm_extract_epi32, _mm_min_epi16, _mm_packus_epi16, _mm_setzero_si128,
+        _mm_sub_epi16, _mm_unpacklo_epi64,
+    };
+    let stride = prev.len();
+    let n = stride / N;
+    let (cur0, cur1) = pair.split_at_mut(stride);
+    // Steps j < m write row r's pixel j and row r + 1's pixel j - 1, four bytes each: for RGB
+    // the last pixel of a row would reach past it (into the next row, already written), so
+    // there m stops one short and the byte loops below finish both rows.
+    let m = if N == 3 { n.saturating_sub(1) } else { n };
+    let (mut a, mut c) = (_mm_setzero_si128(), _mm_setzero_si128());
+    let p0 = cur0.as_mut_ptr();
+    let p1 = cur1.as_mut_ptr();
+    for j in 0..m {
+        let at = j * N;
+        // Four bytes at `at` (and at `at - N`) lie inside each row: for N = 4 by j < n; for
+        // N = 3 by j < n - 1, so 3 j + 4 <= 3 n - 2.
+        let b0 = load4(prev.as_ptr().add(at));
+        let x0 = load4(src0.as_ptr().add(at));
+        let x1 = if j == 0 {
+            _mm_setzero_si128()
+        } else {
+            load4(src1.as_ptr().add(at - N))
+        };
+        // Row r + 1's upper neighbour is row r's pixel j - 1: `a`'s low half.
+        let b = _mm_unpacklo_epi64(b0, a);
+        let x = _mm_unpacklo_epi64(x0, x1);
+        let b_c = _mm_sub_epi16(b, c);
+        let a_c = _mm_sub_epi16(a, c);
+        let pa = _mm_abs_epi16(b_c);
+        let pb = _mm_abs_epi16(a_c);
+        let pc = _mm_abs_epi16(_mm_add_epi16(b_c, a_c));
+        let inner = _mm_blendv_epi8(b, c, _mm_cmpgt_epi16(pb, pc));
+        let nearest = _mm_blendv_epi8(a, inner, _mm_cmpgt_epi16(pa, _mm_min_epi16(pb, pc)));
+        // At j = 0 the high half is 0 (all its inputs are): row r + 1's pixel 0 starts from
+        // a = c = 0, as the filter's left edge says.
+        a = _mm_add_epi8(nearest, x);
+        c = b;
+        let bytes = _mm_packus_epi16(a, a);
+        p0.add(at)
+            .cast::<i32>()
+            .write_unaligned(_mm_cvtsi128_si32(bytes));
+        if j > 0 {
+            p1.add(at - N)
+                .cast::<i32>()
+                .write_unaligned(_mm_extract_epi32::<1>(bytes));
+        }
+    }
+    // Row r from pixel m, then row r + 1 from pixel m - 1 (its row above is whole by then).
+    paeth_from::<N>(src0, prev, cur0, m);
+    paeth_from::<N>(src1, cur0, cur1, m.saturating_sub(1));
+}
+
 /// The Paeth filter one pixel per step in 16-bit lanes, without branches, as libpng and spng
 /// do: the scalar predictor branches on every byte, and on camera images (TartanAir's rows are
 /// mostly Paeth) those branches are unpredictable. Each pixel waits for the one to its left,
@@ -224,30 +410,21 @@ fn paeth<const N: usize>(src: &[u8], prev: &[u8], cur: &mut [u8]) {
 #[target_feature(enable = "sse4.1")]
 unsafe fn paeth_sse41<const N: usize>(src: &[u8], prev: &[u8], cur: &mut [u8]) {
     use std::arch::x86_64::{
-        __m128i, _mm_abs_epi16, _mm_add_epi16, _mm_add_epi8, _mm_blendv_epi8, _mm_cmpgt_epi16,
-        _mm_cvtsi128_si32, _mm_cvtsi32_si128, _mm_min_epi16, _mm_packus_epi16, _mm_setzero_si128,
-        _mm_sub_epi16, _mm_unpacklo_epi8,
+        _mm_abs_epi16, _mm_add_epi16, _mm_add_epi8, _mm_blendv_epi8, _mm_cmpgt_epi16,
+        _mm_cvtsi128_si32, _mm_min_epi16, _mm_packus_epi16, _mm_setzero_si128, _mm_sub_epi16,
     };
     let n = cur.len().min(src.len()).min(prev.len()) / N;
     // Each step reads and writes four bytes: for 3-byte pixels the last pixel would reach past
     // the row, so it is done below from the bytes already written.
     let vector = if N == 3 { n.saturating_sub(1) } else { n };
-    let zero = _mm_setzero_si128();
-    let load = |p: *const u8| -> __m128i {
-        // SAFETY (of the callers): four bytes from `p` lie inside the slice.
-        _mm_unpacklo_epi8(
-            _mm_cvtsi32_si128(unsafe { p.cast::<i32>().read_unaligned() }),
-            zero,
-        )
-    };
-    let (mut a, mut c) = (zero, zero);
+    let (mut a, mut c) = (_mm_setzero_si128(), _mm_setzero_si128());
     for i in 0..vector {
         let at = i * N;
         // Pixel i's four bytes at i * N lie inside each slice: for N = 4 by `i < n`; for N = 3,
         // i < n - 1 gives 3 i + 4 <= 3 n - 2. The fourth byte written for N = 3 belongs to the
         // next pixel, which is written after it.
-        let b = load(prev.as_ptr().add(at));
-        let x = load(src.as_ptr().add(at));
+        let b = load4(prev.as_ptr().add(at));
+        let x = load4(src.as_ptr().add(at));
         let b_c = _mm_sub_epi16(b, c);
         let a_c = _mm_sub_epi16(a, c);
         let pa = _mm_abs_epi16(b_c);
@@ -448,6 +625,88 @@ mod tests {
                 let (pixels, _) = fast(&bytes).expect("fast path");
                 assert_eq!(pixels, reference(&bytes), "{color:?} width {w}");
                 assert_eq!(pixels, data, "{color:?} width {w}");
+            }
+        }
+    }
+
+    #[test]
+    fn avg_rows_of_every_width_match_the_png_crate() {
+        // As for Paeth: four bytes a step in SIMD, RGB's last pixel in the byte loop. Noise-like
+        // rows (odd sums, so the floor matters) and bytes from 250 up (so the add wraps).
+        let noise = |i: usize| ((i * 7919 + i * i * 31 + i / 5) % 256) as u8;
+        let bright = |i: usize| (250 + (i * 3 + i * i * 31) % 6) as u8;
+        for (color, c) in [(png::ColorType::Rgb, 3), (png::ColorType::Rgba, 4)] {
+            for w in 1..=19u32 {
+                for values in [&noise as &dyn Fn(usize) -> u8, &bright] {
+                    let data: Vec<u8> = (0..(w * 5) as usize * c).map(values).collect();
+                    let bytes = encoded(w, 5, color, png::Filter::Avg, &data);
+                    let (pixels, _) = fast(&bytes).expect("fast path");
+                    assert_eq!(pixels, reference(&bytes), "{color:?} width {w}");
+                    assert_eq!(pixels, data, "{color:?} width {w}");
+                }
+            }
+        }
+    }
+
+    /// A PNG of `h` rows of `w` pixels (`c` bytes each) holding `raw` as its filtered rows
+    /// (each a filter byte and `w * c` bytes): any bytes are a valid image, so the filters can
+    /// be chosen row by row.
+    fn png_of_filtered_rows(w: u32, h: u32, c: usize, raw: &[u8]) -> Vec<u8> {
+        let color = match c {
+            1 => 0u8,
+            2 => 4,
+            3 => 2,
+            _ => 6,
+        };
+        let mut ihdr = Vec::new();
+        ihdr.extend_from_slice(&w.to_be_bytes());
+        ihdr.extend_from_slice(&h.to_be_bytes());
+        ihdr.extend_from_slice(&[8, color, 0, 0, 0]);
+        let mut z = libdeflater::Compressor::new(libdeflater::CompressionLvl::fastest());
+        let mut idat = vec![0; z.zlib_compress_bound(raw.len())];
+        let len = z.zlib_compress(raw, &mut idat).unwrap();
+        idat.truncate(len);
+        let mut out = SIGNATURE.to_vec();
+        for (kind, data) in [(&b"IHDR"[..], &ihdr[..]), (b"IDAT", &idat), (b"IEND", &[])] {
+            out.extend_from_slice(&(data.len() as u32).to_be_bytes());
+            let start = out.len();
+            out.extend_from_slice(kind);
+            out.extend_from_slice(data);
+            let crc = crc32fast::hash(&out[start..]);
+            out.extend_from_slice(&crc.to_be_bytes());
+        }
+        out
+    }
+
+    #[test]
+    fn rows_of_mixed_filters_match_the_png_crate() {
+        // Runs of Paeth rows of every length (pairs, and a pair's odd one out) between rows of
+        // the other filters, at every width up to 19 and a wide one; noise-like bytes.
+        let filters: [u8; 16] = [4, 4, 4, 1, 4, 4, 3, 4, 2, 4, 4, 4, 4, 0, 4, 3];
+        let mut state = 0x2545_F491_4F6C_DD1Du64;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state as u8
+        };
+        for c in 1..=4usize {
+            for w in (1..=19u32).chain([301]) {
+                for start in [0, 1] {
+                    let h = filters.len() as u32;
+                    let mut raw = Vec::new();
+                    for r in 0..h as usize {
+                        raw.push(filters[(r + start) % filters.len()]);
+                        raw.extend((0..w as usize * c).map(|_| next()));
+                    }
+                    let bytes = png_of_filtered_rows(w, h, c, &raw);
+                    let (pixels, _) = fast(&bytes).expect("fast path");
+                    assert_eq!(
+                        pixels,
+                        reference(&bytes),
+                        "{c} channels, width {w}, start {start}"
+                    );
+                }
             }
         }
     }
