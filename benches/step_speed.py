@@ -59,8 +59,10 @@ def matmul_rate(dtype: Any, n: int, repeats: int) -> float:
     return 2 * n**3 / best / 1e9
 
 
-def make_step(name: str, smoke: bool, precision: str) -> tuple[Callable[[], None], int]:
-    """A closure that runs one training step of `name`, and the clips it trains on."""
+def make_step(name: str, smoke: bool, precision: str, compile: bool = False) -> tuple[Callable[[], None], int, Any]:
+    """A closure that runs one training step of `name`, the clips it trains on and the model
+    (with `compile`, the closure runs it through ``torch.compile``: inductor, or aot_eager in a
+    smoke run)."""
     import torch
 
     from compass.finetune.task import RegressionModel
@@ -76,13 +78,13 @@ def make_step(name: str, smoke: bool, precision: str) -> tuple[Callable[[], None
     width = 0.125 if smoke else 0.25
     if name == "pretrain":
         b, n, s = (2, 3, 32) if smoke else (8, 4, 64)
-        model: torch.nn.Module = MultimodalGraph(method_config("compass", width=width)).train()
+        model: Any = MultimodalGraph(method_config("compass", width=width)).train()
         data = {"rgb": torch.randint(0, 255, (b, n, 3, 1, s, s), dtype=torch.uint8, generator=g),
                 "depth": torch.rand(b, n, 1, 1, s, s, generator=g),
                 "flow": torch.randn(b, n, 2, 1, s, s, generator=g), "same_moment": torch.eye(b, dtype=torch.bool)}
 
         def loss() -> torch.Tensor:
-            out: torch.Tensor = model(data)["loss"]
+            out: torch.Tensor = net(data)["loss"]
             return out
     elif name == "racing":
         b, t, s = (2, 3, 32) if smoke else (16, 5, 48)
@@ -90,14 +92,14 @@ def make_step(name: str, smoke: bool, precision: str) -> tuple[Callable[[], None
         x, y = torch.randn(b, 3, t, s, s, generator=g), torch.randn(b, 1, generator=g)
 
         def loss() -> torch.Tensor:
-            return torch.nn.functional.l1_loss(model(x).float(), y)
+            return torch.nn.functional.l1_loss(net(x).float(), y)
     else:
         b, t, s = (2, 2, 32) if smoke else (16, 2, 64)
         model = PoseHead(create_encoder("resnet18_2d3d", "flow", width=width)).train()
         x, y = torch.randn(b, 2, t, s, s, generator=g), torch.randn(b, 6, generator=g)
 
         def loss() -> torch.Tensor:
-            return vo_loss(model(x).float(), y)
+            return vo_loss(net(x).float(), y)
     from compass import training
 
     # The layout the training loops use, where the build has one (an older baseline may not).
@@ -105,11 +107,13 @@ def make_step(name: str, smoke: bool, precision: str) -> tuple[Callable[[], None
     if fast_layout is not None:
         fast_layout(model, torch.device("cpu"))
     opt = make_optimizer(model, 1e-3, 1e-5)
+    # (The smoke run checks the compiled path with a backend that traces without generating code.)
+    net = torch.compile(model, backend="aot_eager" if smoke else "inductor") if compile else model
 
     def step() -> None:
         optimiser_step(opt, prec, loss)
 
-    return step, b
+    return step, b, model
 
 
 def step_flops(step: Callable[[], None]) -> float:
@@ -122,7 +126,7 @@ def step_flops(step: Callable[[], None]) -> float:
     return counter.get_total_flops() / 1e9
 
 
-def measure(threads: int, rounds: int, steps_per_round: int, smoke: bool, precision: str) -> dict[str, Any]:
+def measure(threads: int, rounds: int, steps_per_round: int, smoke: bool, precision: str, compiled: bool = False) -> dict[str, Any]:
     """Every step at `threads` torch threads: the medians and the matmul rates."""
     import torch
 
@@ -132,23 +136,88 @@ def measure(threads: int, rounds: int, steps_per_round: int, smoke: bool, precis
                            "matmul_fp32_gflops": matmul_rate(torch.float32, n, 3),
                            "matmul_bf16_gflops": matmul_rate(torch.bfloat16, n, 3)}
     for name in STEPS:
-        step, clips = make_step(name, smoke, precision)
+        step, clips, model = make_step(name, smoke, precision)
         step()  # first step: allocations, oneDNN's kernel choice
         gflop = step_flops(step)
-        times = []
-        for _ in range(rounds):
-            t = time.perf_counter()
-            for _ in range(steps_per_round):
-                step()
-            times.append((time.perf_counter() - t) / steps_per_round)
+        floor = conv_floor(model, step, rounds)
+        times = step_times(step, rounds, steps_per_round)
         ms = 1e3 * statistics.median(times)
         out[name] = {"ms": ms, "clips_per_s": clips / ms * 1e3, "gflop": gflop, "gflops": gflop / ms * 1e3,
-                     "rounds_ms": [round(1e3 * x, 2) for x in times]}
+                     "rounds_ms": [round(1e3 * x, 2) for x in times], **floor}
+        if compiled:
+            out[name].update(compiled_step(name, smoke, precision, steps_per_round, rounds))
     return out
 
 
+def conv_floor(model: Any, step: Callable[[], None], rounds: int) -> dict[str, float]:
+    """The step's convolutions alone: each call of one step (its input's shape and layout, as
+    hooks saw them) timed on its own, forward and backward (input and weight gradients), best of
+    `rounds` after a warm-up; summed. A floor for the step as long as its convolutions run in
+    these kernels: whatever else is made faster, the step cannot take less."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    calls: list[tuple[torch.nn.Module, torch.Size, bool, bool]] = []
+
+    def record(m: torch.nn.Module, inputs: tuple[torch.Tensor, ...], _out: torch.Tensor) -> None:
+        x = inputs[0]
+        layout = torch.channels_last_3d if x.dim() == 5 else torch.channels_last
+        calls.append((m, x.shape, x.is_contiguous(memory_format=layout) and not x.is_contiguous(), x.requires_grad))
+
+    hooks = [m.register_forward_hook(record) for m in model.modules() if isinstance(m, torch.nn.Conv2d | torch.nn.Conv3d)]
+    step()
+    for h in hooks:
+        h.remove()
+    flop_total, seconds = 0.0, 0.0
+    for m, shape, channels_last, needs_grad in calls:
+        x = torch.randn(shape)
+        if channels_last:
+            x = x.contiguous(memory_format=torch.channels_last_3d if x.dim() == 5 else torch.channels_last)
+        x.requires_grad_(needs_grad)
+        y = m(x)
+        g = torch.randn_like(y)
+        best = float("inf")
+        for _ in range(max(rounds, 2) + 1):
+            t = time.perf_counter()
+            m(x).backward(g)
+            best = min(best, time.perf_counter() - t)
+        seconds += best
+        # Counted as the step is (torch's counter): what the kernels called compute, so a 3-D
+        # kernel run as its one slice that meets a single frame counts that slice.
+        counter = FlopCounterMode(display=False)
+        with counter:
+            m(x).backward(g)
+        flop_total += counter.get_total_flops()
+    model.zero_grad(set_to_none=True)
+    return {"conv_floor_ms": 1e3 * seconds, "conv_calls": len(calls), "conv_gflop": flop_total / 1e9}
+
+
+def compiled_step(name: str, smoke: bool, precision: str, steps: int, rounds: int) -> dict[str, float]:
+    """The same step through torch.compile (inductor): its first step (the compilation) and
+    the median step after."""
+    step, _, _ = make_step(name, smoke, precision, compile=True)
+    t = time.perf_counter()
+    step()
+    first = time.perf_counter() - t
+    step()  # a second compilation happens for some graphs (the optimiser's state appears)
+    times = step_times(step, rounds, steps)
+    return {"compile_first_step_s": first, "compiled_ms": 1e3 * statistics.median(times)}
+
+
+def step_times(step: Callable[[], None], rounds: int, steps: int) -> list[float]:
+    """Seconds a step, per round of `steps` steps."""
+    times = []
+    for _ in range(rounds):
+        t = time.perf_counter()
+        for _ in range(steps):
+            step()
+        times.append((time.perf_counter() - t) / steps)
+    return times
+
+
 def child(args: argparse.Namespace) -> None:
-    print(json.dumps(measure(args.threads_one, args.rounds_per_child, args.steps, args.smoke, args.precision)))
+    print(json.dumps(measure(args.threads_one, args.rounds_per_child, args.steps, args.smoke, args.precision,
+                             args.compile)))
 
 
 def run_child(python_dir: Path, threads: int, args: argparse.Namespace) -> dict[str, Any]:
@@ -156,7 +225,8 @@ def run_child(python_dir: Path, threads: int, args: argparse.Namespace) -> dict[
     env = {**os.environ, "PYTHONPATH": f"{python_dir}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
            "OMP_NUM_THREADS": str(threads)}
     cmd = [sys.executable, __file__, "--child", "--threads-one", str(threads), "--rounds-per-child", "1",
-           "--steps", str(args.steps), "--precision", args.precision, *(["--smoke"] if args.smoke else [])]
+           "--steps", str(args.steps), "--precision", args.precision, *(["--smoke"] if args.smoke else []),
+           *(["--compile"] if args.compile and python_dir == REPO / "python" else [])]
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
     if done.returncode != 0:
         raise SystemExit(f"{python_dir}: the step failed:\n{done.stderr[-2000:]}")
@@ -186,6 +256,9 @@ def main() -> None:
     p.add_argument("--precision", choices=["fp32", "bf16"], default="fp32",
                    help="fp32, or bf16 autocast (pays only on CPUs with AMX or AVX-512 BF16)")
     p.add_argument("--baseline", default=None, help="a git ref whose steps are timed in alternate rounds beside these")
+    p.add_argument("--compile", action="store_true",
+                   help="also time each step through torch.compile (inductor): its first step, the step after, the "
+                        "steps it takes to pay for itself (this build only; minutes on a CPU)")
     p.add_argument("--smoke", action="store_true", help="tiny steps and matmuls, one round: checks that it runs")
     p.add_argument("--json", type=Path, default=None, help="also write every figure to this file")
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
@@ -220,6 +293,19 @@ def main() -> None:
                 summary[f"{b}|{threads}|{name}"] = ms
                 print(f"  {name:<9} {ms:8.1f} ms a step, {clips:6.1f} clips/s, {gflop:6.2f} GFLOP, "
                       f"{gflop / ms * 1e3:6.1f} GFLOP/s ({100 * gflop / ms * 1e3 / fp32:.0f} % of the fp32 matmul)")
+                if "conv_floor_ms" in runs[0][name]:
+                    floor = statistics.median(x[name]["conv_floor_ms"] for x in runs)
+                    print(f"  {'':<9} its {runs[0][name]['conv_calls']} convolutions alone: {floor:.1f} ms "
+                          f"({100 * floor / ms:.0f} % of the step; {runs[0][name]['conv_gflop']:.2f} GFLOP at "
+                          f"{runs[0][name]['conv_gflop'] / floor * 1e3:.0f} GFLOP/s): the step is at most "
+                          f"{ms / floor:.2f}x faster while they run in these kernels")
+                if "compiled_ms" in runs[0][name]:
+                    first = statistics.median(x[name]["compile_first_step_s"] for x in runs)
+                    cms = statistics.median(x[name]["compiled_ms"] for x in runs)
+                    gain = ms - cms
+                    even = f"pays for itself after {first / gain * 1e3:.0f} steps" if gain > 0 else "never pays"
+                    print(f"  {'':<9} torch.compile: first step {first:.1f} s, then {cms:.1f} ms a step "
+                          f"({ms / cms:.2f}x eager): {even}")
     if args.baseline:
         base = f"baseline {args.baseline}"
         for threads in counts:

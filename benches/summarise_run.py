@@ -5,22 +5,38 @@ as the mean of the last 20. benches/gpu_check.sh calls it; benches/JOURNAL-2026-
 figures come from it.
 
     python benches/summarise_run.py runs/paper-default runs/legacy-default
+    python benches/summarise_run.py --feed loader.txt RUN...   # and the loader cores those steps need
+
+``--feed`` reads the output of ``benches/loader_vs_torch.py`` (its ``per core:`` line) and says
+how many loader cores the fastest of the runs' steps needs, decoding and from a prepared cache.
 """
 
 from __future__ import annotations
 
+import argparse
 import csv
+import math
+import re
 import statistics
-import sys
 from pathlib import Path
+
+
+def steady_rows(rows: list[dict[str, str]]) -> tuple[list[dict[str, str]], str]:
+    """The steps after the first 10 (all of them in a shorter run), and how the median says it."""
+    return (rows[10:], "median after step 10") if len(rows) > 10 else (rows, "median")
+
+
+def steady_rate(rows: list[dict[str, str]]) -> float:
+    """The median clips/s of the steady steps."""
+    return statistics.median(float(r["clips_per_s"]) for r in steady_rows(rows)[0])
 
 
 def summarise(run: Path) -> str:
     rows = list(csv.DictReader((run / "metrics.csv").open()))
     if not rows:
         return f"{run}: no steps logged"
-    steady, which = (rows[10:], "median after step 10") if len(rows) > 10 else (rows, "median")
-    rate = statistics.median(float(r["clips_per_s"]) for r in steady)
+    steady, which = steady_rows(rows)
+    rate = steady_rate(rows)
     wait = statistics.mean(float(r["wait_share"]) for r in steady)
     gpu = [float(r["gpu_mem_gib"]) for r in rows if r.get("gpu_mem_gib")]
     mem = f"{max(gpu):.2f} GiB" if gpu else "n/a (not a CUDA run)"
@@ -31,6 +47,34 @@ def summarise(run: Path) -> str:
             f"{100 * wait:.1f} % of the step, peak GPU memory {mem}; first step -> mean of the last 20: {curves}")
 
 
+def feed(loader_output: Path, runs: list[Path]) -> str:
+    """The loader cores that the fastest of `runs`' steps needs, from the loader benchmark's
+    per-core figures in `loader_output`."""
+    text = loader_output.read_text()
+    found = re.search(r"per core: ([0-9.]+) clips per CPU second uncached, ([0-9.]+) from the prepared cache", text)
+    if found is None:
+        raise SystemExit(f"{loader_output}: no 'per core:' line (the output of benches/loader_vs_torch.py?)")
+    uncached, prepared = float(found[1]), float(found[2])
+    rates = {r.name: steady_rate(rows) for r in runs if (rows := list(csv.DictReader((r / "metrics.csv").open())))}
+    if not rates:
+        return "no steps logged: nothing to feed"
+    name = max(rates, key=lambda k: rates[k])
+    return (f"fastest step: {rates[name]:.1f} clips/s ({name}); the loader gives {uncached:.1f} clips per core-second "
+            f"decoding, {prepared:.1f} from a prepared cache: about {math.ceil(rates[name] / uncached)} loader cores "
+            f"decoding, {math.ceil(rates[name] / prepared)} reading a prepared cache")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("runs", type=Path, nargs="+", help="pretraining run folders (each with a metrics.csv)")
+    p.add_argument("--feed", type=Path, default=None,
+                   help="the output of benches/loader_vs_torch.py: also say how many loader cores the fastest step needs")
+    args = p.parse_args()
+    for run in args.runs:
+        print(summarise(run))
+    if args.feed is not None:
+        print(feed(args.feed, args.runs))
+
+
 if __name__ == "__main__":
-    for arg in sys.argv[1:]:
-        print(summarise(Path(arg)))
+    main()

@@ -49,7 +49,10 @@ def test_the_bf16_step_follows_the_fp32_reference_on_one_batch() -> None:
     """bfloat16 keeps 8 bits of mantissa: on one batch of the tiny model the loss stays within
     1 % of float32's, the whole gradient within a cosine of 0.85 of it (0.91 measured) and each
     convolution's weight gradient within 0.8 (0.88 the worst measured); batch-norm scales and
-    shifts, whose gradients are sums over every pixel, agree less (0.5 the worst)."""
+    shifts, whose gradients are sums over every pixel, agree less (0.5 the worst). A single
+    layer's cosine depends on the seed (seeds 1 and 2 of the model on this batch: a worst of 0.67
+    and 0.89; the whole gradient 0.89 and 0.93): which of several equal bfloat16 values
+    max-pooling sends the gradient to moves it."""
     g = torch.Generator().manual_seed(0)
     data = {"rgb": torch.randint(0, 255, (3, 3, 3, 1, 32, 32), dtype=torch.uint8, generator=g),
             "depth": torch.rand(3, 3, 1, 1, 32, 32, generator=g) * 10, "flow": torch.randn(3, 3, 2, 1, 32, 32, generator=g),
@@ -76,12 +79,14 @@ def test_the_bf16_step_follows_the_fp32_reference_on_one_batch() -> None:
 
 
 def test_the_step_benchmark_runs() -> None:
-    done = subprocess.run([sys.executable, str(REPO / "benches/step_speed.py"), "--smoke", "--threads", "1"],
+    done = subprocess.run([sys.executable, str(REPO / "benches/step_speed.py"), "--smoke", "--threads", "1", "--compile"],
                           capture_output=True, text=True, timeout=300, check=False)
     assert done.returncode == 0, done.stderr[-2000:]
     for name in ("pretrain", "racing", "vo"):
         assert f"  {name}" in done.stdout and "GFLOP/s" in done.stdout
     assert "matmul" in done.stdout
+    # The convolutions' floor and the compiled step, once per step.
+    assert done.stdout.count("convolutions alone") == 3 and done.stdout.count("torch.compile: first step") == 3
 
 
 def test_the_channels_last_encoder_computes_what_the_contiguous_one_does() -> None:
@@ -116,3 +121,24 @@ def test_the_channels_last_encoder_computes_what_the_contiguous_one_does() -> No
         grads = gradients(torch.float32, channels_last)
         errors.append(max(float((grads[n] - reference[n]).abs().max() / (reference[n].abs().max() + 1e-30)) for n in grads))
     assert max(errors) < 1e-2 and errors[1] <= 10 * errors[0] + 1e-5, errors
+
+
+def test_the_layout_setting_chooses_the_convolutions_memory_format() -> None:
+    """``auto`` is channels-last on the CPU only; ``channels-last`` on any device (what the GPU
+    script times on CUDA); ``contiguous`` never; anything else is refused."""
+    from compass.models.encoders import create_encoder
+    from compass.training import fast_layout
+
+    def first_conv(device: str, layout: str) -> torch.Tensor:
+        enc = create_encoder("resnet18_2d3d", "rgb", width=0.125)
+        # The device is only read, never moved to: a "cuda" model is checked on the CPU.
+        return fast_layout(enc, torch.device(device), layout).conv1.weight
+
+    channels_last = torch.channels_last_3d
+    assert first_conv("cpu", "auto").is_contiguous(memory_format=channels_last)
+    assert not first_conv("cpu", "auto").is_contiguous()
+    assert first_conv("cuda", "auto").is_contiguous()
+    assert first_conv("cuda", "channels-last").is_contiguous(memory_format=channels_last)
+    assert first_conv("cpu", "contiguous").is_contiguous()
+    with pytest.raises(ValueError, match="layout must be one of"):
+        first_conv("cpu", "nhwc")

@@ -106,6 +106,7 @@ class PretrainConfig:
     precision: str = "auto"  # auto (bf16 on CUDA and on CPUs with AMX or AVX-512 BF16), fp32 or bf16
     compile: bool = False
     compile_backend: str = "inductor"  # torch.compile's backend ("aot_eager": traced, not code-generated)
+    layout: str = "auto"  # the 3-D convolutions' memory format: auto (channels-last on the CPU), channels-last, contiguous
     save_every: int = 0  # steps between checkpoints; 0: at the end of every epoch
     keep_last: int = 3  # checkpoints kept, the newest (0: all)
     init: str | None = None  # weights to start from (a checkpoint or a run folder): not a resume

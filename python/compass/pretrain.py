@@ -32,7 +32,7 @@ from compass.models.graph import GRAPH_OPTIONS, GRAPH_VARIANTS, GraphConfig, Mul
 from compass.plots import plot_curves
 from compass.probe import build_probe
 from compass.runs import RunFolder, parse_resume
-from compass.training import (PRECISIONS, GracefulStop, Precision, Schedule, Stopped, checkpoint_state, fast_layout,
+from compass.training import (LAYOUTS, PRECISIONS, GracefulStop, Precision, Schedule, Stopped, checkpoint_state, fast_layout,
                               make_optimizer, optimiser_step, set_lr)
 from compass.utils import dist
 from compass.errors import LoaderError
@@ -98,7 +98,7 @@ def graph_config(cfg: PretrainConfig) -> GraphConfig:
 
 # Settings a resumed run may change: where and how fast it runs and reads, how long it goes on,
 # what it logs and keeps (compass.runs). Everything else must match the checkpoint's.
-RUNTIME = ("device", "amp", "amp_cpu", "precision", "compile", "compile_backend", "save_every", "keep_last", "probe_every",
+RUNTIME = ("device", "amp", "amp_cpu", "precision", "compile", "compile_backend", "layout", "save_every", "keep_last", "probe_every",
            "optim.epochs", "optim.max_steps",
            *(f"data.loader.{k}" for k in ("num_threads", "prefetch", "cache_bytes", "cache_dir", "prepared_dir",
                                           "prepared_bytes", "on_error", "rank",
@@ -219,7 +219,7 @@ def _start(cfg: PretrainConfig, out: Path, resume: str, progress: bool) -> _Run 
               f"{'bf16' if precision.bf16 else 'fp32'}): "
               f"{cfg.data.loader.size[1]}x{cfg.data.loader.size[0]}, width {cfg.width}, batch {cfg.data.loader.batch_size}, "
               f"objectives {', '.join(graph_cfg.losses) or 'none'}; every setting in {out / 'config.json'}")
-    model = fast_layout(MultimodalGraph(graph_cfg).to(precision.device), precision.device)
+    model = fast_layout(MultimodalGraph(graph_cfg).to(precision.device), precision.device, cfg.layout)
     folder = RunFolder(out, "step", asdict(cfg), RUNTIME, cfg.keep_last, writer=main_rank,
                        log=print if main_rank else (lambda _: None), normalise=lambda d: asdict(PretrainConfig.from_dict(d)))
     # The commit that trained it: a reused work folder may hold checkpoints of older builds.
@@ -537,6 +537,9 @@ def _add_runtime_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--compile-backend", default=None, choices=["inductor", "aot_eager", "eager"],
                    help="torch.compile's backend: inductor (generated kernels; a CPU's first step takes minutes) or "
                    "aot_eager (traced only: checks the graph compiles, quickly)")
+    p.add_argument("--layout", default=None, choices=LAYOUTS,
+                   help="memory format of the 3-D convolutions: auto (default: channels-last on the CPU, where "
+                   "oneDNN is faster with it; the default on CUDA), channels-last (on any device), contiguous")
     p.add_argument("--save-every", type=nonneg_int, default=None, help="steps between checkpoints (default: every epoch)")
     p.add_argument("--probe-every", type=nonneg_int, default=None,
                    help="steps between downstream probes: a ridge head on frozen features, steering and depth layout "
@@ -670,7 +673,7 @@ def _with_flags(cfg: PretrainConfig, args: argparse.Namespace) -> PretrainConfig
     options = {name: getattr(args, name) for name in GRAPH_OPTIONS if getattr(args, name) is not None}
     if options:
         top["graph_options"] = options
-    for name in ("width", "seed", "device", "save_every", "keep_last", "probe_every", "init", "precision"):
+    for name in ("width", "seed", "device", "save_every", "keep_last", "probe_every", "init", "precision", "layout"):
         if getattr(args, name) is not None:
             top[name] = getattr(args, name)
     if args.no_amp:

@@ -82,13 +82,20 @@ PRECISIONS = ("auto", "fp32", "bf16")
 ModuleT = TypeVar("ModuleT", bound=nn.Module)
 
 
-def fast_layout(model: ModuleT, device: torch.device) -> ModuleT:
-    """`model` with its 3-D convolutions' weights channels-last on the CPU, the layout oneDNN's
-    kernels prefer (their outputs follow): the steps 1.1-1.3x faster (benches/RESULTS.md). The
-    same computation up to float32 rounding, which is a few times the contiguous layout's against
-    a float64 reference (``tests/test_precision.py``). CUDA keeps the default layout (not
-    measured there). Returns `model`, changed in place."""
-    if device.type == "cpu":
+LAYOUTS = ("auto", "channels-last", "contiguous")
+
+
+def fast_layout(model: ModuleT, device: torch.device, layout: str = "auto") -> ModuleT:
+    """`model` with its 3-D convolutions' weights channels-last where `layout` says so: ``auto``
+    on the CPU only, the layout oneDNN's kernels prefer (their outputs follow), the steps 1.1-1.3x
+    faster (benches/RESULTS.md); ``channels-last`` on any device (cuDNN has channels-last 3-D
+    kernels too; ``benches/gpu_check.sh`` times it there, nothing here has measured it);
+    ``contiguous`` never. The same computation up to float32 rounding, which is a few times the
+    contiguous layout's against a float64 reference (``tests/test_precision.py``). Returns
+    `model`, changed in place."""
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout must be one of {', '.join(LAYOUTS)}, got {layout!r}")
+    if layout == "channels-last" or (layout == "auto" and device.type == "cpu"):
         for m in model.modules():
             if isinstance(m, nn.Conv3d):
                 m.to(memory_format=torch.channels_last_3d)

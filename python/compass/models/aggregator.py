@@ -10,6 +10,7 @@ strictly.
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 __all__ = ["BidirectionalConvGRU", "ConvGRU", "ConvGRUCell"]
@@ -38,11 +39,27 @@ class ConvGRUCell(nn.Module):
         if hidden is None:
             b, _, h, w = x.shape
             hidden = x.new_zeros(b, self.hidden_size, h, w)
+        if self.out_gate.kernel_size == (1, 1):
+            return self._pointwise(x, hidden)
         combined = torch.cat([x, hidden], dim=1)
         update = torch.sigmoid(self.update_gate(combined))
         reset = torch.sigmoid(self.reset_gate(combined))
         candidate = torch.tanh(self.out_gate(torch.cat([x, hidden * reset], dim=1)))
         return hidden * (1 - update) + candidate * update
+
+    def _pointwise(self, x: torch.Tensor, hidden: torch.Tensor) -> torch.Tensor:
+        """The step for kernel 1, as matmuls over channels (channels last; both gates of the
+        combined input in one): the same arithmetic as the 1x1 convolutions. On the maps the
+        GRU sees (2x2 for 64x64 input) a convolution call costs oneDNN far more than its
+        arithmetic, and more again with a second thread: 54 such calls were a fifth of the
+        pretraining step's convolution time at two threads."""
+        xl, hl = x.movedim(1, -1), hidden.movedim(1, -1)
+        u, r, o = self.update_gate, self.reset_gate, self.out_gate
+        gates = F.linear(torch.cat([xl, hl], dim=-1), torch.cat([u.weight, r.weight]).flatten(1),
+                         torch.cat([u.bias, r.bias]))  # type: ignore[list-item]  # the gates have biases
+        update, reset = torch.sigmoid(gates).chunk(2, dim=-1)
+        candidate = torch.tanh(F.linear(torch.cat([xl, hl * reset], dim=-1), o.weight.flatten(1), o.bias))
+        return (hl * (1 - update) + candidate * update).movedim(-1, 1)
 
 
 class ConvGRU(nn.Module):

@@ -7,6 +7,9 @@ names match the reference checkpoint (``conv1``, ``n1``, ``layerK.J.conv1``, ``l
 ``layerK.0.downsample.0/1``), so its weights load strictly. Output: ``[B, 256, ceil(T/4),
 ceil(H/32), ceil(W/32)]`` for input ``[B, C, T, H, W]`` (channels before time).
 
+The convolutions are :class:`compass.models.conv.Conv3d`: ``nn.Conv3d``, computed as a 2-D
+convolution when the input is a single frame (pretraining's ``block_len`` 1).
+
 Registry in the manner of timm: :func:`create_encoder` and :func:`list_encoders`.
 """
 
@@ -18,6 +21,8 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from compass.models.conv import Conv3d
+
 __all__ = ["MODALITY_CHANNELS", "Resnet2d3dEncoder", "create_encoder", "list_encoders"]
 
 # Input channels per modality (docs/reference.md, section 1).
@@ -26,8 +31,8 @@ MODALITY_CHANNELS = {"rgb": 3, "depth": 1, "seg": 1, "flow": 2, "gray": 1}
 
 def _conv(cin: int, cout: int, three_d: bool, stride: int) -> nn.Conv3d:
     if three_d:
-        return nn.Conv3d(cin, cout, kernel_size=3, stride=stride, padding=1, bias=False)
-    return nn.Conv3d(cin, cout, kernel_size=(1, 3, 3), stride=(1, stride, stride), padding=(0, 1, 1), bias=False)
+        return Conv3d(cin, cout, kernel_size=3, stride=stride, padding=1, bias=False)
+    return Conv3d(cin, cout, kernel_size=(1, 3, 3), stride=(1, stride, stride), padding=(0, 1, 1), bias=False)
 
 
 class BasicBlock(nn.Module):
@@ -47,7 +52,7 @@ class BasicBlock(nn.Module):
         self.downsample: nn.Module | None = None
         if stride != 1 or cin != cout:
             s = (stride, stride, stride) if three_d else (1, stride, stride)
-            self.downsample = nn.Sequential(nn.Conv3d(cin, cout, kernel_size=1, stride=s, bias=False), nn.BatchNorm3d(cout))
+            self.downsample = nn.Sequential(Conv3d(cin, cout, kernel_size=1, stride=s, bias=False), nn.BatchNorm3d(cout))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         identity = x if self.downsample is None else self.downsample(x)
@@ -73,7 +78,7 @@ class Resnet2d3dEncoder(nn.Module):
             raise ValueError(f"need in_channels >= 1 and width > 0, got {in_channels}, {width}")
         c = [max(8, round(v * width)) for v in (64, 128, 256, 256)]
         self.feature_dim = c[3]
-        self.conv1 = nn.Conv3d(in_channels, c[0], kernel_size=(1, 7, 7), stride=(1, 2, 2), padding=(0, 3, 3), bias=False)
+        self.conv1 = Conv3d(in_channels, c[0], kernel_size=(1, 7, 7), stride=(1, 2, 2), padding=(0, 3, 3), bias=False)
         self.n1 = nn.BatchNorm3d(c[0])
         self.relu = nn.ReLU(inplace=True)
         self.maxpool = nn.MaxPool3d(kernel_size=(1, 3, 3), stride=(1, 2, 2), padding=(0, 1, 1))
