@@ -111,14 +111,8 @@ def cached_stretch(loader: Any) -> tuple[float, float, float]:
 
 
 def prepared_stretch(module: ModuleType, data: Path, threads: int, prepared: Path) -> tuple[float, float, float]:
-    loader = make(module, data, threads, prepared=prepared)
-    source = bench.Endless(loader)
-    for _ in range(bench.WARM_UP_BATCHES):
-        source.next()
     faults = minor_faults()
-    rate, cpu = bench.timed_for(source, bench.PREPARED_ROUND_S)
-    stats = loader.stats()
-    loader.close()
+    rate, cpu, stats = bench.prepared_round(make(module, data, threads, prepared=prepared))
     if stats["prepared_misses"]:
         raise SystemExit(f"{stats['prepared_misses']} prepared misses: the builds' entry formats differ")
     return rate, cpu, (minor_faults() - faults) / max(stats["batches"], 1)

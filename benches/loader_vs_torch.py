@@ -229,6 +229,19 @@ def timed_for(source: Endless, seconds: float) -> tuple[float, float]:
     return clips / dt, dcpu / clips
 
 
+def prepared_round(loader: Any) -> tuple[float, float, dict[str, Any]]:
+    """A fresh loader on a filled prepared cache: (clips/s, CPU seconds per clip, its stats),
+    timed over seconds as the in-memory cache is (at over 2,000 clips/s the default few batches
+    would be a few milliseconds of a thread pool's start); the loader is closed after."""
+    source = Endless(loader)
+    for _ in range(WARM_UP_BATCHES):
+        source.next()
+    rate, cpu = timed_for(source, PREPARED_ROUND_S)
+    stats = loader.stats()
+    loader.close()
+    return rate, cpu, stats
+
+
 # ----------------------------------------------------------------------------- memory / first batch
 
 
@@ -452,18 +465,9 @@ def main() -> None:
         del filler
         prepared_rates, prepared_cpus = [], []
         for _ in range(args.rounds):
-            loader = make_rust(root, counts[-1], prepared=Path(prep_dir))
-            source = Endless(loader)
-            for _ in range(WARM_UP_BATCHES):
-                source.next()
-            # Timed over seconds, as the in-memory cache is: at over 2,000 clips/s the default
-            # few batches would be a few milliseconds of a thread pool's start.
-            rate, cpu = timed_for(source, PREPARED_ROUND_S)
+            rate, cpu, prepared_stats = prepared_round(make_rust(root, counts[-1], prepared=Path(prep_dir)))
             prepared_rates.append(rate)
             prepared_cpus.append(cpu)
-            prepared_stats = loader.stats()
-            loader.close()
-            del source, loader
 
     best_dl = max((n for n in configs if n.startswith("DataLoader")), key=lambda n: statistics.median(rates[n]))
     mem_rust = fresh_processes(f"rust{min(counts[-1], 2)}", root, args.batches)

@@ -37,8 +37,7 @@ class DataConfig:
         ``threads``, ...) are read into the loader settings."""
         values = dict(d.get("loader", {}))
         values |= {_OLD_NAMES.get(k, k): v for k, v in d.items() if k not in ("root", "loader")}
-        fields: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
-        return DataConfig(root=d.get("root"), loader=replace(PRETRAIN_LOADER, **fields))
+        return DataConfig(root=d.get("root"), loader=LoaderConfig.from_dict(values, PRETRAIN_LOADER))
 
 
 EPOCH_UNITS = ("clips", "trajectories")

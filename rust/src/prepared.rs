@@ -7,7 +7,7 @@
 //! and every stage-1 setting (size, depth and flow scaling). The file holds the whole key, the
 //! size and modification time of each source file it was made from, and a CRC of its pixels.
 //! A frame is served only when all of them match, so a changed source file is decoded again
-//! (and its entry rewritten in place), and a damaged entry (cut short, bits flipped, another
+//! (and its entry replaced), and a damaged entry (cut short, bits flipped, another
 //! key) is decoded again rather than served. Entries are written to a temporary file and
 //! renamed, so concurrent runs filling one folder never see half an entry, and the folder's
 //! size is bounded: once it holds `budget` bytes, no new entry is written.
@@ -126,6 +126,15 @@ impl<'a> Fields<'a> {
     }
 }
 
+/// What names one frame's entry: its key (kind, settings, extra, sources), and the sources whose
+/// stamps it holds.
+#[derive(Debug)]
+pub struct EntryKey {
+    key: String,
+    sources: Vec<PathBuf>,
+    kind: StreamKind,
+}
+
 /// Why an entry is not served.
 enum Miss {
     /// Absent, or made from another state of its sources: decode (and write it again).
@@ -176,17 +185,18 @@ impl PreparedCache {
         now
     }
 
-    /// The key of a frame of kind `kind` made from `sources` (its files; a derived frame names
-    /// every file it is computed from) and `extra` (what else it depends on).
-    fn key(&self, sources: &[PathBuf], kind: StreamKind, extra: &str) -> String {
+    /// The entry of a frame of kind `kind` made from `sources` (its files; a derived frame names
+    /// every file it is computed from) and `extra` (what else it depends on): built once per
+    /// frame, for `get` and, on a miss, `put`.
+    pub fn entry(&self, sources: Vec<PathBuf>, kind: StreamKind, extra: &str) -> EntryKey {
         let mut key = format!("{}|{}|{extra}", kind.name(), self.settings);
-        for s in sources {
+        for s in &sources {
             // Absolute paths: two datasets' `P000/image_left/000000_left.png` are other frames.
             let full = std::path::absolute(s).unwrap_or_else(|_| s.clone());
             key.push('|');
             key.push_str(&full.to_string_lossy());
         }
-        key
+        EntryKey { key, sources, kind }
     }
 
     /// The entry's subfolder (the hash's top byte) and file name.
@@ -227,12 +237,12 @@ impl PreparedCache {
         (fd >= 0).then(|| unsafe { fs::File::from_raw_fd(fd) })
     }
 
-    /// The prepared frame, if a sound entry made from the sources as they are now exists.
-    pub fn get(&self, sources: &[PathBuf], kind: StreamKind, extra: &str) -> Option<PlanarFrame> {
-        let key = self.key(sources, kind, extra);
-        let outcome = match self.open_entry(&key) {
+    /// The prepared frame of `entry`, if a sound one made from its sources as they are now exists.
+    pub fn get(&self, entry: &EntryKey) -> Option<PlanarFrame> {
+        let EntryKey { key, sources, kind } = entry;
+        let outcome = match self.open_entry(key) {
             None => Err(Miss::Stale),
-            Some(file) => read_entry(file, &key, sources, kind, &self.checked, |s| self.stamp(s)),
+            Some(file) => read_entry(file, key, sources, *kind, &self.checked, |s| self.stamp(s)),
         };
         let counter = match &outcome {
             Ok(_) => &self.stats.hits,
@@ -246,21 +256,15 @@ impl PreparedCache {
         outcome.ok()
     }
 
-    /// Writes `frame` as the entry of (`sources`, `kind`, `extra`), unless the folder is full.
+    /// Writes `frame` as `entry`, unless the folder is full.
     /// (A source rewritten with the same size within the filesystem's timestamp resolution is
     /// indistinguishable; any other change makes the entry stale.)
     ///
     /// # Errors
     /// `Io` naming the entry when it cannot be written (a full disk); the frame itself is fine,
     /// so a caller may go on without the cache.
-    pub fn put(
-        &self,
-        sources: &[PathBuf],
-        kind: StreamKind,
-        extra: &str,
-        frame: &PlanarFrame,
-    ) -> Result<()> {
-        let key = self.key(sources, kind, extra);
+    pub fn put(&self, entry: &EntryKey, frame: &PlanarFrame) -> Result<()> {
+        let EntryKey { key, sources, .. } = entry;
         let stamps: Option<Vec<Stamp>> = sources.iter().map(|s| self.stamp(s)).collect();
         let Some(stamps) = stamps else {
             return Ok(()); // a source vanished: nothing to vouch for
@@ -295,7 +299,7 @@ impl PreparedCache {
         {
             return Ok(());
         }
-        let path = self.entry_path(&key);
+        let path = self.entry_path(key);
         write_atomic(&path, &out)?;
         self.stats.written.fetch_add(1, Ordering::Relaxed);
         Ok(())
@@ -557,15 +561,25 @@ mod tests {
         )
         .unwrap();
         let sources = [source.clone()];
-        assert!(cache.get(&sources, StreamKind::Image, "").is_none());
+        assert!(cache
+            .get(&cache.entry(sources.to_vec(), StreamKind::Image, ""))
+            .is_none());
         cache
-            .put(&sources, StreamKind::Image, "", &frame(3))
+            .put(
+                &cache.entry(sources.to_vec(), StreamKind::Image, ""),
+                &frame(3),
+            )
             .unwrap();
-        assert_eq!(cache.get(&sources, StreamKind::Image, ""), Some(frame(3)));
+        assert_eq!(
+            cache.get(&cache.entry(sources.to_vec(), StreamKind::Image, "")),
+            Some(frame(3))
+        );
         // Another kind or setting is another key.
-        assert!(cache.get(&sources, StreamKind::Gray, "").is_none());
+        assert!(cache
+            .get(&cache.entry(sources.to_vec(), StreamKind::Gray, ""))
+            .is_none());
         // A damaged entry: counted, not served.
-        let entry = cache.entry_path(&cache.key(&sources, StreamKind::Image, ""));
+        let entry = cache.entry_path(&cache.entry(sources.to_vec(), StreamKind::Image, "").key);
         // (Written beside it and renamed over it: another inode, as a replaced entry is. Damage
         // in place is seen by the next run: see the test below.)
         let replace = |bytes: &[u8]| {
@@ -577,7 +591,9 @@ mod tests {
         let last = bytes.len() - 1;
         bytes[last] ^= 0x55;
         replace(&bytes);
-        assert!(cache.get(&sources, StreamKind::Image, "").is_none());
+        assert!(cache
+            .get(&cache.entry(sources.to_vec(), StreamKind::Image, ""))
+            .is_none());
         assert_eq!(cache.stats.damaged.load(Ordering::Relaxed), 1);
         // Cut short (in the header, in the pixels) or one byte too long: damaged.
         let sound = {
@@ -590,21 +606,31 @@ mod tests {
             &[&sound[..], &[0]].concat(),
         ] {
             replace(cut);
-            assert!(cache.get(&sources, StreamKind::Image, "").is_none());
+            assert!(cache
+                .get(&cache.entry(sources.to_vec(), StreamKind::Image, ""))
+                .is_none());
         }
         assert_eq!(cache.stats.damaged.load(Ordering::Relaxed), 4);
         replace(&sound);
-        assert_eq!(cache.get(&sources, StreamKind::Image, ""), Some(frame(3)));
+        assert_eq!(
+            cache.get(&cache.entry(sources.to_vec(), StreamKind::Image, "")),
+            Some(frame(3))
+        );
         // A source of another size: stale for the next loader (this one stamped it already).
         fs::write(&source, b"second version").unwrap();
-        assert_eq!(cache.get(&sources, StreamKind::Image, ""), Some(frame(3)));
+        assert_eq!(
+            cache.get(&cache.entry(sources.to_vec(), StreamKind::Image, "")),
+            Some(frame(3))
+        );
         let next = PreparedCache::open(
             &dir.path().join("prep"),
             1 << 20,
             &TransformConfig::default(),
         )
         .unwrap();
-        assert!(next.get(&sources, StreamKind::Image, "").is_none());
+        assert!(next
+            .get(&next.entry(sources.to_vec(), StreamKind::Image, ""))
+            .is_none());
         assert_eq!(next.stats.damaged.load(Ordering::Relaxed), 0);
     }
 
@@ -629,18 +655,22 @@ mod tests {
         };
         let sources = [source];
         let cache = open();
-        cache.put(&sources, StreamKind::Flow, "", &float).unwrap();
+        cache
+            .put(&cache.entry(sources.to_vec(), StreamKind::Flow, ""), &float)
+            .unwrap();
         assert_eq!(
-            cache.get(&sources, StreamKind::Flow, ""),
+            cache.get(&cache.entry(sources.to_vec(), StreamKind::Flow, "")),
             Some(float.clone())
         );
-        let entry = cache.entry_path(&cache.key(&sources, StreamKind::Flow, ""));
+        let entry = cache.entry_path(&cache.entry(sources.to_vec(), StreamKind::Flow, "").key);
         let mut bytes = fs::read(&entry).unwrap();
         let last = bytes.len() - 1;
         bytes[last] ^= 0x01;
         fs::write(&entry, &bytes).unwrap();
         let next = open();
-        assert!(next.get(&sources, StreamKind::Flow, "").is_none());
+        assert!(next
+            .get(&next.entry(sources.to_vec(), StreamKind::Flow, ""))
+            .is_none());
         assert_eq!(next.stats.damaged.load(Ordering::Relaxed), 1);
     }
 
@@ -653,7 +683,7 @@ mod tests {
             let source = dir.path().join(format!("{i}.png"));
             fs::write(&source, b"x").unwrap();
             cache
-                .put(&[source], StreamKind::Image, "", &frame(i))
+                .put(&cache.entry(vec![source], StreamKind::Image, ""), &frame(i))
                 .unwrap();
         }
         let written = cache.stats.written.load(Ordering::Relaxed);

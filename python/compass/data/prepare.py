@@ -112,12 +112,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         if getattr(args, name) is not None:
             settings[name] = getattr(args, name)
     try:
-        base: dict[str, Any] = {}
+        base = LoaderConfig()
         if args.config is not None:
             with open(args.config) as f:
-                base = json.load(f)["data"]["loader"]
-            base = {k: tuple(v) if isinstance(v, list) else v for k, v in base.items() if k in LoaderConfig.__dataclass_fields__}
-        config = LoaderConfig(**{**base, **settings}).check()
+                stored = json.load(f)["data"]["loader"]
+            base = LoaderConfig.from_dict({k: v for k, v in stored.items() if k in LoaderConfig.__dataclass_fields__})
+        config = replace(base, **settings).check()
         result = prepare(args.root, config, progress=not args.quiet)
     except (LoaderError, ValueError, OSError, KeyError, TypeError) as e:
         return fail("compass.data.prepare", ValueError(f"--config {args.config}: no loader settings ({e})")

@@ -102,6 +102,13 @@ class LoaderConfig:
     prepared_dir: str | None = None
     prepared_bytes: int = 16 << 30
 
+    @classmethod
+    def from_dict(cls, values: dict[str, Any], base: LoaderConfig | None = None) -> LoaderConfig:
+        """`base` (default: the loader's defaults) with `values` as ``config.json`` holds them
+        (JSON lists for the tuple settings)."""
+        fields: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
+        return dataclasses.replace(base or cls(), **fields)
+
     def settings(self) -> dict[str, Any]:
         """The settings as ``compass._loader.ClipLoader`` takes them: one mapping by name."""
         return dataclasses.asdict(self)

@@ -263,6 +263,33 @@ unsafe fn avg_sse41<const N: usize>(src: &[u8], prev: &[u8], cur: &mut [u8]) {
     }
 }
 
+/// The Paeth predictor of each 16-bit lane: `a` (left), `b` (up) or `c` (up-left), whichever
+/// is nearest a + b - c, ties to a, then b, then c (as the specification breaks them): b unless
+/// pb > pc; a unless pa > min(pb, pc).
+///
+/// # Safety
+/// The CPU must support SSE4.1.
+#[cfg(target_arch = "x86_64")]
+#[inline]
+#[target_feature(enable = "sse4.1")]
+unsafe fn paeth_nearest(
+    a: std::arch::x86_64::__m128i,
+    b: std::arch::x86_64::__m128i,
+    c: std::arch::x86_64::__m128i,
+) -> std::arch::x86_64::__m128i {
+    use std::arch::x86_64::{
+        _mm_abs_epi16, _mm_add_epi16, _mm_blendv_epi8, _mm_cmpgt_epi16, _mm_min_epi16,
+        _mm_sub_epi16,
+    };
+    let b_c = _mm_sub_epi16(b, c);
+    let a_c = _mm_sub_epi16(a, c);
+    let pa = _mm_abs_epi16(b_c);
+    let pb = _mm_abs_epi16(a_c);
+    let pc = _mm_abs_epi16(_mm_add_epi16(b_c, a_c));
+    let inner = _mm_blendv_epi8(b, c, _mm_cmpgt_epi16(pb, pc));
+    _mm_blendv_epi8(a, inner, _mm_cmpgt_epi16(pa, _mm_min_epi16(pb, pc)))
+}
+
 /// Four bytes at `p`, zero-extended into the low four 16-bit lanes.
 ///
 /// # Safety
@@ -343,9 +370,8 @@ fn paeth_from<const N: usize>(src: &[u8], prev: &[u8], cur: &mut [u8], from: usi
 #[target_feature(enable = "sse4.1")]
 unsafe fn paeth_pair_sse41<const N: usize>(src0: &[u8], src1: &[u8], prev: &[u8], pair: &mut [u8]) {
     use std::arch::x86_64::{
-        _mm_abs_epi16, _mm_add_epi16, _mm_add_epi8, _mm_blendv_epi8, _mm_cmpgt_epi16,
-        _mm_cvtsi128_si32, _mm_extract_epi32, _mm_min_epi16, _mm_packus_epi16, _mm_setzero_si128,
-        _mm_sub_epi16, _mm_unpacklo_epi64,
+        _mm_add_epi8, _mm_cvtsi128_si32, _mm_extract_epi32, _mm_packus_epi16, _mm_setzero_si128,
+        _mm_unpacklo_epi64,
     };
     let stride = prev.len();
     let n = stride / N;
@@ -371,13 +397,7 @@ unsafe fn paeth_pair_sse41<const N: usize>(src0: &[u8], src1: &[u8], prev: &[u8]
         // Row r + 1's upper neighbour is row r's pixel j - 1: `a`'s low half.
         let b = _mm_unpacklo_epi64(b0, a);
         let x = _mm_unpacklo_epi64(x0, x1);
-        let b_c = _mm_sub_epi16(b, c);
-        let a_c = _mm_sub_epi16(a, c);
-        let pa = _mm_abs_epi16(b_c);
-        let pb = _mm_abs_epi16(a_c);
-        let pc = _mm_abs_epi16(_mm_add_epi16(b_c, a_c));
-        let inner = _mm_blendv_epi8(b, c, _mm_cmpgt_epi16(pb, pc));
-        let nearest = _mm_blendv_epi8(a, inner, _mm_cmpgt_epi16(pa, _mm_min_epi16(pb, pc)));
+        let nearest = paeth_nearest(a, b, c);
         // At j = 0 the high half is 0 (all its inputs are): row r + 1's pixel 0 starts from
         // a = c = 0, as the filter's left edge says.
         a = _mm_add_epi8(nearest, x);
@@ -409,10 +429,7 @@ unsafe fn paeth_pair_sse41<const N: usize>(src0: &[u8], src1: &[u8], prev: &[u8]
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "sse4.1")]
 unsafe fn paeth_sse41<const N: usize>(src: &[u8], prev: &[u8], cur: &mut [u8]) {
-    use std::arch::x86_64::{
-        _mm_abs_epi16, _mm_add_epi16, _mm_add_epi8, _mm_blendv_epi8, _mm_cmpgt_epi16,
-        _mm_cvtsi128_si32, _mm_min_epi16, _mm_packus_epi16, _mm_setzero_si128, _mm_sub_epi16,
-    };
+    use std::arch::x86_64::{_mm_add_epi8, _mm_cvtsi128_si32, _mm_packus_epi16, _mm_setzero_si128};
     let n = cur.len().min(src.len()).min(prev.len()) / N;
     // Each step reads and writes four bytes: for 3-byte pixels the last pixel would reach past
     // the row, so it is done below from the bytes already written.
@@ -425,14 +442,7 @@ unsafe fn paeth_sse41<const N: usize>(src: &[u8], prev: &[u8], cur: &mut [u8]) {
         // next pixel, which is written after it.
         let b = load4(prev.as_ptr().add(at));
         let x = load4(src.as_ptr().add(at));
-        let b_c = _mm_sub_epi16(b, c);
-        let a_c = _mm_sub_epi16(a, c);
-        let pa = _mm_abs_epi16(b_c);
-        let pb = _mm_abs_epi16(a_c);
-        let pc = _mm_abs_epi16(_mm_add_epi16(b_c, a_c));
-        // b unless pb > pc; a unless pa > min(pb, pc).
-        let inner = _mm_blendv_epi8(b, c, _mm_cmpgt_epi16(pb, pc));
-        let nearest = _mm_blendv_epi8(a, inner, _mm_cmpgt_epi16(pa, _mm_min_epi16(pb, pc)));
+        let nearest = paeth_nearest(a, b, c);
         // Both high bytes are zero, so a byte add is the sum modulo 256 in the low byte.
         a = _mm_add_epi8(nearest, x);
         let bytes = _mm_cvtsi128_si32(_mm_packus_epi16(a, a));

@@ -12,7 +12,7 @@ use crossbeam_channel::{bounded, Receiver, Sender};
 use super::batch_out::BatchOut;
 use super::derived_frame::derive_flow_and_mask;
 use super::pool::Task;
-use super::{ArrayData, Batch, NamedArray, OnError, Shared};
+use super::{ArrayData, Batch, NamedArray, OnError, OutStream, Shared};
 use crate::align::pose_at;
 use crate::decode::{decode_file_into, Scratch};
 use crate::error::{LoaderError, Result};
@@ -20,7 +20,7 @@ use crate::index::{Stream, StreamKind, Trajectory};
 use crate::rng::{key, Rng};
 use crate::sample::{same_moment, ClipRef, EpochPlan, PlannedClip};
 use crate::transform::{
-    augment_shared, draw_augment, output_intrinsics, to_base, Augment, PlanarFrame,
+    augment_shared, draw_augment, output_intrinsics, to_base, Augment, PlanarFrame, TransformConfig,
 };
 
 thread_local! {
@@ -64,20 +64,24 @@ pub(super) fn base_frame(
     stream_pos: usize,
     sample: usize,
 ) -> Result<Arc<PlanarFrame>> {
-    let s = &shared.streams[stream_pos];
-    let traj = &shared.dataset.trajectories[shared.trajectories[traj_pos]];
-    let stream = &traj.streams[&s.name];
     let key = (traj_pos as u32, stream_pos as u16, sample as u32);
     if let Some(hit) = shared.cache.as_ref().and_then(|c| c.get(&key)) {
         return Ok(hit);
     }
+    let s = &shared.streams[stream_pos];
+    let traj = &shared.dataset.trajectories[shared.trajectories[traj_pos]];
+    let stream = &traj.streams[&s.name];
+    let tolerance = shared.aligned[traj_pos].pose_tolerance;
     let decode = || {
         SCRATCH.with(|scratch| {
+            let cfg = &shared.config.transform;
             decode_base(
-                shared,
-                traj_pos,
-                stream_pos,
+                traj,
+                stream,
+                s,
                 sample,
+                tolerance,
+                cfg,
                 &mut scratch.borrow_mut(),
             )
         })
@@ -86,15 +90,14 @@ pub(super) fn base_frame(
         None => decode()?,
         Some(p) => {
             // Keyed only when the prepared cache is on: the key costs a few allocations.
-            let sources = prepared_sources(traj, stream, sample);
-            let tolerance = shared.aligned[traj_pos].pose_tolerance;
             let extra = prepared_extra(traj, stream, sample, tolerance);
-            match p.get(&sources, s.kind, &extra) {
+            let entry = p.entry(prepared_sources(traj, stream, sample), s.kind, &extra);
+            match p.get(&entry) {
                 Some(frame) => frame,
                 None => {
                     let base = decode()?;
                     // A full disk costs the cache, not the run: the frame itself is sound.
-                    let _ = p.put(&sources, s.kind, &extra, &base);
+                    let _ = p.put(&entry, &base);
                     base
                 }
             }
@@ -142,24 +145,23 @@ fn prepared_extra(traj: &Trajectory, stream: &Stream, sample: usize, tolerance: 
     )
 }
 
-/// Decodes (or derives) a sample and takes it to the base size.
+/// Decodes (or derives) sample `sample` of `stream` (returned as `s`) and takes it to the base
+/// size.
 fn decode_base(
-    shared: &Shared,
-    traj_pos: usize,
-    stream_pos: usize,
+    traj: &Trajectory,
+    stream: &Stream,
+    s: &OutStream,
     sample: usize,
+    pose_tolerance: f64,
+    cfg: &TransformConfig,
     scratch: &mut Scratch,
 ) -> Result<PlanarFrame> {
-    let s = &shared.streams[stream_pos];
-    let traj = &shared.dataset.trajectories[shared.trajectories[traj_pos]];
-    let stream = &traj.streams[&s.name];
     let path: PathBuf = stream.files.path(sample);
     let derived;
     let frame = match &stream.derived {
         None => decode_file_into(&path, scratch)?,
         Some(how) => {
-            let tolerance = shared.aligned[traj_pos].pose_tolerance;
-            derived = derive_flow_and_mask(traj, stream, how, sample, tolerance, scratch)?
+            derived = derive_flow_and_mask(traj, stream, how, sample, pose_tolerance, scratch)?
                 .into_frame(how.mask);
             derived.as_ref()
         }
@@ -185,7 +187,7 @@ fn decode_base(
             ));
         }
     }
-    to_base(&path, &frame, s.kind, &shared.config.transform)
+    to_base(&path, &frame, s.kind, cfg)
 }
 
 /// The files of every stream at `anchor_frame` of a trajectory, for an error message.

@@ -334,7 +334,7 @@ impl ClipLoader {
     pub fn prepare(&mut self, start: usize, stop: usize) -> Result<usize> {
         self.stop();
         let list = self.frame_list();
-        let stop = stop.min(self.frame_count());
+        let stop = stop.min(list.last().map_or(0, |&(_, _, end)| end));
         if start >= stop {
             return Ok(0);
         }
