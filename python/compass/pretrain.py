@@ -42,12 +42,30 @@ __all__ = ["main", "train"]
 
 
 def git_commit() -> str:
+    """Which code runs, for a run's sidecars and the reports.
+
+    The commit of the git checkout this package is tracked in (an editable install), ``-dirty``
+    appended when tracked files differ from it; else the commit the native extension was built
+    from, marked ``(built)`` (an installed wheel, or a copy of ``python/``: its Python can be
+    newer than that build where only Python changed since); else ``unknown``.
+    """
+    here = Path(__file__).parent
+
+    def git(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(["git", *args], capture_output=True, text=True, cwd=here, timeout=5, check=False)
+
     try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                             cwd=Path(__file__).parent, timeout=5)
-        return out.stdout.strip() or "unknown"
+        # Tracked here, not merely inside some repository (a virtualenv in a user's own project).
+        if git("ls-files", "--error-unmatch", Path(__file__).name).returncode == 0:
+            sha = git("rev-parse", "--short", "HEAD").stdout.strip()
+            if sha:
+                return f"{sha}-dirty" if git("diff", "--quiet", "HEAD").returncode == 1 else sha
     except (OSError, subprocess.SubprocessError):
-        return "unknown"
+        pass
+    from compass import _loader
+
+    built = getattr(_loader, "__build_commit__", "unknown")
+    return "unknown" if built == "unknown" else f"{built} (built)"
 
 
 def weights_digest(model: torch.nn.Module) -> str:
@@ -213,9 +231,10 @@ def _start(cfg: PretrainConfig, out: Path, resume: str, progress: bool) -> _Run 
     if graph_cfg.losses:  # scratch reads no data; otherwise the data is checked before a folder is made
         root = _data_root(cfg, progress, distributed)
         loader = _open_loader(cfg, graph_cfg, root, world)
+    commit = git_commit()
     if main_rank:
         out.mkdir(parents=True, exist_ok=True)
-        print(f"compass.pretrain {cfg.preset} (git {git_commit()}, {world} process(es), {precision.device}, "
+        print(f"compass.pretrain {cfg.preset} (git {commit}, {world} process(es), {precision.device}, "
               f"{'bf16' if precision.bf16 else 'fp32'}): "
               f"{cfg.data.loader.size[1]}x{cfg.data.loader.size[0]}, width {cfg.width}, batch {cfg.data.loader.batch_size}, "
               f"objectives {', '.join(graph_cfg.losses) or 'none'}; every setting in {out / 'config.json'}")
@@ -224,7 +243,7 @@ def _start(cfg: PretrainConfig, out: Path, resume: str, progress: bool) -> _Run 
                        log=print if main_rank else (lambda _: None), normalise=lambda d: asdict(PretrainConfig.from_dict(d)))
     # The commit that trained it: a reused work folder may hold checkpoints of older builds.
     sidecar = {"preset": cfg.preset, "graph": asdict(graph_cfg), "modalities": list(graph_cfg.modalities),
-               "git": git_commit()}
+               "git": commit}
     if not graph_cfg.losses:  # scratch: a random initialisation is the whole method
         folder.begin(0, fresh=True, extra={"graph": asdict(graph_cfg)})
         path = folder.save(0, model, sidecar, {"step": 0}) or folder.weights(0)

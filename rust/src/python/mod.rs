@@ -135,5 +135,7 @@ fn loader_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(synth::synth_render, m)?)?;
     m.add_function(wrap_pyfunction!(synth::synth_write_frames, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    // Set by rust/build.rs: the provenance of a run whose Python has no checkout beside it.
+    m.add("__build_commit__", env!("COMPASS_BUILD_COMMIT"))?;
     Ok(())
 }
