@@ -15,7 +15,7 @@ PY=${PY:-.venv/bin/python}
 OUT=${OUT:-runs/gpu_check}
 if [ "${1:-}" = "--cpu" ]; then
   device=cpu steps=${STEPS:-4} threads=2 thread_list=1,2
-  shape=(--size 32x32 --width 0.125 --batch-size 2 --blocks 3 --amp-cpu)
+  shape=(--size 32x32 --width 0.125 --batch-size 2 --blocks 3 --precision bf16)
   compile=(--compile --compile-backend aot_eager)
   bench=(--rounds 1 --repeats 1 --batches 2 --frames 24 --data "$OUT/bench-data")
 else

@@ -161,7 +161,7 @@ def test_bf16_autocast_and_compile_on_the_cpu(tartanair: Path, tmp_path: Path) -
     # aot_eager: dynamo and AOT autograd trace the graph as inductor would, without the minutes of
     # C++ code generation a CPU's first inductor step takes (benches/JOURNAL-2026-12.md).
     out = tmp_path / "fast"
-    args = ["--data", str(tartanair), "--out", str(out), "--max-steps", "2", "--device", "cpu", "--amp-cpu", "--compile",
+    args = ["--data", str(tartanair), "--out", str(out), "--max-steps", "2", "--device", "cpu", "--precision", "bf16", "--compile",
             "--compile-backend", "aot_eager", *TINY]
     assert main(args) == 0
     got = losses(out)
@@ -169,7 +169,7 @@ def test_bf16_autocast_and_compile_on_the_cpu(tartanair: Path, tmp_path: Path) -
     import json
 
     recorded = json.loads((out / "config.json").read_text())
-    assert recorded["amp_cpu"] and recorded["compile"] and recorded["compile_backend"] == "aot_eager"
+    assert recorded["precision"] == "bf16" and recorded["compile"] and recorded["compile_backend"] == "aot_eager"
 
 
 def test_help_explains_every_flag(capsys: pytest.CaptureFixture[str]) -> None:
@@ -244,3 +244,16 @@ def test_config_json_lists_the_objectives_trained(tartanair: Path, tmp_path: Pat
     assert recorded["graph"]["losses"] == ["m", "s"] and recorded["objectives"] == ["m", "s", "sm"]
     rows = list(csv.DictReader((out / "metrics.csv").open()))
     assert "loss_sm" not in rows[0] and "loss_m" in rows[0]
+
+
+def test_the_old_cpu_bf16_switch_is_precision_bf16() -> None:
+    from compass.config import PretrainConfig
+    from compass.pretrain import _base_config, _with_flags, build_parser
+
+    with pytest.warns(FutureWarning, match="--precision"):
+        args = build_parser().parse_args(["--amp-cpu"])
+    assert _with_flags(_base_config(args), args).precision == "bf16"
+    # A config.json written before --precision existed reads as it ran.
+    assert PretrainConfig.from_dict({"amp_cpu": True}).precision == "bf16"
+    assert PretrainConfig.from_dict({"amp_cpu": True, "amp": False}).precision == "auto"
+    assert PretrainConfig.from_dict({"amp_cpu": False}).precision == "auto"

@@ -100,8 +100,7 @@ class PretrainConfig:
     optim: OptimConfig = field(default_factory=OptimConfig)
     seed: int = 0
     device: str = "auto"
-    amp: bool = True  # bfloat16 autocast on CUDA
-    amp_cpu: bool = False  # ... and on any CPU too
+    amp: bool = True  # bfloat16 autocast on CUDA (False: float32 there too, as precision "fp32")
     precision: str = "auto"  # auto (bf16 on CUDA and on CPUs with AMX or AVX-512 BF16), fp32 or bf16
     compile: bool = False
     compile_backend: str = "inductor"  # torch.compile's backend ("aot_eager": traced, not code-generated)
@@ -126,6 +125,10 @@ class PretrainConfig:
         optim = OptimConfig.from_dict(d.get("optim", {}))
         rest: dict[str, Any] = {k: tuple(v) if k in ("spatial", "temporal", "objectives") and v is not None else v
                                 for k, v in d.items() if k not in ("data", "optim", "graph")}
+        # Runs before `precision` existed asked for bfloat16 on any CPU with `amp_cpu` (it
+        # yielded to `amp` off).
+        if rest.pop("amp_cpu", False) and rest.get("amp", True) and rest.get("precision", "auto") == "auto":
+            rest["precision"] = "bf16"
         return PretrainConfig(data=data, optim=optim, **rest)
 
 

@@ -116,7 +116,7 @@ def graph_config(cfg: PretrainConfig) -> GraphConfig:
 
 # Settings a resumed run may change: where and how fast it runs and reads, how long it goes on,
 # what it logs and keeps (compass.runs). Everything else must match the checkpoint's.
-RUNTIME = ("device", "amp", "amp_cpu", "precision", "compile", "compile_backend", "layout", "save_every", "keep_last", "probe_every",
+RUNTIME = ("device", "amp", "precision", "compile", "compile_backend", "layout", "save_every", "keep_last", "probe_every",
            "optim.epochs", "optim.max_steps",
            *(f"data.loader.{k}" for k in ("num_threads", "prefetch", "cache_bytes", "cache_dir", "prepared_dir",
                                           "prepared_bytes", "on_error", "rank",
@@ -220,7 +220,7 @@ def _start(cfg: PretrainConfig, out: Path, resume: str, progress: bool) -> _Run 
     # A bad loader setting is refused before the built-in world is generated or the data indexed
     # (the loader checks again when it is built; this costs microseconds).
     cfg.data.loader.check()
-    precision = Precision.choose(cfg.device, cfg.amp, cfg.amp_cpu, cfg.precision)
+    precision = Precision.choose(cfg.device, cfg.amp, precision=cfg.precision)
     distributed = dist.init_from_env(precision.device)
     main_rank, world = dist.rank() == 0, dist.world_size()
     torch.manual_seed(cfg.seed)
@@ -547,8 +547,7 @@ def _add_runtime_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=nonneg_int, default=None, help="seed of initialisation, sampling and augmentation")
     p.add_argument("--device", default=None, choices=["auto", "cpu", "cuda"], help="auto picks CUDA when available")
     p.add_argument("--no-amp", action="store_true", help="disable bfloat16 mixed precision on CUDA")
-    p.add_argument("--amp-cpu", action="store_true",
-                   help="bfloat16 autocast on the CPU as well (CPUs with AVX-512 BF16 or AMX run it faster; others slower)")
+    p.add_argument("--amp-cpu", dest="precision", action=Renamed, new="--precision", const="bf16")
     p.add_argument("--precision", default=None, choices=PRECISIONS,
                    help="auto (default): bfloat16 autocast on CUDA and on CPUs with AMX or AVX-512 BF16 (where it is "
                    "faster), float32 on other CPUs; fp32: never; bf16: always")
@@ -701,8 +700,6 @@ def _with_flags(cfg: PretrainConfig, args: argparse.Namespace) -> PretrainConfig
         top["compile"] = True
     if args.compile_backend is not None:
         top["compile_backend"] = args.compile_backend
-    if args.amp_cpu:
-        top["amp_cpu"] = True
     return replace(cfg, data=replace(cfg.data, **data), optim=replace(cfg.optim, **optim), **top)
 
 
