@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import shutil
 import statistics
 import subprocess
@@ -140,10 +141,13 @@ def measure(threads: int, rounds: int, steps_per_round: int, smoke: bool, precis
         step()  # first step: allocations, oneDNN's kernel choice
         gflop = step_flops(step)
         floor = conv_floor(model, step, rounds)
+        faults_before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
         times = step_times(step, rounds, steps_per_round)
+        faults = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults_before) / (rounds * steps_per_round)
         ms = 1e3 * statistics.median(times)
         out[name] = {"ms": ms, "clips_per_s": clips / ms * 1e3, "gflop": gflop, "gflops": gflop / ms * 1e3,
-                     "rounds_ms": [round(1e3 * x, 2) for x in times], **floor}
+                     "rounds_ms": [round(1e3 * x, 2) for x in times],
+                     "page_faults_per_step": faults, **floor}
         if compiled:
             out[name].update(compiled_step(name, smoke, precision, steps_per_round, rounds))
     return out
@@ -291,8 +295,10 @@ def main() -> None:
                 gflop = runs[0][name]["gflop"]
                 clips = statistics.median(x[name]["clips_per_s"] for x in runs)
                 summary[f"{b}|{threads}|{name}"] = ms
+                faults = statistics.median(x[name].get("page_faults_per_step", float("nan")) for x in runs)
                 print(f"  {name:<9} {ms:8.1f} ms a step, {clips:6.1f} clips/s, {gflop:6.2f} GFLOP, "
-                      f"{gflop / ms * 1e3:6.1f} GFLOP/s ({100 * gflop / ms * 1e3 / fp32:.0f} % of the fp32 matmul)")
+                      f"{gflop / ms * 1e3:6.1f} GFLOP/s ({100 * gflop / ms * 1e3 / fp32:.0f} % of the fp32 matmul), "
+                      f"{faults:.0f} page faults a step")
                 if "conv_floor_ms" in runs[0][name]:
                     floor = statistics.median(x[name]["conv_floor_ms"] for x in runs)
                     print(f"  {'':<9} its {runs[0][name]['conv_calls']} convolutions alone: {floor:.1f} ms "
