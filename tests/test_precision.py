@@ -4,6 +4,7 @@ benchmark's smoke run."""
 
 from __future__ import annotations
 
+import statistics
 import subprocess
 import sys
 from pathlib import Path
@@ -46,36 +47,38 @@ def test_precision_fp32_is_honoured_on_a_bf16_cpu(tartanair: Path, tmp_path: Pat
 
 
 def test_the_bf16_step_follows_the_fp32_reference_on_one_batch() -> None:
-    """bfloat16 keeps 8 bits of mantissa: on one batch of the tiny model the loss stays within
-    1 % of float32's, the whole gradient within a cosine of 0.85 of it (0.91 measured) and each
-    convolution's weight gradient within 0.8 (0.88 the worst measured); batch-norm scales and
-    shifts, whose gradients are sums over every pixel, agree less (0.5 the worst). A single
-    layer's cosine depends on the seed (seeds 1 and 2 of the model on this batch: a worst of 0.67
-    and 0.89; the whole gradient 0.89 and 0.93): which of several equal bfloat16 values
-    max-pooling sends the gradient to moves it."""
+    """bfloat16 keeps 8 bits of mantissa. On one batch of the tiny model, for three
+    initialisations: the loss within 2 % of float32's, the whole gradient within a cosine of 0.8
+    of it and the median convolution's weight gradient within 0.85. Measured over seeds 0-5 on
+    an AVX2 CPU (bfloat16 emulated): the loss within 0.18-0.82 %, the whole gradient 0.848-0.925,
+    the median convolution 0.909-0.932. A single layer's cosine is no test: its worst over those
+    seeds is 0.67-0.89, as which of several equal bfloat16 values max-pooling sends the gradient
+    to moves it; batch-norm scales and shifts, whose gradients are sums over every pixel, agree
+    less still."""
     g = torch.Generator().manual_seed(0)
     data = {"rgb": torch.randint(0, 255, (3, 3, 3, 1, 32, 32), dtype=torch.uint8, generator=g),
             "depth": torch.rand(3, 3, 1, 1, 32, 32, generator=g) * 10, "flow": torch.randn(3, 3, 2, 1, 32, 32, generator=g),
             "same_moment": torch.eye(3, dtype=torch.bool)}
-    results = []
-    for bf16 in (False, True):
-        torch.manual_seed(0)
-        model = MultimodalGraph(method_config("compass", width=0.125)).train()
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            loss = model(data)["loss"]
-        loss.float().backward()
-        results.append((float(loss.detach()), {n: p.grad.flatten().float() for n, p in model.named_parameters()
-                                                if p.grad is not None}))
-    (l32, g32), (l16, g16) = results
-    assert abs(l16 - l32) <= 0.01 * abs(l32)
 
     def cosine(a: torch.Tensor, b: torch.Tensor) -> float:
         return float(torch.nn.functional.cosine_similarity(a, b, dim=0))
 
-    assert cosine(torch.cat(list(g32.values())), torch.cat([g16[n] for n in g32])) >= 0.85
-    convs = {n: cosine(g32[n], g16[n]) for n in g32
-             if n.endswith(".weight") and "conv" in n.split(".")[-2] and g32[n].norm() > 0}
-    assert convs and min(convs.values()) >= 0.8, min(convs.items(), key=lambda kv: kv[1])
+    for seed in range(3):
+        results = []
+        for bf16 in (False, True):
+            torch.manual_seed(seed)
+            model = MultimodalGraph(method_config("compass", width=0.125)).train()
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                loss = model(data)["loss"]
+            loss.float().backward()
+            results.append((float(loss.detach()), {n: p.grad.flatten().float() for n, p in model.named_parameters()
+                                                    if p.grad is not None}))
+        (l32, g32), (l16, g16) = results
+        assert abs(l16 - l32) <= 0.02 * abs(l32), seed
+        assert cosine(torch.cat(list(g32.values())), torch.cat([g16[n] for n in g32])) >= 0.8, seed
+        convs = [cosine(g32[n], g16[n]) for n in g32
+                 if n.endswith(".weight") and "conv" in n.split(".")[-2] and g32[n].norm() > 0]
+        assert len(convs) > 10 and statistics.median(convs) >= 0.85, (seed, sorted(convs))
 
 
 def test_the_step_benchmark_runs() -> None:
