@@ -546,7 +546,7 @@ def _add_runtime_flags(p: argparse.ArgumentParser) -> None:
     """Where and how the run computes, what it keeps and logs, and whether it resumes."""
     p.add_argument("--seed", type=nonneg_int, default=None, help="seed of initialisation, sampling and augmentation")
     p.add_argument("--device", default=None, choices=["auto", "cpu", "cuda"], help="auto picks CUDA when available")
-    p.add_argument("--no-amp", action="store_true", help="disable bfloat16 mixed precision on CUDA")
+    p.add_argument("--no-amp", action="store_true", help="no bfloat16 autocast (as --precision fp32)")
     p.add_argument("--amp-cpu", dest="precision", action=Renamed, new="--precision", const="bf16")
     p.add_argument("--precision", default=None, choices=PRECISIONS,
                    help="auto (default): bfloat16 autocast on CUDA and on CPUs with AMX or AVX-512 BF16 (where it is "

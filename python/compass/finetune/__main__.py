@@ -135,7 +135,8 @@ def _regression(sub: Any, task: RegressionTask, summary: str, description: str) 
     p.add_argument("--seed", type=nonneg_int, default=0, help="seed of initialisation, shuffling and crops (default 0)")
     p.add_argument("--keep-last", type=nonneg_int, default=3,
                    help="checkpoints kept besides the best epoch's (default 3; 0 keeps all)")
-    p.add_argument("--no-amp", action="store_true", help="no bfloat16 autocast on CUDA")
+    p.add_argument("--no-amp", action="store_true",
+                   help="no bfloat16 autocast (the default uses it on CUDA and on CPUs with AMX or AVX-512 BF16)")
     _resume(p, "an epoch")
     p.add_argument("--quiet", action="store_true", help="the start, each epoch's line and the result: no progress bars")
     _runtime(p)
