@@ -59,6 +59,15 @@ def _runtime(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=nonneg_int, default=0, help="loader threads decoding frames (default 0: every core)")
 
 
+# --no-amp sets a config's `amp` off (a run repeated with --config).
+_NO_AMP: dict[str, tuple[str, Any]] = {"no_amp": ("amp", lambda v: not v)}
+
+
+def _no_amp(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--no-amp", action="store_true",
+                   help="no bfloat16 autocast (the default uses it on CUDA and on CPUs with AMX or AVX-512 BF16)")
+
+
 def _resume(p: argparse.ArgumentParser, unit: str) -> None:
     p.add_argument("--resume", default="auto",
                    help=f"auto (default: continue the run in OUT when it was trained with the same settings; otherwise stop "
@@ -135,8 +144,7 @@ def _regression(sub: Any, task: RegressionTask, summary: str, description: str) 
     p.add_argument("--seed", type=nonneg_int, default=0, help="seed of initialisation, shuffling and crops (default 0)")
     p.add_argument("--keep-last", type=nonneg_int, default=3,
                    help="checkpoints kept besides the best epoch's (default 3; 0 keeps all)")
-    p.add_argument("--no-amp", action="store_true",
-                   help="no bfloat16 autocast (the default uses it on CUDA and on CPUs with AMX or AVX-512 BF16)")
+    _no_amp(p)
     _resume(p, "an epoch")
     p.add_argument("--quiet", action="store_true", help="the start, each epoch's line and the result: no progress bars")
     _runtime(p)
@@ -198,6 +206,7 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--seed", type=nonneg_int, default=0, help="seed (default 0)")
     v.add_argument("--save-every", type=positive_int, default=100, help="steps between checkpoints (default 100)")
     v.add_argument("--keep-last", type=nonneg_int, default=3, help="checkpoints kept (default 3; 0 keeps all)")
+    _no_amp(v)
     _resume(v, "a step")
     v.add_argument("--quiet", action="store_true", help="no progress bar")
     _runtime(v)
@@ -243,7 +252,7 @@ def regression_config(args: argparse.Namespace) -> RegressionConfig:
     """The run's configuration: the task's defaults (or, with --scale paper, the reference's),
     or a run's config.json (--config); then each flag given."""
     if args.config is not None:
-        cfg: RegressionConfig = _from_config(args, RegressionConfig, {"no_amp": ("amp", lambda v: not v)})
+        cfg: RegressionConfig = _from_config(args, RegressionConfig, _NO_AMP)
         return cfg
     task = get_task(args.task)
     s: TrainingSettings = task.paper if args.scale == "paper" else task.defaults
@@ -382,12 +391,12 @@ def _vo(args: argparse.Namespace) -> int:
     if args.config is not None:
         for name in ("train", "val", "test"):
             setattr(args, name, seqs(getattr(args, name)))
-        cfg = _from_config(args, VOConfig, {})
+        cfg = _from_config(args, VOConfig, _NO_AMP)
     else:
         cfg = VOConfig(data=str(args.data), train=seqs(args.train), test=seqs(args.test), val=seqs(args.val),
                        checkpoint=args.checkpoint, freeze=args.freeze, width=args.width, size=args.size,
                        steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed, save_every=args.save_every,
-                       keep_last=args.keep_last, device=args.device, threads=args.threads)
+                       keep_last=args.keep_last, device=args.device, amp=not args.no_amp, threads=args.threads)
     if not (Path(cfg.data) / "sequences").is_dir():
         raise ValueError(f"--data {cfg.data}: not a KITTI odometry layout (no sequences/ folder); vo reads sequences/XX "
                          "and poses/XX.txt (python -m compass.synth kitti writes one)")
