@@ -10,7 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from compass import _loader, pretrain
+from compass import _loader
+from compass.utils import provenance
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -34,34 +35,34 @@ def test_the_extension_records_a_commit_of_this_checkout() -> None:
 
 def test_an_editable_checkout_names_its_commit(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     repo = tmp_path / "repo"
-    (repo / "compass").mkdir(parents=True)
-    module = repo / "compass" / "pretrain.py"
+    (repo / "compass" / "utils").mkdir(parents=True)
+    module = repo / "compass" / "utils" / "provenance.py"
     module.write_text("# a tracked module\n")
     _git(repo, "init", "-q")
     _git(repo, "add", ".")
     _git(repo, "-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "-m", "one")
-    monkeypatch.setattr(pretrain, "__file__", str(module))
+    monkeypatch.setattr(provenance, "__file__", str(module))
     sha = _git(repo, "rev-parse", "--short", "HEAD")
-    assert pretrain.git_commit() == sha
+    assert provenance.git_commit() == sha
     module.write_text("# changed, not committed\n")
-    assert pretrain.git_commit() == f"{sha}-dirty"
+    assert provenance.git_commit() == f"{sha}-dirty"
 
 
 def test_without_a_checkout_of_its_own_the_build_is_named(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     # A copy of python/ outside any repository.
     loose = tmp_path / "copy" / "compass"
     loose.mkdir(parents=True)
-    (loose / "pretrain.py").write_text("")
-    monkeypatch.setattr(pretrain, "__file__", str(loose / "pretrain.py"))
-    assert pretrain.git_commit() == _built()
+    (loose / "provenance.py").write_text("")
+    monkeypatch.setattr(provenance, "__file__", str(loose / "provenance.py"))
+    assert provenance.git_commit() == _built()
     # Installed into a virtualenv inside some other project's repository: not that project's commit.
     project = tmp_path / "project"
     site = project / ".venv" / "site-packages" / "compass"
     site.mkdir(parents=True)
-    (site / "pretrain.py").write_text("")
+    (site / "provenance.py").write_text("")
     (project / "README").write_text("someone else's project\n")
     _git(project, "init", "-q")
     _git(project, "add", "README")
     _git(project, "-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "-m", "theirs")
-    monkeypatch.setattr(pretrain, "__file__", str(site / "pretrain.py"))
-    assert pretrain.git_commit() == _built()
+    monkeypatch.setattr(provenance, "__file__", str(site / "provenance.py"))
+    assert provenance.git_commit() == _built()

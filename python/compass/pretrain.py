@@ -15,7 +15,6 @@ import hashlib
 import json
 import os
 import signal
-import subprocess
 import sys
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -35,37 +34,11 @@ from compass.runs import RunFolder, parse_resume
 from compass.training import (LAYOUTS, PRECISIONS, GracefulStop, Precision, Schedule, Stopped, checkpoint_state, fast_layout,
                               make_optimizer, optimiser_step, set_lr)
 from compass.utils import dist
+from compass.utils.provenance import git_commit
 from compass.errors import LoaderError
 from compass.utils.cli import Parser, Renamed, fail, image_size, nonneg_int, positive_float, positive_int
 
 __all__ = ["main", "train"]
-
-
-def git_commit() -> str:
-    """Which code runs, for a run's sidecars and the reports.
-
-    The commit of the git checkout this package is tracked in (an editable install), ``-dirty``
-    appended when tracked files differ from it; else the commit the native extension was built
-    from, marked ``(built)`` (an installed wheel, or a copy of ``python/``: its Python can be
-    newer than that build where only Python changed since); else ``unknown``.
-    """
-    here = Path(__file__).parent
-
-    def git(*args: str) -> subprocess.CompletedProcess[str]:
-        return subprocess.run(["git", *args], capture_output=True, text=True, cwd=here, timeout=5, check=False)
-
-    try:
-        # Tracked here, not merely inside some repository (a virtualenv in a user's own project).
-        if git("ls-files", "--error-unmatch", Path(__file__).name).returncode == 0:
-            sha = git("rev-parse", "--short", "HEAD").stdout.strip()
-            if sha:
-                return f"{sha}-dirty" if git("diff", "--quiet", "HEAD").returncode == 1 else sha
-    except (OSError, subprocess.SubprocessError):
-        pass
-    from compass import _loader
-
-    built = getattr(_loader, "__build_commit__", "unknown")
-    return "unknown" if built == "unknown" else f"{built} (built)"
 
 
 def weights_digest(model: torch.nn.Module) -> str:

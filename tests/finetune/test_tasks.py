@@ -53,6 +53,9 @@ def test_scratch_halves_the_constant_predictors_error_on_seen_tracks(tmp_path: P
     # Retention: the last 3 and the best epoch's.
     kept = sorted(p.name for p in (out / "checkpoints").glob("*.safetensors"))
     assert len(kept) <= 4 and "epoch_0000006.safetensors" in kept and Path(best["weights"]).name in kept
+    from compass.utils.provenance import git_commit
+
+    assert json.loads((out / best["weights"]).with_suffix(".json").read_text())["git"] == git_commit()
     assert (out / "curves.png").is_file()
     # Resume: nothing left to do, the last epoch's metrics come back.
     assert main(args) == 0

@@ -81,13 +81,17 @@ def test_vo_resume_continues_the_run(kitti: Path, tmp_path: Path, capsys: pytest
     assert (tmp_path / "cut/config.json").read_text() == config
 
 
-def test_vo_no_amp_is_recorded(kitti: Path, tmp_path: Path) -> None:
+def test_vo_records_no_amp_and_the_commit(kitti: Path, tmp_path: Path) -> None:
     import json
+
+    from compass.utils.provenance import git_commit
 
     out = tmp_path / "fp32"
     assert main(["vo", "--data", str(kitti), "--train", "00", "--test", "09", "--val", "", "--size", "96x32",
                  "--width", "0.125", "--batch-size", "4", "--steps", "1", "--quiet", "--no-amp", "--out", str(out)]) == 0
     assert json.loads((out / "config.json").read_text())["amp"] is False
+    sidecars = sorted((out / "checkpoints").glob("*.json"))
+    assert sidecars and json.loads(sidecars[-1].read_text())["git"] == git_commit()
 
 
 def test_motion_targets_are_in_the_ned_body_frame() -> None:

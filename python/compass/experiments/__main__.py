@@ -127,7 +127,7 @@ def _markdown(experiment: str, report: object, scale: str, wall: float, argv: li
     import torch
 
     from compass import __version__
-    from compass.pretrain import git_commit
+    from compass.utils.provenance import git_commit
 
     command = "python -m compass.experiments " + shlex.join(argv if argv is not None else sys.argv[1:])
     lines = [f"# {getattr(report, 'title')}", "",

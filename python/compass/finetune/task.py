@@ -35,6 +35,7 @@ from compass.training import (GracefulStop, Precision, Stopped, checkpoint_state
                               optimiser_step, progress, train_mode)
 from compass.utils.dist import pick_device
 from compass.utils.files import write_json_atomic
+from compass.utils.provenance import git_commit
 
 __all__ = ["RegressionConfig", "RegressionModel", "evaluate", "load_encoder", "load_finetuned", "pick_device",
            "annotated_clips", "predict", "resolve_checkpoint", "run"]
@@ -251,7 +252,7 @@ def _epochs(cfg: RegressionConfig, task: RegressionTask, model: RegressionModel,
     """The epochs after `start`: train, and every ``val_every`` epochs (and at the last) score
     validation, log, checkpoint and record the best epoch; a signal stops the run at the next
     checkpoint (fine-tuning checkpoints whole epochs)."""
-    sidecar = {"task": cfg.task, "modality": "rgb", "width": width}
+    sidecar = {"task": cfg.task, "modality": "rgb", "width": width, "git": git_commit()}
     loss_fn = nn.L1Loss() if cfg.loss == "l1" else nn.MSELoss()
     losses: list[float] = []
     for epoch in range(start + 1, cfg.epochs + 1):

@@ -35,6 +35,7 @@ from compass.runs import RunFolder, parse_resume
 from compass.training import (GracefulStop, Precision, Stopped, checkpoint_state, fast_layout, freeze, make_optimizer,
                               optimiser_step, train_mode)
 from compass.utils.files import write_text_atomic
+from compass.utils.provenance import git_commit
 
 __all__ = ["POSE_NORM", "PoseHead", "VOConfig", "ensure_flow", "run_vo"]
 
@@ -177,8 +178,9 @@ def run_vo(cfg: VOConfig, out: Path, log: Any = print, resume: str | int | bool 
     folder.begin(step, fresh=parse_resume(resume) == "none")
     log(f"compass.finetune vo: {'frozen encoder, head trained' if cfg.freeze else 'full fine-tuning'}; "
         f"encoder from {cfg.checkpoint or 'scratch'} (width {width}); {loader.num_clips} training pairs on {device}")
-    r = _Run(cfg, precision, model, optimizer, loader, motions, folder, {"task": "vo", "modality": "flow", "width": width},
-             step, folder.metrics(), folder.progress(cfg.steps, step, "vo", progress))
+    sidecar = {"task": "vo", "modality": "flow", "width": width, "git": git_commit()}
+    r = _Run(cfg, precision, model, optimizer, loader, motions, folder, sidecar, step, folder.metrics(),
+             folder.progress(cfg.steps, step, "vo", progress))
     if val_ds is not None:
         r.val = TorchClipLoader(val_ds, _pairs(cfg, batch_size=64, shuffle=False, drop_last=False), device=device)
         r.val_motions = {i: ned_motions(_poses(val_ds, i)) for i in range(len(val_ds))}

@@ -1,1 +1,1 @@
-"""Small helpers: distributed training."""
+"""Small helpers: distributed training, files, command lines, statistics, provenance."""
