@@ -1,7 +1,7 @@
 //! Records the git commit the extension is built from (`COMPASS_BUILD_COMMIT`), so a run of an
 //! installed package (a wheel, or a copy of `python/` without its checkout) can still say which
-//! code it is: `compass.pretrain.git_commit` falls back to it. Outside a checkout (an sdist) it
-//! is "unknown"; a build never fails for want of git.
+//! code it is: `compass.utils.provenance.git_commit` falls back to it. Outside a checkout (an
+//! sdist) it is "unknown"; a build never fails for want of git.
 
 use std::path::Path;
 use std::process::Command;
