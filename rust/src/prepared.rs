@@ -273,7 +273,8 @@ impl PreparedCache {
             Planes::U8(v) => (v, false),
             Planes::F32(v) => (bytemuck::cast_slice(v), true),
         };
-        let mut out = Vec::with_capacity(64 + key.len() + 24 * stamps.len() + pixels.len());
+        let head_len = header_len(key, stamps.len());
+        let mut out = Vec::with_capacity(head_len + pixels.len());
         out.extend_from_slice(MAGIC);
         out.extend_from_slice(&(key.len() as u32).to_le_bytes());
         out.extend_from_slice(key.as_bytes());
@@ -288,6 +289,8 @@ impl PreparedCache {
         out.push(u8::from(float));
         out.extend_from_slice(&(pixels.len() as u64).to_le_bytes());
         out.extend_from_slice(&crc32fast::hash(pixels).to_le_bytes());
+        // The reader takes the header's length from the key alone (`read_entry`).
+        debug_assert_eq!(out.len(), head_len);
         out.extend_from_slice(pixels);
         let size = out.len() as u64;
         if self
@@ -429,7 +432,7 @@ fn read_entry(
     else {
         return Err(Miss::Damaged);
     };
-    let float = matches!(kind, StreamKind::Depth | StreamKind::Flow);
+    let float = kind.is_float();
     let size = if float { 4 } else { 1 };
     if bytes % size != 0 || bytes > crate::decode::Limits::get().max_frame_bytes {
         return Err(Miss::Damaged);
@@ -540,6 +543,16 @@ fn parse_header(
 mod tests {
     use super::*;
 
+    /// A cache in `dir`'s `prep` folder, with the default transform.
+    fn open(dir: &Path, budget: u64) -> PreparedCache {
+        PreparedCache::open(&dir.join("prep"), budget, &TransformConfig::default()).unwrap()
+    }
+
+    /// `cache`'s frame of `sources` as a `kind` frame.
+    fn get(cache: &PreparedCache, sources: &[PathBuf], kind: StreamKind) -> Option<PlanarFrame> {
+        cache.get(&cache.entry(sources.to_vec(), kind, ""))
+    }
+
     fn frame(seed: u8) -> PlanarFrame {
         PlanarFrame {
             channels: 3,
@@ -554,30 +567,18 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let source = dir.path().join("a.png");
         fs::write(&source, b"first").unwrap();
-        let cache = PreparedCache::open(
-            &dir.path().join("prep"),
-            1 << 20,
-            &TransformConfig::default(),
-        )
-        .unwrap();
+        let cache = open(dir.path(), 1 << 20);
         let sources = [source.clone()];
-        assert!(cache
-            .get(&cache.entry(sources.to_vec(), StreamKind::Image, ""))
-            .is_none());
+        assert!(get(&cache, &sources, StreamKind::Image).is_none());
         cache
             .put(
                 &cache.entry(sources.to_vec(), StreamKind::Image, ""),
                 &frame(3),
             )
             .unwrap();
-        assert_eq!(
-            cache.get(&cache.entry(sources.to_vec(), StreamKind::Image, "")),
-            Some(frame(3))
-        );
+        assert_eq!(get(&cache, &sources, StreamKind::Image), Some(frame(3)));
         // Another kind or setting is another key.
-        assert!(cache
-            .get(&cache.entry(sources.to_vec(), StreamKind::Gray, ""))
-            .is_none());
+        assert!(get(&cache, &sources, StreamKind::Gray).is_none());
         // A damaged entry: counted, not served.
         let entry = cache.entry_path(&cache.entry(sources.to_vec(), StreamKind::Image, "").key);
         // (Written beside it and renamed over it: another inode, as a replaced entry is. Damage
@@ -591,9 +592,7 @@ mod tests {
         let last = bytes.len() - 1;
         bytes[last] ^= 0x55;
         replace(&bytes);
-        assert!(cache
-            .get(&cache.entry(sources.to_vec(), StreamKind::Image, ""))
-            .is_none());
+        assert!(get(&cache, &sources, StreamKind::Image).is_none());
         assert_eq!(cache.stats.damaged.load(Ordering::Relaxed), 1);
         // Cut short (in the header, in the pixels) or one byte too long: damaged.
         let sound = {
@@ -606,31 +605,16 @@ mod tests {
             &[&sound[..], &[0]].concat(),
         ] {
             replace(cut);
-            assert!(cache
-                .get(&cache.entry(sources.to_vec(), StreamKind::Image, ""))
-                .is_none());
+            assert!(get(&cache, &sources, StreamKind::Image).is_none());
         }
         assert_eq!(cache.stats.damaged.load(Ordering::Relaxed), 4);
         replace(&sound);
-        assert_eq!(
-            cache.get(&cache.entry(sources.to_vec(), StreamKind::Image, "")),
-            Some(frame(3))
-        );
+        assert_eq!(get(&cache, &sources, StreamKind::Image), Some(frame(3)));
         // A source of another size: stale for the next loader (this one stamped it already).
         fs::write(&source, b"second version").unwrap();
-        assert_eq!(
-            cache.get(&cache.entry(sources.to_vec(), StreamKind::Image, "")),
-            Some(frame(3))
-        );
-        let next = PreparedCache::open(
-            &dir.path().join("prep"),
-            1 << 20,
-            &TransformConfig::default(),
-        )
-        .unwrap();
-        assert!(next
-            .get(&next.entry(sources.to_vec(), StreamKind::Image, ""))
-            .is_none());
+        assert_eq!(get(&cache, &sources, StreamKind::Image), Some(frame(3)));
+        let next = open(dir.path(), 1 << 20);
+        assert!(get(&next, &sources, StreamKind::Image).is_none());
         assert_eq!(next.stats.damaged.load(Ordering::Relaxed), 0);
     }
 
@@ -639,14 +623,6 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let source = dir.path().join("a.npy");
         fs::write(&source, b"x").unwrap();
-        let open = || {
-            PreparedCache::open(
-                &dir.path().join("prep"),
-                1 << 20,
-                &TransformConfig::default(),
-            )
-            .unwrap()
-        };
         let float = PlanarFrame {
             channels: 2,
             height: 3,
@@ -654,31 +630,25 @@ mod tests {
             data: Planes::F32((0..24).map(|i| i as f32 * 0.5 - 3.0).collect()),
         };
         let sources = [source];
-        let cache = open();
+        let cache = open(dir.path(), 1 << 20);
         cache
             .put(&cache.entry(sources.to_vec(), StreamKind::Flow, ""), &float)
             .unwrap();
-        assert_eq!(
-            cache.get(&cache.entry(sources.to_vec(), StreamKind::Flow, "")),
-            Some(float.clone())
-        );
+        assert_eq!(get(&cache, &sources, StreamKind::Flow), Some(float.clone()));
         let entry = cache.entry_path(&cache.entry(sources.to_vec(), StreamKind::Flow, "").key);
         let mut bytes = fs::read(&entry).unwrap();
         let last = bytes.len() - 1;
         bytes[last] ^= 0x01;
         fs::write(&entry, &bytes).unwrap();
-        let next = open();
-        assert!(next
-            .get(&next.entry(sources.to_vec(), StreamKind::Flow, ""))
-            .is_none());
+        let next = open(dir.path(), 1 << 20);
+        assert!(get(&next, &sources, StreamKind::Flow).is_none());
         assert_eq!(next.stats.damaged.load(Ordering::Relaxed), 1);
     }
 
     #[test]
     fn nothing_is_written_past_the_budget() {
         let dir = tempfile::tempdir().unwrap();
-        let cache = PreparedCache::open(&dir.path().join("prep"), 300, &TransformConfig::default())
-            .unwrap();
+        let cache = open(dir.path(), 300);
         for i in 0..10 {
             let source = dir.path().join(format!("{i}.png"));
             fs::write(&source, b"x").unwrap();

@@ -452,17 +452,7 @@ unsafe fn paeth_sse41<const N: usize>(src: &[u8], prev: &[u8], cur: &mut [u8]) {
             .write_unaligned(bytes);
         c = b;
     }
-    for i in vector..n {
-        let at = i * N;
-        for k in at..at + N {
-            let (a, c) = if at == 0 {
-                (0, 0)
-            } else {
-                (cur[k - N], prev[k - N])
-            };
-            cur[k] = src[k].wrapping_add(paeth_predictor(a, prev[k], c));
-        }
-    }
+    paeth_from::<N>(src, prev, cur, vector);
 }
 
 /// The Sub filter (each byte plus the byte one pixel to its left): a running sum per channel.
