@@ -5,10 +5,11 @@ as the mean of the last 20. benches/gpu_check.sh calls it; benches/JOURNAL-2026-
 figures come from it.
 
     python benches/summarise_run.py runs/paper-default runs/legacy-default
-    python benches/summarise_run.py --feed loader.txt RUN...   # and the loader cores those steps need
+    python benches/summarise_run.py --feed loader.txt RUN...   # the loader cores those steps need
 
 ``--feed`` reads the output of ``benches/loader_vs_torch.py`` (its ``per core:`` line) and says
-how many loader cores the fastest of the runs' steps needs, decoding and from a prepared cache.
+only how many loader cores the fastest of the runs' steps needs, decoding and from a prepared
+cache (the runs' own lines come from a call without it).
 """
 
 from __future__ import annotations
@@ -26,9 +27,9 @@ def steady_rows(rows: list[dict[str, str]]) -> tuple[list[dict[str, str]], str]:
     return (rows[10:], "median after step 10") if len(rows) > 10 else (rows, "median")
 
 
-def steady_rate(rows: list[dict[str, str]]) -> float:
-    """The median clips/s of the steady steps."""
-    return statistics.median(float(r["clips_per_s"]) for r in steady_rows(rows)[0])
+def median_rate(rows: list[dict[str, str]]) -> float:
+    """The median clips/s of `rows`."""
+    return statistics.median(float(r["clips_per_s"]) for r in rows)
 
 
 def summarise(run: Path) -> str:
@@ -36,7 +37,7 @@ def summarise(run: Path) -> str:
     if not rows:
         return f"{run}: no steps logged"
     steady, which = steady_rows(rows)
-    rate = steady_rate(rows)
+    rate = median_rate(steady)
     wait = statistics.mean(float(r["wait_share"]) for r in steady)
     gpu = [float(r["gpu_mem_gib"]) for r in rows if r.get("gpu_mem_gib")]
     mem = f"{max(gpu):.2f} GiB" if gpu else "n/a (not a CUDA run)"
@@ -55,7 +56,8 @@ def feed(loader_output: Path, runs: list[Path]) -> str:
     if found is None:
         raise SystemExit(f"{loader_output}: no 'per core:' line (the output of benches/loader_vs_torch.py?)")
     uncached, prepared = float(found[1]), float(found[2])
-    rates = {r.name: steady_rate(rows) for r in runs if (rows := list(csv.DictReader((r / "metrics.csv").open())))}
+    rates = {r.name: median_rate(steady_rows(rows)[0]) for r in runs
+             if (rows := list(csv.DictReader((r / "metrics.csv").open())))}
     if not rates:
         return "no steps logged: nothing to feed"
     name = max(rates, key=lambda k: rates[k])
@@ -68,12 +70,13 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("runs", type=Path, nargs="+", help="pretraining run folders (each with a metrics.csv)")
     p.add_argument("--feed", type=Path, default=None,
-                   help="the output of benches/loader_vs_torch.py: also say how many loader cores the fastest step needs")
+                   help="the output of benches/loader_vs_torch.py: say (only) how many loader cores the fastest step needs")
     args = p.parse_args()
-    for run in args.runs:
-        print(summarise(run))
     if args.feed is not None:
         print(feed(args.feed, args.runs))
+        return
+    for run in args.runs:
+        print(summarise(run))
 
 
 if __name__ == "__main__":
