@@ -147,9 +147,7 @@ def main() -> None:
             kept = {name: bench.Endless(make(module, args.data, args.threads)) for name, module in builds.items()}
         prepared = Path(tmp) / "prepared"
         if args.prepared:
-            filler = make(builds["A"], args.data, args.threads, prepared=prepared)
-            filler.prepare(0, filler.frame_count())
-            filler.close()
+            bench.fill_prepared(make(builds["A"], args.data, args.threads, prepared=prepared))
         if args.cached:
             for name, module in builds.items():
                 cached[name] = make(module, args.data, args.threads, cache_bytes=4 << 30)

@@ -229,6 +229,13 @@ def timed_for(source: Endless, seconds: float) -> tuple[float, float]:
     return clips / dt, dcpu / clips
 
 
+def fill_prepared(loader: Any) -> None:
+    """Writes every frame of `loader`'s dataset to its prepared cache (as ``python -m
+    compass.data.prepare`` does), then closes it."""
+    loader.prepare(0, loader.frame_count())
+    loader.close()
+
+
 def prepared_round(loader: Any) -> tuple[float, float, dict[str, Any]]:
     """A fresh loader on a filled prepared cache: (clips/s, CPU seconds per clip, its stats),
     timed over seconds as the in-memory cache is (at over 2,000 clips/s the default few batches
@@ -459,10 +466,7 @@ def main() -> None:
     # The prepared cache: filled once (as `python -m compass.data.prepare` does), then each
     # round a fresh loader reads it (no decoded-frame cache in memory): a second run's speed.
     with tempfile.TemporaryDirectory() as prep_dir:
-        filler = make_rust(root, counts[-1], prepared=Path(prep_dir))
-        filler.prepare(0, filler.frame_count())
-        filler.close()
-        del filler
+        fill_prepared(make_rust(root, counts[-1], prepared=Path(prep_dir)))
         prepared_rates, prepared_cpus = [], []
         for _ in range(args.rounds):
             rate, cpu, prepared_stats = prepared_round(make_rust(root, counts[-1], prepared=Path(prep_dir)))
