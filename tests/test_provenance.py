@@ -27,8 +27,10 @@ def _built() -> str:
 
 
 def test_the_extension_records_a_commit_of_this_checkout() -> None:
-    if _loader.__build_commit__ == "unknown" or not (REPO / ".git").exists():
-        pytest.skip("the extension was not built in a git checkout")
+    if not (REPO / ".git").exists():
+        pytest.skip("not a git checkout")
+    # Built here (make build), the extension cannot have missed the commit.
+    assert _loader.__build_commit__ != "unknown"
     # The build may be older than HEAD (Python-only commits since), never a commit not in history.
     _git(REPO, "cat-file", "-e", f"{_loader.__build_commit__}^{{commit}}")
 
