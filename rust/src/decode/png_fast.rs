@@ -118,8 +118,12 @@ fn collect_idat(bytes: &[u8], idat: &mut Vec<u8>) -> bool {
 /// [`paeth_pair`] together.
 fn unfilter(raw: &[u8], out: &mut [u8], stride: usize, bpp: usize) -> bool {
     let rows = raw.len() / (stride + 1);
-    if stride == 0 || out.len() != rows * stride {
-        return rows == 0 || out.len() == rows * stride;
+    // The caller sizes both buffers from the header.
+    if out.len() != rows * stride {
+        return false;
+    }
+    if stride == 0 {
+        return true; // no pixels
     }
     let line = |r: usize| &raw[r * (stride + 1)..(r + 1) * (stride + 1)];
     let mut r = 0;
