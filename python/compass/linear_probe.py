@@ -11,6 +11,12 @@ The protocol, the same for every encoder (pretrained, random, supervised):
 3. A ridge regression from standardised features to the targets (closed form, one SVD), its
    penalty chosen among :data:`RIDGES` by the task's metric on the validation clips; the test
    clips are scored once, with the chosen penalty.
+
+The evidence experiments use :func:`fit_ridge_grouped` instead: the penalty chosen by
+leave-one-group-out (one group a training track) over a wider grid, :data:`WIDE_RIDGES`, and
+the predictions clipped to the labels' range. A probe whose penalty sits at the grid's top
+predicts nearly the training mean, which scores well wherever the features shift; clipping and a
+penalty chosen on held-out training tracks keep a probe from being rewarded for that.
 """
 
 from __future__ import annotations
@@ -22,10 +28,12 @@ import numpy as np
 import torch
 from torch import nn
 
-__all__ = ["RIDGES", "RidgeProbe", "encode", "fit_ridge", "recalibrate_batch_norm"]
+__all__ = ["RIDGES", "WIDE_RIDGES", "RidgeProbe", "encode", "fit_ridge", "fit_ridge_grouped", "recalibrate_batch_norm"]
 
 # Penalties tried on standardised features (a few hundred dimensions; tens to thousands of clips).
 RIDGES = tuple(10.0**k for k in range(-2, 6))
+# Half-decades from 1e-3 to 1e8: wide enough that a choice at either edge is rare.
+WIDE_RIDGES = tuple(10.0 ** (k / 2) for k in range(-6, 17))
 
 
 def recalibrate_batch_norm(encoder: nn.Module, inputs: Iterable[torch.Tensor], device: torch.device) -> int:
@@ -75,9 +83,12 @@ class RidgeProbe:
     bias: np.ndarray
     penalty: float
     val_error: float
+    low: float = -np.inf  # predictions are clipped to [low, high]
+    high: float = np.inf
+    at_edge: bool = False  # the penalty chosen is the grid's first or last
 
     def predict(self, features: np.ndarray) -> np.ndarray:
-        return np.asarray(((features - self.mean) / self.scale) @ self.weights + self.bias)
+        return np.clip(((features - self.mean) / self.scale) @ self.weights + self.bias, self.low, self.high)
 
 
 def fit_ridge(train_f: np.ndarray, train_y: np.ndarray, val_f: np.ndarray, val_y: np.ndarray,
@@ -99,3 +110,44 @@ def fit_ridge(train_f: np.ndarray, train_y: np.ndarray, val_f: np.ndarray, val_y
             best = RidgeProbe(mean, scale, w, bias, float(lam), err)
     assert best is not None
     return best
+
+
+def _ridge_path(train_f: np.ndarray, train_y: np.ndarray,
+                ridges: Sequence[float]) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[np.ndarray]]:
+    """Standardisation, bias and the weights at every penalty of `ridges` (one SVD)."""
+    mean, scale = train_f.mean(axis=0), train_f.std(axis=0) + 1e-6
+    bias = train_y.mean(axis=0)
+    u, sv, vt = np.linalg.svd((train_f - mean) / scale, full_matrices=False)
+    uty = u.T @ (train_y - bias)
+    return mean, scale, bias, [vt.T @ ((sv / (sv**2 + lam))[:, None] * uty) for lam in ridges]
+
+
+def fit_ridge_grouped(train_f: np.ndarray, train_y: np.ndarray, groups: np.ndarray,
+                      error: Callable[[np.ndarray, np.ndarray], float], label_range: tuple[float, float],
+                      ridges: Sequence[float] = WIDE_RIDGES) -> RidgeProbe:
+    """The ridge head from `train_f` to `train_y`, its penalty chosen by leave-one-group-out:
+    for each penalty, every group (a training track) is predicted by a head fitted on the
+    others, and the penalty with the least `error` over all the held-out predictions wins; the
+    head is then refitted on every clip. Predictions are clipped to `label_range`. Only training
+    clips are arguments: no validation or test clip can reach the choice.
+
+    Raises:
+        ValueError: Fewer than two groups.
+    """
+    groups = np.asarray(groups)
+    names = np.unique(groups)
+    if len(names) < 2:
+        raise ValueError(f"leave-one-group-out needs at least two groups (training tracks), got {len(names)}")
+    low, high = label_range
+    held = np.zeros((len(ridges), *train_y.shape))
+    for g in names:
+        out = groups == g
+        mean, scale, bias, ws = _ridge_path(train_f[~out], train_y[~out], ridges)
+        a = (train_f[out] - mean) / scale
+        for i, w in enumerate(ws):
+            held[i][out] = np.clip(a @ w + bias, low, high)
+    errors = [float(error(held[i], train_y)) for i in range(len(ridges))]
+    best = int(np.argmin(errors))
+    mean, scale, bias, ws = _ridge_path(train_f, train_y, [ridges[best]])
+    return RidgeProbe(mean, scale, ws[0], bias, float(ridges[best]), errors[best], float(low), float(high),
+                      best in (0, len(ridges) - 1))

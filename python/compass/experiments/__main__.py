@@ -32,9 +32,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="steering-table (methods on seen/unseen tracks), rgb-ablation (train/val curves of COMPASS, "
                    "RGB-only, Scratch), drone-efficiency (10-100 %% of the drone data), vo (KITTI-layout 09/10), "
                    "pretraining-study (pretraining length, data, resolution, width and downstream data, one at a time); "
-                   "the evidence experiments, on a world built for the question with paired seeds and intervals: "
-                   "evidence-world (its difficulty, Scratch alone), evidence-probe (linear probes), evidence-finetune "
-                   "(fine-tuning); fingerprint (where build-to-build differences come from); or all")
+                   "the evidence experiments, on a world built for the question, world seeds as the unit: "
+                   "evidence-pilot (the pretraining length, from validation on a world that is no unit), evidence-probe "
+                   "(linear probes: the primary endpoint), evidence-finetune (fine-tuning); fingerprint (where "
+                   "build-to-build differences come from); or all")
     p.add_argument("--scale", default="full", choices=sorted(SCALES),
                    help="quick (minutes: tiny sets and runs, every cell filled; the test suite's), full (default: at most "
                    "an hour per experiment on 2 CPU cores) or gpu (the paper's scale, for a CUDA machine)")
@@ -46,10 +47,14 @@ def build_parser() -> argparse.ArgumentParser:
                    "its own subfolder)")
     p.add_argument("--repeats", type=positive_int, default=None, help="fine-tuning runs per cell (default: the scale's; full: 5)")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"], help="auto (default) picks CUDA when available")
-    p.add_argument("--world-seed", default="0,1", type=_seeds,
-                   help="world seeds: another random world of the same spec each (default 0,1). The evidence experiments "
-                   "run on every one given and state a finding only where it holds on all; the others take one (the "
-                   "seed of their sets) and, given two, use the first")
+    p.add_argument("--world-seeds", default=None, type=_seeds, metavar="SEEDS",
+                   help="world seeds, as 0-11 or 0,3,5: another random world of the same spec each. For the evidence "
+                   "experiments each is one unit (default: the protocol's, 0-11 at the full scale); an experiment too long "
+                   "for one sitting runs in parts (0-3, then 4-7, ...) and a call with them all then reuses every finished "
+                   "job. The other experiments take one (the seed of their sets; default 0) and, given several, the first")
+    p.add_argument("--allow-dirty", action="store_true",
+                   help="run although tracked files have uncommitted changes (recorded in every result row and header); "
+                   "without it an experiment refuses, since its results could not be traced to a commit")
     p.add_argument("--threads", type=positive_int, default=None,
                    help="torch's threads (default: every core); recorded in the results header")
     p.add_argument("--quiet", action="store_true", help="only the line per experiment written (no per-job lines)")
@@ -57,29 +62,42 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _seeds(text: str) -> tuple[int, ...]:
+    """``0-11``, ``0,3,5`` or a mix (``0-3,8``): the seeds in the order given, each once."""
+    seeds: list[int] = []
     try:
-        seeds = tuple(int(v) for v in text.split(",") if v.strip())
+        for part in (v.strip() for v in text.split(",") if v.strip()):
+            lo, sep, hi = part.partition("-")
+            seeds += range(int(lo), int(hi) + 1) if sep else [int(part)]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected seeds like 0,1, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected seeds like 0-11 or 0,1, got {text!r}") from None
     if not seeds or min(seeds) < 0:
-        raise argparse.ArgumentTypeError(f"expected non-negative seeds like 0,1, got {text!r}")
-    return seeds
+        raise argparse.ArgumentTypeError(f"expected non-negative seeds like 0-11 or 0,1, got {text!r}")
+    return tuple(dict.fromkeys(seeds))
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     import torch
 
+    from compass.utils.provenance import git_commit
+
+    commit = git_commit()
+    if commit.endswith("-dirty") and not args.allow_dirty:
+        return fail("compass.experiments", ValueError(
+            f"the checkout has uncommitted changes to tracked files (git {commit}): commit them, so that the results "
+            "name the code that made them, or pass --allow-dirty (recorded in every row)"))
+
     torch.set_num_threads(args.threads or os.cpu_count() or 1)  # explicit, and recorded in every header
     name = args.scale
     scale = SCALES[name]
     if args.repeats is not None:
         scale = replace(scale, repeats=args.repeats)
-    world = args.world_seed[0]
+    world = (args.world_seeds or (0,))[0]
     scale = replace(scale, world=replace(scale.world, seed=world), racing=replace(scale.racing, seed=world),
                     drone=replace(scale.drone, seed=world), kitti=replace(scale.kitti, seed=world))
     log = (lambda _: None) if args.quiet else None
-    ws = Workspace(args.work / name, scale, args.device, log=log, scale_name=name, world_seeds=args.world_seed)
+    ws = Workspace(args.work / name, scale, args.device, log=log, scale_name=name, world_seeds=args.world_seeds or (),
+                   allow_dirty=commit.endswith("-dirty"))
     names = list(EXPERIMENTS) if args.name == "all" else [args.name]
     for experiment in names:
         started = time.perf_counter()
@@ -136,8 +154,9 @@ def _markdown(experiment: str, report: object, scale: str, wall: float, argv: li
              f"- machine: {platform.platform()}, {os.cpu_count()} CPU cores"
              + (f", {torch.cuda.get_device_name()}" if torch.cuda.is_available() else ", no GPU"),
              *provenance(),
-             f"- world seed(s): {', '.join(map(str, ws.world_seeds)) if ws is not None else '0'}; checkpoints: the commit "
-             "that trained each is in the CSV's trained_by column (a reused work folder may hold older builds')",
+             f"- world seed(s): {', '.join(map(str, ws.world_seeds)) if ws is not None and ws.world_seeds else 'default'}; "
+             "checkpoints: the commit that trained each is in the CSV's trained_by column (a reused work folder may hold "
+             "older builds')" + ("; RUN WITH UNCOMMITTED CHANGES (--allow-dirty)" if ws is not None and ws.allow_dirty else ""),
              f"- wall time: {wall / 60:.1f} min (jobs found finished in the work folder are reused, not timed)", ""]
     for section in getattr(report, "sections"):
         lines += [section, ""]

@@ -1,43 +1,50 @@
 """Evidence that can answer the paper's question: does COMPASS pretraining help a downstream task,
-and by how much? The protocol below was written, and committed, before any pretrained method was
-run on the world it uses (:mod:`compass.experiments.world`); the experiments apply it as stated.
+and by how much? The protocol below, the endpoints and the gates were written, and committed,
+before any method was run on the world they use (:mod:`compass.experiments.world`, version 2).
 
 Protocol
 --------
-- Question: COMPASS against Scratch (the same network from a random initialisation) on steering
-  in an unseen appearance with few labels. Secondary: RGB-only COMPASS against Scratch, and
-  COMPASS against RGB-only (multimodal pretraining against RGB alone).
-- Baselines (added after the first three methods' results, under the same world, seeds and rule,
-  with nothing else changed): the paper's CPC, CMC, JOINT and DISJOINT, each against Scratch and
-  COMPASS against each. With eleven comparisons per regime, one decided by chance is to be
-  expected now and then; the two-world-seed requirement is what guards against it.
-- Data: the evidence world of the scale; racing split ``unseen``: training tracks, one
-  validation track, test tracks in the held-out appearance. Label regimes: the world's (5 %,
-  20 %, 100 % of the training clips); a downstream seed draws the subset, the same for every
-  method.
-- Seeds: pretraining seeds 0, 1, 2 per method (Scratch: its random initialisation of that seed,
-  with batch-norm statistics from data in the probe); downstream seeds 0..9 per pretraining seed
-  for the probe, where a fit takes milliseconds, and 0..4 for fine-tuning, where a run takes
-  seconds (the full scale holds each experiment to an hour on two cores). Downstream seed i
-  gives every method the same data subset, head initialisation and batch order, so scores pair
-  cell by cell.
-- Evaluations of every encoder: (a) ``evidence-probe``: a linear probe on frozen features
-  (:mod:`compass.linear_probe`: batch-norm statistics re-estimated on the training images, ridge
-  penalty chosen on validation), at every label regime; (b) ``evidence-finetune``: full
-  fine-tuning at the regimes ``finetune_regimes`` (20 % and 100 %), the learning rate chosen
-  per method from ``FT_LRS`` on validation (mean best validation L1 over the pretraining seeds,
-  downstream seed 0, 100 % of the labels), the epoch chosen on validation per run. Every regime
-  trains for the same number of optimiser steps (the scale's epochs divided by the share of
-  labels): fewer labels must not also mean fewer updates.
-- Controls: the constant predictor (the subset's median); Scratch's random encoder with
-  batch-norm statistics from data; a positive control: an encoder trained with labels (Scratch
-  fine-tuned on 100 % of the training clips), probed like the others, which shows the probe can
-  see a good representation.
-- Score: test L1, scored once per run; nothing that selects reads it.
-- Decision rule: :data:`compass.utils.stats.DECISION_RULE`, per world seed, per regime and per
-  evaluation; a finding is stated only where it holds on every world seed given (two: 0 and 1).
-
-Per-seed rows go to ``OUT/NAME.csv``, the report with intervals to ``OUT/NAME.md``.
+- Unit: a world seed. Each world seed draws its own pretraining world and racing set; every
+  method is pretrained once on it (pretraining seed = world seed) and every comparison is paired
+  within it. ``--world-seeds 0-11`` (12 units) is the protocol's; a unit's score is the mean over
+  its downstream seeds.
+- Methods: COMPASS and RGB-only COMPASS (pretrained, :attr:`Protocol.pre_steps` steps each, the
+  same for both); the random encoder (Scratch's initialisation of the unit's seed; in the
+  probe, batch-norm statistics from data); the positive control, an encoder trained with the
+  labels (Scratch fine-tuned on 100 % of the training clips, the epoch chosen on validation
+  (a)); the constant predictor (the training subset's median).
+- Pretraining length: chosen before the experiments by ``evidence-pilot`` on a world seed that is
+  no unit (:attr:`Protocol.pilot_seed`), from validation (a) alone: the smallest of
+  :attr:`Protocol.pilot_steps` whose probe validation L1 at 20 % of the labels is within
+  :data:`PLATEAU` of the best one's (the plateau). The learning rates of fine-tuning are chosen
+  there too, per method, so that no unit's data takes part in any choice.
+- Evaluation (a), ``evidence-probe``: a linear probe on frozen features (time- and space-pooled),
+  batch-norm statistics re-estimated on the training images for every encoder; a ridge head whose
+  penalty is chosen by leave-one-track-out over the training tracks from
+  :data:`compass.linear_probe.WIDE_RIDGES` (the share of choices at the grid's edge is reported);
+  predictions clipped to the labels' range [0, 1]. Downstream seed i draws the training clips for
+  every method alike: a random subset at 5 % and 20 %, a bootstrap resample at 100 % (so that a
+  seed varies the data at every regime).
+- Evaluation (b), ``evidence-finetune``: full fine-tuning, the learning rate decayed tenfold after
+  three quarters of the epochs, the rate chosen per method on the pilot world's validation (a),
+  the epoch chosen per run on validation (a); each model is then scored on every test split.
+  Every regime trains for the same number of optimiser steps (fewer labels do not also mean
+  fewer updates). Downstream seeds 0..9 (the subset; at 100 % the same clips, other head
+  initialisations and batch orders).
+- Test splits, each of whole new tracks: (a) the labelled appearance (primary), (b) an
+  appearance in pretraining and in no labelled track, (c) one in neither. Test L1, scored once
+  per run; nothing that chooses reads a test score.
+- Gates, checked first and printed at the top of every report: (1) on each test split, the
+  positive control beats the constant predictor with a t interval over units entirely below 0
+  (probe: at the primary endpoint's 20 %; fine-tuning: Scratch at 100 %); a split that fails is
+  *uninformative*, and nothing on it is decided. (2) Difficulty: Scratch fine-tuned on 100 % of
+  the labels reaches a validation (a) L1 between 0.2 and 0.8 of the constant's, as the mean over
+  every run (every unit and downstream seed), not over one.
+- Primary endpoint (one, declared here): :data:`PRIMARY`, COMPASS - random encoder, linear
+  probe, test split (a), 20 % of the labels. Secondaries: :data:`PROBE_SECONDARIES` and
+  :data:`FINETUNE_SECONDARIES`, each family under Holm's correction.
+- Decision rule: :data:`compass.utils.stats.UNIT_RULE`; every report prints the minimum
+  detectable effect at 80 % power from the measured spread of the units' differences.
 """
 
 from __future__ import annotations
@@ -50,38 +57,65 @@ from typing import Any
 import numpy as np
 import torch
 
-from compass.experiments.world import EVIDENCE_WORLDS, EvidenceWorld
-from compass.utils.stats import DECISION_RULE, decide, hierarchical_bootstrap, paired_difference, seed_t_interval
+from compass.experiments.world import EVIDENCE_WORLDS, SPLITS, EvidenceWorld, data_digest
+from compass.utils.stats import UNIT_RULE, UnitTest, holm, unit_test
 
-__all__ = ["EVIDENCE_EXPERIMENTS", "FT_LRS", "Protocol", "evidence_finetune", "evidence_probe", "evidence_world"]
+__all__ = ["EVIDENCE_EXPERIMENTS", "FINETUNE_SECONDARIES", "PRIMARY", "PROBE_SECONDARIES", "Endpoint", "Protocol",
+           "gate_verdicts", "write_rows"]
 
 FT_LRS = (3e-4, 1e-3, 3e-3)
-METHODS = ("scratch", "compass", "rgb", "cpc", "cmc", "joint", "disjoint")
-BASELINES = ("cpc", "cmc", "joint", "disjoint")  # the paper's pretraining baselines, added to the protocol second
-LABELS = {"scratch": "Scratch", "compass": "COMPASS", "rgb": "RGB-only COMPASS", "cpc": "CPC", "cmc": "CMC",
-          "joint": "JOINT", "disjoint": "DISJOINT", "supervised": "Supervised (labels)", "constant": "Constant predictor"}
-COMPARISONS = (("compass", "scratch"), ("rgb", "scratch"), ("compass", "rgb"),
-               *((m, "scratch") for m in BASELINES), *(("compass", m) for m in BASELINES))
+PLATEAU = 0.003  # L1: a pilot step count within this of the best one's validation L1 is on the plateau
+LABEL_RANGE = (0.0, 1.0)  # the racing set's normalised steering
+PROBE_METHODS = ("random", "compass", "rgb", "supervised", "constant")
+FINETUNE_METHODS = ("scratch", "compass", "rgb", "constant")
+PRESET = {"random": "scratch", "scratch": "scratch", "compass": "compass", "rgb": "rgb"}
+LABELS = {"random": "random encoder", "scratch": "Scratch", "compass": "COMPASS", "rgb": "RGB-only COMPASS",
+          "supervised": "supervised encoder (labels)", "constant": "constant predictor"}
+PARTS = ("val_a", "test_a", "val_b", "test_b", "test_c")  # what every row scores
+
+
+@dataclass(frozen=True)
+class Endpoint:
+    """A paired comparison A - B on test split `split` at a share `regime` of the labels."""
+
+    a: str
+    b: str
+    split: str
+    regime: float
+
+    def label(self) -> str:
+        return f"{LABELS[self.a]} - {LABELS[self.b]}, split ({self.split}), {100 * self.regime:g} % labels"
+
+
+PRIMARY = Endpoint("compass", "random", "a", 0.2)
+PROBE_SECONDARIES = (Endpoint("compass", "random", "b", 0.2), Endpoint("compass", "rgb", "a", 0.2),
+                     Endpoint("rgb", "random", "a", 0.2), Endpoint("compass", "random", "a", 0.05),
+                     Endpoint("compass", "random", "a", 1.0), Endpoint("compass", "random", "c", 0.2))
+FINETUNE_SECONDARIES = (Endpoint("compass", "scratch", "a", 0.05), Endpoint("compass", "scratch", "a", 0.2),
+                        Endpoint("compass", "scratch", "a", 1.0), Endpoint("compass", "rgb", "a", 0.2),
+                        Endpoint("compass", "scratch", "b", 0.2), Endpoint("compass", "scratch", "c", 0.2))
 
 
 @dataclass(frozen=True)
 class Protocol:
-    """The seeds and schedule of the evidence experiments at one scale."""
+    """The units, seeds and schedule of the evidence experiments at one scale."""
 
     world: EvidenceWorld
-    pretrain_seeds: tuple[int, ...] = (0, 1, 2)
+    units: tuple[int, ...] = tuple(range(12))
     downstream_seeds: tuple[int, ...] = tuple(range(10))
-    finetune_seeds: tuple[int, ...] = tuple(range(5))
-    finetune_regimes: tuple[float, ...] = (0.2, 1.0)
-    pre_steps: int = 480
+    finetune_seeds: tuple[int, ...] = tuple(range(10))
+    pre_steps: int = 480  # from evidence-pilot: see results/evidence-pilot.md
+    pilot_seed: int = 1000
+    # Candidates up to what fits the hour: 12 units of COMPASS and RGB-only pretraining.
+    pilot_steps: tuple[int, ...] = (120, 240, 480)
     lrs: tuple[float, ...] = FT_LRS
 
 
 PROTOCOLS = {
     "full": Protocol(EVIDENCE_WORLDS["full"]),
-    "quick": Protocol(EVIDENCE_WORLDS["quick"], pretrain_seeds=(0, 1), downstream_seeds=(0, 1, 2), finetune_seeds=(0, 1),
-                      pre_steps=3, lrs=(1e-3, 3e-3)),
-    "gpu": Protocol(EVIDENCE_WORLDS["full"], pre_steps=20000),
+    "quick": Protocol(EVIDENCE_WORLDS["quick"], units=(0, 1, 2), downstream_seeds=(0, 1, 2), finetune_seeds=(0, 1),
+                      pre_steps=3, pilot_steps=(2, 4), lrs=(1e-3, 3e-3)),
+    "gpu": Protocol(EVIDENCE_WORLDS["full"], pre_steps=20000, pilot_steps=(5000, 10000, 20000)),
 }
 
 
@@ -89,57 +123,64 @@ def protocol_of(ws: Any) -> Protocol:
     return PROTOCOLS[getattr(ws, "scale_name", "full")]
 
 
+def units_of(ws: Any) -> tuple[int, ...]:
+    """The units this call runs: the world seeds asked for, else the protocol's."""
+    return tuple(getattr(ws, "world_seeds", ()) or protocol_of(ws).units)
+
+
+def draw(n: int, regime: float, unit: int, seed: int) -> np.ndarray:
+    """The training clips downstream seed `seed` of `unit` gives every method: a random subset
+    at a share below 1, a bootstrap resample (with replacement) at 1."""
+    rng = np.random.default_rng([unit, seed])
+    if regime >= 1.0:
+        return np.sort(rng.integers(n, size=n))
+    return np.sort(rng.permutation(n)[:max(2, round(regime * n))])
+
+
 @dataclass
 class Rows:
-    """Per-seed result rows of one experiment (written as its CSV)."""
+    """Result rows of one experiment (its CSV): one per unit, method, regime and downstream seed."""
 
     rows: list[dict[str, Any]] = field(default_factory=list)
 
     def add(self, **row: Any) -> None:
         self.rows.append(row)
 
-    def grid(self, world_seed: int, method: str, regime: float, evaluation: str, pretrain_seeds: Sequence[int],
-             downstream_seeds: Sequence[int], score: str = "test_l1") -> np.ndarray:
-        """Scores (test, or ``val_l1``) as a (pretraining seed, downstream seed) grid."""
-        index = {(r["pretrain_seed"], r["seed"]): r[score] for r in self.rows
-                 if r["world_seed"] == world_seed and r["method"] == method and r["regime"] == regime
-                 and r["evaluation"] == evaluation}
-        return np.array([[index[(p, i)] for i in downstream_seeds] for p in pretrain_seeds], np.float64)
+    def unit_means(self, method: str, regime: float, score: str, units: Sequence[int]) -> np.ndarray:
+        """Each unit's mean `score` (a column such as ``test_a``) over its downstream seeds."""
+        out = []
+        for u in units:
+            values = [r[score] for r in self.rows if r["world_seed"] == u and r["method"] == method
+                      and r["regime"] == regime]
+            if not values:
+                raise ValueError(f"no {method} rows at {regime:g} for world seed {u}")
+            out.append(float(np.mean(values)))
+        return np.asarray(out)
 
 
-def _subset(n: int, fraction: float, seed: int) -> np.ndarray:
-    """The training clips a downstream seed gives every method at a label regime."""
-    if fraction >= 1.0:
-        return np.arange(n)
-    keep = max(1, round(fraction * n))
-    return np.sort(np.random.default_rng(seed).permutation(n)[:keep])
-
-
-class _World:
+class _Unit:
     """One world seed's data, checkpoints and clip tensors."""
 
     def __init__(self, ws: Any, protocol: Protocol, world_seed: int) -> None:
-        from compass.data.clips import split_clips
         from compass.tasks import get_task
 
         self.ws, self.protocol, self.world_seed = ws, protocol, world_seed
         self.pretrain_spec, self.racing_spec = protocol.world.for_seed(world_seed)
         self.task = get_task("racing")
         self.racing = ws.racing(self.racing_spec)
-        self.parts = split_clips(self.racing, self.task.annotations[protocol.world.split], self.task.target,
-                                 self.task.clip_len)
-        self._tensors: dict[str, tuple[torch.Tensor, np.ndarray]] = {}
+        self.data = f"{data_digest(ws.world(self.pretrain_spec))}+{data_digest(self.racing)}"
+        self._tensors: dict[str, tuple[torch.Tensor, np.ndarray, np.ndarray]] = {}
 
-    def checkpoint(self, method: str, seed: int) -> Path:
-        return Path(self.ws.pretrained(method, "paper", steps=self.protocol.pre_steps, world=self.pretrain_spec,
-                                       seed=seed))
+    def checkpoint(self, method: str, steps: int | None = None, save_every: int = 0) -> Path:
+        return Path(self.ws.pretrained(PRESET[method], "paper", steps=steps or self.protocol.pre_steps,
+                                       world=self.pretrain_spec, seed=self.world_seed, save_every=save_every))
 
-    def tensors(self, part: str) -> tuple[torch.Tensor, np.ndarray]:
-        """Every clip of `part` as one input tensor (no augmentation) and its targets, in order."""
+    def tensors(self, part: str) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
+        """Every clip of `part` as one input tensor (no augmentation), its targets and its track."""
         if part not in self._tensors:
-            from compass.data.clips import ClipBatches
+            from compass.data.clips import ClipBatches, annotated_clips
 
-            clips = getattr(self.parts, part)
+            clips = annotated_clips(self.racing, f"racing_{part}_ann.json", self.task.target, self.task.clip_len)
             batches = ClipBatches(self.racing, clips, self.ws.scale.ft_size, 64, outputs=self.task.outputs,
                                   to_model=self.task.to_model)
             xs: list[torch.Tensor] = [torch.empty(0)] * len(clips)
@@ -149,16 +190,23 @@ class _World:
                         xs[i] = x[k]
             finally:
                 batches.close()
-            self._tensors[part] = (torch.stack(xs), np.asarray(batches.targets, np.float64))
+            tracks = np.asarray([c[0].video for c in clips])
+            self._tensors[part] = (torch.stack(xs), np.asarray(batches.targets, np.float64), tracks)
         return self._tensors[part]
 
     def l1(self, pred: np.ndarray, target: np.ndarray) -> float:
-        return float(self.task.metrics(np.asarray(pred, np.float32), np.asarray(target, np.float32))[self.task.primary])
+        return float(np.abs(np.asarray(pred, np.float64)[:, 0] - np.asarray(target, np.float64)[:, 0]).mean())
+
+    def constant_l1(self, part: str, keep: np.ndarray | None = None) -> float:
+        y_train = self.tensors("train")[1]
+        median = np.median(y_train if keep is None else y_train[keep], axis=0)
+        y = self.tensors(part)[1]
+        return self.l1(np.tile(median, (len(y), 1)), y)
 
 
-def _features(world: _World, encoder: torch.nn.Module) -> dict[str, np.ndarray]:
-    """The probe's features of every part, batch-norm statistics first re-estimated on the
-    training images."""
+def _features(unit: _Unit, encoder: torch.nn.Module) -> dict[str, np.ndarray]:
+    """Pooled features of every part, batch-norm statistics first re-estimated on the training
+    images."""
     from compass.linear_probe import encode, recalibrate_batch_norm
 
     device = torch.device("cpu")
@@ -166,36 +214,42 @@ def _features(world: _World, encoder: torch.nn.Module) -> dict[str, np.ndarray]:
     def batches(x: torch.Tensor) -> list[torch.Tensor]:
         return [x[i:i + 64] for i in range(0, len(x), 64)]
 
-    recalibrate_batch_norm(encoder, batches(world.tensors("train")[0]), device)
-    return {part: encode(encoder, batches(world.tensors(part)[0]), device) for part in ("train", "val", "test")}
+    recalibrate_batch_norm(encoder, batches(unit.tensors("train")[0]), device)
+    return {part: encode(encoder, batches(unit.tensors(part)[0]), device) for part in ("train", *PARTS)}
 
 
-def _probe_rows(world: _World, rows: Rows, method: str, pretrain_seed: int, encoder: torch.nn.Module, git: str) -> None:
-    from compass.linear_probe import fit_ridge
-
-    feats = _features(world, encoder)
-    (_, y_train), (_, y_val), (_, y_test) = (world.tensors(p) for p in ("train", "val", "test"))
-    for regime in world.protocol.world.regimes:
-        for seed in world.protocol.downstream_seeds:
-            keep = _subset(len(y_train), regime, seed)
-            probe = fit_ridge(feats["train"][keep], y_train[keep], feats["val"], y_val, world.l1)
-            rows.add(world_seed=world.world_seed, world=world.protocol.world.digest(), evaluation="probe", method=method,
-                     pretrain_seed=pretrain_seed, regime=regime, seed=seed, choice=f"ridge {probe.penalty:g}",
-                     val_l1=round(probe.val_error, 6), test_l1=round(world.l1(probe.predict(feats["test"]), y_test), 6),
-                     trained_by=git)
+def _provenance(unit: _Unit, trained_by: str) -> dict[str, Any]:
+    return dict(world=unit.protocol.world.digest(), data=unit.data, trained_by=trained_by,
+                allow_dirty=bool(getattr(unit.ws, "allow_dirty", False)))
 
 
-def _constant_rows(world: _World, rows: Rows, evaluation: str, regimes: Sequence[float],
-                   seeds: Sequence[int]) -> None:
-    (_, y_train), (_, y_val), (_, y_test) = (world.tensors(p) for p in ("train", "val", "test"))
+def _probe_rows(unit: _Unit, rows: Rows, method: str, encoder: torch.nn.Module, git: str,
+                seeds: Sequence[int], regimes: Sequence[float]) -> None:
+    from compass.linear_probe import fit_ridge_grouped
+
+    feats = _features(unit, encoder)
+    _, y_train, tracks = unit.tensors("train")
     for regime in regimes:
         for seed in seeds:
-            median = np.median(y_train[_subset(len(y_train), regime, seed)], axis=0)
-            for p in world.protocol.pretrain_seeds:
-                rows.add(world_seed=world.world_seed, world=world.protocol.world.digest(), evaluation=evaluation,
-                         method="constant", pretrain_seed=p, regime=regime, seed=seed, choice="training median",
-                         val_l1=round(world.l1(np.tile(median, (len(y_val), 1)), y_val), 6),
-                         test_l1=round(world.l1(np.tile(median, (len(y_test), 1)), y_test), 6), trained_by="")
+            keep = draw(len(y_train), regime, unit.world_seed, seed)
+            probe = fit_ridge_grouped(feats["train"][keep], y_train[keep], tracks[keep], unit.l1, LABEL_RANGE)
+            scores = {p: round(unit.l1(probe.predict(feats[p]), unit.tensors(p)[1]), 6) for p in PARTS}
+            rows.add(world_seed=unit.world_seed, evaluation="probe", method=method, regime=regime, seed=seed,
+                     choice=f"ridge {probe.penalty:g}", at_edge=int(probe.at_edge), **scores,
+                     **_provenance(unit, git))
+
+
+def _constant_rows(unit: _Unit, rows: Rows, evaluation: str, seeds: Sequence[int], regimes: Sequence[float],
+                   every_clip: bool = False) -> None:
+    """The constant predictor: the median of the seed's training draw, or with `every_clip` of
+    every training clip (fine-tuning draws its subsets itself)."""
+    y_train = unit.tensors("train")[1]
+    for regime in regimes:
+        for seed in seeds:
+            keep = None if every_clip else draw(len(y_train), regime, unit.world_seed, seed)
+            scores = {p: round(unit.constant_l1(p, keep), 6) for p in PARTS}
+            rows.add(world_seed=unit.world_seed, evaluation=evaluation, method="constant", regime=regime, seed=seed,
+                     choice="training median", at_edge=0, **scores, **_provenance(unit, ""))
 
 
 def _git_of(checkpoint: Path) -> str:
@@ -204,200 +258,278 @@ def _git_of(checkpoint: Path) -> str:
     return str((read_sidecar(checkpoint) or {}).get("git", "unknown (not recorded)"))
 
 
+def _finetune(unit: _Unit, method: str, seed: int, regime: float, lr: float) -> dict[str, Any]:
+    """One fine-tuning run on split (a); a share of the labels trains for proportionally more
+    epochs, so that every regime takes the same number of optimiser steps and is validated at
+    the same steps; the rate drops tenfold after three quarters of them."""
+    ws = unit.ws
+    every = max(1, round(1 / regime))
+    epochs = every * ws.scale.ft_epochs
+    return dict(ws.finetune("evidence", "racing", unit.checkpoint(method), split="unseen", seed=seed,
+                            data_fraction=regime, lr=lr, racing=unit.racing_spec, epochs=epochs, val_every=every,
+                            lr_milestones=(max(1, (3 * epochs) // 4),)))
+
+
+def _supervised(unit: _Unit) -> tuple[dict[str, Any], torch.nn.Module]:
+    """The positive control: Scratch fine-tuned on every training clip (downstream seed 0), and
+    its encoder."""
+    from compass.finetune.task import load_encoder
+
+    run = _finetune(unit, "scratch", 0, 1.0, unit.ws.scale.ft_lr)
+    encoder, _ = load_encoder(str(run["out"]), "rgb", unit.ws.scale.pre_width)
+    return run, encoder
+
+
 def evidence_probe(ws: Any) -> Any:
-    """Linear probes on frozen features, every method and control, every seed and regime."""
+    """Linear probes on frozen features: every method and control, unit, regime and seed."""
+    from compass.checkpoint import resolve_checkpoint
     from compass.finetune.task import load_encoder
 
     protocol = protocol_of(ws)
-    rows = Rows()
-    report = _report("Evidence (a): linear probes on frozen features", protocol, ws)
-    for world_seed in ws.world_seeds:
-        world = _World(ws, protocol, world_seed)
-        _constant_rows(world, rows, "probe", protocol.world.regimes, protocol.downstream_seeds)
-        for method in METHODS:
-            for p in protocol.pretrain_seeds:
-                checkpoint = world.checkpoint(method, p)
-                encoder, _ = load_encoder(str(checkpoint), "rgb", ws.scale.pre_width)
-                _probe_rows(world, rows, method, p, encoder, _git_of(checkpoint))
-            ws.log(f"evidence-probe: world {world_seed}: {method} probed")
-        for p in protocol.pretrain_seeds:  # the positive control: an encoder trained with labels
-            run = _finetune(ws, world, "scratch", p, 0, 1.0, ws.scale.ft_lr)
-            encoder, _ = load_encoder(str(run["out"]), "rgb", ws.scale.pre_width)
-            _probe_rows(world, rows, "supervised", p, encoder, _git_of(world.checkpoint("scratch", p)))
-    _summarise(report, rows, protocol, ws.world_seeds, "probe", [*METHODS, "supervised", "constant"],
-               protocol.world.regimes, protocol.downstream_seeds)
+    protocol.world.check()
+    units = units_of(ws)
+    rows, difficulty = Rows(), []
+    for u in units:
+        unit = _Unit(ws, protocol, u)
+        _constant_rows(unit, rows, "probe", protocol.downstream_seeds, protocol.world.regimes)
+        for method in ("random", "compass", "rgb"):
+            checkpoint = unit.checkpoint(method)
+            encoder, _ = load_encoder(str(checkpoint), "rgb", ws.scale.pre_width)
+            _probe_rows(unit, rows, method, encoder, _git_of(checkpoint), protocol.downstream_seeds,
+                        protocol.world.regimes)
+        run, encoder = _supervised(unit)
+        _probe_rows(unit, rows, "supervised", encoder, _git_of(resolve_checkpoint(run["out"])),
+                    protocol.downstream_seeds, protocol.world.regimes)
+        difficulty.append(run["best_val_l1"] / unit.constant_l1("val_a"))
+        ws.log(f"evidence-probe: world seed {u} probed ({len(rows.rows)} rows so far)")
+    report = _report("Evidence (a): linear probes on frozen features", protocol, units)
+    gates = gate_verdicts(rows, "supervised", PRIMARY.regime, units, difficulty)
+    _write_gates(report, gates, "the positive control is the supervised encoder, probed at "
+                 f"{100 * PRIMARY.regime:g} % of the labels")
+    _write_endpoints(report, rows, units, gates, [PRIMARY], "Primary endpoint", primary=True)
+    _write_endpoints(report, rows, units, gates, [e for e in PROBE_SECONDARIES if e.regime in protocol.world.regimes],
+                     "Secondary endpoints (Holm's correction over this family)")
+    _write_means(report, rows, units, PROBE_METHODS, protocol.world.regimes)
+    shares = [[LABELS[m], f"{100 * np.mean([r['at_edge'] for r in rows.rows if r['method'] == m]):.1f} %"]
+              for m in ("random", "compass", "rgb", "supervised")]
+    report.table(["encoder", "penalty at the grid's edge"], shares,
+                 "## The probe\n\nShare of the ridge fits whose leave-one-track-out penalty is the grid's first or "
+                 "last value (the grid is meant to hold the choice inside it in at least 90 % of fits).")
+    _write_exploratory(report, rows, units, protocol.world.regimes)
     report.rows = rows.rows
     return report
-
-
-def _finetune(ws: Any, world: _World, method: str, pretrain_seed: int, seed: int, regime: float, lr: float) -> dict[str, Any]:
-    """One fine-tuning run; a share of the labels trains for proportionally more epochs, so that
-    every regime takes the same number of optimiser steps and is validated at the same steps."""
-    every = max(1, round(1 / regime))  # validated at the same optimiser steps in every regime
-    return dict(ws.finetune("evidence", "racing", world.checkpoint(method, pretrain_seed), split=world.protocol.world.split,
-                            seed=seed, data_fraction=regime, lr=lr, racing=world.racing_spec,
-                            epochs=every * ws.scale.ft_epochs, val_every=every))
 
 
 def evidence_finetune(ws: Any) -> Any:
-    """Full fine-tuning of every method's encoder: the learning rate chosen per method on
-    validation, then every seed and regime at it."""
+    """Full fine-tuning of Scratch, COMPASS and RGB-only: the rate chosen per method on the pilot
+    world, then every unit, regime and seed at it, each model scored on every split."""
     protocol = protocol_of(ws)
+    protocol.world.check()
+    units = units_of(ws)
     rows = Rows()
-    report = _report("Evidence (b): fine-tuning, the learning rate chosen per method on validation", protocol, ws)
-    chosen: list[list[str]] = []
-    for world_seed in ws.world_seeds:
-        world = _World(ws, protocol, world_seed)
-        _constant_rows(world, rows, "finetune", protocol.finetune_regimes, protocol.finetune_seeds)
-        for method in METHODS:
-            by_lr = {lr: float(np.mean([_finetune(ws, world, method, p, 0, 1.0, lr)["best_val_l1"]
-                                        for p in protocol.pretrain_seeds])) for lr in protocol.lrs}
-            lr = min(by_lr, key=lambda k: by_lr[k])  # validation only: the selection reads no test score
-            chosen.append([str(world_seed), LABELS[method], *(f"{by_lr[k]:.4f}" for k in protocol.lrs), f"{lr:g}"])
-            git = ""
-            for p in protocol.pretrain_seeds:
-                git = _git_of(world.checkpoint(method, p))
-                for regime in protocol.finetune_regimes:
-                    for seed in protocol.finetune_seeds:
-                        r = _finetune(ws, world, method, p, seed, regime, lr)
-                        rows.add(world_seed=world_seed, world=protocol.world.digest(), evaluation="finetune",
-                                 method=method, pretrain_seed=p, regime=regime, seed=seed,
-                                 choice=f"lr {lr:g}, epoch {int(r['best_epoch'])}", val_l1=round(r["best_val_l1"], 6),
-                                 test_l1=round(r["test_l1"], 6), trained_by=git)
-            ws.log(f"evidence-finetune: world {world_seed}: {method} at lr {lr:g}")
-    report.table(["world seed", "method", *(f"validation L1 at lr {k:g}" for k in protocol.lrs), "chosen"], chosen,
-                 "The learning rate of each method, chosen on the validation track (mean best-epoch validation L1 over "
-                 "the pretraining seeds, downstream seed 0, 100 % of the labels).")
-    _summarise(report, rows, protocol, ws.world_seeds, "finetune", [*METHODS, "constant"], protocol.finetune_regimes,
-               protocol.finetune_seeds)
+    lrs, chosen = _pilot_rates(ws, protocol)
+    difficulty = []
+    for u in units:
+        unit = _Unit(ws, protocol, u)
+        _constant_rows(unit, rows, "finetune", protocol.finetune_seeds, protocol.world.regimes, every_clip=True)
+        for method in ("scratch", "compass", "rgb"):
+            git = _git_of(unit.checkpoint(method))
+            for regime in protocol.world.regimes:
+                for seed in protocol.finetune_seeds:
+                    run = _finetune(unit, method, seed, regime, lrs[method])
+                    scores = _scores_of(unit, Path(run["out"]))
+                    rows.add(world_seed=u, evaluation="finetune", method=method, regime=regime, seed=seed,
+                             choice=f"lr {lrs[method]:g}, epoch {int(run['best_epoch'])}", at_edge=0, **scores,
+                             **_provenance(unit, git))
+                    if method == "scratch" and regime == 1.0:
+                        difficulty.append(run["best_val_l1"] / unit.constant_l1("val_a"))
+            ws.log(f"evidence-finetune: world seed {u}: {method} at lr {lrs[method]:g}")
+    report = _report("Evidence (b): fine-tuning, the learning rate chosen per method on the pilot world", protocol, units)
+    gates = gate_verdicts(rows, "scratch", 1.0, units, difficulty)
+    _write_gates(report, gates, "the positive control is Scratch fine-tuned on 100 % of the labels")
+    report.table(["method", *(f"pilot validation (a) L1 at lr {k:g}" for k in protocol.lrs), "chosen"], chosen,
+                 f"The learning rate of each method, chosen on the pilot world's (seed {protocol.pilot_seed}, no unit) "
+                 "validation (a) track: best-epoch validation L1, downstream seed 0, 100 % of the labels.")
+    _write_endpoints(report, rows, units, gates,
+                     [e for e in FINETUNE_SECONDARIES if e.regime in protocol.world.regimes],
+                     "Secondary endpoints (Holm's correction over this family)")
+    _write_means(report, rows, units, FINETUNE_METHODS, protocol.world.regimes)
+    _write_exploratory(report, rows, units, protocol.world.regimes, baseline="scratch")
     report.rows = rows.rows
     return report
 
 
-def evidence_world(ws: Any) -> Any:
-    """The world's difficulty, set with Scratch alone on training and validation data (no
-    pretrained method, no test score): Scratch's training and validation L1 against the
-    constant predictor's, per world seed and regime."""
-    from compass.experiments.tables import Report
+def _scores_of(unit: _Unit, run: Path) -> dict[str, float]:
+    """A fine-tuned model (its validation-chosen checkpoint) scored on every part, clipped to the
+    labels' range as the probe's predictions are."""
+    from compass.finetune.task import load_finetuned
+
+    model, _, _, _ = load_finetuned(run)
+    out = {}
+    with torch.no_grad():
+        for part in PARTS:
+            x, y, _ = unit.tensors(part)
+            pred = torch.cat([model(x[i:i + 64]) for i in range(0, len(x), 64)]).float().numpy()
+            out[part] = round(unit.l1(np.clip(pred, *LABEL_RANGE), y), 6)
+    return out
+
+
+def _pilot_rates(ws: Any, protocol: Protocol) -> tuple[dict[str, float], list[list[str]]]:
+    """The learning rate of each method, chosen on the pilot world's validation (a) alone."""
+    pilot = _Unit(ws, protocol, protocol.pilot_seed)
+    lrs, table = {}, []
+    for method in ("scratch", "compass", "rgb"):
+        by_lr = {lr: float(_finetune(pilot, method, 0, 1.0, lr)["best_val_l1"]) for lr in protocol.lrs}
+        lrs[method] = min(by_lr, key=lambda k: by_lr[k])
+        table.append([LABELS[method], *(f"{by_lr[k]:.4f}" for k in protocol.lrs), f"{lrs[method]:g}"])
+    return lrs, table
+
+
+def evidence_pilot(ws: Any) -> Any:
+    """The pretraining length, from the pilot world's validation (a) alone: COMPASS pretrained to
+    the longest candidate, a checkpoint kept at each, probed at 20 % of the labels."""
+    from compass.checkpoint import weights_path
+    from compass.finetune.task import load_encoder
 
     protocol = protocol_of(ws)
-    report = Report("Evidence world: its difficulty, from Scratch alone on training and validation data")
-    report.sections.append(protocol.world.describe() + ".\n\nThe rule, stated before it was applied: Scratch's "
-                           "validation L1 at 100 % of the labels lies between 20 % and 80 % of the constant predictor's "
-                           "on every world seed (clearly above zero error, clearly below the constant).")
-    table = []
-    verdicts = []
-    for world_seed in ws.world_seeds:
-        world = _World(ws, protocol, world_seed)
-        (_, y_train), (_, y_val), _ = (world.tensors(p) for p in ("train", "val", "test"))
-        for regime in protocol.world.regimes:
-            runs = [_finetune(ws, world, "scratch", p, 0, regime, ws.scale.ft_lr) for p in protocol.pretrain_seeds]
-            train = float(np.mean([next(row["train_l1"] for row in r["rows"] if row["epoch"] == r["best_epoch"])
-                                   for r in runs]))
-            val = float(np.mean([r["best_val_l1"] for r in runs]))
-            median = np.median(y_train[_subset(len(y_train), regime, 0)], axis=0)
-            const = world.l1(np.tile(median, (len(y_val), 1)), y_val)
-            table.append([str(world_seed), f"{100 * regime:g} %", f"{train:.4f}", f"{val:.4f}", f"{const:.4f}",
-                          f"{val / const:.2f}"])
-            if regime == 1.0:
-                verdicts.append(0.2 <= val / const <= 0.8)
-    report.table(["world seed", "labels", "Scratch training L1", "Scratch validation L1", "constant validation L1",
-                  "Scratch / constant"], table,
-                 f"Scratch fine-tuned at lr {ws.scale.ft_lr:g}, the epoch chosen on validation, downstream seed 0, "
-                 f"mean over pretraining (initialisation) seeds {', '.join(map(str, protocol.pretrain_seeds))}.")
-    report.sections.append("Verdict: " + ("the world is within the rule on every world seed."
-                                          if verdicts and all(verdicts) else "the world is OUTSIDE the rule: change the "
-                                          "spec (and its version) before any pretrained method is run."))
+    protocol.world.check()
+    unit = _Unit(ws, protocol, protocol.pilot_seed)
+    longest = max(protocol.pilot_steps)
+    every = int(np.gcd.reduce(np.asarray(protocol.pilot_steps)))
+    final = unit.checkpoint("compass", steps=longest, save_every=every)
+    rows = Rows()
+    table, val = [], {}
+    for steps in (0, *protocol.pilot_steps):
+        checkpoint = unit.checkpoint("random") if steps == 0 else weights_path(final.parent, steps)
+        encoder, _ = load_encoder(str(checkpoint), "rgb", ws.scale.pre_width)
+        method = f"compass@{steps}" if steps else "random"
+        _probe_rows(unit, rows, method, encoder, _git_of(checkpoint), protocol.downstream_seeds, (PRIMARY.regime,))
+        val[steps] = float(np.mean([r["val_a"] for r in rows.rows if r["method"] == method]))
+        table.append([str(steps) if steps else "0 (random encoder)", f"{val[steps]:.4f}"])
+    best = min(val[s] for s in protocol.pilot_steps)
+    chosen = min(s for s in protocol.pilot_steps if val[s] <= best + PLATEAU)
+    from compass.experiments.tables import Report
+
+    report = Report("Evidence pilot: the pretraining length, from validation alone")
+    report.sections.append(
+        f"{protocol.world.describe(protocol.pilot_seed)}.\n\nThe rule, stated before the pilot ran: the pretraining "
+        f"length is the smallest of {', '.join(map(str, protocol.pilot_steps))} steps whose COMPASS probe validation (a) "
+        f"L1 at {100 * PRIMARY.regime:g} % of the labels (mean over downstream seeds "
+        f"{protocol.downstream_seeds[0]}..{protocol.downstream_seeds[-1]}) is within {PLATEAU} of the best candidate's. "
+        f"The pilot world (seed {protocol.pilot_seed}) is no unit of the experiments; no test score is read.")
+    report.table(["pretraining steps", "probe validation (a) L1"], table, "")
+    report.sections.append(f"Chosen: **{chosen} steps** (the protocol's `pre_steps` is {protocol.pre_steps}"
+                           + ("" if chosen == protocol.pre_steps else "; set it to the chosen value and rerun") + ").")
+    report.rows = rows.rows
     return report
 
 
-def _report(title: str, protocol: Protocol, ws: Any) -> Any:
+def gate_verdicts(rows: Rows, control: str, regime: float, units: Sequence[int],
+                  difficulty: Sequence[float]) -> dict[str, Any]:
+    """The gates: per test split, whether `control` beats the constant predictor at `regime`
+    with a t interval over units entirely below 0 (split -> (passed, its UnitTest)); and the
+    difficulty ratio's mean over every run, inside [0.2, 0.8] or not."""
+    out: dict[str, Any] = {}
+    for split, (test, _, _) in SPLITS.items():
+        t = unit_test(rows.unit_means(control, regime, test, units) - rows.unit_means("constant", regime, test, units))
+        out[split] = (t.hi < 0, t)
+    ratio = float(np.mean(difficulty)) if difficulty else float("nan")
+    out["difficulty"] = (0.2 <= ratio <= 0.8, ratio, (min(difficulty), max(difficulty)) if difficulty else (0, 0))
+    return out
+
+
+def _write_gates(report: Any, gates: dict[str, Any], control: str) -> None:
+    lines = ["## Gates (checked first)", ""]
+    for split, (_, _, what) in SPLITS.items():
+        passed, t = gates[split]
+        lines.append(f"- Split ({split}), {what}: positive control - constant {t.mean:+.4f} [{t.lo:+.4f}, {t.hi:+.4f}]: "
+                     + ("**passed**" if passed else "**failed: this split is uninformative**"))
+    passed, ratio, (lo, hi) = gates["difficulty"]
+    lines.append(f"- Difficulty: Scratch's validation (a) L1 at 100 % of the labels is {ratio:.2f} of the constant's "
+                 f"(mean over every run; {lo:.2f}-{hi:.2f}): " + ("**passed** (0.2-0.8)" if passed else
+                                                                   "**failed** (outside 0.2-0.8): nothing is decided"))
+    lines += ["", f"({control}.)"]
+    report.sections.append("\n".join(lines))
+
+
+def _informative(gates: dict[str, Any], split: str) -> bool:
+    return bool(gates[split][0] and gates["difficulty"][0])
+
+
+def _verdict(t: UnitTest, p: float, informative: bool) -> str:
+    if not informative:
+        return "uninformative (a gate failed)"
+    if p < 0.05 and t.mean < 0:
+        return "better"
+    if p < 0.05 and t.mean > 0:
+        return "worse"
+    return f"no difference detected: |diff| < {t.bound():.4f}"
+
+
+def _write_endpoints(report: Any, rows: Rows, units: Sequence[int], gates: dict[str, Any], endpoints: Sequence[Endpoint],
+                     title: str, primary: bool = False) -> None:
+    tests = [unit_test(rows.unit_means(e.a, e.regime, SPLITS[e.split][0], units)
+                       - rows.unit_means(e.b, e.regime, SPLITS[e.split][0], units)) for e in endpoints]
+    adjusted = [t.p for t in tests] if primary else holm([t.p for t in tests])
+    table = [[e.label(), f"{t.mean:+.4f}", f"[{t.lo:+.4f}, {t.hi:+.4f}]", f"{t.p:.3g}",
+              *([] if primary else [f"{p:.3g}"]), f"{t.sd:.4f}", f"{t.mde:.4f}", _verdict(t, p, _informative(gates, e.split))]
+             for e, t, p in zip(endpoints, tests, adjusted)]
+    report.table(["comparison", "mean difference", "95 % t interval", "p", *([] if primary else ["p (Holm)"]),
+                  "sd over units", "MDE (80 % power)", "decision"], table,
+                 f"## {title}\n\n{len(units)} units (world seeds {', '.join(map(str, units))}); negative: the first has "
+                 "the lower error. MDE: the smallest true difference this many units of this spread detect with 80 % "
+                 "probability.")
+
+
+def _write_means(report: Any, rows: Rows, units: Sequence[int], methods: Sequence[str], regimes: Sequence[float]) -> None:
+    table = []
+    for regime in regimes:
+        for m in methods:
+            cells = []
+            for split in SPLITS:
+                t = unit_test(rows.unit_means(m, regime, SPLITS[split][0], units))
+                cells.append(f"{t.mean:.4f} [{t.lo:.4f}, {t.hi:.4f}]")
+            table.append([f"{100 * regime:g} %", LABELS[m], *cells])
+    report.table(["labels", "method", "test (a) L1", "test (b) L1", "test (c) L1"], table,
+                 "## Test L1 per method (mean over units, t interval)")
+
+
+def _write_exploratory(report: Any, rows: Rows, units: Sequence[int], regimes: Sequence[float],
+                       baseline: str = "random") -> None:
+    table = []
+    for regime in regimes:
+        for part in ("val_a", "val_b"):
+            t = unit_test(rows.unit_means("compass", regime, part, units) - rows.unit_means(baseline, regime, part, units))
+            table.append([f"{100 * regime:g} %", part, f"{t.mean:+.4f} [{t.lo:+.4f}, {t.hi:+.4f}]"])
+    report.table(["labels", "validation part", f"COMPASS - {LABELS[baseline]}"], table,
+                 "## Exploratory, not the test: the validation tracks\n\nChoices were made on validation (a) (the epoch in "
+                 "fine-tuning), so these figures are optimistic; they decide nothing.")
+
+
+def _report(title: str, protocol: Protocol, units: Sequence[int]) -> Any:
     from compass.experiments.tables import Report
 
     report = Report(title)
     report.sections.append("\n".join([
         "## Protocol (fixed before the results)", "",
-        f"- World: {protocol.world.describe()}; world seeds {', '.join(map(str, ws.world_seeds))}.",
-        f"- Pretraining: {protocol.pre_steps} steps, seeds {', '.join(map(str, protocol.pretrain_seeds))} per method; "
-        f"downstream seeds {protocol.downstream_seeds[0]}..{protocol.downstream_seeds[-1]} per pretraining seed for the "
-        f"probe, {protocol.finetune_seeds[0]}..{protocol.finetune_seeds[-1]} for fine-tuning (the same data subset, head "
-        "initialisation and batch order for every method); fine-tuning at "
-        + ", ".join(f"{100 * f:g} %" for f in protocol.finetune_regimes) + " of the labels, every regime the same "
-        "number of optimiser steps.",
-        "- Score: test L1 on the held-out-appearance tracks, once per run; every choice (ridge penalty, learning rate, "
-        "epoch) on the validation track.",
-        f"- Decision rule: {DECISION_RULE}",
+        f"- World: {protocol.world.describe()}.",
+        f"- Units: world seeds {', '.join(map(str, units))}; pretraining {protocol.pre_steps} steps (chosen by "
+        f"evidence-pilot on world seed {protocol.pilot_seed}), pretraining seed = world seed; downstream seeds "
+        f"{protocol.downstream_seeds[0]}..{protocol.downstream_seeds[-1]} (probe), {protocol.finetune_seeds[0]}.."
+        f"{protocol.finetune_seeds[-1]} (fine-tuning).",
+        f"- Primary endpoint: {PRIMARY.label()}, linear probe.",
+        "- Score: test L1 per split, once per run; every choice on training or validation data.",
+        f"- Decision rule: {UNIT_RULE}",
     ]))
     return report
 
 
-def _summarise(report: Any, rows: Rows, protocol: Protocol, world_seeds: Sequence[int], evaluation: str,
-               methods: Sequence[str], regimes: Sequence[float], d_seeds: Sequence[int]) -> None:
-    """Per world seed: every method's mean test L1 with its interval, the paired differences
-    with theirs and the rule's decision; then the findings that hold on every world seed."""
-    p_seeds = protocol.pretrain_seeds
-    decisions: dict[tuple[str, str, float], list[str]] = {}
-    for w in world_seeds:
-        table = []
-        for regime in regimes:
-            for m in methods:
-                g = rows.grid(w, m, regime, evaluation, p_seeds, d_seeds)
-                boot, t = hierarchical_bootstrap(g), seed_t_interval(g)
-                table.append([f"{100 * regime:g} %", LABELS[m], f"{g.mean():.4f}",
-                              f"[{min(boot.lo, t.lo):.4f}, {max(boot.hi, t.hi):.4f}]", f"{g.std(ddof=1):.4f}"])
-        report.table(["labels", "method", "test L1 (mean)", "95 % interval", "sd over all runs"], table,
-                     f"### World seed {w}: test L1 per method ({len(p_seeds)} x {len(d_seeds)} runs each)")
-        diffs = []
-        for regime in regimes:
-            for a, b in COMPARISONS:
-                d = paired_difference(rows.grid(w, a, regime, evaluation, p_seeds, d_seeds),
-                                      rows.grid(w, b, regime, evaluation, p_seeds, d_seeds))
-                verdict = decide(d)
-                decisions.setdefault((a, b, regime), []).append(verdict)
-                diffs.append([f"{100 * regime:g} %", f"{LABELS[a]} - {LABELS[b]}", f"{d.mean:+.4f}",
-                              f"[{d.lo:+.4f}, {d.hi:+.4f}]", verdict])
-        report.table(["labels", "paired difference", "mean", "95 % interval", "decision"], diffs,
-                     f"### World seed {w}: paired differences (negative: the first has the lower error)")
-    findings = []
-    for (a, b, regime), verdicts in decisions.items():
-        if len(set(verdicts)) == 1 and verdicts[0] != "no difference" and len(verdicts) == len(world_seeds):
-            findings.append(f"- At {100 * regime:g} % of the labels, {LABELS[a]} is {verdicts[0]} than {LABELS[b]} "
-                            f"on every world seed ({', '.join(map(str, world_seeds))}).")
-    if len(world_seeds) < 2:
-        findings = ["- One world seed only: no finding is stated (the rule asks for two)."]
-    report.sections.append("## Findings (the rule, on every world seed)\n\n"
-                           + ("\n".join(findings) if findings else "- None: no comparison is decided the same way on "
-                              "every world seed."))
-    _exploratory(report, rows, world_seeds, evaluation, methods, regimes, p_seeds, d_seeds)
-
-
-def _exploratory(report: Any, rows: Rows, world_seeds: Sequence[int], evaluation: str, methods: Sequence[str],
-                 regimes: Sequence[float], p_seeds: Sequence[int], d_seeds: Sequence[int]) -> None:
-    """The same comparisons on the validation track (the training appearance), labelled as what
-    they are: not the pre-registered test, and optimistic, since every choice was made there."""
-    lines = []
-    for w in world_seeds:
-        for regime in regimes:
-            means = {m: rows.grid(w, m, regime, evaluation, p_seeds, d_seeds, "val_l1").mean() for m in methods}
-            d = paired_difference(rows.grid(w, "compass", regime, evaluation, p_seeds, d_seeds, "val_l1"),
-                                  rows.grid(w, "scratch", regime, evaluation, p_seeds, d_seeds, "val_l1"))
-            lines.append([str(w), f"{100 * regime:g} %", *(f"{means[m]:.4f}" for m in methods),
-                          f"{d.mean:+.4f} [{d.lo:+.4f}, {d.hi:+.4f}]"])
-    report.table(["world seed", "labels", *(f"{LABELS[m]} validation L1" for m in methods),
-                  "COMPASS - Scratch (validation)"], lines,
-                 "## Exploratory, not the test: the validation track\n\nThe validation track has the training "
-                 "tracks' appearance, and every choice (penalty, learning rate, epoch) was made on it, so these figures "
-                 "are optimistic and answer a different question: how well each representation serves the task in the "
-                 "appearance it was fitted in. They were not part of the decision rule and decide nothing.")
-
-
-EVIDENCE_EXPERIMENTS = {"evidence-world": evidence_world, "evidence-probe": evidence_probe,
+EVIDENCE_EXPERIMENTS = {"evidence-pilot": evidence_pilot, "evidence-probe": evidence_probe,
                         "evidence-finetune": evidence_finetune}
 
 
 def write_rows(path: Path, rows: list[dict[str, Any]]) -> None:
-    """The per-seed rows as CSV (atomic)."""
+    """The rows as CSV (atomic)."""
     from compass.utils.files import write_csv_atomic
 
     write_csv_atomic(path, rows, list(dict.fromkeys(k for r in rows for k in r)))
-

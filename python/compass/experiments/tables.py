@@ -292,7 +292,7 @@ EXPERIMENTS: dict[str, Callable[[Workspace], Report]] = {
     "drone-efficiency": drone_efficiency,
     "vo": visual_odometry,
     "pretraining-study": pretraining_study,
-    **{name: _evidence(name) for name in ("evidence-world", "evidence-probe", "evidence-finetune")},
+    **{name: _evidence(name) for name in ("evidence-pilot", "evidence-probe", "evidence-finetune")},
     "fingerprint": lambda ws: _fingerprint(ws),
 }
 

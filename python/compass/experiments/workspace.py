@@ -19,6 +19,7 @@ from compass.checkpoint import weights_path
 from compass.config import PRESET_CONFIGS, PretrainConfig
 from compass.experiments.settings import Scale
 from compass.synth.common import MARKER
+from compass.synth.families import FamilyWorldSpec
 from compass.synth.racing import RacingSpec
 from compass.synth.tartanair import TartanAirSpec
 from compass.utils.files import read_csv_numbers, write_json_atomic
@@ -37,14 +38,16 @@ class Workspace:
     Args:
         log: Where progress lines go (one per job, with its time).
         scale_name: The scale's name (``quick``, ``full``, ``gpu``).
-        world_seeds: The world seeds of the evidence experiments (the others use the scale's
-            world).
+        world_seeds: The world seeds (units) of the evidence experiments; empty: their
+            protocol's (the others use the scale's world).
+        allow_dirty: Whether the code running has uncommitted changes to tracked files, allowed
+            (recorded in the evidence experiments' rows).
     """
 
     def __init__(self, root: Path, scale: Scale, device: str = "auto", log: Any = None, scale_name: str = "full",
-                 world_seeds: tuple[int, ...] = (0, 1)) -> None:
+                 world_seeds: tuple[int, ...] = (), allow_dirty: bool = False) -> None:
         self.root, self.scale, self.device = Path(root), scale, device
-        self.scale_name, self.world_seeds = scale_name, world_seeds
+        self.scale_name, self.world_seeds, self.allow_dirty = scale_name, world_seeds, allow_dirty
         self.log = log or (lambda text: print(text, file=sys.stderr, flush=True))
         self.jobs = 0
 
@@ -58,8 +61,12 @@ class Workspace:
             self.log(f"wrote the {name} set to {out} ({time.perf_counter() - started:.0f} s)")
         return out
 
-    def world(self, spec: TartanAirSpec | None = None) -> Path:
-        """The built-in world of `spec` (default: the scale's)."""
+    def world(self, spec: TartanAirSpec | FamilyWorldSpec | None = None) -> Path:
+        """The built-in world of `spec` (default: the scale's), or a world of appearance families."""
+        if isinstance(spec, FamilyWorldSpec):
+            from compass.synth.families import write_family_world
+
+            return self._data("family-world", spec, write_family_world)
         from compass.synth.tartanair import write_tartanair
 
         return self._data("tartanair", spec or self.scale.world, write_tartanair)
@@ -83,12 +90,14 @@ class Workspace:
     # ------------------------------------------------------------------ jobs
 
     def pretrained(self, preset: str, variant: str = "paper", *, steps: int | None = None, width: float | None = None,
-                   size: tuple[int, int] | None = None, world: TartanAirSpec | None = None, seed: int = 0) -> Path:
+                   size: tuple[int, int] | None = None, world: TartanAirSpec | FamilyWorldSpec | None = None,
+                   seed: int = 0, save_every: int = 0) -> Path:
         """The final checkpoint of `preset` (graph `variant`) pretrained on the built-in world;
         trained (or finished) on first use. `steps`, `width`, input `size` (H, W) and the `world`
         default to the scale's (``pretraining-study`` changes one at a time); `seed` is the
         pretraining seed (initialisation, sampling, augmentation). ``scratch`` writes its random
-        initialisation of that seed."""
+        initialisation of that seed. `save_every` > 0 keeps a checkpoint every that many steps
+        (a pilot reads them); 0 keeps the run's default."""
         from compass.pretrain import graph_config, train
 
         s = self.scale
@@ -103,6 +112,8 @@ class Workspace:
                                         cache_bytes=0 if steps < 50 else base.data.loader.cache_bytes)),
             optim=replace(base.optim, epochs=10_000, max_steps=steps),
         )
+        if save_every:
+            cfg = replace(cfg, save_every=save_every, keep_last=0)
         out = self.root / "pretrain" / f"{preset}-{variant}-{settings_key(_pretrain_key(cfg))}"
         graph = asdict(graph_config(cfg))
         if not _trained_with(out, graph):  # the code's defaults moved on: the old folder holds another graph
@@ -118,11 +129,13 @@ class Workspace:
 
     def finetune(self, name: str, task: str, checkpoint: Path | None, *, split: str = "default", seed: int = 0,
                  data_fraction: float = 1.0, freeze: bool = False, width: float | None = None, lr: float | None = None,
-                 racing: RacingSpec | None = None, epochs: int | None = None, val_every: int = 1) -> dict[str, Any]:
+                 racing: RacingSpec | None = None, epochs: int | None = None, val_every: int = 1,
+                 lr_milestones: tuple[int, ...] = ()) -> dict[str, Any]:
         """One fine-tuning run (resumed or reused when its folder has it); returns its result
         (``run``'s), ``rows`` (its metrics.csv) and ``out`` (its folder). `width` is a scratch
         encoder's (default: the scale's pretraining width; a checkpoint brings its own); `lr`,
-        `epochs` and the `racing` set default to the scale's."""
+        `epochs` and the `racing` set default to the scale's; `lr_milestones` are the epochs after
+        which the rate drops tenfold."""
         from compass.finetune.task import RegressionConfig, run
         from compass.tasks import get_task
 
@@ -133,7 +146,7 @@ class Workspace:
                                checkpoint=str(checkpoint) if checkpoint is not None else None, freeze=freeze,
                                width=s.pre_width if width is None else width, size=s.ft_size, batch_size=s.ft_batch, epochs=s.ft_epochs if epochs is None else epochs, lr=s.ft_lr if lr is None else lr,
                                loss=t.defaults.loss, data_fraction=data_fraction, seed=seed, device=self.device,
-                               keep_last=1, val_every=val_every)
+                               keep_last=1, val_every=val_every, lr_milestones=lr_milestones)
         # Named by the settings alone: experiments that need the same run share it.
         out = self.root / "finetune" / f"{task}-{settings_key(asdict(cfg))}"
         done = out / "result.json"

@@ -16,6 +16,11 @@ With ``heldout_appearance`` the test tracks of ``unseen`` are rendered at dusk (
 dense fog) with a ground and cone palette no other track has: an appearance held out of
 training and validation, and of the built-in pretraining world (whose environments use day,
 night, desert and indoor light).
+
+With ``roles`` (one ``part:family`` per track, ``compass.synth.families``) each track is
+rendered in its family's appearance and every part gets its own annotation file,
+``racing_PART_ann.json``; the ``unseen`` split is then the parts ``train``, ``val_a`` and
+``test_a``. The evidence experiments' racing set is made this way.
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ import numpy as np
 from compass import _loader
 from compass.geometry import quaternion_from_euler
 from compass.synth import scenes
+from compass.synth.families import FAMILIES, Family
 from compass.synth.common import MARKER, Progress, manifest_entry, dense_loop, seed_of, tangents, wrap, write_json_atomic
 
 __all__ = ["MAX_STEER", "RacingSpec", "write_racing"]
@@ -59,6 +65,17 @@ class RacingSpec:
     seed: int = 0
     heldout_appearance: bool = False
     version: int = 3
+    roles: tuple[str, ...] = ()  # "part:family" per track (below); empty: the nine-track layout above
+
+    def parts(self) -> dict[str, list[int]]:
+        """With `roles`: the tracks of each part (``train``, ``val_a``, ``test_a``, ...)."""
+        out: dict[str, list[int]] = {}
+        for k, role in enumerate(self.roles):
+            out.setdefault(role.split(":")[0], []).append(k)
+        return out
+
+    def family_of(self, k: int) -> str | None:
+        return self.roles[k].split(":")[1] if self.roles else None
 
 
 def split_tracks(tracks: int) -> tuple[range, range, range]:
@@ -67,21 +84,25 @@ def split_tracks(tracks: int) -> tuple[range, range, range]:
     return range(tracks - test - 1), range(tracks - test - 1, tracks - test), range(tracks - test, tracks)
 
 
-def track(k: int, seed: int, heldout: bool = False) -> tuple[dict[str, Any], np.ndarray]:
+def track(k: int, seed: int, heldout: bool = False, family: Family | None = None) -> tuple[dict[str, Any], np.ndarray]:
     """Track environment `k`: its scene and centre line (dense closed curve); `heldout` renders
-    it in the held-out appearance (dusk, fog, a palette of its own)."""
+    it in the held-out appearance (dusk, fog, a palette of its own), a `family` in that
+    family's light, ground and cone colours."""
     rng = np.random.default_rng(seed_of(seed, "track", k))
     wobble = [(2, rng.uniform(0.05, 0.2), rng.uniform(0, 6.3)), (3, rng.uniform(0.0, 0.12), rng.uniform(0, 6.3))]
     centre = dense_loop(rng.uniform(22, 32), wobble)
     tang = tangents(centre)
     normal = np.stack([-tang[:, 1], tang[:, 0]], axis=1)
     palette = [(0.95, 0.45, 0.05), (0.1, 0.3, 0.9), (0.95, 0.9, 0.1), (0.9, 0.1, 0.1), (0.95, 0.95, 0.95), (0.1, 0.7, 0.2)]
-    if heldout:
+    if family is not None:
+        palette = list(family.cones)
+    elif heldout:
         palette = [(0.7, 0.2, 0.8), (0.1, 0.85, 0.85), (0.55, 0.35, 0.15), (0.95, 0.6, 0.7), (0.4, 0.9, 0.3), (0.2, 0.2, 0.5)]
     left, right, middle = (palette[i] for i in rng.permutation(len(palette))[:3])
     grounds = [("noise", (0.3, 0.5, 0.2), (0.4, 0.45, 0.25)), ("checker", (0.45, 0.45, 0.42), (0.38, 0.38, 0.36)),
                ("noise", (0.6, 0.5, 0.35), (0.5, 0.42, 0.3)), ("stripes", (0.25, 0.45, 0.2), (0.3, 0.5, 0.22))]
-    g = ("checker", (0.35, 0.3, 0.45), (0.5, 0.42, 0.55)) if heldout else grounds[k % len(grounds)]
+    g = family.ground(k) if family is not None else (
+        ("checker", (0.35, 0.3, 0.45), (0.5, 0.42, 0.55)) if heldout else grounds[k % len(grounds)])
     objects: list[dict[str, Any]] = [scenes.ground(scenes.material(g[0], g[1], g[2], rng.uniform(0.8, 2.0)))]
     arc = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(centre, axis=0), axis=1))])
     spacing = rng.uniform(2.0, 3.0)
@@ -119,7 +140,7 @@ def track(k: int, seed: int, heldout: bool = False) -> tuple[dict[str, Any], np.
         else:  # fence
             objects.append(scenes.box((float(x), float(y), -0.6), (5.0, 0.05, 0.6),
                                       scenes.material("checker", (0.7, 0.7, 0.72), (0.4, 0.4, 0.45), 0.3), scenes.WALL, yaw=heading))
-    light = scenes.lighting("dusk" if heldout else "day" if k % 3 else "desert", rng)
+    light = family.light(rng) if family is not None else scenes.lighting("dusk" if heldout else "day" if k % 3 else "desert", rng)
     return {"objects": objects, "lighting": light}, centre
 
 
@@ -164,14 +185,23 @@ def write_racing(out: Path, spec: RacingSpec, *, num_threads: int = 0, progress:
     """Writes the racing set under `out`; returns `out`."""
     if spec.tracks < 3 or spec.frames < 2 or spec.runs < 1:
         raise ValueError("need at least 3 tracks (training, validation, test), 1 run and 2 frames")
+    if spec.roles and (len(spec.roles) != spec.tracks or any(r.count(":") != 1 or r.split(":")[1] not in FAMILIES
+                                                            for r in spec.roles)):
+        raise ValueError(f"roles must be one 'part:family' per track ({spec.tracks}), families among "
+                         f"{', '.join(FAMILIES)}; got {spec.roles}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     bar = Progress(spec.tracks * spec.runs * spec.frames, progress, f"compass.synth racing -> {out}")
     videos: dict[str, list[dict[str, Any]]] = {}
     manifest: list[dict[str, Any]] = []
     train_tracks, val_tracks, test_tracks = split_tracks(spec.tracks)
+    if spec.roles:  # the unseen split is the parts train, val_a and test_a
+        parts = spec.parts()
+        train_tracks, val_tracks, test_tracks = (parts.get(p, []) for p in ("train", "val_a", "test_a"))
     for k in range(spec.tracks):
-        scene, centre = track(k, spec.seed, heldout=spec.heldout_appearance and k in test_tracks)
+        family = spec.family_of(k)
+        scene, centre = track(k, spec.seed, heldout=spec.heldout_appearance and k in test_tracks,
+                              family=FAMILIES[family] if family else None)
         scene_json = json.dumps(scene, separators=(",", ":"))
         for r in range(spec.runs):
             name = f"track{k}_run{r}"
@@ -203,6 +233,9 @@ def write_racing(out: Path, spec: RacingSpec, *, num_threads: int = 0, progress:
         keep = {f"track{k}" for k in tracks}
         write_json_atomic(out / f"racing_unseen_{name}_ann.json",
                           ann({v: f for v, f in videos.items() if v.split("_")[0] in keep}))
+    for role, tracks in spec.parts().items():
+        keep = {f"track{k}" for k in tracks}
+        write_json_atomic(out / f"racing_{role}_ann.json", ann({v: f for v, f in videos.items() if v.split("_")[0] in keep}))
     write_json_atomic(out / "manifest.json", {"version": 1, "trajectories": manifest})
     write_json_atomic(out / MARKER, {"set": "racing", **asdict(spec)})
     return out
