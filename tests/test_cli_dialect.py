@@ -43,7 +43,7 @@ BAD_VALUE = {
     "compass.finetune racing": ["--data", "d", "--out", "o", "--epochs", "zero"],
     "compass.finetune vo": ["--data", "d", "--out", "o", "--steps", "0"],
     "compass.eval kitti": ["a", "b", "--max-diff", "-1"],
-    "compass.experiments": ["evidence-probe", "--world-seed", "x"],
+    "compass.experiments": ["evidence-probe", "--world-seeds", "x"],
     "compass.synth tartanair": ["--out", "o", "--frames", "-2"],
     "compass.data.flow": ["d", "--threads", "-1"],
     "compass.data.prepare": ["d", "--max-gb", "-1", "--out", "o", "--size", "8x8"],

@@ -1,11 +1,12 @@
-"""The evidence protocol: probes whose batch-norm statistics come from data, choices made on
-validation only, the world's own rules and hash, and the quick experiments' outputs (every seed
-in the CSV, intervals in the Markdown)."""
+"""The evidence protocol: gates that make a failed positive control "uninformative", a probe that
+clips and chooses its penalty on training tracks alone, world seeds as the unit, Holm's
+correction, the minimum detectable effect, provenance, and the quick experiments' outputs."""
 
 from __future__ import annotations
 
 import csv
 import inspect
+import math
 from pathlib import Path
 
 import numpy as np
@@ -13,10 +14,16 @@ import pytest
 import torch
 from torch import nn
 
-from compass.experiments.__main__ import main
-from compass.experiments.evidence import METHODS, PROTOCOLS
-from compass.experiments.world import EVIDENCE_WORLDS
-from compass.linear_probe import RIDGES, fit_ridge, recalibrate_batch_norm
+from compass.experiments import evidence
+from compass.experiments.__main__ import _seeds, main
+from compass.experiments.evidence import PRIMARY, PROTOCOLS, Rows, draw, gate_verdicts
+from compass.experiments.world import EVIDENCE_WORLDS, SPLITS
+from compass.linear_probe import WIDE_RIDGES, fit_ridge_grouped, recalibrate_batch_norm
+from compass.utils.stats import holm, minimum_detectable_effect, unit_test
+
+
+def l1(p: np.ndarray, t: np.ndarray) -> float:
+    return float(np.abs(p - t).mean())
 
 
 def test_batch_norm_statistics_are_re_estimated_from_the_inputs() -> None:
@@ -31,76 +38,163 @@ def test_batch_norm_statistics_are_re_estimated_from_the_inputs() -> None:
     assert not net.training and net[1].momentum == 0.1  # left in evaluation mode, its momentum back
 
 
-def test_the_ridge_penalty_is_chosen_on_validation_and_nothing_else() -> None:
-    assert "test" not in " ".join(inspect.signature(fit_ridge).parameters)
+def _planted(seed: int = 0, n: int = 120, d: int = 20) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    f = rng.normal(size=(n, d))
+    y = np.clip(0.5 + 0.1 * f[:, :3].sum(axis=1, keepdims=True) + rng.normal(0, 0.1, (n, 1)), 0, 1)
+    return f, y, np.repeat(np.arange(6), n // 6)
+
+
+def test_the_penalty_is_chosen_by_leave_one_track_out_on_training_clips_alone() -> None:
+    assert set(inspect.signature(fit_ridge_grouped).parameters) == {"train_f", "train_y", "groups", "error",
+                                                                   "label_range", "ridges"}
+    f, y, groups = _planted()
+    probe = fit_ridge_grouped(f, y, groups, l1, (0.0, 1.0))
+
+    def held_out_error(lam: float) -> float:  # the choice worked out by hand, one track out at a time
+        pred = np.zeros_like(y)
+        for g in np.unique(groups):
+            out = groups == g
+            mean, scale = f[~out].mean(0), f[~out].std(0) + 1e-6
+            a = (f[~out] - mean) / scale
+            w = np.linalg.solve(a.T @ a + lam * np.eye(a.shape[1]), a.T @ (y[~out] - y[~out].mean(0)))
+            pred[out] = np.clip((f[out] - mean) / scale @ w + y[~out].mean(0), 0, 1)
+        return l1(pred, y)
+
+    errors = {lam: held_out_error(lam) for lam in WIDE_RIDGES}
+    assert probe.penalty == min(errors, key=lambda k: errors[k])
+    assert math.isclose(probe.val_error, min(errors.values()), rel_tol=1e-6)
+    assert not probe.at_edge
+    # Shuffled labels: no penalty generalises, the largest (a near-constant) is chosen and flagged.
+    shuffled = fit_ridge_grouped(f, np.random.default_rng(1).permutation(y), groups, l1, (0.0, 1.0))
+    assert shuffled.penalty in (WIDE_RIDGES[0], WIDE_RIDGES[-1]) and shuffled.at_edge
+    with pytest.raises(ValueError, match="two groups"):
+        fit_ridge_grouped(f, y, np.zeros(len(y)), l1, (0.0, 1.0))
+
+
+def test_predictions_are_clipped_to_the_label_range() -> None:
+    f, y, groups = _planted()
+    probe = fit_ridge_grouped(f, y, groups, l1, (0.0, 1.0))
+    far = np.full((4, f.shape[1]), 1e3)  # features far outside training: a linear head extrapolates
+    pred = probe.predict(np.concatenate([far, -far]))
+    assert pred.min() >= 0.0 and pred.max() <= 1.0 and {0.0, 1.0} <= set(pred.ravel().round(6))
+
+
+def _rows(control_minus_constant: dict[str, float], units: int = 12) -> Rows:
+    """Planted rows: the constant at 0.2 on every split, the control at 0.2 + the offset of its
+    split, with unit-to-unit noise."""
     rng = np.random.default_rng(0)
-    w = rng.normal(size=(20, 1))
-    train_f, val_f = rng.normal(size=(30, 20)), rng.normal(size=(200, 20))
-    train_y, val_y = train_f @ w + rng.normal(0, 3, (30, 1)), val_f @ w + rng.normal(0, 3, (200, 1))
+    rows = Rows()
+    for u in range(units):
+        for method in ("constant", "supervised"):
+            for seed in range(3):
+                scores = {SPLITS[s][0]: 0.2 + (control_minus_constant[s] if method == "supervised" else 0.0)
+                          + rng.normal(0, 0.005) for s in SPLITS}
+                rows.add(world_seed=u, method=method, regime=0.2, seed=seed, **scores)
+    return rows
 
-    def l1(p: np.ndarray, t: np.ndarray) -> float:
-        return float(np.abs(p - t).mean())
 
-    probe = fit_ridge(train_f, train_y, val_f, val_y, l1)
-    errors = {lam: fit_ridge(train_f, train_y, val_f, val_y, l1, ridges=(lam,)).val_error for lam in RIDGES}
-    assert probe.penalty == min(errors, key=lambda k: errors[k]) and probe.val_error == min(errors.values())
+def test_a_split_whose_positive_control_fails_is_uninformative() -> None:
+    rows = _rows({"a": -0.05, "b": +0.02, "c": 0.0})
+    gates = gate_verdicts(rows, "supervised", 0.2, range(12), [0.5] * 12)
+    assert gates["a"][0] and not gates["b"][0] and not gates["c"][0] and gates["difficulty"][0]
+    assert evidence._informative(gates, "a") and not evidence._informative(gates, "b")
+    t = unit_test(np.full(12, -0.1) + np.random.default_rng(0).normal(0, 0.01, 12))
+    assert evidence._verdict(t, t.p, evidence._informative(gates, "b")) == "uninformative (a gate failed)"
+    assert evidence._verdict(t, t.p, evidence._informative(gates, "a")) == "better"
+    # The difficulty gate is the mean over every run, and a world outside it decides nothing.
+    hard = gate_verdicts(rows, "supervised", 0.2, range(12), [0.65] + [0.96] * 14)
+    assert not hard["difficulty"][0] and not evidence._informative(hard, "a")
+    null = unit_test(np.random.default_rng(2).normal(0, 0.01, 12))
+    assert evidence._verdict(null, null.p, True) == f"no difference detected: |diff| < {null.bound():.4f}"
+
+
+def test_holm_on_a_planted_family() -> None:
+    # Worked by hand: sorted 0.01, 0.02, 0.03, 0.5 -> 4 x 0.01, 3 x 0.02, 2 x 0.03, 1 x 0.5, made monotone.
+    assert holm([0.03, 0.5, 0.01, 0.02]) == pytest.approx([0.06, 0.5, 0.04, 0.06])
+    assert holm([0.9, 0.8]) == pytest.approx([0.9, 0.9]) and holm([]) == []
+
+
+def test_the_minimum_detectable_effect_on_synthetic_variance() -> None:
+    # 12 units of sd 0.02: (t_0.975,11 + t_0.8,11) x 0.02 / sqrt(12) = (2.201 + 0.876) x 0.00577 = 0.0178.
+    assert minimum_detectable_effect(0.02, 12) == pytest.approx(0.01776, abs=2e-4)
+    # And it is what it says: a true effect of that size is detected about 80 % of the time.
+    rng = np.random.default_rng(0)
+    mde = minimum_detectable_effect(0.02, 12)
+    hits = np.mean([unit_test(rng.normal(-mde, 0.02, 12)).hi < 0 for _ in range(2000)])
+    assert 0.75 <= hits <= 0.85
+    d = rng.normal(0.01, 0.02, 12)
+    assert unit_test(d).mde == pytest.approx(minimum_detectable_effect(float(np.std(d, ddof=1)), 12))
+
+
+def test_a_downstream_seed_varies_the_data_at_every_regime() -> None:
+    for regime in (0.05, 0.2, 1.0):
+        a, b = draw(700, regime, 0, 0), draw(700, regime, 0, 1)
+        assert not np.array_equal(a, b) and not np.array_equal(a, draw(700, regime, 1, 0))
+        assert np.array_equal(a, draw(700, regime, 0, 0))
+    assert len(draw(700, 1.0, 0, 0)) == 700 and len(np.unique(draw(700, 1.0, 0, 0))) < 700  # a bootstrap
 
 
 def test_the_world_keeps_its_rules_and_its_hash() -> None:
     full = EVIDENCE_WORLDS["full"]
     full.check()
+    EVIDENCE_WORLDS["quick"].check()
     assert full.pretraining_frames() >= 10 * full.labelled_frames()
-    assert full.digest() == "a8f7022d2bd4", "the evidence world changed: bump its version and rerun the experiments"
+    assert full.digest() == "9a0dace9da73", "the evidence world changed: bump its version and rerun the experiments"
+    assert full.families_of("train") == {"day"} and full.families_of("test_b") <= set(full.pretrain.families)
+    assert not full.families_of("test_c") & set(full.pretrain.families)
     a, b = full.for_seed(0), full.for_seed(1)
     assert a[0].seed == 0 and b[1].seed == 1 and a[0].envs == b[0].envs
+
+
+def test_world_seeds_parse_as_ranges_and_lists() -> None:
+    assert _seeds("0-11") == tuple(range(12)) and _seeds("0,3,5") == (0, 3, 5) and _seeds("0-2,1,7") == (0, 1, 2, 7)
+
+
+def test_an_experiment_refuses_a_dirty_checkout_unless_told(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                             capsys: pytest.CaptureFixture[str]) -> None:
+    monkeypatch.setattr("compass.utils.provenance.git_commit", lambda: "abc1234-dirty")
+    assert main(["evidence-pilot", "--scale", "quick", "--out", str(tmp_path), "--work", str(tmp_path)]) == 2
+    assert "uncommitted changes" in capsys.readouterr().err and not list(tmp_path.iterdir())
 
 
 @pytest.fixture(scope="module")
 def quick(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("evidence")
-    for name, seeds in (("evidence-probe", "0,1"), ("evidence-finetune", "0")):
-        assert main([name, "--scale", "quick", "--out", str(root / "results"), "--work", str(root / "work"), "--world-seed", seeds,
-                     "--quiet"]) == 0
+    for name in ("evidence-pilot", "evidence-probe", "evidence-finetune"):
+        assert main([name, "--scale", "quick", "--out", str(root / "results"), "--work", str(root / "work"),
+                     "--world-seeds", "0-2", "--quiet", "--allow-dirty"]) == 0
     return root / "results"
 
 
-@pytest.mark.parametrize("name, evaluation, methods, worlds", [
-    ("evidence-probe", "probe", (*METHODS, "supervised", "constant"), (0, 1)),
-    ("evidence-finetune", "finetune", (*METHODS, "constant"), (0,)),
+@pytest.mark.parametrize("name, evaluation, methods, seeds", [
+    ("evidence-probe", "probe", evidence.PROBE_METHODS, PROTOCOLS["quick"].downstream_seeds),
+    ("evidence-finetune", "finetune", evidence.FINETUNE_METHODS, PROTOCOLS["quick"].finetune_seeds),
 ])
-def test_quick_writes_every_seed_and_the_intervals(quick: Path, name: str, evaluation: str, methods: tuple[str, ...],
-                                                   worlds: tuple[int, ...]) -> None:
+def test_quick_writes_one_row_per_unit_method_regime_and_seed(quick: Path, name: str, evaluation: str,
+                                                              methods: tuple[str, ...], seeds: tuple[int, ...]) -> None:
     protocol = PROTOCOLS["quick"]
     rows = list(csv.DictReader((quick / f"{name}.csv").open()))
-    regimes, seeds = ((protocol.world.regimes, protocol.downstream_seeds) if evaluation == "probe"
-                      else (protocol.finetune_regimes, protocol.finetune_seeds))
-    cells = {(r["world_seed"], r["method"], r["pretrain_seed"], r["regime"], r["seed"]) for r in rows}
-    expected = {(str(w), m, str(p), str(f), str(s)) for w in worlds for m in methods for p in protocol.pretrain_seeds
-                for f in regimes for s in seeds}
-    assert cells == expected and len(rows) == len(expected)
+    cells = [(r["world_seed"], r["method"], r["regime"], r["seed"]) for r in rows]
+    expected = {(str(u), m, str(f), str(s)) for u in (0, 1, 2) for m in methods for f in protocol.world.regimes
+                for s in seeds}
+    assert set(cells) == expected and len(cells) == len(expected)
     assert {r["world"] for r in rows} == {protocol.world.digest()} and {r["evaluation"] for r in rows} == {evaluation}
-    assert all(np.isfinite(float(r["test_l1"])) and np.isfinite(float(r["val_l1"])) for r in rows)
+    assert all(np.isfinite(float(r[p])) and 0 <= float(r[p]) <= 1 for r in rows for p in evidence.PARTS)
+    assert all(r["trained_by"] for r in rows if r["method"] != "constant") and {r["allow_dirty"] for r in rows} <= {
+        "True", "False"}
+    assert len({r["data"] for r in rows}) == 3  # each unit's own data, named by its digest
     text = (quick / f"{name}.md").read_text()
-    assert protocol.world.digest() in text and "95 % interval" in text and "Decision rule" in text
-    assert "COMPASS - Scratch" in text and "## Findings" in text and "ISA flags" in text
-    if len(worlds) == 1:
-        assert "One world seed only: no finding is stated" in text
+    head = text.split("## Secondary")[0]
+    assert "## Gates (checked first)" in head and "Difficulty:" in head and protocol.world.digest() in text
+    assert "95 % t interval" in text and "MDE (80 % power)" in text and "p (Holm)" in text and "ISA flags" in text
+    if evaluation == "probe":
+        assert "## Primary endpoint" in text and PRIMARY.label() in text and "penalty at the grid's edge" in text
 
 
-def test_quick_world_and_fingerprint_report(tmp_path: Path) -> None:
-    """evidence-world applies its rule and says so; fingerprint compares every variant with
-    hashes and first losses, and writes its conclusion."""
-    out, work = tmp_path / "results", tmp_path / "work"
-    assert main(["evidence-world", "--scale", "quick", "--out", str(out), "--work", str(work), "--world-seed", "0",
-                 "--quiet"]) == 0
-    text = (out / "evidence-world.md").read_text()
-    assert "Verdict:" in text and "Scratch / constant" in text and PROTOCOLS["quick"].world.digest() in text
-    assert main(["fingerprint", "--scale", "quick", "--out", str(out), "--work", str(work), "--quiet"]) == 0
-    text = (out / "fingerprint.md").read_text()
-    assert "## What it shows" in text and "one ulp" in text and "initial weights" in text
-    rows = list(csv.DictReader((out / "fingerprint.csv").open()))
-    assert len(rows) == 5 and len({r["input"] for r in rows}) == 1  # the loader's bytes never depend on torch
-    ulp = next(r for r in rows if "ulp" in r["variant"])
-    same = next(r for r in rows if r["variant"] == "1 thread")
-    again = next(r for r in rows if r["variant"] == "1 thread, again")
-    assert ulp["initial"] != same["initial"] and again["final"] == same["final"]  # a run repeats itself exactly
+def test_quick_pilot_states_its_rule_and_its_choice(quick: Path) -> None:
+    text = (quick / "evidence-pilot.md").read_text()
+    assert "The rule, stated before the pilot ran" in text and "Chosen: **" in text and "no test score" in text
+    rows = list(csv.DictReader((quick / "evidence-pilot.csv").open()))
+    assert {r["method"] for r in rows} == {"random", *(f"compass@{s}" for s in PROTOCOLS["quick"].pilot_steps)}
+    assert {r["world_seed"] for r in rows} == {str(PROTOCOLS["quick"].pilot_seed)}

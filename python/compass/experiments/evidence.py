@@ -106,8 +106,9 @@ class Protocol:
     finetune_seeds: tuple[int, ...] = tuple(range(10))
     pre_steps: int = 480  # from evidence-pilot: see results/evidence-pilot.md
     pilot_seed: int = 1000
-    # Candidates up to what fits the hour: 12 units of COMPASS and RGB-only pretraining.
-    pilot_steps: tuple[int, ...] = (120, 240, 480)
+    # Candidates up to what fits 12 units in the hour (COMPASS pretrains 480 steps of this world in
+    # about 73 s on 2 cores, RGB-only in less; a unit also writes its world, about 40 s).
+    pilot_steps: tuple[int, ...] = (240, 480, 960)
     lrs: tuple[float, ...] = FT_LRS
 
 
