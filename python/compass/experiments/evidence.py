@@ -104,7 +104,7 @@ class Protocol:
     units: tuple[int, ...] = tuple(range(12))
     downstream_seeds: tuple[int, ...] = tuple(range(10))
     finetune_seeds: tuple[int, ...] = tuple(range(10))
-    pre_steps: int = 480  # from evidence-pilot: see results/evidence-pilot.md
+    pre_steps: int = 960  # chosen by evidence-pilot (results/evidence-pilot.md)
     pilot_seed: int = 1000
     # Candidates up to what fits 12 units in the hour (COMPASS pretrains 480 steps of this world in
     # about 73 s on 2 cores, RGB-only in less; a unit also writes its world, about 40 s).
