@@ -185,7 +185,7 @@ def test_quick_writes_one_row_per_unit_method_regime_and_seed(quick: Path, name:
         "True", "False"}
     assert len({r["data"] for r in rows}) == 3  # each unit's own data, named by its digest
     text = (quick / f"{name}.md").read_text()
-    head = text.split("## Secondary")[0]
+    head = text.split("## Protocol")[0]  # the gates come first, before the protocol and every result
     assert "## Gates (checked first)" in head and "Difficulty:" in head and protocol.world.digest() in text
     assert "95 % t interval" in text and "MDE (80 % power)" in text and "p (Holm)" in text and "ISA flags" in text
     if evaluation == "probe":

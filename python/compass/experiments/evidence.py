@@ -440,6 +440,7 @@ def gate_verdicts(rows: Rows, control: str, regime: float, units: Sequence[int],
 
 
 def _write_gates(report: Any, gates: dict[str, Any], control: str) -> None:
+    """The gates' verdicts, as the report's first section."""
     lines = ["## Gates (checked first)", ""]
     for split, (_, _, what) in SPLITS.items():
         passed, t = gates[split]
@@ -450,7 +451,7 @@ def _write_gates(report: Any, gates: dict[str, Any], control: str) -> None:
                  f"(mean over every run; {lo:.2f}-{hi:.2f}): " + ("**passed** (0.2-0.8)" if passed else
                                                                    "**failed** (outside 0.2-0.8): nothing is decided"))
     lines += ["", f"({control}.)"]
-    report.sections.append("\n".join(lines))
+    report.sections.insert(0, "\n".join(lines))
 
 
 def _informative(gates: dict[str, Any], split: str) -> bool:
