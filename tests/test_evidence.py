@@ -147,13 +147,29 @@ def test_the_world_keeps_its_rules_and_its_hash() -> None:
     assert a[0].seed == 0 and b[1].seed == 1 and a[0].envs == b[0].envs
 
 
+def test_an_experiments_own_results_do_not_make_the_checkout_dirty() -> None:
+    from compass.utils.provenance import git_commit
+
+    results = Path(__file__).resolve().parents[1] / "results"
+    if git_commit().endswith("(built)") or git_commit() == "unknown":
+        pytest.skip("not a git checkout")
+    probe = results / "fingerprint.md"
+    before = probe.read_bytes()
+    clean = git_commit(ignore=[results])
+    try:
+        probe.write_bytes(before + b"\n")
+        assert git_commit(ignore=[results]) == clean and git_commit().endswith("-dirty")
+    finally:
+        probe.write_bytes(before)
+
+
 def test_world_seeds_parse_as_ranges_and_lists() -> None:
     assert _seeds("0-11") == tuple(range(12)) and _seeds("0,3,5") == (0, 3, 5) and _seeds("0-2,1,7") == (0, 1, 2, 7)
 
 
 def test_an_experiment_refuses_a_dirty_checkout_unless_told(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                                              capsys: pytest.CaptureFixture[str]) -> None:
-    monkeypatch.setattr("compass.utils.provenance.git_commit", lambda: "abc1234-dirty")
+    monkeypatch.setattr("compass.experiments.__main__.git_commit", lambda ignore=(): "abc1234-dirty")
     assert main(["evidence-pilot", "--scale", "quick", "--out", str(tmp_path), "--work", str(tmp_path)]) == 2
     assert "uncommitted changes" in capsys.readouterr().err and not list(tmp_path.iterdir())
 

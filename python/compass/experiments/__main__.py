@@ -24,6 +24,7 @@ from compass.errors import LoaderError
 from compass.training import Stopped
 from compass.utils.cli import Parser, Renamed, fail, positive_int
 from compass.utils.files import write_text_atomic
+from compass.utils.provenance import git_commit
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -79,9 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     import torch
 
-    from compass.utils.provenance import git_commit
-
-    commit = git_commit()
+    commit = git_commit(ignore=[args.out])  # what it writes there is its output, not a change to its code
     if commit.endswith("-dirty") and not args.allow_dirty:
         return fail("compass.experiments", ValueError(
             f"the checkout has uncommitted changes to tracked files (git {commit}): commit them, so that the results "
@@ -116,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
             from compass.experiments.evidence import write_rows
 
             write_rows(args.out / f"{experiment}.csv", report.rows)
-        write_text_atomic(args.out / f"{experiment}.md", _markdown(experiment, report, name, wall, argv, ws))
+        write_text_atomic(args.out / f"{experiment}.md", _markdown(experiment, report, name, wall, argv, ws, commit))
         print(f"{experiment}: wrote {args.out / (experiment + '.md')} ({wall / 60:.1f} min)")
     return 0
 
@@ -141,16 +140,16 @@ def provenance() -> list[str]:
             f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}"]
 
 
-def _markdown(experiment: str, report: object, scale: str, wall: float, argv: list[str] | None, ws: Any = None) -> str:
+def _markdown(experiment: str, report: object, scale: str, wall: float, argv: list[str] | None, ws: Any = None,
+              commit: str = "") -> str:
     import torch
 
     from compass import __version__
-    from compass.utils.provenance import git_commit
 
     command = "python -m compass.experiments " + shlex.join(argv if argv is not None else sys.argv[1:])
     lines = [f"# {getattr(report, 'title')}", "",
              f"- command: `{command}` (scale `{scale}`)",
-             f"- compass {__version__}, git {git_commit()}, torch {torch.__version__}",
+             f"- compass {__version__}, git {commit or git_commit()}, torch {torch.__version__}",
              f"- machine: {platform.platform()}, {os.cpu_count()} CPU cores"
              + (f", {torch.cuda.get_device_name()}" if torch.cuda.is_available() else ", no GPU"),
              *provenance(),
