@@ -106,6 +106,20 @@ def test_a_bad_value_is_one_line_naming_the_flag(name: str, tmp_path: Path) -> N
     assert r.returncode == 2 and len(lines) == 1 and flag in lines[0] and "Traceback" not in r.stderr, r.stderr
 
 
+@pytest.mark.parametrize("name", sorted(BAD_PATH))
+def test_an_abbreviated_flag_is_refused(name: str, tmp_path: Path) -> None:
+    """argparse would take ``--qui`` for ``--quiet`` (and ``--max-step`` for ``--max-steps``):
+    every command takes a flag only whole."""
+    module, *sub = name.split()
+    r = _run(module, [*sub, *BAD_PATH[name], "--qui"], tmp_path)
+    assert r.returncode == 2 and "unrecognized arguments: --qui" in r.stderr, r.stderr
+
+
+def test_a_misspelt_stream_is_an_unknown_name_not_a_missing_stream(tmp_path: Path) -> None:
+    r = _run("compass.pretrain", ["--spatial", "rgb,dpeth", "--out", "{tmp}/o"], tmp_path)
+    assert r.returncode == 2 and "--spatial: unknown stream(s) dpeth" in r.stderr and "known: rgb" in r.stderr, r.stderr
+
+
 def test_an_unwritable_out_is_one_line(tmp_path: Path) -> None:
     gt = tmp_path / "gt.txt"
     gt.write_text("".join(f"1 0 0 {i} 0 1 0 0 0 0 1 0\n" for i in range(30)))

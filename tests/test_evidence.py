@@ -112,7 +112,8 @@ def test_a_split_whose_positive_control_fails_is_uninformative() -> None:
 def test_holm_on_a_planted_family() -> None:
     # Worked by hand: sorted 0.01, 0.02, 0.03, 0.5 -> 4 x 0.01, 3 x 0.02, 2 x 0.03, 1 x 0.5, made monotone.
     assert holm([0.03, 0.5, 0.01, 0.02]) == pytest.approx([0.06, 0.5, 0.04, 0.06])
-    assert holm([0.9, 0.8]) == pytest.approx([0.9, 0.9]) and holm([]) == []
+    assert holm([0.9, 0.8]) == pytest.approx([1.0, 1.0]) and holm([0.3, 0.04]) == pytest.approx([0.3, 0.08])
+    assert holm([]) == []
 
 
 def test_the_minimum_detectable_effect_on_synthetic_variance() -> None:

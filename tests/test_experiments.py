@@ -17,7 +17,7 @@ def made(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     base = tmp_path_factory.mktemp("experiments")
     out, work = base / "results", base / "work"
     for name in NAMES:
-        assert main([name, "--scale", "quick", "--out", str(out), "--work", str(work)]) == 0
+        assert main([name, "--scale", "quick", "--out", str(out), "--work", str(work), "--allow-dirty"]) == 0
     return out, work
 
 
@@ -39,6 +39,6 @@ def test_figures_and_reuse(made: tuple[Path, Path], capsys: pytest.CaptureFixtur
     assert (out / "rgb-ablation.png").stat().st_size > 0 and (out / "drone-efficiency.png").stat().st_size > 0
     runs = sorted((work / "quick" / "finetune").iterdir())
     table = (out / "steering-table.md").read_text().split("wall time")[1]
-    assert main(["steering-table", "--scale", "quick", "--out", str(out), "--work", str(work)]) == 0
+    assert main(["steering-table", "--scale", "quick", "--out", str(out), "--work", str(work), "--allow-dirty"]) == 0
     assert sorted((work / "quick" / "finetune").iterdir()) == runs  # nothing trained again
     assert (out / "steering-table.md").read_text().split("wall time")[1].split("\n", 1)[1] == table.split("\n", 1)[1]

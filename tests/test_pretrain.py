@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from compass import checkpoint as ckpt
+from compass.config import PRESET_CONFIGS
 from compass.methods import METHODS, method_config
 from compass.models.graph import MultimodalGraph
 from compass.pretrain import main
@@ -87,7 +88,7 @@ def test_two_gloo_processes_end_with_the_same_weights(tartanair: Path, tmp_path:
         capture_output=True, text=True, timeout=300, env=env,
     )
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-3000:]
-    digests = dict(re.findall(r"rank (\d) weights (\w+)", result.stdout))
+    digests = dict(re.findall(r"rank (\d) weights digest (\w+)", result.stdout))
     assert set(digests) == {"0", "1"} and digests["0"] == digests["1"]
     rows = list(csv.DictReader((tmp_path / "ddp/metrics.csv").open()))
     assert [r["step"] for r in rows] == ["1", "2"]  # rank 0 alone writes
@@ -257,3 +258,45 @@ def test_the_old_cpu_bf16_switch_is_precision_bf16() -> None:
     assert PretrainConfig.from_dict({"amp_cpu": True}).precision == "bf16"
     assert PretrainConfig.from_dict({"amp_cpu": True, "amp": False}).precision == "auto"
     assert PretrainConfig.from_dict({"amp_cpu": False}).precision == "auto"
+
+
+def test_max_steps_is_the_total_the_run_trains(tartanair: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """--max-steps N trains N steps even where the preset's epochs hold fewer (Lightning's and
+    timm's meaning), and a finished run's remedy names a flag that can help."""
+    one = tmp_path / "one-epoch"
+    assert main(["--data", str(tartanair), "--out", str(one), *TINY, "--epochs", "1"]) == 0
+    per_epoch = max(losses(one))
+    steps = PRESET_CONFIGS["cpu"].optim.epochs * per_epoch + 2  # past the preset's own epochs
+    out = tmp_path / "total"
+    assert main(["--data", str(tartanair), "--out", str(out), *TINY, "--max-steps", str(steps)]) == 0
+    assert max(losses(out)) == steps
+    capsys.readouterr()
+    assert main(["--data", str(tartanair), "--out", str(out), *[a for a in TINY if a != "--quiet"],
+                 "--max-steps", str(steps)]) == 0
+    said = capsys.readouterr().out
+    assert "nothing to train" in said and "--max-steps" in said and "--epochs" not in said
+
+
+def test_a_cache_prepared_with_the_defaults_serves_a_default_run(tartanair: Path, tmp_path: Path,
+                                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    """``compass.data.prepare ROOT --out DIR --size S`` prepares what a default run at size S
+    reads (the pretraining loader's crops and scales, not the bare loader's), and the run says
+    so at its end: every frame found, none written beside them."""
+    from compass.data.prepare import folder_bytes, main as prepare_main
+
+    cache = tmp_path / "prepared"
+    assert prepare_main([str(tartanair), "--out", str(cache), "--size", "32x32", "--quiet"]) == 0
+    size = folder_bytes(str(cache))
+    capsys.readouterr()
+    assert main(["--data", str(tartanair), "--out", str(tmp_path / "run"), *[a for a in TINY if a != "--quiet"],
+                 "--max-steps", "2", "--prepared-dir", str(cache)]) == 0
+    line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("prepared cache"))
+    assert " 0 missed" in line and " 0 written" in line and "frames found" in line, line
+    assert folder_bytes(str(cache)) == size  # nothing doubled
+
+
+def test_start_step_gives_small_data_more_clips_an_epoch(tartanair: Path, tmp_path: Path) -> None:
+    tiled, every = tmp_path / "tiled", tmp_path / "every"
+    assert main(["--data", str(tartanair), "--out", str(tiled), *TINY, "--epochs", "1"]) == 0
+    assert main(["--data", str(tartanair), "--out", str(every), *TINY, "--epochs", "1", "--start-step", "1"]) == 0
+    assert max(losses(every)) > 2 * max(losses(tiled))

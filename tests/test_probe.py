@@ -128,3 +128,23 @@ def test_pretraining_teaches_the_rgb_encoder_a_depth_layout_that_a_random_one_la
     trained, first = float(np.mean(late)), float(rows[1]["probe_depth"])
     random = float(rows[1]["probe_depth_random"])
     assert trained < random - 0.05 and trained < first - 0.05, (late, first, random)
+
+
+def test_the_egomotion_probe_reads_flow_derived_from_depth_and_poses(tmp_path: Path) -> None:
+    """Data with depth and poses but no flow files (a real TartanAir download without flow):
+    the probe reads flow as pretraining does, derived, instead of reporting that the data lacks
+    what it has."""
+    import shutil
+
+    from compass.probe import egomotion_set
+    from compass.synth.tartanair import TartanAirSpec, write_tartanair
+
+    root = write_tartanair(tmp_path / "world", TartanAirSpec(envs=("rooms", "city"), difficulties=("Easy",),
+                                                             trajectories=2, frames=12, size=(32, 40)), progress=False)
+    for flow in list(root.rglob("flow")):
+        shutil.rmtree(flow)
+    probe_set = egomotion_set(root, (32, 32), 0.1, clips=16)
+    assert len(probe_set.fit_y) + len(probe_set.test_y) >= 16 and np.isfinite(probe_set.fit_y).all()
+    with pytest.raises(ValueError, match="no trajectory has flow \\(files\\)") as e:
+        egomotion_set(root, (32, 32), 0.1, clips=16, flow_source="files")
+    assert "dis" not in str(e.value)

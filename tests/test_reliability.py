@@ -160,6 +160,7 @@ def test_sigterm_writes_a_checkpoint_and_the_run_resumes_exactly(tartanair: Path
     assert proc.returncode == 128 + signal.SIGTERM and "SIGTERM: stopped after step" in err and "again" in err, err
     stopped = int(err.split("stopped after step ")[1].split()[0])
     assert (out / "checkpoints" / f"step_{stopped:07d}.safetensors").is_file()
+    assert (out / "loss_curves.png").is_file()  # the curves so far, at the stop
     done = subprocess.run(args, capture_output=True, text=True, env=env, timeout=300)
     assert done.returncode == 0, done.stderr
     assert _losses(out) == _losses(reference)

@@ -68,3 +68,14 @@ def test_a_row_cut_short_by_a_crash_is_dropped_on_resume(tmp_path: Path) -> None
         f.write("2,0.4")  # the process died mid-line
     run.begin(2, fresh=False)
     assert run.metrics() == [{"epoch": 1.0, "loss": 0.5, "acc": 0.1}]
+
+
+def test_a_missing_repeat_folder_points_at_the_run_folder(tmp_path: Path) -> None:
+    from compass.checkpoint import resolve_checkpoint
+
+    (tmp_path / "racing").mkdir()
+    (tmp_path / "racing" / "config.json").write_text("{}")
+    with pytest.raises(FileNotFoundError, match=f"{tmp_path / 'racing'} is a run folder: pass it"):
+        resolve_checkpoint(tmp_path / "racing" / "run0")
+    with pytest.raises(FileNotFoundError, match="no such checkpoint file or run folder$"):
+        resolve_checkpoint(tmp_path / "elsewhere" / "run0")

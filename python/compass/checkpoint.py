@@ -288,8 +288,9 @@ def cut_csv(path: Path, column: str, last: int) -> None:
     with path.open(newline="") as f:
         reader = csv.DictReader(f)
         fields = reader.fieldnames or []
-        # A row cut short by a crash (a missing value) goes too.
-        rows = [r for r in reader if None not in r.values() and (r.get(column) or "").strip() and float(r[column]) <= last]
+        # A row cut short by a crash (a missing value) goes too, and so does the header written again.
+        rows = [r for r in reader if None not in r.values() and (r.get(column) or "").strip()
+                and r[column] != column and float(r[column]) <= last]
     write_csv_atomic(path, rows, fields)
 
 
@@ -332,7 +333,10 @@ def resolve_checkpoint(path: str | Path) -> Path:
     if p.is_file():
         return p
     if not p.is_dir():
-        raise FileNotFoundError(f"{p}: no such checkpoint file or run folder")
+        # A fine-tuning run of one repeat is OUT itself; OUT/run0, run1, ... exist only with --repeats > 1.
+        hint = (f"; {p.parent} is a run folder: pass it" if (p.parent / "config.json").is_file()
+                or (p.parent / "checkpoints").is_dir() else "")
+        raise FileNotFoundError(f"{p}: no such checkpoint file or run folder{hint}")
     best = p / "best.json"
     if best.is_file():
         weights = p / str(json.loads(best.read_text()).get("weights", ""))

@@ -7,18 +7,11 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from compass.data.settings import LoaderConfig
+from compass.data.settings import PRETRAIN_LOADER, PRETRAIN_SIZES, LoaderConfig
 
 __all__ = ["DataConfig", "OptimConfig", "PRESET_CONFIGS", "PRETRAIN_LOADER", "PretrainConfig"]
 
 
-# The loader settings of pretraining where they differ from the loader's own defaults: a
-# CPU-sized input, the augmentations of DPC/MemDPC's recipe (flips, crops, colour jitter),
-# depth and flow scaled to about unit range, a decoded-frame cache so that epochs after the
-# first skip decoding. Modalities, seed, rank and world size are set by the run (the graph's
-# modalities, the run's seed, torchrun's rank).
-PRETRAIN_LOADER = LoaderConfig(size=(64, 64), prefetch=3, cache_bytes=2 << 30, hflip=0.5, crop_scale=(0.6, 1.0),
-                               color_jitter=(0.3, 0.3, 0.3), depth_max=100.0, depth_scale=0.1, flow_scale=0.1)
 
 # Names of the first release's flat DataConfig fields that are not LoaderConfig's.
 _OLD_NAMES = {"threads": "num_threads"}
@@ -137,7 +130,7 @@ PRESET_CONFIGS = {
     "cpu": PretrainConfig(),
     "paper": PretrainConfig(
         width=1.0,
-        data=DataConfig(loader=replace(PRETRAIN_LOADER, size=(128, 128), num_blocks=4, batch_size=16, cache_bytes=0)),
+        data=DataConfig(loader=replace(PRETRAIN_LOADER, size=PRETRAIN_SIZES["paper"], num_blocks=4, batch_size=16, cache_bytes=0)),
         # 600 epochs as the authors' checkpoint name says, in MemDPC's unit (one clip per video),
         # with MemDPC's step decay (x0.1 after epochs 300 and 400, its UCF101 schedule; the
         # COMPASS authors' own decay is not released).

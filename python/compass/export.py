@@ -49,8 +49,13 @@ def export_onnx(model: nn.Module, example: torch.Tensor, path: str | Path, atol:
     path = Path(path)
 
     def write(tmp: Path) -> None:
-        torch.onnx.export(model, (example,), str(tmp), input_names=["input"], output_names=["output"], dynamo=False,
-                          dynamic_axes={"input": {0: "batch"}, "output": {0: "batch"}})
+        import warnings
+
+        with warnings.catch_warnings():
+            # The tracer warns about Python conditions on shapes; the outputs are checked against torch below.
+            warnings.simplefilter("ignore", getattr(torch.jit, "TracerWarning"))
+            torch.onnx.export(model, (example,), str(tmp), input_names=["input"], output_names=["output"], dynamo=False,
+                              dynamic_axes={"input": {0: "batch"}, "output": {0: "batch"}})
         if metadata:
             import onnx
 

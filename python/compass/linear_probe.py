@@ -88,7 +88,7 @@ class RidgeProbe:
     at_edge: bool = False  # the penalty chosen is the grid's first or last
 
     def predict(self, features: np.ndarray) -> np.ndarray:
-        return np.clip(((features - self.mean) / self.scale) @ self.weights + self.bias, self.low, self.high)
+        return np.asarray(np.clip(((features - self.mean) / self.scale) @ self.weights + self.bias, self.low, self.high))
 
 
 def fit_ridge(train_f: np.ndarray, train_y: np.ndarray, val_f: np.ndarray, val_y: np.ndarray,

@@ -26,7 +26,9 @@ import torch
 from compass.config import EPOCH_UNITS, PRESET_CONFIGS, PretrainConfig
 from compass.data.flow import available_streams
 from compass.data.loader import TorchClipLoader, open_dataset
+from compass.data.prepare import summary as prepared_summary
 from compass.methods import METHODS, config_from_sidecar, method_config, variant_config
+from compass.models.encoders import MODALITY_CHANNELS
 from compass.models.graph import GRAPH_OPTIONS, GRAPH_VARIANTS, GraphConfig, MultimodalGraph
 from compass.plots import plot_curves
 from compass.probe import build_probe
@@ -183,6 +185,10 @@ def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool =
             while r.step < r.total:
                 train_one_epoch(r)
         return _finish(r)
+    except Stopped:
+        if r.main_rank:  # the curves so far, beside the checkpoint the stop saved
+            plot_losses(r.folder.metrics_path, r.out / "loss_curves.png")
+        raise
     finally:
         r.folder.close()
 
@@ -257,11 +263,12 @@ def _start(cfg: PretrainConfig, out: Path, resume: str, progress: bool) -> _Run 
         print(f"--on-error skip: left out {len(left_out)} trajectory(ies) the index could not read; each is named in "
               f"{out / 'skipped.log'}")
     if step >= total and main_rank:
-        print(f"nothing to train: the run is at step {step} of {total} (raise --epochs or --max-steps to go on)")
+        print(f"nothing to train: the run is at step {step} of {total} (pass a larger --max-steps to go on, or "
+              "--resume none to start afresh)")
     if main_rank and cfg.probe_every and step < total:
         _start_probe(r, graph_cfg, root)
     if main_rank:
-        r.writer = _tensorboard(out)
+        r.writer = _tensorboard(out, say=progress)
     r.bar = folder.progress(total, step, "pretrain", progress)
     model.train()
     return r
@@ -333,7 +340,8 @@ def _start_probe(r: _Run, graph_cfg: GraphConfig, root: str) -> None:
     """Prepares the online downstream probes and their references (the constant predictor, and
     the untrained model of this seed, built without touching the run's RNG)."""
     t_probe = time.perf_counter()
-    r.probe = build_probe(graph_cfg.modalities, root, r.cfg.data.loader.size, r.cfg.data.loader.flow_scale)
+    r.probe = build_probe(graph_cfg.modalities, root, r.cfg.data.loader.size, r.cfg.data.loader.flow_scale,
+                          flow_source=r.cfg.data.loader.flow_source)
     if r.probe is None:
         return
     with torch.random.fork_rng(devices=[]):
@@ -346,11 +354,15 @@ def _start_probe(r: _Run, graph_cfg: GraphConfig, root: str) -> None:
           + ", ".join(f"{k} {v:.4f}" for k, v in r.probe_refs.items()) + ")")
 
 
-def _tensorboard(out: Path) -> Any:
-    """A TensorBoard writer in ``OUT/tensorboard``, or None where tensorboard is not installed."""
+def _tensorboard(out: Path, say: bool = True) -> Any:
+    """A TensorBoard writer in ``OUT/tensorboard``, or None where tensorboard is not installed
+    (which `say` prints)."""
     try:
         from torch.utils.tensorboard import SummaryWriter
     except ImportError:
+        if say:
+            print("no TensorBoard logs (pip install tensorboard to have them in OUT/tensorboard); metrics.csv has every "
+                  "figure")
         return None
     return SummaryWriter(str(out / "tensorboard"))
 
@@ -445,10 +457,16 @@ def _finish(r: _Run) -> Path:
     if r.writer is not None:
         r.writer.close()
     _log_skipped(r)
-    print(f"rank {dist.rank()} weights {weights_digest(r.model)}", flush=True)
+    # A digest of the final weights: two runs (or ranks) agree bit for bit exactly when these do.
+    print(f"rank {dist.rank()} weights digest {weights_digest(r.model)} (equal digests: bit-identical weights)", flush=True)
     if not r.main_rank:
         return r.folder.weights(r.step)
     plot_losses(r.folder.metrics_path, r.out / "loss_curves.png")
+    prepared = r.cfg.data.loader.prepared_dir
+    if prepared:  # whether the folder served this run, or was filled with other settings than its own
+        stats = r.loader.stats()
+        print(prepared_summary(prepared, {k.removeprefix("prepared_"): int(v) for k, v in stats.items()
+                                 if k.startswith("prepared_")}))
     final = r.last_path or r.folder.weights(r.step)
     print(f"final checkpoint: {final}")
     return final
@@ -504,12 +522,17 @@ def _add_data_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cache-mb", type=nonneg_int, default=None, help="decoded-frame cache in MB (0: off); epochs after the first skip decoding")
     p.add_argument("--prepared-dir", default=None,
                    help="keep decoded frames at the training resolution in this folder between runs (off by default): "
-                   "later runs on the same data, and later epochs, read them instead of decoding; python -m "
-                   "compass.data.prepare fills it ahead of a run")
+                   "later runs on the same data, and later epochs, read them instead of decoding. The run fills it with "
+                   "its own settings and prints at its end how many frames it found there; python -m "
+                   "compass.data.prepare ROOT --out DIR fills it ahead of a run with a default run's settings")
     p.add_argument("--flow-source", default=None, choices=["auto", "files", "depth_pose"],
                    help="where flow comes from: auto (default: the flow files where a trajectory has them, else derived "
                    "from its depth and poses as TartanAir derives its own), files, or depth_pose (always derived); "
                    "python -m compass.data.flow writes flow files once instead")
+    p.add_argument("--start-step", type=nonneg_int, default=None,
+                   help="frames between clip starts: 0 (default) tiles each trajectory with clips that do not overlap; "
+                   "1 starts a clip at every frame, for small data (a 189-frame trajectory gives 40 clips an epoch tiled, "
+                   "nearly one a frame so); batches still keep clips of the same moment apart")
     p.add_argument("--on-error", default=None, choices=["raise", "skip"],
                    help="a damaged trajectory or a broken frame: raise (stop with the file named; default) or skip "
                    "(leave it out, count it in the log; python -m compass.data.verify finds them before a long run)")
@@ -565,7 +588,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", default=None, help="dataset root (TartanAir, KITTI or a manifest); default: the built-in world")
     p.add_argument("--out", type=Path, default=Path("runs/pretrain"), help="where config.json, metrics.csv, checkpoints/ and loss_curves.png go")
     p.add_argument("--epochs", type=positive_int, default=None, help="epochs (overrides the preset config)")
-    p.add_argument("--max-steps", type=positive_int, default=None, help="stop after this many optimiser steps (short runs, tests)")
+    p.add_argument("--max-steps", type=positive_int, default=None,
+                   help="train this many optimiser steps in all (a rerun with a larger value continues to it); with "
+                   "--epochs too, whichever ends first")
     p.add_argument("--epoch-unit", default=None, choices=EPOCH_UNITS,
                    help="what an epoch is: clips (every clip of every trajectory; the cpu scale) or trajectories (one clip "
                    "per trajectory, as MemDPC counts epochs; the paper scale); the step count is printed at the start")
@@ -614,6 +639,20 @@ def _base_config(args: argparse.Namespace) -> PretrainConfig:
 
 
 
+def _loader_flags(args: argparse.Namespace) -> dict[str, Any]:
+    """The loader settings the command line gives."""
+    loader: dict[str, Any] = {}
+    for flag, name in (("batch_size", "batch_size"), ("size", "size"), ("blocks", "num_blocks"), ("threads", "num_threads"),
+                       ("on_error", "on_error"), ("flow_source", "flow_source"), ("start_step", "start_step")):
+        if getattr(args, flag) is not None:
+            loader[name] = getattr(args, flag)
+    if args.cache_mb is not None:
+        loader["cache_bytes"] = args.cache_mb << 20
+    if args.prepared_dir is not None:
+        loader["prepared_dir"] = str(Path(args.prepared_dir).resolve())
+    return loader
+
+
 def _with_flags(cfg: PretrainConfig, args: argparse.Namespace) -> PretrainConfig:
     """`cfg` with every flag given on the command line applied (a flag left out keeps the
     scale's or the ``--config`` file's value).
@@ -621,16 +660,7 @@ def _with_flags(cfg: PretrainConfig, args: argparse.Namespace) -> PretrainConfig
     Raises:
         ValueError: A value the settings refuse (the message names it).
     """
-    loader: dict[str, Any] = {}
-    for flag, name in (("batch_size", "batch_size"), ("size", "size"), ("blocks", "num_blocks"), ("threads", "num_threads"),
-                       ("on_error", "on_error"), ("flow_source", "flow_source")):
-        if getattr(args, flag) is not None:
-            loader[name] = getattr(args, flag)
-    if args.cache_mb is not None:
-        loader["cache_bytes"] = args.cache_mb << 20
-    if args.prepared_dir is not None:
-        loader["prepared_dir"] = str(Path(args.prepared_dir).resolve())
-    data: dict[str, Any] = {"loader": replace(cfg.data.loader, **loader)}
+    data: dict[str, Any] = {"loader": replace(cfg.data.loader, **_loader_flags(args))}
     if args.data is not None:
         data["root"] = str(args.data)
     optim: dict[str, Any] = {}
@@ -638,6 +668,8 @@ def _with_flags(cfg: PretrainConfig, args: argparse.Namespace) -> PretrainConfig
         optim["epochs"] = args.epochs
     if args.max_steps is not None:
         optim["max_steps"] = args.max_steps
+        if args.epochs is None:  # a total, as in Lightning and timm: the preset's epoch count does not cut it short
+            optim["epochs"] = max(args.max_steps, cfg.optim.epochs)  # an epoch is at least one step
     if args.lr is not None:
         optim["lr"] = args.lr
     if args.epoch_unit is not None:
@@ -648,10 +680,15 @@ def _with_flags(cfg: PretrainConfig, args: argparse.Namespace) -> PretrainConfig
         except ValueError:
             build_parser().error(f"--lr-milestones must be epochs such as 300,400, got {args.lr_milestones!r}")
     top: dict[str, Any] = {"preset": args.preset}
-    if args.spatial is not None:
-        top["spatial"] = tuple(m for m in args.spatial.split(",") if m)
-    if args.temporal is not None:
-        top["temporal"] = tuple(m for m in args.temporal.split(",") if m)
+    for flag in ("spatial", "temporal"):
+        text = getattr(args, flag)
+        if text is not None:
+            names = tuple(m for m in text.split(",") if m)
+            unknown = [m for m in names if m not in MODALITY_CHANNELS]
+            if unknown:  # a typo is not a stream the data lacks
+                build_parser().error(f"--{flag}: unknown stream(s) {', '.join(unknown)} (known: "
+                                     f"{', '.join(MODALITY_CHANNELS)})")
+            top[flag] = names
     if args.objectives is not None:
         top["objectives"] = tuple(m for m in args.objectives.split(",") if m)
     if args.loss_weights is not None:

@@ -170,15 +170,29 @@ def steering_set(root: Path, size: tuple[int, int], clips: int = 256, split: str
     return ProbeSet("steering", "rgb", fit_x, fit_y, test_x, test_y)
 
 
-def egomotion_set(root: str | Path, size: tuple[int, int], flow_scale: float, clips: int = 384, seed: int = 1234) -> ProbeSet:
-    """The ego-motion probe: flow of frame t -> t+1 and the camera's motion over it, from a
-    posed dataset (TartanAir layout or a manifest with poses)."""
+def egomotion_set(root: str | Path, size: tuple[int, int], flow_scale: float, clips: int = 384, seed: int = 1234,
+                  flow_source: str = "auto") -> ProbeSet:
+    """The ego-motion probe: flow of frame t -> t+1 and the camera's motion over it, from the
+    posed trajectories of a dataset (TartanAir layout or a manifest with poses) that have flow
+    as the run reads it: files, or flow derived from depth and poses (`flow_source`, as
+    pretraining's).
+
+    Raises:
+        ValueError: No trajectory has poses and flow (the message says which of them is missing).
+    """
+    from compass.data.flow import available_streams
     from compass.data.loader import LoaderConfig, TorchClipLoader, open_dataset
     from compass.geometry import matrix_to_rotvec, quat_to_matrix
 
-    dataset = open_dataset(root, modalities=["flow"])
+    every = open_dataset(root, on_error="skip").trajectories()  # every stream: depth too, to derive flow from
+    posed = [t for t in every if t["num_poses"]]
+    ids = [t["id"] for t in posed if "flow" in available_streams(t, flow_source)]
+    if not ids:
+        lacking = "poses" if not posed else (f"flow (files{'' if flow_source == 'files' else ', or depth, poses and intrinsics to derive it from'})")
+        raise ValueError(f"{root}: the ego-motion probe needs posed flow; no trajectory has {lacking}")
+    dataset = open_dataset(root, trajectories=ids, on_error="skip")
     config = LoaderConfig(modalities=("flow",), batch_size=64, num_blocks=1, block_len=1, size=size, seed=seed,
-                          flow_scale=flow_scale, drop_last=False, num_threads=1)
+                          flow_scale=flow_scale, drop_last=False, num_threads=1, flow_source=flow_source)
     loader = TorchClipLoader(dataset, config)
     poses = [np.array(dataset.poses(i)) for i in range(len(dataset))]
     xs: list[torch.Tensor] = []
@@ -268,7 +282,7 @@ def default_racing(progress: bool = False) -> Path:
 
 
 def build_probe(modalities: Sequence[str], data_root: str | Path, size: tuple[int, int], flow_scale: float,
-                clips: int = 256, log: Any = print) -> Probe | None:
+                clips: int = 256, log: Any = print, flow_source: str = "auto") -> Probe | None:
     """The probes a run's encoders can take: steering, and depth layout when its data has depth,
     for an RGB encoder; ego-motion when it has a flow encoder and its data has poses. None when
     none applies. `clips` bounds the steering and ego-motion sets; the depth set keeps its own
@@ -277,6 +291,8 @@ def build_probe(modalities: Sequence[str], data_root: str | Path, size: tuple[in
 
     sets = []
     if "rgb" in modalities:
+        log("steering probe: on the built-in racing set (pretraining data has no steering labels); depth and "
+            f"ego-motion probes: on {data_root}")
         sets.append(steering_set(default_racing(), size, clips))
         try:
             sets.append(depth_layout_set(data_root, size))
@@ -284,7 +300,7 @@ def build_probe(modalities: Sequence[str], data_root: str | Path, size: tuple[in
             log(f"no depth probe: {e}")
     if "flow" in modalities:
         try:
-            sets.append(egomotion_set(data_root, size, flow_scale, clips))
+            sets.append(egomotion_set(data_root, size, flow_scale, clips, flow_source=flow_source))
         except (LoaderError, ValueError) as e:
             log(f"no ego-motion probe: {e}")
     return Probe(sets) if sets else None

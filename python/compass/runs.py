@@ -183,16 +183,22 @@ class RunFolder:
 
         Raises:
             ValueError: Settings differ; the message names each.
-            CheckpointError: Its sidecar is missing or cannot be read (``auto`` skips it).
+            CheckpointError: Its sidecar is missing or cannot be read, or its settings cannot
+                (``auto`` skips it).
         """
         weights = self.weights(count)
         held = self.sidecar(count).get("config", {})
+        # Settings that cannot be read are a damaged sidecar, not another run: CheckpointError, so
+        # that ``auto`` falls back to the checkpoint before it.
+        if not isinstance(held, dict):
+            raise ckpt.CheckpointError(f"{weights.with_suffix('.json')}: its settings are a {type(held).__name__}, not an "
+                                       "object (a damaged sidecar)")
         if self.normalise is not None:
             try:
                 held = self.normalise(held)
-            except (TypeError, ValueError) as e:  # settings of an unknown shape: not this run's
-                raise ValueError(f"{weights.with_suffix('.json')}: cannot read the settings it was trained with ({e}); "
-                                 "pass another --out, or --resume none to start afresh there") from e
+            except (TypeError, ValueError, AttributeError, KeyError) as e:
+                raise ckpt.CheckpointError(f"{weights.with_suffix('.json')}: cannot read the settings it was trained "
+                                           f"with ({e}; a damaged sidecar)") from e
         differ = differing_settings(held, self.settings, self.runtime)
         if differ:
             raise ValueError(f"{weights.with_suffix('.json')}: {self.out} holds another run ({'; '.join(differ)}); "

@@ -183,6 +183,9 @@ class Schedule:
         what = "every clip" if unit == "clips" else "one clip per trajectory"
         decay = (f"; learning rate x{self.gamma:g} after steps {', '.join(map(str, self.milestones))}"
                  if self.milestones else "")
+        if self.total < epochs * self.steps_per_epoch:  # --max-steps ends it
+            return (f"{self.total} steps ({self.total / self.steps_per_epoch:.2f} epoch(s) of {what}, "
+                    f"{self.steps_per_epoch} step(s) each){decay}")
         return f"{epochs} epoch(s) of {what}, {self.steps_per_epoch} step(s) each: {self.total} steps{decay}"
 
 

@@ -199,6 +199,15 @@ def test_a_fine_tuned_model_is_an_artefact(tmp_path: Path, tiny_racing: Path, ca
     assert main(["export", "--checkpoint", str(first), "--out", str(tmp_path / "flow"), "--modality", "flow"]) == 2
     assert main(["evaluate", "--checkpoint", str(tmp_path / "nothing"), "--data", str(tiny_racing)]) == 2
     assert "no such checkpoint" in capsys.readouterr().err
+    # --out naming a file is that file, not a folder of that name (and the line says where it went).
+    assert main(["export", "--checkpoint", str(first), "--whole", "--out", str(tmp_path / "steering.onnx"), "--quiet"]) == 0
+    assert (tmp_path / "steering.onnx").is_file() and str(tmp_path / "steering.onnx") in capsys.readouterr().out
+    assert main(["predict", "--checkpoint", str(first), "--data", str(tiny_racing), "--out", str(tmp_path / "p.csv")]) == 0
+    assert (tmp_path / "p.csv").is_file() and str(tmp_path / "p.csv") in capsys.readouterr().out
+    assert main(["predict", "--checkpoint", str(first), "--data", str(tiny_racing), "--out", str(tmp_path / "p.json")]) == 0
+    assert json.loads((tmp_path / "p.json").read_text())["predictions"]
+    assert main(["evaluate", "--checkpoint", str(first), "--data", str(tiny_racing), "--out", str(tmp_path / "e.json")]) == 0
+    assert json.loads((tmp_path / "e.json").read_text())["metrics"]["l1"] == pytest.approx(result["metrics"]["l1"])
     # The first release's positional spelling still works, with a warning.
     with pytest.warns(FutureWarning, match="--checkpoint"):
         assert main(["evaluate", str(first), str(tiny_racing)]) == 0

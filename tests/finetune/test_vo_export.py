@@ -143,3 +143,39 @@ def test_onnx_export_matches_torch(tmp_path: Path) -> None:
     path = ckpt.save_checkpoint(tmp_path / "c", 1, model, {"config": {"width": 0.125}}, {"step": 1})
     assert main(["export", "--checkpoint", str(path), "--modality", "rgb", "--size", "32x32", "--out", str(tmp_path / "out")]) == 0
     assert (tmp_path / "out" / "encoder_rgb.onnx").stat().st_size > 10_000
+
+
+def test_vo_on_sequences_without_poses_says_what_is_missing(kitti: Path, tmp_path: Path,
+                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    """A KITTI folder without ground truth (the odometry test sequences ship none): one line that
+    names what VO needs and which sequences have it, no traceback, nothing written."""
+    import shutil
+
+    root = tmp_path / "kitti"
+    shutil.copytree(kitti, root)
+    for seq in ("01", "09"):
+        (root / "poses" / f"{seq}.txt").unlink()
+    args = ["vo", "--data", str(root), "--out", str(tmp_path / "vo"), "--size", "96x32", "--steps", "2"]
+    assert main([*args, "--train", "00,01", "--test", "09"]) == 2
+    err = capsys.readouterr().err
+    assert "no ground-truth poses" in err and "01, 09" in err and "Traceback" not in err
+    assert not (tmp_path / "vo").exists() or not any((tmp_path / "vo").rglob("*.safetensors"))
+    assert main([*args, "--train", "00", "--val", "", "--test", "42"]) == 2
+    err = capsys.readouterr().err
+    assert "not in the data: --test 42" in err and "Sequences with poses here: 00, 02" in err
+
+
+def test_verify_says_which_sequences_can_serve_visual_odometry(kitti: Path, tmp_path: Path,
+                                                               capsys: pytest.CaptureFixture[str]) -> None:
+    import shutil
+
+    from compass.data.verify import main as verify_main
+
+    root = tmp_path / "kitti"
+    shutil.copytree(kitti, root, ignore=shutil.ignore_patterns("0[2-9]*", "1*"))
+    (root / "poses" / "01.txt").unlink()
+    assert verify_main([str(root), "--quiet"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    after = {lines[i].split()[1]: lines[i + 1] for i in range(len(lines) - 1) if lines[i].startswith("ok")}
+    assert "serves: vo" in after["00"] and "vo" not in after["01"].split("serves:")[1].split("(")[0]
+    assert "no poses: visual odometry" in after["01"]

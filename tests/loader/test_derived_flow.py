@@ -101,10 +101,66 @@ def test_the_flow_command_writes_what_the_loader_reads_and_resumes(world: Path, 
 def test_image_only_trajectories_get_dis_flow_and_depth_pose_is_refused(world: Path, tmp_path: Path,
                                                                         capsys: pytest.CaptureFixture[str]) -> None:
     root = without(world, tmp_path, "flow", "depth_left")
-    assert flow_cli.main([str(root), "--method", "depth-pose", "--quiet"]) == 2
+    assert flow_cli.main([str(root), "--method", "depth_pose", "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--method dis" in err[0], err
     assert flow_cli.write_flow(root, trajectories=["rooms/Easy/P000"], progress=False, log=lambda _: None) == 5
     flow = np.load(root / "rooms/Easy/P000/flow/000000_000001_flow.npy")
     mask = np.load(root / "rooms/Easy/P000/flow/000000_000001_mask.npy")
     assert flow.shape == (24, 32, 2) and set(np.unique(mask)) <= {0, flow_cli.MASK_OUT_OF_VIEW}
+
+
+def test_the_flow_writer_says_which_method_it_used_and_what_was_there(world: Path, tmp_path: Path,
+                                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    root = without(world, tmp_path, "flow")
+    assert flow_cli.main([str(root), "--quiet", "--trajectories", "rooms/Easy/P000"]) == 0
+    first = capsys.readouterr().out
+    assert "by depth_pose" in first and "0 already present" in first, first
+    assert flow_cli.main([str(root), "--quiet", "--trajectories", "rooms/Easy/P000"]) == 0
+    again = capsys.readouterr().out
+    written = int(first.split("wrote ")[1].split()[0])
+    assert f"wrote 0 flow pairs; {written} already present" in again, again
+
+
+def test_flow_from_nan_depth_is_refused_not_written(world: Path, tmp_path: Path,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    root = without(world, tmp_path, "flow")
+    bad = sorted(root.glob("rooms/Easy/P000/depth_left/*.npy"))[2]
+    depth = np.load(bad)
+    depth[:4, :4] = np.nan  # a sensor's hole
+    np.save(bad, depth)
+    assert flow_cli.main([str(root), "--quiet", "--trajectories", "rooms/Easy/P000", "--threads", "1"]) == 2
+    err = capsys.readouterr().err
+    assert bad.name in err and ("not finite" in err or "NaN" in err) and len(err.strip().splitlines()) == 1, err
+    assert not list(root.glob("rooms/Easy/P000/flow/000002_000003_*.npy"))
+    for name in ("000001_000002_flow.npy", "000002_000003_flow.npy"):  # neither pair that reads it
+        flow = root / "rooms/Easy/P000/flow" / name
+        assert not flow.exists() or np.isfinite(np.load(flow)).all()
+
+
+def test_a_stop_ends_the_flow_writer_within_a_pair_and_it_resumes(world: Path, tmp_path: Path,
+                                                                  monkeypatch: pytest.MonkeyPatch,
+                                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    import signal
+    import threading
+    import time
+
+    root = without(world, tmp_path, "flow")
+    slow = flow_cli._compute
+
+    def compute(*args: object) -> None:
+        time.sleep(0.2)
+        slow(*args)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(flow_cli, "_compute", compute)
+    threading.Timer(0.5, signal.raise_signal, (signal.SIGINT,)).start()
+    started = time.monotonic()
+    assert flow_cli.main([str(root), "--quiet", "--threads", "1"]) == 130
+    assert time.monotonic() - started < 1.5
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "SIGINT: stopped" in err[0] and "again" in err[0], err
+    written = len(list(root.glob("*/*/*/flow/*_flow.npy")))
+    assert 0 < written < 20  # 4 trajectories x 5 pairs: the rest was not started
+    monkeypatch.setattr(flow_cli, "_compute", slow)
+    assert flow_cli.main([str(root), "--quiet"]) == 0
+    assert f"{written} already present" in capsys.readouterr().out

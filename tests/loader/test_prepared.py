@@ -113,10 +113,11 @@ def test_the_prepare_command_fills_the_folder_ahead_of_a_run(tartanair_copy: Pat
     assert prepare_main(args) == 0
     out = capsys.readouterr().out
     # 4 trajectories x (9 RGB + 9 depth + 8 flow) frames.
-    assert "104 frames, 104 written" in out
-    assert prepare_main(args) == 0 and "104 already prepared" in capsys.readouterr().out
-    _, s = batches(tartanair_copy, prepared_dir=str(prep))
+    assert "104 frames of" in out and "104 missed, 104 written" in out
+    assert prepare_main(args) == 0 and "104 frames found, 0 missed, 0 written" in capsys.readouterr().out
+    # A run with the pretraining loader's depth and flow scaling (prepare's default) reads it all.
+    _, s = batches(tartanair_copy, prepared_dir=str(prep), depth_scale=0.1, flow_scale=0.1, depth_max=100.0)
     assert s["prepared_misses"] == 0 and s["prepared_hits"] > 0
-    with pytest.raises(SystemExit) as usage:
-        prepare_main([str(tartanair_copy), "--out", str(prep)])
-    assert usage.value.code == 2 and "--size is required" in capsys.readouterr().err
+    # Without --size: a default run's (the cpu scale's 64x64).
+    assert prepare_main([str(tartanair_copy), "--out", str(tmp_path / "default"), "--quiet"]) == 0
+    assert "104 written" in capsys.readouterr().out

@@ -6,15 +6,15 @@ KITTI odometry has no flow at all. For every trajectory (TartanAir or KITTI layo
 ``..._mask.npy`` (uint8, TartanAir's values: 0 valid, 10 occluded, 100 out of view) for each
 pair of consecutive frames that lacks them, by one of two methods:
 
-- ``depth-pose``: reprojects each pixel's depth with the two poses (exact for static scenes, as
+- ``depth_pose``: reprojects each pixel's depth with the two poses (exact for static scenes, as
   TartanAir derives its own flow). The loader derives the same flow on the fly
   (``flow_source="auto"``), so writing it only trades disk for decode time.
 - ``dis``: OpenCV's DIS optical flow on the RGB frames, for image-only sequences. It is a poor
-  substitute where the camera moves fast near surfaces (tens of pixels off against depth-pose
+  substitute where the camera moves fast near surfaces (tens of pixels off against depth_pose
   flow) and good to about half a pixel on slow frames; its mask marks only flow that leaves the
   view.
 
-``auto`` (the default) takes ``depth-pose`` where a trajectory has depth, poses and intrinsics,
+``auto`` (the default) takes ``depth_pose`` where a trajectory has depth, poses and intrinsics,
 ``dis`` elsewhere. Files are written in parallel, each atomically (a temporary file renamed), and
 a pair whose two files exist is skipped, so an interrupted run resumes where it stopped.
 """
@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -39,7 +40,7 @@ from compass.utils.files import atomic_write
 
 __all__ = ["MASK_OUT_OF_VIEW", "FlowJob", "available_streams", "dis_flow", "main", "plan", "write_flow"]
 
-METHODS = ("auto", "depth-pose", "dis")
+METHODS = ("auto", "depth_pose", "dis")
 MASK_OUT_OF_VIEW = 100  # TartanAir's mask value for flow that leaves the image
 
 
@@ -83,8 +84,9 @@ class FlowJob:
     index: int  # the trajectory's number in the index
     id: str
     folder: Path  # where flow/ goes
-    method: str  # depth-pose or dis
-    pairs: tuple[int, ...]  # sample i: frame i to i + 1
+    method: str  # depth_pose or dis
+    pairs: tuple[int, ...]  # the pairs to write; sample i: frame i to i + 1
+    present: int = 0  # pairs whose files are there already
 
 
 def _names(folder: Path, frame_names: Sequence[str], i: int) -> tuple[Path, Path]:
@@ -101,7 +103,8 @@ def _frame_names(ds: _loader.Dataset, index: int) -> list[str]:
 def plan(root: str | Path, method: str = "auto", trajectories: Sequence[str] | None = None) -> tuple[
         _loader.Dataset, list[FlowJob]]:
     """The index of `root` (flow streams left out, so that a half-written flow folder does not
-    stop it) and a job per trajectory with flow pairs to write.
+    stop it) and a job per trajectory: the method it takes, the pairs to write (none when its
+    flow is complete) and how many are there already.
 
     Raises:
         ValueError: a trajectory cannot use the method asked for (named), or the layout has no
@@ -117,16 +120,15 @@ def plan(root: str | Path, method: str = "auto", trajectories: Sequence[str] | N
     jobs = []
     for i, t in enumerate(ds.trajectories()):
         derivable = "flow" in t["derivable"]
-        chosen = method if method != "auto" else ("depth-pose" if derivable else "dis")
-        if chosen == "depth-pose" and not derivable:
-            raise ValueError(f"{t['path']}: --method depth-pose needs depth, poses and intrinsics; trajectory {t['id']} "
+        chosen = method if method != "auto" else ("depth_pose" if derivable else "dis")
+        if chosen == "depth_pose" and not derivable:
+            raise ValueError(f"{t['path']}: --method depth_pose needs depth, poses and intrinsics; trajectory {t['id']} "
                              "lacks them (--method dis computes flow from the images)")
         if "rgb" not in t["streams"]:
             raise ValueError(f"{t['path']}: trajectory {t['id']} has no RGB frames to number its flow files by")
         names = _frame_names(ds, i)
         missing = tuple(k for k in range(len(names) - 1) if not all(p.is_file() for p in _names(Path(t["path"]), names, k)))
-        if missing:
-            jobs.append(FlowJob(i, t["id"], Path(t["path"]), chosen, missing))
+        jobs.append(FlowJob(i, t["id"], Path(t["path"]), chosen, missing, len(names) - 1 - len(missing)))
     return ds, jobs
 
 
@@ -142,8 +144,12 @@ def _save(path: Path, array: np.ndarray) -> None:
 
 def _compute(ds: _loader.Dataset, job: FlowJob, frames: list[str], k: int) -> None:
     flow_path, mask_path = _names(job.folder, frames, k)
-    if job.method == "depth-pose":
+    if job.method == "depth_pose":
         flow, mask = ds.derive_flow(job.index, k)
+        if not np.isfinite(flow).all():  # what the loader refuses to train on is not written either
+            depth = ds.stream_files(job.index, "depth")
+            raise ValueError(f"{depth[k]}: the flow to {Path(depth[k + 1]).name} is not finite (NaN or infinite depth, or "
+                             f"a pose out of range at frame {k} or {k + 1}); nothing written for this pair")
     else:
         files = ds.stream_files(job.index, "rgb")
         a, b = (_loader.decode_file(str(files[j]))[..., :3] for j in (k, k + 1))
@@ -156,17 +162,24 @@ def _compute(ds: _loader.Dataset, job: FlowJob, frames: list[str], k: int) -> No
 
 def write_flow(root: str | Path, method: str = "auto", trajectories: Sequence[str] | None = None,
                threads: int = 0, progress: bool = True, log: Callable[[str], Any] = print) -> int:
-    """Writes every missing flow pair under `root`; returns the number of pairs written.
+    """Writes every missing flow pair under `root`; returns the number of pairs written (see
+    :func:`describe` for the line that says what was done).
 
     Raises:
         ValueError, compass.LoaderError: as :func:`plan`; a frame that cannot be read (named).
     """
     ds, jobs = plan(root, method, trajectories)
-    total = sum(len(j.pairs) for j in jobs)
-    for j in jobs:
+    return write_jobs(ds, jobs, threads, progress, log)
+
+
+def write_jobs(ds: _loader.Dataset, jobs: Sequence[FlowJob], threads: int = 0, progress: bool = True,
+               log: Callable[[str], Any] = print) -> int:
+    """Writes the pairs of :func:`plan`'s `jobs`; returns how many."""
+    todo = [j for j in jobs if j.pairs]
+    total = sum(len(j.pairs) for j in todo)
+    for j in todo:
         log(f"{j.id}: {len(j.pairs)} flow pairs to write ({j.method})")
     if not total:
-        log(f"{root}: every trajectory has its flow")
         return 0
     bar: Any = None
     if progress:
@@ -174,21 +187,39 @@ def write_flow(root: str | Path, method: str = "auto", trajectories: Sequence[st
 
         bar = tqdm(total=total, desc="flow", unit="pair", file=sys.stderr)
     workers = threads or os.cpu_count() or 1
-    frames = {j.index: _frame_names(ds, j.index) for j in jobs}
-    for j in jobs:
+    frames = {j.index: _frame_names(ds, j.index) for j in todo}
+    for j in todo:
         (j.folder / "flow").mkdir(exist_ok=True)
+    # The native calls release the GIL, and so does OpenCV: threads run in parallel.
+    pool = ThreadPoolExecutor(max_workers=workers)
     try:
-        # The native calls release the GIL, and so does OpenCV: threads run in parallel.
-        with ThreadPoolExecutor(max_workers=workers) as pool:
-            futures = [pool.submit(_compute, ds, j, frames[j.index], k) for j in jobs for k in j.pairs]
-            for f in futures:
-                f.result()
-                if bar is not None:
-                    bar.update(1)
+        futures = [pool.submit(_compute, ds, j, frames[j.index], k) for j in todo for k in j.pairs]
+        for f in futures:
+            f.result()
+            if bar is not None:
+                bar.update(1)
+    except BaseException:
+        # An error or a stop: the pairs not started are dropped, the few running finish (each
+        # file is written whole or not at all), so a stop takes about one pair's time.
+        pool.shutdown(wait=True, cancel_futures=True)
+        raise
     finally:
+        pool.shutdown(wait=True)
         if bar is not None:
             bar.close()
     return total
+
+
+def describe(jobs: Sequence[FlowJob]) -> str:
+    """What a call wrote: pairs per method, and those already present."""
+    by_method: dict[str, int] = {}
+    for j in jobs:
+        if j.pairs:
+            by_method[j.method] = by_method.get(j.method, 0) + len(j.pairs)
+    wrote = ", ".join(f"{n} by {m}" for m, n in sorted(by_method.items()))
+    present = sum(j.present for j in jobs)
+    return (f"wrote {sum(by_method.values())} flow pairs" + (f" ({wrote})" if wrote else "")
+            + f"; {present} already present, in {len(jobs)} trajectories")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -197,9 +228,9 @@ def build_parser() -> argparse.ArgumentParser:
                "for each pair of consecutive frames. Resumable: pairs already written are skipped.")
     p.add_argument("root", help="the dataset folder (an environment or one trajectory works too)")
     p.add_argument("--method", choices=METHODS, default="auto",
-                   help="depth-pose: exact flow from depth, poses and intrinsics (static scenes); dis: OpenCV DIS on the "
+                   help="depth_pose: exact flow from depth, poses and intrinsics (static scenes); dis: OpenCV DIS on the "
                    "RGB frames, for image-only data (poor where the camera moves fast near surfaces); auto (default): "
-                   "depth-pose where a trajectory has depth and poses, else dis")
+                   "depth_pose where a trajectory has depth and poses, else dis")
     p.add_argument("--trajectories", default=None,
                    help="comma-separated trajectory ids (full, e.g. office/Easy/P000, or the last part); all by default")
     p.add_argument("--threads", type=nonneg_int, default=0, help="worker threads (0, the default: every core)")
@@ -207,15 +238,35 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+class _Stop(Exception):
+    """SIGINT or SIGTERM arrived (raised in the main thread by the handler)."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _raise_stop(signum: int, _frame: Any) -> None:
+    raise _Stop(signum)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     trajectories = [t for t in args.trajectories.split(",") if t] if args.trajectories else None
+    previous = {s: signal.signal(s, _raise_stop) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        n = write_flow(args.root, args.method, trajectories, args.threads, progress=not args.quiet,
-                       log=(lambda _: None) if args.quiet else print)
+        ds, jobs = plan(args.root, args.method, trajectories)
+        write_jobs(ds, jobs, args.threads, progress=not args.quiet, log=(lambda _: None) if args.quiet else print)
     except (ValueError, LoaderError, OSError) as e:
         return fail("compass.data.flow", e)
-    print(f"{args.root}: wrote {n} flow pairs")
+    except _Stop as e:
+        print(f"compass.data.flow: {e}: stopped; the pairs written are kept whole, run the same command again to write "
+              "the rest", file=sys.stderr)
+        return 128 + e.signum
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    print(f"{args.root}: {describe(jobs)}")
     return 0
 
 

@@ -9,11 +9,13 @@ one folder at once. An entry is tied to its source file's path, size and modific
 to the settings: a changed frame, or other settings, is a miss, never a wrong frame.
 
 The settings that decide what is prepared are the size and the smallest crop (a crop draws
-from a larger base frame) and the depth and flow scaling; they must be the run's.
-``--config RUN/config.json`` takes them from a pretraining run's settings (``python -m
-compass.pretrain`` writes that file; its CPU scale crops to 0.6 and scales depth and flow by
-0.1), and the flags override them. A run with ``--prepared-dir`` fills the folder during its
-first epoch as well.
+from a larger base frame) and the depth and flow scaling; they must be the run's. By default
+they are a default pretraining run's at ``--scale`` (``cpu``: 64x64, crops down to 0.6, depth and
+flow scaled by 0.1; ``paper``: the same at 128x128), so ``prepare ROOT --out DIR`` fills what
+``python -m compass.pretrain --data ROOT --prepared-dir DIR`` reads; ``--config RUN/config.json``
+takes them from a run's own settings instead, and the flags override either. A run with
+``--prepared-dir`` fills the folder during its first epoch as well, and says at its end how many
+frames it found there.
 """
 
 from __future__ import annotations
@@ -26,11 +28,11 @@ from dataclasses import replace
 from typing import Any
 
 from compass import _loader
-from compass.data.settings import LoaderConfig
+from compass.data.settings import PRETRAIN_LOADER, PRETRAIN_SIZES, LoaderConfig
 from compass.errors import LoaderError
 from compass.utils.cli import Parser, fail, fraction, image_size, nonneg_int, positive_float
 
-__all__ = ["main", "prepare"]
+__all__ = ["folder_bytes", "main", "prepare", "summary"]
 
 # Frames handed to the native loader per call: the unit of progress.
 CHUNK = 256
@@ -69,6 +71,21 @@ def prepare(root: str, config: LoaderConfig, progress: bool = True) -> dict[str,
     return {"frames": total, **{k.removeprefix("prepared_"): v for k, v in stats.items() if k.startswith("prepared_")}}
 
 
+def folder_bytes(folder: str) -> int:
+    """The bytes the files under `folder` hold."""
+    from pathlib import Path
+
+    return sum(p.stat().st_size for p in Path(folder).rglob("*") if p.is_file())
+
+
+def summary(folder: str, counters: dict[str, int]) -> str:
+    """One line of a prepared cache's counters: hits, misses, written, damaged, and its size."""
+    damaged = counters.get("damaged", 0)
+    return (f"prepared cache {folder}: {counters.get('hits', 0)} frames found, {counters.get('misses', 0)} missed, "
+            f"{counters.get('written', 0)} written" + (f", {damaged} damaged entries decoded again" if damaged else "")
+            + f"; {folder_bytes(folder) / 2**30:.2f} GB on disk")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = Parser(prog="python -m compass.data.prepare",
                description="Decode a dataset's frames once, at the training resolution, into a folder that the loader "
@@ -78,15 +95,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", default=None,
                    help="a run's config.json (python -m compass.pretrain writes it): its loader settings are used, "
                    "the flags below override them")
-    p.add_argument("--size", type=image_size, default=None, help="the run's input WIDTHxHEIGHT, e.g. 64x64 (required "
-                   "without --config)")
+    p.add_argument("--scale", default="cpu", choices=sorted(PRETRAIN_SIZES),
+                   help="the pretraining scale whose default loader settings to prepare for (default cpu: 64x64, crops "
+                   "to 0.6, depth and flow x0.1; paper: the same at 128x128); ignored with --config")
+    p.add_argument("--size", type=image_size, default=None, help="the run's input WIDTHxHEIGHT, e.g. 64x64 (default: "
+                   "the scale's, or the config's)")
     p.add_argument("--modalities", default=None, help="streams to prepare, comma-separated (default rgb,depth,flow)")
     p.add_argument("--crop-scale", type=fraction, default=None,
-                   help="the run's smallest random crop (a fraction of the frame; default: no crop, as the loader's "
-                   "default); a crop draws from a larger base frame, so it changes what is prepared")
-    p.add_argument("--depth-max", type=positive_float, default=None, help="the run's depth clamp (default none)")
-    p.add_argument("--depth-scale", type=positive_float, default=None, help="the run's depth scale (default 1)")
-    p.add_argument("--flow-scale", type=positive_float, default=None, help="the run's flow scale (default 1)")
+                   help="the run's smallest random crop (a fraction of the frame; default: the scale's, 0.6); a crop "
+                   "draws from a larger base frame, so it changes what is prepared")
+    p.add_argument("--depth-max", type=positive_float, default=None, help="the run's depth clamp (default: the scale's, 100)")
+    p.add_argument("--depth-scale", type=positive_float, default=None, help="the run's depth scale (default: the scale's, 0.1)")
+    p.add_argument("--flow-scale", type=positive_float, default=None, help="the run's flow scale (default: the scale's, 0.1)")
     p.add_argument("--flow-source", default=None, choices=["auto", "files", "depth_pose"],
                    help="where flow comes from (default auto: files, else derived from depth and poses)")
     p.add_argument("--max-gb", type=positive_float, default=16.0, help="most the folder may hold, GB (default 16)")
@@ -98,8 +118,6 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.config is None and args.size is None:
-        parser.error("--size is required without --config")
     settings: dict[str, Any] = {"prepared_dir": args.out, "prepared_bytes": int(args.max_gb * 2**30),
                                 "num_threads": args.threads}
     if args.modalities is not None:
@@ -112,7 +130,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if getattr(args, name) is not None:
             settings[name] = getattr(args, name)
     try:
-        base = LoaderConfig()
+        base = replace(PRETRAIN_LOADER, size=PRETRAIN_SIZES[args.scale])  # a default run's
         if args.config is not None:
             with open(args.config) as f:
                 stored = json.load(f)["data"]["loader"]
@@ -122,8 +140,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (LoaderError, ValueError, OSError, KeyError, TypeError) as e:
         return fail("compass.data.prepare", ValueError(f"--config {args.config}: no loader settings ({e})")
                     if isinstance(e, KeyError) else e)
-    print(f"{args.out}: {result['frames']} frames, {result['written']} written, {result['hits']} already prepared"
-          + (f", {result['damaged']} damaged entries decoded again" if result["damaged"] else ""))
+    print(f"{result['frames']} frames of {args.root}; " + summary(args.out, result))
+    unwritten = result["frames"] - result.get("hits", 0) - result.get("written", 0)
+    if unwritten > 0:  # the cache could not keep them (a read-only folder, a full disk, --max-gb reached)
+        print(f"compass.data.prepare: error: {unwritten} of {result['frames']} frames could not be kept in {args.out} "
+              "(is it writable, is the disk full, is --max-gb reached?); a run would decode them again", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -12,7 +12,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["LoaderConfig"]
+__all__ = ["PRETRAIN_LOADER", "PRETRAIN_SIZES", "LoaderConfig"]
 
 @dataclass(frozen=True)
 class LoaderConfig:
@@ -124,3 +124,17 @@ class LoaderConfig:
 
         _loader.check_settings(self.settings())
         return self
+
+
+# The input size of pretraining at each `--scale` (compass.config.PRESET_CONFIGS).
+PRETRAIN_SIZES = {"cpu": (64, 64), "paper": (128, 128)}
+
+# The loader settings of pretraining where they differ from the loader's own defaults: a
+# CPU-sized input, the augmentations of DPC/MemDPC's recipe (flips, crops, colour jitter),
+# depth and flow scaled to about unit range, a decoded-frame cache so that epochs after the
+# first skip decoding. Modalities, seed, rank and world size are set by the run (the graph's
+# modalities, the run's seed, torchrun's rank). Here, below the presets (compass.config), so that
+# compass.data.prepare fills a prepared cache with the settings a default run reads it with.
+PRETRAIN_LOADER = LoaderConfig(size=PRETRAIN_SIZES["cpu"], prefetch=3, cache_bytes=2 << 30, hflip=0.5,
+                               crop_scale=(0.6, 1.0), color_jitter=(0.3, 0.3, 0.3), depth_max=100.0, depth_scale=0.1,
+                               flow_scale=0.1)

@@ -36,7 +36,7 @@ from compass.data.flow import available_streams
 from compass.errors import LoaderError
 from compass.utils.cli import Parser
 
-__all__ = ["TrajectoryReport", "main", "trainable_presets", "verify"]
+__all__ = ["TrajectoryReport", "downstream_tasks", "main", "trainable_presets", "verify"]
 
 # What each stream kind must decode to: allowed dtypes and channel counts.
 EXPECTED: dict[str, tuple[set[str], set[int]]] = {
@@ -64,6 +64,8 @@ class TrajectoryReport:
     more: int = 0  # problems beyond the first MAX_PROBLEMS
     derivable: list[str] = field(default_factory=list)  # streams the loader can compute (flow_source)
     presets: list[str] = field(default_factory=list)  # pretraining presets that can train on it
+    tasks: list[str] = field(default_factory=list)  # downstream uses it can serve (downstream_tasks)
+    posed: bool = False
 
     def add(self, problem: str) -> None:
         if len(self.problems) < MAX_PROBLEMS:
@@ -82,6 +84,21 @@ def trainable_presets(available: set[str]) -> list[str]:
     from compass.methods import METHODS
 
     return [name for name, g in METHODS.items() if g.losses and set(g.modalities) <= available]
+
+
+def downstream_tasks(trajectory: dict[str, Any], available: set[str]) -> list[str]:
+    """What a trajectory can serve beyond pretraining: visual odometry (ground-truth poses, and
+    flow or RGB frames to compute it from), the online depth probe (RGB and depth) and the
+    ego-motion probe (poses and flow)."""
+    posed = bool(trajectory["num_poses"])
+    tasks = []
+    if posed and {"flow", "rgb"} & available:
+        tasks.append("vo")
+    if {"rgb", "depth"} <= available:
+        tasks.append("depth probe")
+    if posed and "flow" in available:
+        tasks.append("ego-motion probe")
+    return tasks
 
 
 def _check_file(path: str, kind: str, values: bool) -> tuple[tuple[int, int] | None, list[str]]:
@@ -244,7 +261,10 @@ def verify(root: str | Path, values: bool = True, progress: bool = False, thread
     for report, indexed in reports:
         if indexed is not None and report.ok:
             report.derivable = sorted(set(indexed["derivable"]) - set(indexed["streams"]))
-            report.presets = trainable_presets(available_streams(indexed, "auto"))
+            available = available_streams(indexed, "auto")
+            report.presets = trainable_presets(available)
+            report.tasks = downstream_tasks(indexed, available)
+            report.posed = bool(indexed["num_poses"])
     damaged = [r.id for r, _ in reports if not r.ok]
     return {
         "root": str(root),
@@ -264,7 +284,9 @@ def _print(report: dict[str, Any]) -> None:
         print(f"{'ok     ' if t['ok'] else 'DAMAGED'} {t['id']}" + (f" ({frames})" if frames else ""))
         if t["ok"]:
             derivable = f"derivable: {', '.join(t['derivable'])}; " if t["derivable"] else ""
-            print(f"    {derivable}trains: {', '.join(t['presets']) or 'no preset'}")
+            print(f"    {derivable}trains: {', '.join(t['presets']) or 'no preset'}; serves: "
+                  + (", ".join(t["tasks"]) or "nothing downstream")
+                  + ("" if t["posed"] else " (no poses: visual odometry and the ego-motion probe need them)"))
         for p in t["problems"]:
             print(f"    {p}")
         if t["more"]:

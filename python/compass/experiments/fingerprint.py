@@ -142,7 +142,7 @@ def _conclusion(results: dict[str, dict[str, Any]]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m compass.experiments.fingerprint",
+    p = argparse.ArgumentParser(allow_abbrev=False, prog="python -m compass.experiments.fingerprint",
                                 description="One fingerprint variant (run by the fingerprint experiment).")
     p.add_argument("--child", type=Path, required=True, help="the racing set")
     p.add_argument("--threads", type=int, default=1, help="torch threads")

@@ -176,8 +176,9 @@ def build_parser() -> argparse.ArgumentParser:
         e.add_argument("--split", default=None, help="take the test file of this split instead (racing: seen, unseen)")
         e.add_argument("--batch-size", type=positive_int, default=16, help="clips per batch (default 16)")
         e.add_argument("--out", type=Path, default=None,
-                       help="a folder: " + ("OUT/evaluation.json" if name == "evaluate" else
-                                            "OUT/predictions.csv (or .json with --format json)")
+                       help=("a file (NAME.json) or a folder: OUT/evaluation.json" if name == "evaluate" else
+                             "a file (NAME.csv, or NAME.json for JSON) or a folder: OUT/predictions.csv (or .json with "
+                             "--format json)")
                        + " (default: " + ("a line only" if name == "evaluate" else "CSV on stdout") + ")")
         if name == "predict":
             e.add_argument("--format", default="csv", choices=["csv", "json"], help="predictions.csv or .json (default csv)")
@@ -220,7 +221,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--size", type=image_size, default=None, help="input WIDTHxHEIGHT of the exported graph (default 64x64)")
     e.add_argument("--frames", type=positive_int, default=None, help="frames (T) of the input clip (default 1)")
     e.add_argument("--out", type=Path, required=True,
-                   help="a folder: OUT/encoder_MODALITY.onnx, or OUT/model.onnx with --whole")
+                   help="a file (NAME.onnx) or a folder: OUT/encoder_MODALITY.onnx, or OUT/model.onnx with --whole")
     e.add_argument("--quiet", action="store_true", help="the written file's line only")
     return parser
 
@@ -343,11 +344,25 @@ def _evaluate(args: argparse.Namespace) -> int:
     result = evaluate(args.checkpoint, args.data, args.ann, args.split, args.device, args.threads, args.batch_size)
     written = ""
     if args.out is not None:
-        write_json_atomic(_folder(args.out) / "evaluation.json", result)
-        written = f"; written to {args.out / 'evaluation.json'}"
+        target = _target(args.out, "evaluation.json", (".json",))
+        write_json_atomic(target, result)
+        written = f"; written to {target}"
     print(f"{result['task']} on {result['clips']} clips of {args.data} ({result['checkpoint']}): "
           + ", ".join(f"{k} {v:.4f}" for k, v in result["metrics"].items()) + written)
     return 0
+
+
+def _target(out: Path, name: str, suffixes: tuple[str, ...]) -> Path:
+    """The file a result goes to: `out` itself when it names a file of one of `suffixes`
+    (``--out steering.onnx``), else ``out/name`` (a folder, made).
+
+    Raises:
+        ValueError: `out` is an existing file of another kind.
+    """
+    if out.suffix.lower() in suffixes and not out.is_dir():
+        out.parent.mkdir(parents=True, exist_ok=True)
+        return out
+    return _folder(out) / name
 
 
 def _folder(out: Path) -> Path:
@@ -364,7 +379,9 @@ def _folder(out: Path) -> Path:
 
 def _predict(args: argparse.Namespace) -> int:
     rows, weights = predict(args.checkpoint, args.data, args.ann, args.split, args.device, args.threads, args.batch_size)
-    target = None if args.out is None else _folder(args.out) / f"predictions.{args.format}"
+    target = None if args.out is None else _target(args.out, f"predictions.{args.format}", (".csv", ".json"))
+    if target is not None:
+        args.format = target.suffix.lower().lstrip(".")  # --out preds.json writes JSON
     if target is not None and args.format == "json":
         write_json_atomic(target, {"checkpoint": str(weights), "predictions": rows})
     else:
@@ -424,19 +441,18 @@ def _export(args: argparse.Namespace) -> int:
     from compass.export import input_metadata
 
     torch.manual_seed(0)  # the example input the export traces and checks with
-    folder = _folder(args.out)
     if args.whole:
         model, task, config, _ = load_finetuned(args.checkpoint)
         h, w = args.size or tuple(config.get("size", (64, 64)))
         example = torch.randn(1, 3, args.frames or task.clip_len, h, w)
-        target = folder / "model.onnx"
+        target = _target(args.out, "model.onnx", (".onnx",))
         meta = input_metadata("rgb") | {"compass.task": task.name, "compass.outputs": ", ".join(task.columns)}
         diff = export_onnx(model, example, target, metadata=meta)
     else:
         encoder, _ = load_encoder(args.checkpoint, args.modality, 1.0)
         h, w = args.size or (64, 64)
         example = torch.randn(1, MODALITY_CHANNELS[args.modality], args.frames or 1, h, w)
-        target = folder / f"encoder_{args.modality}.onnx"
+        target = _target(args.out, f"encoder_{args.modality}.onnx", (".onnx",))
         sidecar = read_sidecar(resolve_checkpoint(args.checkpoint)) or {}
         data = (sidecar.get("config") or {}).get("data")
         loader = data.get("loader") if isinstance(data, dict) else None  # a pretraining run's loader settings

@@ -103,6 +103,26 @@ class VOConfig:
     threads: int = 0  # loader threads (0: every core)
 
 
+def check_sequences(root: Path, cfg: VOConfig) -> None:
+    """Every sequence the run names is in `root` and has ground-truth poses (VO trains on them and
+    is scored against them).
+
+    Raises:
+        ValueError: Naming the sequences that are missing or have no poses, and those present.
+    """
+    found = {str(t["id"]).split("/")[-1]: t for t in open_dataset(root, on_error="skip").trajectories()}
+    named = {"--train": cfg.train, "--val": cfg.val, "--test": cfg.test}
+    missing = [f"{flag} {seq}" for flag, seqs in named.items() for seq in seqs if seq not in found]
+    unposed = sorted({seq for seqs in named.values() for seq in seqs if seq in found and not found[seq]["num_poses"]})
+    if missing or unposed:
+        posed = sorted(k for k, t in found.items() if t["num_poses"])
+        what = "; ".join(filter(None, [
+            f"not in the data: {', '.join(missing)}" if missing else "",
+            f"no ground-truth poses (poses/SEQ.txt, or pose_left.txt): {', '.join(unposed)}" if unposed else ""]))
+        raise ValueError(f"{root}: visual odometry needs every named sequence with its poses; {what}. Sequences with "
+                         f"poses here: {', '.join(posed) or 'none'}; name them with --train, --val and --test")
+
+
 def _poses(ds: Any, index: int) -> np.ndarray:
     rows = np.array(ds.poses(index))
     out = np.tile(np.eye(4), (len(rows), 1, 1))
@@ -155,6 +175,7 @@ def run_vo(cfg: VOConfig, out: Path, log: Any = print, resume: str | int | bool 
     :class:`compass.runs.RunFolder` (``auto`` continues a run of the same settings in `out`)."""
     torch.manual_seed(cfg.seed)
     root = Path(cfg.data)
+    check_sequences(root, cfg)
     for seq in (*cfg.train, *cfg.val, *cfg.test):
         if ensure_flow(root, seq):
             log(f"sequence {seq}: no flow files, wrote DIS optical flow")

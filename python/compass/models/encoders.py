@@ -58,7 +58,7 @@ class BasicBlock(nn.Module):
         identity = x if self.downsample is None else self.downsample(x)
         out: torch.Tensor = self.relu(self.n1(self.conv1(x)))
         out = self.n2(self.conv2(out)) + identity
-        return self.relu(out) if self.final_relu else out
+        return self.relu(out) if self.final_relu else out  # type: ignore[no-any-return]  # nn.Module calls are Any
 
 
 class Resnet2d3dEncoder(nn.Module):

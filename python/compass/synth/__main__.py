@@ -113,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         parser.error(str(e))
     elapsed = time.perf_counter() - started
-    print(f"wrote {args.set} ({frames}+ frames) to {out} in {elapsed:.1f} s")
+    print(f"wrote {args.set} ({frames} frames) to {out} in {elapsed:.1f} s")
     return 0
 
 

@@ -194,7 +194,7 @@ def write_racing(out: Path, spec: RacingSpec, *, num_threads: int = 0, progress:
     bar = Progress(spec.tracks * spec.runs * spec.frames, progress, f"compass.synth racing -> {out}")
     videos: dict[str, list[dict[str, Any]]] = {}
     manifest: list[dict[str, Any]] = []
-    train_tracks, val_tracks, test_tracks = split_tracks(spec.tracks)
+    train_tracks, val_tracks, test_tracks = (list(r) for r in split_tracks(spec.tracks))
     if spec.roles:  # the unseen split is the parts train, val_a and test_a
         parts = spec.parts()
         train_tracks, val_tracks, test_tracks = (parts.get(p, []) for p in ("train", "val_a", "test_a"))
@@ -233,8 +233,8 @@ def write_racing(out: Path, spec: RacingSpec, *, num_threads: int = 0, progress:
         keep = {f"track{k}" for k in tracks}
         write_json_atomic(out / f"racing_unseen_{name}_ann.json",
                           ann({v: f for v, f in videos.items() if v.split("_")[0] in keep}))
-    for role, tracks in spec.parts().items():
-        keep = {f"track{k}" for k in tracks}
+    for role, members in spec.parts().items():
+        keep = {f"track{k}" for k in members}
         write_json_atomic(out / f"racing_{role}_ann.json", ann({v: f for v, f in videos.items() if v.split("_")[0] in keep}))
     write_json_atomic(out / "manifest.json", {"version": 1, "trajectories": manifest})
     write_json_atomic(out / MARKER, {"set": "racing", **asdict(spec)})

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 import math
-from typing import NoReturn
+from typing import Any, NoReturn
 
 __all__ = ["Parser", "Renamed", "fail", "given_flags", "fraction", "image_size", "nonneg_int", "positive_float", "positive_int"]
 
@@ -114,7 +114,12 @@ def given_flags(parser: argparse.ArgumentParser, argv: list[str] | None) -> set[
 
 class Parser(argparse.ArgumentParser):
     """The command lines' parser: a usage error is one line on stderr, ``PROG: error: ...
-    (PROG --help lists every flag)``, and exit code 2; subcommands get the same."""
+    (PROG --help lists every flag)``, and exit code 2; subcommands get the same. A flag is
+    matched whole: an abbreviation (``--max-step``) is an error, not silently another flag."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("allow_abbrev", False)
+        super().__init__(*args, **kwargs)
 
     def error(self, message: str) -> NoReturn:
         import sys

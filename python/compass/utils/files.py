@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import secrets
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
@@ -15,12 +16,14 @@ __all__ = ["atomic_write", "write_csv_atomic", "write_json_atomic", "write_text_
 
 def atomic_write(path: Path, write: Callable[[Path], Any]) -> None:
     """Calls ``write(tmp)`` for a temporary file beside `path` (same folder, so the rename is
-    atomic), then renames it over `path`.
+    atomic), then renames it over `path`. The temporary name is unique to the call (process id
+    and a random part): two writers of one file each rename a whole file of their own, and the
+    last rename wins.
 
     Raises:
         OSError: The write failed (the temporary file is removed); the message names `path`.
     """
-    tmp = path.with_name(path.name + ".tmp")
+    tmp = path.with_name(f"{path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp")
     try:
         write(tmp)
         os.replace(tmp, path)
@@ -41,7 +44,7 @@ def write_json_atomic(path: Path, value: Any) -> None:
 
 def read_csv_numbers(path: Path) -> list[dict[str, float]]:
     """The rows of a metrics CSV with every value a float, empty cells left out ([] when there
-    is no file).
+    is no file); a row that repeats the header is skipped.
 
     Raises:
         ValueError: A cell is not a number; the message names the file, the line and the column.
@@ -52,6 +55,8 @@ def read_csv_numbers(path: Path) -> list[dict[str, float]]:
     with path.open(newline="") as f:
         reader = csv.DictReader(f)
         for r in reader:
+            if all(k == v for k, v in r.items() if k is not None):  # a header written again (a restarted writer)
+                continue
             try:
                 rows.append({k: float(v) for k, v in r.items() if v not in ("", None)})
             except (TypeError, ValueError):
