@@ -73,3 +73,13 @@ def test_prepare_says_so_when_the_folder_cannot_keep_the_frames(tartanair: Path,
     code = prepare_main([str(tartanair), "--out", str(tmp_path / "p"), "--size", "32x32", "--quiet", "--max-gb", "1e-6"])
     err = capsys.readouterr().err
     assert code == 1 and "could not be kept" in err, err
+
+
+def test_out_naming_a_file_is_one_line_not_file_exists(tartanair: Path, tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    target = tmp_path / "notes.txt"
+    target.write_text("mine")
+    assert main(["--data", str(tartanair), "--out", str(target), "--max-steps", "1", *TINY]) == 2
+    err = capsys.readouterr().err
+    assert "is a file; --out names a run folder" in err and "File exists" not in err, err
+    assert target.read_text() == "mine"

@@ -212,6 +212,8 @@ def _start(cfg: PretrainConfig, out: Path, resume: str, progress: bool) -> _Run 
         loader = _open_loader(cfg, graph_cfg, root, world)
     commit = git_commit()
     if main_rank:
+        if out.exists() and not out.is_dir():
+            raise ValueError(f"--out {out}: is a file; --out names a run folder (created if needed)")
         out.mkdir(parents=True, exist_ok=True)
         print(f"compass.pretrain {cfg.preset} (git {commit}, {world} process(es), {precision.device}, "
               f"{'bf16' if precision.bf16 else 'fp32'}): "

@@ -115,6 +115,11 @@ class RunFolder:
     _fields: list[str] | None = field(default=None, init=False, repr=False)
     _lock: Any = field(default=None, init=False, repr=False)
 
+    def __post_init__(self) -> None:
+        self.out = Path(self.out)
+        if self.out.exists() and not self.out.is_dir():  # before anything reads or writes there
+            raise ValueError(f"--out {self.out}: is a file; --out names a run folder (created if needed)")
+
     def lock(self) -> None:
         """Takes the folder's writer lock (idempotent).
 
@@ -163,6 +168,13 @@ class RunFolder:
     def weights(self, count: int) -> Path:
         """The weights file of checkpoint `count`."""
         return ckpt.weights_path(self.checkpoints, count, self.unit)
+
+    def write_best(self, count: int, metric: str, value: float) -> None:
+        """Records checkpoint `count` as the one chosen on validation by `metric` (its `value`) in
+        ``best.json``: ``{UNIT: count, "metric", "value", "weights"}``, the one schema a fine-tuning
+        or VO run folder has, which :func:`compass.checkpoint.resolve_checkpoint` reads."""
+        write_json_atomic(self.out / "best.json", {self.unit: int(count), "metric": metric, "value": float(value),
+                                                   "weights": str(self.weights(count).relative_to(self.out))})
 
     # ------------------------------------------------------------------ resume
 

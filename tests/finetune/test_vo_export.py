@@ -40,7 +40,11 @@ def test_vo_trains_and_scores_the_test_sequence(kitti: Path, tmp_path: Path) -> 
     # The checkpoint is chosen on the validation sequence (08 by default): its loss at every save.
     best = json.loads((out / "best.json").read_text())
     scored = [r for r in csv.DictReader((out / "metrics.csv").open()) if r["val_loss"]]
-    assert len(scored) == 2 and best["val_loss"] == min(float(r["val_loss"]) for r in scored)
+    assert len(scored) == 2 and best["value"] == min(float(r["val_loss"]) for r in scored) and best["metric"] == "val_loss"
+    # The run folder means that checkpoint to every command that takes one (it used to mean the newest).
+    from compass.checkpoint import resolve_checkpoint
+
+    assert resolve_checkpoint(out) == out / "checkpoints" / f"step_{best['step']:07d}.safetensors"
     assert results["weights"].endswith(f"step_{best['step']:07d}.safetensors") and "validation" in results["chosen"]
     assert "per-frame" in results["scale"]
     for protocol in ("devkit", "reference"):

@@ -38,7 +38,7 @@ from compass.errors import LoaderError
 from compass.utils.cli import Parser, fail, nonneg_int
 from compass.utils.files import atomic_write
 
-__all__ = ["MASK_OUT_OF_VIEW", "FlowJob", "available_streams", "dis_flow", "main", "plan", "write_flow"]
+__all__ = ["MASK_OUT_OF_VIEW", "FlowJob", "available_streams", "describe", "dis_flow", "main", "plan", "write_flow", "write_jobs"]
 
 METHODS = ("auto", "depth_pose", "dis")
 MASK_OUT_OF_VIEW = 100  # TartanAir's mask value for flow that leaves the image

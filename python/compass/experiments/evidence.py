@@ -451,7 +451,8 @@ def _write_gates(report: Any, gates: dict[str, Any], control: str) -> None:
                  f"(mean over every run; {lo:.2f}-{hi:.2f}): " + ("**passed** (0.2-0.8)" if passed else
                                                                    "**failed** (outside 0.2-0.8): nothing is decided"))
     lines += ["", f"({control}.)"]
-    report.sections.insert(0, "\n".join(lines))
+    first = 1 if report.sections and report.sections[0].startswith("**PARTIAL") else 0  # the partial warning stays first
+    report.sections.insert(first, "\n".join(lines))
 
 
 def _informative(gates: dict[str, Any], split: str) -> bool:
@@ -512,6 +513,10 @@ def _report(title: str, protocol: Protocol, units: Sequence[int]) -> Any:
     from compass.experiments.tables import Report
 
     report = Report(title)
+    if tuple(units) != protocol.units:  # a part of the run: its decisions are an interim look
+        report.sections.append(f"**PARTIAL: {len(units)} of the protocol's {len(protocol.units)} units "
+                               f"({', '.join(map(str, units))}). The intervals and decisions below are an interim look at "
+                               "them, not the experiment's result, which is the call with every unit.**")
     report.sections.append("\n".join([
         "## Protocol (fixed before the results)", "",
         f"- World: {protocol.world.describe()}.",

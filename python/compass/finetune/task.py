@@ -350,9 +350,7 @@ def train_one_epoch(model: RegressionModel, batches: ClipBatches, optimizer: tor
 def _write_best(run: RunFolder, best: dict[str, Any], metric: str) -> None:
     """Records the best epoch so far, the metrics row `best`, in ``best.json`` (what a run folder
     means to ``predict``, ``evaluate`` and ``--checkpoint``)."""
-    epoch = int(best["epoch"])
-    write_json_atomic(run.out / "best.json", {"epoch": epoch, "metric": metric, "value": float(best[metric]),
-                                              "weights": str(run.weights(epoch).relative_to(run.out))})
+    run.write_best(int(best["epoch"]), metric, float(best[metric]))
 
 
 def constant_baseline(train_clips: Sequence[Sequence[Frame]], val_clips: Sequence[Sequence[Frame]], task: RegressionTask,

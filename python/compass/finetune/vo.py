@@ -165,7 +165,7 @@ class _Run:
         self.folder.save(self.step, self.model, self.sidecar, checkpoint_state(self.step, self.optimizer, loader=self.loader),
                          keep=(best[0],) if best else ())
         if best:
-            write_text_atomic(self.folder.out / "best.json", json.dumps({"step": best[0], "val_loss": best[1]}) + "\n")
+            self.folder.write_best(best[0], "val_loss", best[1])
 
 
 def run_vo(cfg: VOConfig, out: Path, log: Any = print, resume: str | int | bool = "auto",
