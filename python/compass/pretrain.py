@@ -258,12 +258,8 @@ def _start(cfg: PretrainConfig, out: Path, resume: str, progress: bool) -> _Run 
     if main_rank:
         print(f"schedule: {plan.describe(o.epochs, o.epoch_unit)}")
     r = _Run(cfg, out, precision, model, net, optimizer, loader, folder, sidecar, schedule, total, step, plan)
-    left_out = loader.dataset.skipped if main_rank and cfg.data.loader.on_error == "skip" else []
-    if left_out:  # whole trajectories the index could not read
-        with (out / "skipped.log").open("a") as f:
-            f.writelines(f"trajectory {name}: {why}\n" for name, why in left_out)
-        print(f"--on-error skip: left out {len(left_out)} trajectory(ies) the index could not read; each is named in "
-              f"{out / 'skipped.log'}")
+    if main_rank and cfg.data.loader.on_error == "skip":
+        _log_left_out(loader.dataset.skipped, out)
     if step >= total and main_rank:
         print(f"nothing to train: the run is at step {step} of {total} (pass a larger --max-steps to go on, or "
               "--resume none to start afresh)")
@@ -274,6 +270,16 @@ def _start(cfg: PretrainConfig, out: Path, resume: str, progress: bool) -> _Run 
     r.bar = folder.progress(total, step, "pretrain", progress)
     model.train()
     return r
+
+
+def _log_left_out(left_out: list[tuple[str, str]], out: Path) -> None:
+    """Names in OUT/skipped.log the whole trajectories the index could not read (``--on-error skip``)."""
+    if not left_out:
+        return
+    with (out / "skipped.log").open("a") as f:
+        f.writelines(f"trajectory {name}: {why}\n" for name, why in left_out)
+    print(f"--on-error skip: left out {len(left_out)} trajectory(ies) the index could not read; each is named in "
+          f"{out / 'skipped.log'}")
 
 
 def _load_init(model: MultimodalGraph, init: str) -> None:

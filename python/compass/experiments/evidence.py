@@ -417,7 +417,10 @@ def evidence_pilot(ws: Any) -> Any:
         f"length is the smallest of {', '.join(map(str, protocol.pilot_steps))} steps whose COMPASS probe validation (a) "
         f"L1 at {100 * PRIMARY.regime:g} % of the labels (mean over downstream seeds "
         f"{protocol.downstream_seeds[0]}..{protocol.downstream_seeds[-1]}) is within {PLATEAU} of the best candidate's. "
-        f"The pilot world (seed {protocol.pilot_seed}) is no unit of the experiments; no test score is read.")
+        f"The pilot world (seed {protocol.pilot_seed}) is no unit of the experiments; no test score is read.\n\n"
+        "Controls: the pilot scores no test split, so it has no positive-control gate (evidence-probe checks one "
+        "on each test split, over every unit); its reference is the random encoder (0 steps) on the same "
+        "validation tracks.")
     report.table(["pretraining steps", "probe validation (a) L1"], table, "")
     report.sections.append(f"Chosen: **{chosen} steps** (the protocol's `pre_steps` is {protocol.pre_steps}"
                            + ("" if chosen == protocol.pre_steps else "; set it to the chosen value and rerun") + ").")
