@@ -8,15 +8,12 @@ The protocol, the same for every encoder (pretrained, random, supervised):
    pretraining data, random ones the identity; re-estimating both on the same images compares
    features, not normalisations.
 2. Features: the encoder's output averaged over time and space, in evaluation mode.
-3. A ridge regression from standardised features to the targets (closed form, one SVD), its
-   penalty chosen among :data:`RIDGES` by the task's metric on the validation clips; the test
-   clips are scored once, with the chosen penalty.
-
-The evidence experiments use :func:`fit_ridge_grouped` instead: the penalty chosen by
-leave-one-group-out (one group a training track) over a wider grid, :data:`WIDE_RIDGES`, and
-the predictions clipped to the labels' range. A probe whose penalty sits at the grid's top
-predicts nearly the training mean, which scores well wherever the features shift; clipping and a
-penalty chosen on held-out training tracks keep a probe from being rewarded for that.
+3. A ridge regression from standardised features to the targets (closed form, one SVD a fit),
+   :func:`fit_ridge_grouped`: the penalty chosen by leave-one-group-out (one group a training
+   track) over :data:`WIDE_RIDGES`, the predictions clipped to the labels' range; the test clips
+   are scored once, with the chosen penalty. A head at the grid's top predicts the training
+   mean, which scores well wherever the features shift; clipping and a penalty chosen on
+   held-out training tracks keep a probe from being rewarded for extrapolating.
 """
 
 from __future__ import annotations
@@ -28,10 +25,8 @@ import numpy as np
 import torch
 from torch import nn
 
-__all__ = ["RIDGES", "WIDE_RIDGES", "RidgeProbe", "encode", "fit_ridge", "fit_ridge_grouped", "recalibrate_batch_norm"]
+__all__ = ["WIDE_RIDGES", "RidgeProbe", "encode", "fit_ridge_grouped", "recalibrate_batch_norm"]
 
-# Penalties tried on standardised features (a few hundred dimensions; tens to thousands of clips).
-RIDGES = tuple(10.0**k for k in range(-2, 6))
 # Half-decades from 1e-3 to 1e8: wide enough that a choice at either edge is rare.
 WIDE_RIDGES = tuple(10.0 ** (k / 2) for k in range(-6, 17))
 
@@ -89,27 +84,6 @@ class RidgeProbe:
 
     def predict(self, features: np.ndarray) -> np.ndarray:
         return np.asarray(np.clip(((features - self.mean) / self.scale) @ self.weights + self.bias, self.low, self.high))
-
-
-def fit_ridge(train_f: np.ndarray, train_y: np.ndarray, val_f: np.ndarray, val_y: np.ndarray,
-              error: Callable[[np.ndarray, np.ndarray], float], ridges: Sequence[float] = RIDGES) -> RidgeProbe:
-    """The ridge head from `train_f` to `train_y` whose penalty gives the least `error(pred,
-    target)` on the validation clips (the test clips are not an argument: nothing here can see
-    them)."""
-    mean, scale = train_f.mean(axis=0), train_f.std(axis=0) + 1e-6
-    a = (train_f - mean) / scale
-    bias = train_y.mean(axis=0)
-    u, sv, vt = np.linalg.svd(a, full_matrices=False)
-    uty = u.T @ (train_y - bias)
-    best: RidgeProbe | None = None
-    for lam in ridges:
-        w = vt.T @ ((sv / (sv**2 + lam))[:, None] * uty)
-        probe = RidgeProbe(mean, scale, w, bias, float(lam), 0.0)
-        err = float(error(probe.predict(val_f), val_y))
-        if best is None or err < best.val_error:
-            best = RidgeProbe(mean, scale, w, bias, float(lam), err)
-    assert best is not None
-    return best
 
 
 def _ridge_path(train_f: np.ndarray, train_y: np.ndarray,

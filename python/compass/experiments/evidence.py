@@ -49,6 +49,7 @@ Protocol
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -364,7 +365,11 @@ def _scores_of(unit: _Unit, run: Path) -> dict[str, float]:
     """A fine-tuned model (its validation-chosen checkpoint) scored on every part, clipped to the
     labels' range as the probe's predictions are."""
     from compass.finetune.task import load_finetuned
+    from compass.utils.files import write_json_atomic
 
+    kept = run / "split_scores.json"  # a later call (another part of the units) reads them, not the model again
+    if kept.is_file():
+        return {k: float(v) for k, v in json.loads(kept.read_text()).items()}
     model, _, _, _ = load_finetuned(run)
     out = {}
     with torch.no_grad():
@@ -372,6 +377,7 @@ def _scores_of(unit: _Unit, run: Path) -> dict[str, float]:
             x, y, _ = unit.tensors(part)
             pred = torch.cat([model(x[i:i + 64]) for i in range(0, len(x), 64)]).float().numpy()
             out[part] = round(unit.l1(np.clip(pred, *LABEL_RANGE), y), 6)
+    write_json_atomic(kept, out)
     return out
 
 
