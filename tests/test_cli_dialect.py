@@ -164,6 +164,6 @@ def test_the_pretrained_encoder_in_two_lines(tartanair: Path, tmp_path: Path) ->
         cfg.data.loader, size=(32, 32), num_blocks=3, batch_size=2, cache_bytes=0)),
         optim=replace(cfg.optim, max_steps=1))
     train(cfg, tmp_path / "run", progress=False)
-    from compass.finetune.task import load_encoder
+    from compass.weights import load_encoder
     encoder, width = load_encoder(tmp_path / "run", "rgb")
     assert width == 0.125 and encoder(torch.zeros(1, 3, 1, 32, 32)).shape[1] == getattr(encoder, "feature_dim")

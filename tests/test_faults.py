@@ -114,7 +114,7 @@ class _RunsCode:
 
 
 def test_no_loading_path_runs_code_from_a_checkpoint(tartanair: Path, tmp_path: Path) -> None:
-    from compass.finetune.task import load_encoder
+    from compass.weights import load_encoder
 
     marker = tmp_path / "pwned"  # as long as "ctrld", so that the pickled bytes can be swapped
     evil = tmp_path / "evil.pth.tar"

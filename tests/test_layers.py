@@ -19,7 +19,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     # The presets (compass.methods) are a table of graphs: the data checks read which streams each needs.
     ("compass.data", "compass.checkpoint", "compass.metrics", "compass.synth", "compass.plots", "compass.tasks",
      "compass.losses", "compass.models", "compass.linear_probe", "compass.methods"),
-    ("compass.config", "compass.training", "compass.runs", "compass.probe"),
+    ("compass.config", "compass.training", "compass.runs", "compass.probe", "compass.loop", "compass.weights"),
     ("compass.pretrain", "compass.finetune", "compass.eval", "compass.export"),
     ("compass.experiments",),
 )
@@ -58,8 +58,12 @@ def imports() -> dict[str, set[str]]:
 
 
 def test_no_module_imports_a_higher_layer() -> None:
+    # The package itself is the public facade: it re-exports the weight loaders (compass.weights),
+    # imported when first used, so that nothing below depends on them.
     upward = [f"{m} (layer {layer(m)}) imports {d} (layer {layer(d)})"
-              for m, deps in imports().items() for d in sorted(deps) if layer(d) > layer(m)]
+              for m, deps in imports().items() if m != "compass" for d in sorted(deps) if layer(d) > layer(m)]
+    facade = imports()["compass"] - {"compass", "compass.errors", "compass.weights"}
+    assert not facade, f"compass/__init__.py imports {sorted(facade)}"
     assert not upward, "\n".join(upward)
 
 

@@ -111,7 +111,7 @@ def test_graph_options_are_recorded_and_a_resume_into_another_graph_is_refused(
         tartanair: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     import json
 
-    from compass.methods import load_graph
+    from compass.weights import load_graph
 
     out = tmp_path / "legacy"
     common = ["--data", str(tartanair), "--out", str(out), *TINY]
@@ -141,7 +141,8 @@ def test_graph_options_are_recorded_and_a_resume_into_another_graph_is_refused(
 
 
 def test_a_checkpoint_of_the_first_release_rebuilds_its_graph(tmp_path: Path) -> None:
-    from compass.methods import legacy_config, load_graph
+    from compass.methods import legacy_config
+    from compass.weights import load_graph
 
     torch.manual_seed(0)
     old = MultimodalGraph(legacy_config("cmc", width=0.125))

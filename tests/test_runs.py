@@ -20,6 +20,28 @@ def test_settings_differences_are_named_and_runtime_ones_left_out() -> None:
         "new: 'absent' there, 1 here", "width: 0.25 there, 0.5 here"]
 
 
+def test_what_a_resume_may_change_is_marked_beside_each_setting_and_shared_settings_are_one_class() -> None:
+    from dataclasses import fields
+
+    from compass.config import PretrainConfig
+    from compass.finetune.task import RegressionConfig
+    from compass.finetune.vo import VOConfig
+    from compass.utils.settings import FinetuneSettings, RunSettings, runtime_settings
+
+    loader = ("num_threads", "prefetch", "cache_bytes", "cache_dir", "prepared_dir", "prepared_bytes", "on_error", "rank",
+              "world_size", "modalities")
+    assert set(runtime_settings(PretrainConfig())) == {
+        "device", "amp", "keep_last", "precision", "compile", "compile_backend", "layout", "save_every", "probe_every",
+        "optim.epochs", "optim.max_steps", *(f"data.loader.{k}" for k in loader)}
+    assert set(runtime_settings(RegressionConfig)) == {"device", "amp", "keep_last", "threads", "epochs"}
+    assert set(runtime_settings(VOConfig)) == {"device", "amp", "keep_last", "threads", "steps", "save_every"}
+    shared = {f.name for f in fields(RunSettings)}
+    assert shared == {"seed", "device", "amp", "keep_last"}
+    for config in (PretrainConfig, RegressionConfig, VOConfig):
+        assert issubclass(config, RunSettings)
+    assert issubclass(RegressionConfig, FinetuneSettings) and issubclass(VOConfig, FinetuneSettings)
+
+
 @pytest.mark.parametrize(("value", "mode"), [(True, "auto"), (False, "none"), ("auto", "auto"), (" None", "none"),
                                              ("12", 12), (3, 3)])
 def test_resume_modes(value: object, mode: object) -> None:

@@ -1,5 +1,6 @@
 """The helpers every training loop shares (compass.training), tested once here, and a check
-that the three loops (pretraining, fine-tuning, visual odometry) use them rather than their own."""
+that the three loops (pretraining, fine-tuning, visual odometry) use them and the one loop
+(compass.loop) rather than their own."""
 
 from __future__ import annotations
 
@@ -102,6 +103,12 @@ def test_each_loop_steps_saves_and_freezes_through_the_shared_helpers(loop: str)
             if isinstance(n, ast.FunctionDef) and n.end_lineno is not None and n.end_lineno - n.lineno + 1 > 65
             and any(isinstance(m, (ast.For, ast.While)) for m in ast.walk(n))]
     assert not long, f"{loop}: loop functions over about 60 lines: {long}"
+    # The loop itself (counting, checkpoints, best.json, the stop) is compass.loop's, written once.
+    bases = {ast.unparse(b) for n in ast.walk(tree) if isinstance(n, ast.ClassDef) for b in n.bases}
+    assert "Loop" in bases, f"{loop} has no compass.loop.Loop"
+    names = {n.id for n in ast.walk(tree) if isinstance(n, ast.Name)}
+    raised = {ast.unparse(n.exc.func) for n in ast.walk(tree) if isinstance(n, ast.Raise) and isinstance(n.exc, ast.Call)}
+    assert "Stopped" not in raised and "GracefulStop" not in names, f"{loop} stops the run itself"
 
 
 def test_the_paper_schedule_counts_epochs_as_memdpc_and_decays_in_steps() -> None:

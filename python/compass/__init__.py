@@ -1,10 +1,13 @@
 """COMPASS: contrastive multimodal pretraining for autonomous systems.
 
 Public names only; nothing heavy is imported here (torch is imported by the modules that need
-it).
+it): the weight loaders of :mod:`compass.weights` (``compass.load_encoder``, ...) are imported
+when first used.
 """
 
 from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
 
 from compass.errors import (
     AlignmentError,
@@ -20,7 +23,20 @@ from compass.errors import (
     ParseError,
 )
 
+if TYPE_CHECKING:
+    from compass.weights import load_encoder, load_finetuned, load_graph, load_into, resolve_checkpoint
+
 __version__ = "0.1.0"
+
+_WEIGHTS = ("load_encoder", "load_finetuned", "load_graph", "load_into", "resolve_checkpoint")
+
+
+def __getattr__(name: str) -> Any:
+    if name in _WEIGHTS:
+        from compass import weights
+
+        return getattr(weights, name)
+    raise AttributeError(f"module 'compass' has no attribute {name!r}")
 
 __all__ = [
     "AlignmentError",
@@ -35,4 +51,9 @@ __all__ = [
     "MissingFileError",
     "ParseError",
     "__version__",
+    "load_encoder",
+    "load_finetuned",
+    "load_graph",
+    "load_into",
+    "resolve_checkpoint",
 ]

@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from compass.data.settings import PRETRAIN_LOADER, PRETRAIN_SIZES, LoaderConfig
+from compass.utils.settings import RunSettings, runtime
 
 __all__ = ["DataConfig", "OptimConfig", "PRESET_CONFIGS", "PRETRAIN_LOADER", "PretrainConfig"]
 
@@ -55,8 +56,8 @@ class OptimConfig:
 
     lr: float = 1e-3
     weight_decay: float = 1e-5
-    epochs: int = 4
-    max_steps: int | None = None
+    epochs: int = runtime(4)
+    max_steps: int | None = runtime(None)
     epoch_unit: str = "clips"
     lr_milestones: tuple[int, ...] = ()
     lr_gamma: float = 0.1
@@ -76,7 +77,7 @@ class OptimConfig:
 
 
 @dataclass(frozen=True)
-class PretrainConfig:
+class PretrainConfig(RunSettings):
     """A whole run. `spatial`, `temporal`, `objectives`, `loss_weights`, `graph_variant` and
     `graph_options` override the preset's graph (``compass.models.graph.GRAPH_VARIANTS`` and
     ``GRAPH_OPTIONS``); `objectives` names the losses trained (``m``, ``s``, ``sm``, ...)."""
@@ -91,17 +92,14 @@ class PretrainConfig:
     loss_weights: dict[str, float] | None = None
     data: DataConfig = field(default_factory=DataConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
-    seed: int = 0
-    device: str = "auto"
-    amp: bool = True  # bfloat16 autocast on CUDA (False: float32 there too, as precision "fp32")
-    precision: str = "auto"  # auto (bf16 on CUDA and on CPUs with AMX or AVX-512 BF16), fp32 or bf16
-    compile: bool = False
-    compile_backend: str = "inductor"  # torch.compile's backend ("aot_eager": traced, not code-generated)
-    layout: str = "auto"  # the 3-D convolutions' memory format: auto (channels-last on the CPU), channels-last, contiguous
-    save_every: int = 0  # steps between checkpoints; 0: at the end of every epoch
-    keep_last: int = 3  # checkpoints kept, the newest (0: all)
+    # seed, device, amp (False: float32 on CUDA too, as precision "fp32") and keep_last: RunSettings'.
+    precision: str = runtime("auto")  # auto (bf16 on CUDA and on CPUs with AMX or AVX-512 BF16), fp32 or bf16
+    compile: bool = runtime(False)
+    compile_backend: str = runtime("inductor")  # torch.compile's backend ("aot_eager": traced, not code-generated)
+    layout: str = runtime("auto")  # the 3-D convolutions' memory format: auto (channels-last on the CPU), channels-last, contiguous
+    save_every: int = runtime(0)  # steps between checkpoints; 0: at the end of every epoch
     init: str | None = None  # weights to start from (a checkpoint or a run folder): not a resume
-    probe_every: int = 100  # steps between downstream probes (compass.probe); 0: none
+    probe_every: int = runtime(100)  # steps between downstream probes (compass.probe); 0: none
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), indent=1)

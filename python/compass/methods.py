@@ -49,7 +49,7 @@ from typing import Any
 from compass.checkpoint import load_weights, read_sidecar
 from compass.models.graph import GRAPH_VARIANTS, GraphConfig, MultimodalGraph
 
-__all__ = ["METHODS", "config_from_sidecar", "legacy_config", "load_graph", "method_config", "variant_config"]
+__all__ = ["METHODS", "config_from_sidecar", "legacy_config", "method_config", "variant_config"]
 
 # CMC's scoring (Tian et al. 2019): cosine scores at temperature 0.07, the loss summed over the
 # two directions of each pair.
@@ -126,25 +126,3 @@ def config_from_sidecar(sidecar: dict[str, Any]) -> GraphConfig:
     if run.get("loss_weights"):
         overrides["weights"] = {**METHODS[run["preset"]].weights, **run["loss_weights"]}
     return legacy_config(run["preset"], **overrides)
-
-
-def load_graph(path: str | Path) -> MultimodalGraph:
-    """A :class:`MultimodalGraph` rebuilt from a checkpoint (``.safetensors`` with its ``.json``
-    sidecar) as it was trained, with its weights.
-
-    Raises:
-        FileNotFoundError: No sidecar beside the weights.
-        ValueError: A sidecar that names no graph.
-    """
-    weights = Path(path)
-    sidecar = weights.with_suffix(".json")
-    recorded = read_sidecar(weights)
-    if recorded is None:
-        raise FileNotFoundError(f"{sidecar}: no sidecar beside {weights.name}, so the graph it was trained with is unknown")
-    try:
-        config = config_from_sidecar(recorded)
-    except (ValueError, KeyError) as e:
-        raise ValueError(f"{sidecar}: {e}") from e
-    model = MultimodalGraph(config)
-    model.load_state_dict(load_weights(weights))
-    return model

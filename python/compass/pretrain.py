@@ -17,7 +17,8 @@ import os
 import signal
 import sys
 import time
-from dataclasses import asdict, dataclass, field, replace
+from collections.abc import Iterator
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
@@ -27,16 +28,19 @@ from compass.config import EPOCH_UNITS, PRESET_CONFIGS, PretrainConfig
 from compass.data.flow import available_streams
 from compass.data.loader import TorchClipLoader, open_dataset
 from compass.data.prepare import summary as prepared_summary
+from compass.loop import Loop
 from compass.methods import METHODS, config_from_sidecar, method_config, variant_config
 from compass.models.encoders import MODALITY_CHANNELS
 from compass.models.graph import GRAPH_OPTIONS, GRAPH_VARIANTS, GraphConfig, MultimodalGraph
 from compass.plots import plot_curves
 from compass.probe import build_probe
 from compass.runs import RunFolder, parse_resume
-from compass.training import (LAYOUTS, PRECISIONS, GracefulStop, Precision, Schedule, Stopped, checkpoint_state, fast_layout,
-                              make_optimizer, optimiser_step, set_lr)
+from compass.training import (LAYOUTS, PRECISIONS, Precision, Schedule, Stopped, checkpoint_state, fast_layout, make_optimizer,
+                              optimiser_step, set_lr)
 from compass.utils import dist
 from compass.utils.provenance import git_commit
+from compass.utils.settings import runtime_settings
+from compass.weights import load_into
 from compass.errors import LoaderError
 from compass.utils.cli import Parser, Renamed, fail, image_size, nonneg_int, positive_float, positive_int
 
@@ -89,15 +93,6 @@ def graph_config(cfg: PretrainConfig) -> GraphConfig:
     return graph if trained == graph.losses else replace(graph, losses=trained)
 
 
-# Settings a resumed run may change: where and how fast it runs and reads, how long it goes on,
-# what it logs and keeps (compass.runs). Everything else must match the checkpoint's.
-RUNTIME = ("device", "amp", "precision", "compile", "compile_backend", "layout", "save_every", "keep_last", "probe_every",
-           "optim.epochs", "optim.max_steps",
-           *(f"data.loader.{k}" for k in ("num_threads", "prefetch", "cache_bytes", "cache_dir", "prepared_dir",
-                                          "prepared_bytes", "on_error", "rank",
-                                          "world_size", "modalities")))
-
-
 def check_graph(run: RunFolder, step: int, graph: GraphConfig) -> None:
     """Refuses to resume checkpoint `step` into another graph than the one it was trained with
     (the settings may match while the code's defaults moved on).
@@ -140,39 +135,89 @@ def resume_run(run: RunFolder, resume: str | int, model: torch.nn.Module, optimi
     return run.resume(resume, model, optimizer, loader, check=check, after=same_schedule)
 
 
-@dataclass
-class _Run:
-    """Everything one pretraining run holds while it trains (built by :func:`_start`)."""
+class PretrainRun(Loop):
+    """One pretraining run as it trains (built by :func:`_start`): a step per batch, the losses,
+    speed and (on their steps) the probes in each metrics row, a checkpoint every ``save_every``
+    steps or (``save_every`` 0) at each epoch's end."""
 
-    cfg: PretrainConfig
-    out: Path
-    precision: Precision
-    model: MultimodalGraph
-    net: torch.nn.Module  # the model as trained: wrapped by DDP and torch.compile where asked
-    optimizer: torch.optim.Optimizer
-    loader: TorchClipLoader
-    folder: RunFolder
-    sidecar: dict[str, Any]
-    schedule: dict[str, int]
-    total: int
-    step: int
-    plan: Schedule
-    probe: Any = None
-    probe_refs: dict[str, float] = field(default_factory=dict)
-    writer: Any = None
-    bar: Any = None
-    last_path: Path | None = None
-    stop: GracefulStop | None = None
-    skipped_logged: int = 0  # the loader's skipped-clip messages already in OUT/skipped.log
+    def __init__(self, cfg: PretrainConfig, out: Path, precision: Precision, model: MultimodalGraph,
+                 net: torch.nn.Module, optimizer: torch.optim.Optimizer, loader: TorchClipLoader, folder: RunFolder,
+                 meta: dict[str, Any], schedule: dict[str, int], plan: Schedule, step: int) -> None:
+        super().__init__(folder, model, step, plan.total)
+        self.cfg, self.out, self.precision, self.graph = cfg, out, precision, model
+        self.net = net  # the model as trained: wrapped by DDP and torch.compile where asked
+        self.optimizer, self.loader, self.meta, self.schedule, self.plan = optimizer, loader, meta, schedule, plan
+        self.probe: Any = None
+        self.probe_refs: dict[str, float] = {}
+        self.writer: Any = None
+        self.skipped_logged = 0  # the loader's skipped-clip messages already in OUT/skipped.log
+        self._t_wait, self._waited = 0.0, 0.0
 
     @property
     def main_rank(self) -> bool:
         return dist.rank() == 0
 
-    def save(self) -> None:
-        """A checkpoint of the current step (rank 0 writes it)."""
-        state = checkpoint_state(self.step, self.optimizer, loader=self.loader, schedule=self.schedule)
-        self.last_path = self.folder.save(self.step, self.model, self.sidecar, state) or self.last_path
+    def items(self) -> Iterator[dict[str, Any]]:
+        """The loader's next epoch, timing how long each batch was waited for."""
+        t = time.perf_counter()
+        for batch in self.loader:
+            self._t_wait, self._waited = t, time.perf_counter() - t
+            yield batch
+            t = time.perf_counter()
+
+    def train(self, batch: dict[str, Any]) -> dict[str, Any] | None:
+        if batch["same_moment"].shape[0] == 0:  # on_error="skip" left no clip of this batch
+            if dist.world_size() > 1:  # the other ranks would wait for this one's gradients forever
+                raise ValueError(f"rank {dist.rank()}: every clip of batch {batch['index']} was skipped as broken")
+            return None
+        losses: dict[str, torch.Tensor] = {}
+
+        def loss_of() -> torch.Tensor:
+            losses.update(self.net(batch))
+            return losses["loss"]
+
+        set_lr(self.optimizer, self.plan.lr_at(self.count, self.cfg.optim.lr))
+        optimiser_step(self.optimizer, self.precision, loss_of)
+        elapsed = max(time.perf_counter() - self._t_wait, 1e-9)
+        clips = batch["rgb"].shape[0] * dist.world_size() if "rgb" in batch else 0
+        row: dict[str, Any] = {"epoch": self.loader.epoch, **{k: round(float(v.detach()), 6) for k, v in losses.items()},
+                               "clips_per_s": round(clips / elapsed, 2), "wait_share": round(self._waited / elapsed, 4)}
+        if self.precision.device.type == "cuda":  # the most GPU memory the run has held so far
+            row["gpu_mem_gib"] = round(torch.cuda.max_memory_allocated() / 2**30, 3)
+        return row
+
+    def score(self, row: dict[str, Any], due: bool) -> dict[str, Any]:
+        """The row, with the probes' errors on their steps (the first, every ``probe_every``, the last)."""
+        if self.probe is None:
+            return row
+        row |= dict.fromkeys([*[f"probe_{s.name}" for s in self.probe.sets], *self.probe_refs, "probe_seconds"], "")
+        if self.count == 1 or self.count % self.cfg.probe_every == 0 or self.count == self.total:
+            t_probe = time.perf_counter()
+            row |= {k: round(v, 6) for k, v in {**self.probe(self.graph, self.precision.device), **self.probe_refs}.items()}
+            row["probe_seconds"] = round(time.perf_counter() - t_probe, 3)
+        return row
+
+    def report(self, row: dict[str, Any]) -> None:
+        if self.writer is not None:
+            for k, v in row.items():
+                if k not in ("step", "epoch") and v != "":
+                    self.writer.add_scalar(k, v, self.count)
+        if self.bar is not None:
+            self.bar.set_postfix(loss=f"{row['loss']:.3f}", clips_s=row["clips_per_s"], wait=f"{100 * row['wait_share']:.0f}%")
+
+    def checkpoint_due(self) -> bool:
+        return bool(self.cfg.save_every) and self.count % self.cfg.save_every == 0
+
+    def end_of_pass(self) -> None:
+        _log_skipped(self)
+        if not self.cfg.save_every:
+            self.save()
+
+    def state(self) -> dict[str, Any]:
+        return checkpoint_state(self.count, self.optimizer, loader=self.loader, schedule=self.schedule)
+
+    def sidecar(self) -> dict[str, Any]:
+        return self.meta
 
 
 def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool = True) -> Path:
@@ -181,9 +226,7 @@ def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool =
     if isinstance(r, Path):  # scratch: nothing to train
         return r
     try:
-        with GracefulStop() as r.stop:
-            while r.step < r.total:
-                train_one_epoch(r)
+        r.run()
         return _finish(r)
     except Stopped:
         if r.main_rank:  # the curves so far, beside the checkpoint the stop saved
@@ -193,7 +236,7 @@ def train(cfg: PretrainConfig, out: Path, resume: str = "auto", progress: bool =
         r.folder.close()
 
 
-def _start(cfg: PretrainConfig, out: Path, resume: str, progress: bool) -> _Run | Path:
+def _start(cfg: PretrainConfig, out: Path, resume: str, progress: bool) -> PretrainRun | Path:
     """Builds the model, resumes it where asked, opens the data, the probes and the logs;
     returns the run, or the checkpoint of a method with nothing to train (scratch)."""
     # A bad loader setting is refused before the built-in world is generated or the data indexed
@@ -209,7 +252,7 @@ def _start(cfg: PretrainConfig, out: Path, resume: str, progress: bool) -> _Run 
     loader: TorchClipLoader | None = None
     if graph_cfg.losses:  # scratch reads no data; otherwise the data is checked before a folder is made
         root = _data_root(cfg, progress, distributed)
-        loader = _open_loader(cfg, graph_cfg, root, world)
+        loader = _open_loader(cfg, graph_cfg, root, world, precision.device)
     commit = git_commit()
     if main_rank:
         if out.exists() and not out.is_dir():
@@ -220,20 +263,33 @@ def _start(cfg: PretrainConfig, out: Path, resume: str, progress: bool) -> _Run 
               f"{cfg.data.loader.size[1]}x{cfg.data.loader.size[0]}, width {cfg.width}, batch {cfg.data.loader.batch_size}, "
               f"objectives {', '.join(graph_cfg.losses) or 'none'}; every setting in {out / 'config.json'}")
     model = fast_layout(MultimodalGraph(graph_cfg).to(precision.device), precision.device, cfg.layout)
-    folder = RunFolder(out, "step", asdict(cfg), RUNTIME, cfg.keep_last, writer=main_rank,
+    folder = RunFolder(out, "step", asdict(cfg), runtime_settings(cfg), cfg.keep_last, writer=main_rank,
                        log=print if main_rank else (lambda _: None), normalise=lambda d: asdict(PretrainConfig.from_dict(d)))
     # The commit that trained it: a reused work folder may hold checkpoints of older builds.
-    sidecar = {"preset": cfg.preset, "graph": asdict(graph_cfg), "modalities": list(graph_cfg.modalities),
-               "git": commit}
-    if not graph_cfg.losses:  # scratch: a random initialisation is the whole method
+    meta = {"preset": cfg.preset, "graph": asdict(graph_cfg), "modalities": list(graph_cfg.modalities), "git": commit}
+    if loader is None:  # scratch: a random initialisation is the whole method
         folder.begin(0, fresh=True, extra={"graph": asdict(graph_cfg)})
-        path = folder.save(0, model, sidecar, {"step": 0}) or folder.weights(0)
+        path = folder.save(0, model, meta, {"step": 0}) or folder.weights(0)
         folder.close()
         if main_rank:
             print(f"final checkpoint: {path}")
         return path
+    r = _resume_or_begin(cfg, out, resume, precision, model, graph_cfg, folder, loader, meta, distributed)
+    if main_rank and cfg.probe_every and r.count < r.total:
+        _start_probe(r, graph_cfg, root)
+    if main_rank:
+        r.writer = _tensorboard(out, say=progress)
+    r.bar = folder.progress(r.total, r.count, "pretrain", progress)
+    model.train()
+    return r
 
-    assert loader is not None
+
+def _resume_or_begin(cfg: PretrainConfig, out: Path, resume: str, precision: Precision, model: MultimodalGraph,
+                     graph_cfg: GraphConfig, folder: RunFolder, loader: TorchClipLoader, meta: dict[str, Any],
+                     distributed: bool) -> PretrainRun:
+    """The optimiser, the checkpoint resumed (or ``--init``'s weights), the folder taken and the
+    schedule: the run, ready to train."""
+    main_rank, world = dist.rank() == 0, dist.world_size()
     optimizer = make_optimizer(model, cfg.optim.lr, cfg.optim.weight_decay)
     schedule = {"steps_per_epoch": len(loader), "world_size": world, "batch_size": cfg.data.loader.batch_size}
     state = resume_run(folder, parse_resume(resume), model, optimizer, loader, graph_cfg, schedule)
@@ -241,7 +297,7 @@ def _start(cfg: PretrainConfig, out: Path, resume: str, progress: bool) -> _Run 
     if state is not None and main_rank:
         print(f"resumed from step {step} ({folder.checkpoints})")
     elif cfg.init is not None:
-        _load_init(model, cfg.init)
+        load_into(model, cfg.init, "--init weights")
         if main_rank:
             print(f"initialised from {cfg.init}")
     # Only once the run is known to start (a refused resume leaves the folder as it was).
@@ -254,22 +310,14 @@ def _start(cfg: PretrainConfig, out: Path, resume: str, progress: bool) -> _Run 
     o = cfg.optim
     plan = Schedule.of(o.epochs, o.epoch_unit, len(loader), len(loader.dataset), cfg.data.loader.batch_size, world,
                        o.max_steps, o.lr_milestones, o.lr_gamma)
-    total = plan.total
     if main_rank:
         print(f"schedule: {plan.describe(o.epochs, o.epoch_unit)}")
-    r = _Run(cfg, out, precision, model, net, optimizer, loader, folder, sidecar, schedule, total, step, plan)
     if main_rank and cfg.data.loader.on_error == "skip":
         _log_left_out(loader.dataset.skipped, out)
-    if step >= total and main_rank:
-        print(f"nothing to train: the run is at step {step} of {total} (pass a larger --max-steps to go on, or "
+    if step >= plan.total and main_rank:
+        print(f"nothing to train: the run is at step {step} of {plan.total} (pass a larger --max-steps to go on, or "
               "--resume none to start afresh)")
-    if main_rank and cfg.probe_every and step < total:
-        _start_probe(r, graph_cfg, root)
-    if main_rank:
-        r.writer = _tensorboard(out, say=progress)
-    r.bar = folder.progress(total, step, "pretrain", progress)
-    model.train()
-    return r
+    return PretrainRun(cfg, out, precision, model, net, optimizer, loader, folder, meta, schedule, plan, step)
 
 
 def _log_left_out(left_out: list[tuple[str, str]], out: Path) -> None:
@@ -282,24 +330,8 @@ def _log_left_out(left_out: list[tuple[str, str]], out: Path) -> None:
           f"{out / 'skipped.log'}")
 
 
-def _load_init(model: MultimodalGraph, init: str) -> None:
-    """Starts `model` from the weights of a checkpoint file or run folder (`--init`).
-
-    Raises:
-        ValueError: Its weights do not fit this run's graph; the message names the file.
-    """
-    from compass import checkpoint as ckpt
-
-    path = ckpt.resolve_checkpoint(init)
-    try:
-        model.load_state_dict(ckpt.load_weights(path))
-    except RuntimeError as e:
-        missing = str(e).splitlines()[0]
-        raise ValueError(f"{path}: --init weights do not fit this run's graph ({missing}); pass the preset and "
-                         "graph settings it was trained with") from None
-
-
-def _open_loader(cfg: PretrainConfig, graph_cfg: GraphConfig, root: str, world: int) -> TorchClipLoader:
+def _open_loader(cfg: PretrainConfig, graph_cfg: GraphConfig, root: str, world: int,
+                 device: torch.device) -> TorchClipLoader:
     """The run's loader, once the data is known to hold (or derive) every stream the graph trains on.
 
     Raises:
@@ -316,8 +348,8 @@ def _open_loader(cfg: PretrainConfig, graph_cfg: GraphConfig, root: str, world: 
             f"{', '.join(missing)} missing (in {sum(1 for h in have if not set(need) <= h)} of {len(have)} "
             f"trajectories); {_remedies(missing, dataset.trajectories(), source, root)}choose a preset whose streams "
             "the data has (rgb and cpc need RGB alone), or name the streams it has with --spatial and --temporal")
-    return TorchClipLoader(dataset, replace(cfg.data.loader, modalities=need, seed=cfg.seed, rank=dist.rank(),
-                                            world_size=world))
+    settings = replace(cfg.data.loader, modalities=need, seed=cfg.seed, rank=dist.rank(), world_size=world)
+    return TorchClipLoader(dataset, settings, device=device, pin_memory=device.type == "cuda")
 
 
 def _remedies(missing: list[str], trajectories: list[dict[str, Any]], flow_source: str, root: str) -> str:
@@ -344,7 +376,7 @@ def _data_root(cfg: PretrainConfig, progress: bool, distributed: bool) -> str:
     return root or str(default_dataset(progress=False))
 
 
-def _start_probe(r: _Run, graph_cfg: GraphConfig, root: str) -> None:
+def _start_probe(r: PretrainRun, graph_cfg: GraphConfig, root: str) -> None:
     """Prepares the online downstream probes and their references (the constant predictor, and
     the untrained model of this seed, built without touching the run's RNG)."""
     t_probe = time.perf_counter()
@@ -375,48 +407,7 @@ def _tensorboard(out: Path, say: bool = True) -> Any:
     return SummaryWriter(str(out / "tensorboard"))
 
 
-def train_one_epoch(r: _Run) -> None:
-    """Trains over the loader's next epoch, or up to the run's last step; checkpoints every
-    ``save_every`` steps, at the last step, and (``save_every`` 0) at the end of the epoch."""
-    t_wait = time.perf_counter()
-    for batch in r.loader:
-        waited = time.perf_counter() - t_wait
-        if batch["same_moment"].shape[0] == 0:  # on_error="skip" left no clip of this batch
-            if dist.world_size() > 1:  # the other ranks would wait for this one's gradients forever
-                raise ValueError(f"rank {dist.rank()}: every clip of batch {batch['index']} was skipped as broken")
-            t_wait = time.perf_counter()
-            continue
-        batch = {k: (v.to(r.precision.device, non_blocking=True) if isinstance(v, torch.Tensor) else v)
-                 for k, v in batch.items()}
-        losses: dict[str, torch.Tensor] = {}
-
-        def loss_of() -> torch.Tensor:
-            losses.update(r.net(batch))
-            return losses["loss"]
-
-        set_lr(r.optimizer, r.plan.lr_at(r.step, r.cfg.optim.lr))
-        optimiser_step(r.optimizer, r.precision, loss_of)
-        r.step += 1
-        _log_step(r, losses, batch, t_wait, waited)
-        if (r.cfg.save_every and r.step % r.cfg.save_every == 0) or r.step == r.total:
-            r.save()
-        elif r.stop is not None and r.stop.signal:
-            r.save()
-        if r.stop is not None and r.stop.signal:
-            if r.bar is not None:
-                r.bar.close()
-            raise Stopped(f"{r.stop.signal}: stopped after step {r.step} of {r.total}, checkpoint "
-                          f"{r.last_path or r.folder.weights(r.step)}; run the same command again to continue "
-                          "(--resume auto)")
-        if r.step >= r.total:
-            return
-        t_wait = time.perf_counter()
-    _log_skipped(r)
-    if not r.cfg.save_every:
-        r.save()
-
-
-def _log_skipped(r: _Run) -> None:
+def _log_skipped(r: PretrainRun) -> None:
     """Appends what ``--on-error skip`` left out since the last call to ``OUT/skipped.log`` (one
     line per broken clip, naming the file and the reason) and says how many on the console."""
     if not r.main_rank or r.cfg.data.loader.on_error != "skip":
@@ -426,56 +417,27 @@ def _log_skipped(r: _Run) -> None:
     if not new:
         return
     with (r.out / "skipped.log").open("a") as f:
-        f.writelines(f"epoch {r.loader.epoch} step {r.step}: {message}\n" for message in new)
+        f.writelines(f"epoch {r.loader.epoch} step {r.count}: {message}\n" for message in new)
     r.skipped_logged = len(errors)
     print(f"--on-error skip: left out {len(errors)} broken clip(s) so far; each is named in {r.out / 'skipped.log'}")
 
 
-def _log_step(r: _Run, losses: dict[str, torch.Tensor], batch: dict[str, Any], t_wait: float, waited: float) -> None:
-    """One metrics row (losses, speed, the probes on their steps) to metrics.csv, TensorBoard
-    and the progress bar."""
-    t1 = time.perf_counter()
-    clips = batch["rgb"].shape[0] * dist.world_size() if "rgb" in batch else 0
-    row: dict[str, Any] = {"step": r.step, "epoch": r.loader.epoch,
-                           **{k: round(float(v.detach()), 6) for k, v in losses.items()},
-                           "clips_per_s": round(clips / max(t1 - t_wait, 1e-9), 2),
-                           "wait_share": round(waited / max(t1 - t_wait, 1e-9), 4)}
-    if r.precision.device.type == "cuda":  # the most GPU memory the run has held so far
-        row["gpu_mem_gib"] = round(torch.cuda.max_memory_allocated() / 2**30, 3)
-    if r.probe is not None:
-        row |= dict.fromkeys([*[f"probe_{s.name}" for s in r.probe.sets], *r.probe_refs, "probe_seconds"], "")
-        if r.step == 1 or r.step % r.cfg.probe_every == 0 or r.step == r.total:
-            t_probe = time.perf_counter()
-            row |= {k: round(v, 6) for k, v in {**r.probe(r.model, r.precision.device), **r.probe_refs}.items()}
-            row["probe_seconds"] = round(time.perf_counter() - t_probe, 3)
-    r.folder.log_metrics(row)
-    if r.writer is not None:
-        for k, v in row.items():
-            if k not in ("step", "epoch") and v != "":
-                r.writer.add_scalar(k, v, r.step)
-    if r.bar is not None:
-        r.bar.set_postfix(loss=f"{row['loss']:.3f}", clips_s=row["clips_per_s"], wait=f"{100 * row['wait_share']:.0f}%")
-        r.bar.update(1)
-
-
-def _finish(r: _Run) -> Path:
-    """Closes the bar and the logs, plots the losses; returns the final checkpoint's path."""
-    if r.bar is not None:
-        r.bar.close()
+def _finish(r: PretrainRun) -> Path:
+    """Closes the logs, plots the losses; returns the final checkpoint's path."""
     if r.writer is not None:
         r.writer.close()
     _log_skipped(r)
     # A digest of the final weights: two runs (or ranks) agree bit for bit exactly when these do.
     print(f"rank {dist.rank()} weights digest {weights_digest(r.model)} (equal digests: bit-identical weights)", flush=True)
     if not r.main_rank:
-        return r.folder.weights(r.step)
+        return r.folder.weights(r.count)
     plot_losses(r.folder.metrics_path, r.out / "loss_curves.png")
     prepared = r.cfg.data.loader.prepared_dir
     if prepared:  # whether the folder served this run, or was filled with other settings than its own
         stats = r.loader.stats()
         print(prepared_summary(prepared, {k.removeprefix("prepared_"): int(v) for k, v in stats.items()
                                  if k.startswith("prepared_")}))
-    final = r.last_path or r.folder.weights(r.step)
+    final = r.last_path or r.folder.weights(r.count)
     print(f"final checkpoint: {final}")
     return final
 

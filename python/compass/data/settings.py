@@ -12,6 +12,8 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
+from compass.utils.settings import runtime
+
 __all__ = ["PRETRAIN_LOADER", "PRETRAIN_SIZES", "LoaderConfig"]
 
 @dataclass(frozen=True)
@@ -66,7 +68,7 @@ class LoaderConfig:
         prepared_bytes: Bytes the prepared folder may hold; no entry is written beyond it.
     """
 
-    modalities: tuple[str, ...] = ("rgb", "depth", "flow")
+    modalities: tuple[str, ...] = runtime(("rgb", "depth", "flow"))
     batch_size: int = 8
     num_blocks: int = 4
     block_len: int = 1
@@ -75,8 +77,8 @@ class LoaderConfig:
     size: tuple[int, int] = (128, 128)
     shuffle: bool = True
     seed: int = 0
-    rank: int = 0
-    world_size: int = 1
+    rank: int = runtime(0)
+    world_size: int = runtime(1)
     drop_last: bool = True
     allow_overlap: bool = False
     hard_negatives: int = 0
@@ -93,14 +95,14 @@ class LoaderConfig:
     depth_max: float | None = None
     flow_scale: float = 1.0
     check_finite: bool = True
-    num_threads: int = 0
-    prefetch: int = 2
-    on_error: str = "raise"
-    cache_bytes: int = 0
-    cache_dir: str | None = None
+    num_threads: int = runtime(0)
+    prefetch: int = runtime(2)
+    on_error: str = runtime("raise")
+    cache_bytes: int = runtime(0)
+    cache_dir: str | None = runtime(None)
     flow_source: str = "auto"
-    prepared_dir: str | None = None
-    prepared_bytes: int = 16 << 30
+    prepared_dir: str | None = runtime(None)
+    prepared_bytes: int = runtime(16 << 30)
 
     @classmethod
     def from_dict(cls, values: dict[str, Any], base: LoaderConfig | None = None) -> LoaderConfig:

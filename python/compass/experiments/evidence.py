@@ -275,7 +275,7 @@ def _finetune(unit: _Unit, method: str, seed: int, regime: float, lr: float) -> 
 def _supervised(unit: _Unit) -> tuple[dict[str, Any], torch.nn.Module]:
     """The positive control: Scratch fine-tuned on every training clip (downstream seed 0), and
     its encoder."""
-    from compass.finetune.task import load_encoder
+    from compass.weights import load_encoder
 
     run = _finetune(unit, "scratch", 0, 1.0, unit.ws.scale.ft_lr)
     encoder, _ = load_encoder(str(run["out"]), "rgb", unit.ws.scale.pre_width)
@@ -285,7 +285,7 @@ def _supervised(unit: _Unit) -> tuple[dict[str, Any], torch.nn.Module]:
 def evidence_probe(ws: Any) -> Any:
     """Linear probes on frozen features: every method and control, unit, regime and seed."""
     from compass.checkpoint import resolve_checkpoint
-    from compass.finetune.task import load_encoder
+    from compass.weights import load_encoder
 
     protocol = protocol_of(ws)
     protocol.world.check()
@@ -364,7 +364,7 @@ def evidence_finetune(ws: Any) -> Any:
 def _scores_of(unit: _Unit, run: Path) -> dict[str, float]:
     """A fine-tuned model (its validation-chosen checkpoint) scored on every part, clipped to the
     labels' range as the probe's predictions are."""
-    from compass.finetune.task import load_finetuned
+    from compass.weights import load_finetuned
     from compass.utils.files import write_json_atomic
 
     kept = run / "split_scores.json"  # a later call (another part of the units) reads them, not the model again
@@ -396,7 +396,7 @@ def evidence_pilot(ws: Any) -> Any:
     """The pretraining length, from the pilot world's validation (a) alone: COMPASS pretrained to
     the longest candidate, a checkpoint kept at each, probed at 20 % of the labels."""
     from compass.checkpoint import weights_path
-    from compass.finetune.task import load_encoder
+    from compass.weights import load_encoder
 
     protocol = protocol_of(ws)
     protocol.world.check()

@@ -50,7 +50,7 @@ def _child(data: Path, threads: int, ulp: bool) -> dict[str, Any]:
     import torch
 
     from compass.data.clips import ClipBatches, annotated_clips
-    from compass.finetune.task import RegressionModel
+    from compass.models.heads import RegressionModel
     from compass.models.encoders import create_encoder
     from compass.tasks import get_task
     from compass.training import Precision, make_optimizer, optimiser_step

@@ -434,7 +434,7 @@ def _export(args: argparse.Namespace) -> int:
     import torch
 
     from compass.export import export_onnx
-    from compass.finetune.task import load_encoder, load_finetuned
+    from compass.weights import load_encoder, load_finetuned
     from compass.models.encoders import MODALITY_CHANNELS
 
     from compass.checkpoint import read_sidecar, resolve_checkpoint

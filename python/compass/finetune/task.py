@@ -22,44 +22,42 @@ import torch
 from torch import nn
 
 from compass import checkpoint as ckpt
-from compass.checkpoint import resolve_checkpoint
 from compass.data.annotations import Frame
 from compass.data.clips import ClipBatches
 from compass.data.clips import annotated_clips as read_clips
 from compass.data.clips import split_clips
-from compass.models.encoders import create_encoder
+from compass.loop import Loop
+from compass.models.heads import RegressionModel
 from compass.plots import plot_curves
 from compass.runs import RunFolder, parse_resume
 from compass.tasks import RegressionTask, get_task
-from compass.training import (GracefulStop, Precision, Stopped, checkpoint_state, fast_layout, freeze, make_optimizer,
-                              optimiser_step, progress, train_mode)
+from compass.training import (Precision, checkpoint_state, fast_layout, freeze, make_optimizer, optimiser_step, progress,
+                              train_mode)
 from compass.utils.dist import pick_device
 from compass.utils.files import write_json_atomic
 from compass.utils.provenance import git_commit
+from compass.utils.settings import FinetuneSettings, runtime, runtime_settings
+from compass.weights import load_encoder, load_finetuned
 
-__all__ = ["RegressionConfig", "RegressionModel", "evaluate", "load_encoder", "load_finetuned", "pick_device",
-           "annotated_clips", "predict", "resolve_checkpoint", "run"]
+__all__ = ["RegressionConfig", "TaskRun", "annotated_clips", "evaluate", "predict", "run"]
 
 
 @dataclass(frozen=True)
-class RegressionConfig:
-    """One fine-tuning run (saved as config.json and in every checkpoint's sidecar).
+class RegressionConfig(FinetuneSettings):
+    """One fine-tuning run (saved as config.json and in every checkpoint's sidecar); the
+    settings every fine-tuning run has (checkpoint, freeze, width, batch size, threads, seed,
+    device, amp, checkpoints kept) are :class:`compass.utils.settings.FinetuneSettings`'.
 
     Attributes:
         task: ``racing`` or ``drone``.
         data: The set's folder.
         split: Which of the task's annotation pairs (racing: ``seen``/``unseen``).
-        checkpoint: Starting weights (ours, a fine-tuned model, or a reference ``.pth.tar``);
-            None trains from scratch.
-        freeze: Train the head only.
-        width: Encoder width from scratch (a checkpoint brings its own).
         size: Input (H, W).
+        epochs: Training epochs (a resumed run may go on to more).
         crop_scale: Random-resized-crop area range for training; (1, 1) is none.
         lr_milestones: Epochs after which the learning rate drops by 10.
         data_fraction: Share of the training clips used (a seeded random subset).
         max_train_clips: Keep the first N training clips (the reference racing code: 6500).
-        device, amp, threads: Where and how it runs; they do not change the result's meaning.
-        keep_last: Checkpoints kept besides the best epoch's (0: all).
         val_every: Epochs between validations (and checkpoints; always at the last epoch): a
             run on a share of the labels with proportionally more epochs validates at the same
             optimiser steps as one on all of them. The training loss logged is the mean over
@@ -69,99 +67,15 @@ class RegressionConfig:
     task: str
     data: str
     split: str
-    checkpoint: str | None = None
-    freeze: bool = False
-    width: float = 0.25
     size: tuple[int, int] = (64, 64)
-    batch_size: int = 16
-    epochs: int = 5
+    epochs: int = runtime(5)
     lr: float = 1e-3
     lr_milestones: tuple[int, ...] = ()
     loss: str = "l1"
     crop_scale: tuple[float, float] = (1.0, 1.0)
     data_fraction: float = 1.0
     max_train_clips: int | None = None
-    seed: int = 0
-    device: str = "auto"
-    amp: bool = True
-    threads: int = 0
-    keep_last: int = 3
     val_every: int = 1
-
-
-# Settings that may change between a run and its resumption (they do not shape the model, the
-# data or the schedule; more epochs continue the run).
-RUNTIME = ("device", "amp", "threads", "keep_last", "epochs")
-
-
-class RegressionModel(nn.Module):
-    """Encoder -> mean over (T, H, W) -> Linear(D, 128) -> ReLU -> Linear(128, outputs)
-    (the reference's MLP head; orthogonal init, gain 0.1)."""
-
-    def __init__(self, encoder: nn.Module, outputs: int) -> None:
-        super().__init__()
-        self.encoder = encoder
-        dim = int(getattr(encoder, "feature_dim"))
-        self.head = nn.Sequential(nn.Linear(dim, 128), nn.ReLU(inplace=True), nn.Linear(128, outputs))
-        for m in self.head:
-            if isinstance(m, nn.Linear):
-                nn.init.orthogonal_(m.weight, gain=0.1)
-                nn.init.zeros_(m.bias)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        features = self.encoder(x).mean(dim=(2, 3, 4))  # (B, D)
-        out: torch.Tensor = self.head(features)
-        return out
-
-
-def _meta(path: Path) -> dict[str, Any]:
-    return ckpt.read_sidecar(path) or {}
-
-
-def load_encoder(path: str | Path | None, modality: str = "rgb", width: float = 0.25) -> tuple[nn.Module, float]:
-    """An encoder with the weights of `path` (a pretraining checkpoint, a fine-tuned one, both
-    with a sidecar that gives the width, a run folder: its best or newest checkpoint, or a
-    reference ``.pth.tar``), in evaluation mode, or a random one; returns it and its width."""
-    if path is None:
-        return create_encoder("resnet18_2d3d", modality, width=width), width
-    p = resolve_checkpoint(path)
-    prefix = f"encoders.{modality}."
-    if p.suffix == ".safetensors":
-        meta = _meta(p)
-        width = float(meta.get("width", meta.get("config", {}).get("width", width)))
-        if "task" in meta:  # a fine-tuned model: one encoder (and a head)
-            prefix = "encoder."
-            held = meta.get("modality", modality)
-            if held != modality:
-                raise ValueError(f"{p}: a fine-tuned {meta['task']} model holds a {held} encoder, not {modality}")
-        state = ckpt.load_weights(p)
-    else:
-        state = ckpt.import_reference(p)
-        width = 1.0
-    sub = {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
-    if not sub:
-        raise ValueError(f"{p}: no {modality} encoder in the checkpoint")
-    encoder = create_encoder("resnet18_2d3d", modality, width=width)
-    encoder.load_state_dict(sub)
-    return encoder.eval(), width  # ready for inference; a training loop sets its own mode
-
-
-def load_finetuned(path: str | Path) -> tuple[RegressionModel, RegressionTask, dict[str, Any], Path]:
-    """A fine-tuned model (encoder and head) from its checkpoint or run folder; returns it (in
-    eval mode), its task, its run's configuration and the file read.
-
-    Raises:
-        ValueError: Not a fine-tuned racing or drone model.
-    """
-    p = resolve_checkpoint(path)
-    meta = _meta(p) if p.suffix == ".safetensors" else {}
-    if meta.get("task") not in ("racing", "drone"):
-        raise ValueError(f"{p}: not a fine-tuned racing or drone model (its sidecar names no such task)")
-    task = get_task(str(meta["task"]))
-    encoder = create_encoder("resnet18_2d3d", "rgb", width=float(meta.get("width", 1.0)))
-    model = RegressionModel(encoder, task.outputs)
-    model.load_state_dict(ckpt.load_weights(p))
-    return model.eval(), task, dict(meta.get("config", {})), p
 
 
 def predictions(model: nn.Module, batches: ClipBatches, precision: Precision) -> np.ndarray:
@@ -223,7 +137,7 @@ def run(cfg: RegressionConfig, out: Path, resume: str | int | bool = "auto", log
         f"{cfg.size[1]}x{cfg.size[0]} on {precision.device}")
     optimizer = make_optimizer(model, cfg.lr)
     scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, list(cfg.lr_milestones), gamma=0.1)
-    folder = RunFolder(out, "epoch", asdict(cfg), RUNTIME, cfg.keep_last, log=log)
+    folder = RunFolder(out, "epoch", asdict(cfg), runtime_settings(cfg), cfg.keep_last, log=log)
     state = folder.resume(resume, model, optimizer, hint="pass another --out, or --resume none to start afresh there")
     start = int(state["step"]) if state is not None else 0
     if state is not None:
@@ -234,11 +148,12 @@ def run(cfg: RegressionConfig, out: Path, resume: str | int | bool = "auto", log
     folder.begin(start, fresh)  # only once this run owns the folder
     if fresh:
         (out / "best.json").unlink(missing_ok=True)
-    rows: list[dict[str, Any]] = list(folder.metrics())  # the epochs up to `start`; later ones run again
+    meta = {"task": cfg.task, "modality": "rgb", "width": width, "git": git_commit()}
+    r = TaskRun(cfg, task, model, data, optimizer, scheduler, precision, folder, start, meta, log, progress,
+                state.get("pending_losses") if state is not None else None)
     try:
-        with GracefulStop() as stop:
-            _epochs(cfg, task, model, data, optimizer, scheduler, precision, folder, rows, start, width, stop, log, progress)
-        summary = _summary(rows, out, task, data.baseline, cfg.epochs)
+        r.run()
+        summary = _summary(r.rows, out, task, data.baseline, cfg.epochs)
         summary |= _score_test(folder, model, data.test, precision, task, int(summary["best_epoch"]), log)
     finally:
         data.close()
@@ -246,35 +161,54 @@ def run(cfg: RegressionConfig, out: Path, resume: str | int | bool = "auto", log
     return summary
 
 
-def _epochs(cfg: RegressionConfig, task: RegressionTask, model: RegressionModel, data: _Data, optimizer: torch.optim.Optimizer,
-            scheduler: Any, precision: Precision, folder: RunFolder, rows: list[dict[str, Any]], start: int, width: float,
-            stop: GracefulStop, log: Callable[[str], None], progress: bool) -> None:
-    """The epochs after `start`: train, and every ``val_every`` epochs (and at the last) score
-    validation, log, checkpoint and record the best epoch; a signal stops the run at the next
-    checkpoint (fine-tuning checkpoints whole epochs)."""
-    sidecar = {"task": cfg.task, "modality": "rgb", "width": width, "git": git_commit()}
-    loss_fn = nn.L1Loss() if cfg.loss == "l1" else nn.MSELoss()
-    losses: list[float] = []
-    for epoch in range(start + 1, cfg.epochs + 1):
-        lr = optimizer.param_groups[0]["lr"]
-        losses.append(train_one_epoch(model, data.train, optimizer, loss_fn, precision, cfg, epoch, progress))
-        scheduler.step()
-        if epoch % cfg.val_every and epoch != cfg.epochs:
-            continue  # validated, and saved, every val_every epochs and at the last
-        train_loss, losses = float(np.mean(losses)), []
-        result = task.score(predictions(model, data.val, precision), data.val.targets, "val")
-        rows.append({"epoch": epoch, "lr": lr, f"train_{cfg.loss}": train_loss, **result,
-                     **{k: v for k, v in data.baseline.items() if k.startswith("const_val_")}})
-        folder.log_metrics(rows[-1])
-        best = min(rows, key=lambda r: float(r[task.primary_metric]))
-        folder.save(epoch, model, {**sidecar, **result}, checkpoint_state(epoch, optimizer, scheduler),
-                    keep=(int(best["epoch"]),))
-        _write_best(folder, best, task.primary_metric)
-        log(f"epoch {epoch}: " + ", ".join(f"{k} {v:.4f}" for k, v in rows[-1].items()
-                                           if k != "epoch" and k not in data.baseline))
-        if stop.signal and epoch < cfg.epochs:
-            raise Stopped(f"{stop.signal}: stopped after epoch {epoch} of {cfg.epochs}, checkpoint "
-                          f"{folder.weights(epoch)}; run the same command again to continue (--resume auto)")
+class TaskRun(Loop):
+    """A fine-tuning run as it trains (built by :func:`run`): an epoch per unit; every
+    ``val_every`` epochs (and at the last) validation, a metrics row, a checkpoint and the best
+    epoch in ``best.json``. A signal stops the run after the epoch in progress."""
+
+    def __init__(self, cfg: RegressionConfig, task: RegressionTask, model: RegressionModel, data: _Data,
+                 optimizer: torch.optim.Optimizer, scheduler: Any, precision: Precision, folder: RunFolder,
+                 start: int, meta: dict[str, Any], log: Callable[[str], None], show: bool,
+                 pending: list[float] | None = None) -> None:
+        super().__init__(folder, model, start, cfg.epochs, task.primary_metric, folder.metrics())
+        self.cfg, self.task, self.net, self.data = cfg, task, model, data
+        self.optimizer, self.scheduler, self.precision = optimizer, scheduler, precision
+        self.meta, self.log, self.show = meta, log, show
+        self.loss_fn = nn.L1Loss() if cfg.loss == "l1" else nn.MSELoss()
+        self.pending = list(pending or [])  # the training losses of the epochs since the last validation
+        self.result: dict[str, float] = {}
+
+    def items(self) -> list[int]:
+        return [self.count + 1]  # one epoch a pass
+
+    def train(self, epoch: int) -> dict[str, Any]:
+        lr = self.optimizer.param_groups[0]["lr"]
+        self.pending.append(train_one_epoch(self.net, self.data.train, self.optimizer, self.loss_fn, self.precision,
+                                            self.cfg, epoch, self.show))
+        self.scheduler.step()
+        return {"lr": lr}
+
+    def checkpoint_due(self) -> bool:
+        return self.count % self.cfg.val_every == 0
+
+    def score(self, row: dict[str, Any], due: bool) -> dict[str, Any] | None:
+        self.result = {}
+        if not due:
+            return None  # validated, and logged, every val_every epochs and at the last
+        train_loss, self.pending = float(np.mean(self.pending)), []
+        self.result = self.task.score(predictions(self.net, self.data.val, self.precision), self.data.val.targets, "val")
+        return {**row, f"train_{self.cfg.loss}": train_loss, **self.result,
+                **{k: v for k, v in self.data.baseline.items() if k.startswith("const_val_")}}
+
+    def report(self, row: dict[str, Any]) -> None:
+        self.log(f"epoch {self.count}: " + ", ".join(f"{k} {v:.4f}" for k, v in row.items()
+                                                     if k != "epoch" and k not in self.data.baseline))
+
+    def state(self) -> dict[str, Any]:
+        return checkpoint_state(self.count, self.optimizer, self.scheduler, pending_losses=self.pending)
+
+    def sidecar(self) -> dict[str, Any]:
+        return {**self.meta, **self.result}
 
 
 def _score_test(folder: RunFolder, model: RegressionModel, test: ClipBatches, precision: Precision,
@@ -345,12 +279,6 @@ def train_one_epoch(model: RegressionModel, batches: ClipBatches, optimizer: tor
     if bar is not None:
         bar.close()
     return total / max(count, 1)
-
-
-def _write_best(run: RunFolder, best: dict[str, Any], metric: str) -> None:
-    """Records the best epoch so far, the metrics row `best`, in ``best.json`` (what a run folder
-    means to ``predict``, ``evaluate`` and ``--checkpoint``)."""
-    run.write_best(int(best["epoch"]), metric, float(best[metric]))
 
 
 def constant_baseline(train_clips: Sequence[Sequence[Frame]], val_clips: Sequence[Sequence[Frame]], task: RegressionTask,

@@ -15,7 +15,7 @@ scored once, with it. Without them the last step's weights are scored.
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -26,16 +26,17 @@ from torch import nn
 from compass import checkpoint as ckpt
 from compass.data.flow import write_flow
 from compass.data.loader import LoaderConfig, TorchClipLoader, open_dataset
-from compass.finetune.task import load_encoder
-from compass.metrics.kitti import evaluate
 from compass.geometry import matrix_to_rotvec, quat_to_matrix, rotvec_to_matrix
+from compass.loop import Loop
+from compass.metrics.kitti import evaluate
 from compass.metrics.trajectory import T, chain, to_kitti_lines, to_tum_lines
 from compass.plots import plot_trajectory
 from compass.runs import RunFolder, parse_resume
-from compass.training import (GracefulStop, Precision, Stopped, checkpoint_state, fast_layout, freeze, make_optimizer,
-                              optimiser_step, train_mode)
+from compass.training import Precision, checkpoint_state, fast_layout, freeze, make_optimizer, optimiser_step, train_mode
 from compass.utils.files import write_text_atomic
 from compass.utils.provenance import git_commit
+from compass.utils.settings import FinetuneSettings, runtime, runtime_settings
+from compass.weights import load_encoder
 
 __all__ = ["POSE_NORM", "PoseHead", "VOConfig", "ensure_flow", "run_vo"]
 
@@ -83,24 +84,27 @@ def vo_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 
 
 @dataclass(frozen=True)
-class VOConfig:
+class VOConfig(FinetuneSettings):
+    """One visual-odometry run (config.json); the settings every fine-tuning run has are
+    :class:`compass.utils.settings.FinetuneSettings`'.
+
+    Attributes:
+        data: A KITTI-layout root.
+        train, test: Sequences trained on and scored once.
+        val: Sequences each checkpoint is scored on, the best chosen (none: the last step's).
+        size: Flow input (H, W).
+        steps: Optimiser steps (a resumed run may go on to more).
+        save_every: Steps between checkpoints.
+    """
+
     data: str
     train: tuple[str, ...]
     test: tuple[str, ...]
-    val: tuple[str, ...] = ()  # sequences the checkpoint is chosen on (none: the last step's)
-    checkpoint: str | None = None
-    freeze: bool = False
-    width: float = 0.25
+    val: tuple[str, ...] = ()
     size: tuple[int, int] = (64, 192)
-    batch_size: int = 16
-    steps: int = 200
+    steps: int = runtime(200)
     lr: float = 2e-4
-    seed: int = 0
-    save_every: int = 100
-    keep_last: int = 3  # checkpoints kept (0: all)
-    device: str = "auto"
-    amp: bool = True  # bfloat16 autocast on CUDA
-    threads: int = 0  # loader threads (0: every core)
+    save_every: int = runtime(100)
 
 
 def check_sequences(root: Path, cfg: VOConfig) -> None:
@@ -130,42 +134,45 @@ def _poses(ds: Any, index: int) -> np.ndarray:
     return out
 
 
-# Settings that may change when a run resumes: how long it goes on, how often it saves and what it
-# keeps, where it runs.
-RUNTIME = ("steps", "save_every", "keep_last", "device", "amp", "threads")
+class VORun(Loop):
+    """A VO run as it trains (built by :func:`run_vo`): a step per batch of frame pairs; every
+    ``save_every`` steps (and at the last) a checkpoint, scored on the validation pairs, the best
+    step kept and named in ``best.json``."""
 
+    def __init__(self, cfg: VOConfig, precision: Precision, model: PoseHead, optimizer: torch.optim.Optimizer,
+                 loader: TorchClipLoader, motions: dict[int, np.ndarray], folder: RunFolder, meta: dict[str, Any],
+                 step: int, bar: Any = None) -> None:
+        super().__init__(folder, model, step, cfg.steps, "val_loss", folder.metrics(), bar)
+        self.cfg, self.precision, self.net, self.optimizer = cfg, precision, model, optimizer
+        self.loader, self.motions, self.meta = loader, motions, meta
+        self.val: TorchClipLoader | None = None  # the validation pairs
+        self.val_motions: dict[int, np.ndarray] = {}
 
-@dataclass
-class _Run:
-    """What a VO run holds while it trains (built by :func:`run_vo`)."""
+    def items(self) -> TorchClipLoader:
+        train_mode(self.net, self.net.encoder if self.cfg.freeze else None)
+        return self.loader
 
-    cfg: VOConfig
-    precision: Precision
-    model: PoseHead
-    optimizer: torch.optim.Optimizer
-    loader: TorchClipLoader
-    motions: dict[int, np.ndarray]  # per training trajectory: the NED motion of each frame pair
-    folder: RunFolder
-    sidecar: dict[str, Any]
-    step: int
-    rows: list[dict[str, Any]]
-    bar: Any = None
-    val: TorchClipLoader | None = None  # the validation pairs
-    val_motions: dict[int, np.ndarray] = field(default_factory=dict)
-    stop: GracefulStop | None = None
+    def train(self, batch: dict[str, Any]) -> dict[str, Any]:
+        flow = batch["flow"][:, 0]  # (B, 2, 1, H, W)
+        target = _targets(batch, self.motions, self.precision.device)
+        loss = optimiser_step(self.optimizer, self.precision, lambda: vo_loss(self.net(flow).float(), target))
+        return {"loss": loss.item(), "val_loss": ""}
 
-    def best(self) -> tuple[int, float] | None:
-        """The step with the least validation loss so far, and that loss."""
-        scored = [(int(r["step"]), float(r["val_loss"])) for r in self.rows if r.get("val_loss") not in (None, "")]
-        return min(scored, key=lambda s: s[1]) if scored else None
+    def checkpoint_due(self) -> bool:
+        return bool(self.cfg.save_every) and self.count % self.cfg.save_every == 0
 
-    def save(self) -> None:
-        """A checkpoint of this step (the best step's, by validation loss, is always kept)."""
-        best = self.best()
-        self.folder.save(self.step, self.model, self.sidecar, checkpoint_state(self.step, self.optimizer, loader=self.loader),
-                         keep=(best[0],) if best else ())
-        if best:
-            self.folder.write_best(best[0], "val_loss", best[1])
+    def score(self, row: dict[str, Any], due: bool) -> dict[str, Any]:
+        """The row, with the validation loss at each checkpoint (what the best step is chosen by)."""
+        if due and self.val is not None:
+            row["val_loss"] = _val_loss(self.net, self.val, self.val_motions, self.precision)
+            train_mode(self.net, self.net.encoder if self.cfg.freeze else None)
+        return row
+
+    def state(self) -> dict[str, Any]:
+        return checkpoint_state(self.count, self.optimizer, loader=self.loader)
+
+    def sidecar(self) -> dict[str, Any]:
+        return self.meta
 
 
 def run_vo(cfg: VOConfig, out: Path, log: Any = print, resume: str | int | bool = "auto",
@@ -191,7 +198,7 @@ def run_vo(cfg: VOConfig, out: Path, log: Any = print, resume: str | int | bool 
     if cfg.freeze:
         freeze(model.encoder)
     optimizer = make_optimizer(model, cfg.lr)
-    folder = RunFolder(out, "step", asdict(cfg), RUNTIME, cfg.keep_last, log=log)
+    folder = RunFolder(out, "step", asdict(cfg), runtime_settings(cfg), cfg.keep_last, log=log)
     state = folder.resume(resume, model, optimizer, loader)
     step = int(state["step"]) if state is not None else 0
     if state is not None:
@@ -199,24 +206,19 @@ def run_vo(cfg: VOConfig, out: Path, log: Any = print, resume: str | int | bool 
     folder.begin(step, fresh=parse_resume(resume) == "none")
     log(f"compass.finetune vo: {'frozen encoder, head trained' if cfg.freeze else 'full fine-tuning'}; "
         f"encoder from {cfg.checkpoint or 'scratch'} (width {width}); {loader.num_clips} training pairs on {device}")
-    sidecar = {"task": "vo", "modality": "flow", "width": width, "git": git_commit()}
-    r = _Run(cfg, precision, model, optimizer, loader, motions, folder, sidecar, step, folder.metrics(),
-             folder.progress(cfg.steps, step, "vo", progress))
+    meta = {"task": "vo", "modality": "flow", "width": width, "git": git_commit()}
+    r = VORun(cfg, precision, model, optimizer, loader, motions, folder, meta, step,
+              folder.progress(cfg.steps, step, "vo", progress))
     if val_ds is not None:
         r.val = TorchClipLoader(val_ds, _pairs(cfg, batch_size=64, shuffle=False, drop_last=False), device=device)
         r.val_motions = {i: ned_motions(_poses(val_ds, i)) for i in range(len(val_ds))}
     try:
-        with GracefulStop() as r.stop:
-            while r.step < cfg.steps:
-                train_one_epoch(r)
-        if r.bar is not None:
-            r.bar.close()
-        r.save()
+        r.run()
     finally:
         folder.close()
     best = r.best()
-    chosen = best[0] if best else r.step
-    if chosen != r.step:
+    chosen = best[0] if best else r.count
+    if chosen != r.count:
         model.load_state_dict(ckpt.load_weights(folder.weights(chosen)))
     results: dict[str, Any] = {
         "checkpoint": cfg.checkpoint or "scratch (random initialisation)",
@@ -231,35 +233,6 @@ def run_vo(cfg: VOConfig, out: Path, log: Any = print, resume: str | int | bool 
         results[seq] = _score_sequence(model, root, seq, cfg, out, log, device)
     write_text_atomic(out / "results.json", json.dumps(results, indent=1) + "\n")
     return results
-
-
-def train_one_epoch(r: _Run) -> None:
-    """Trains over the loader's next epoch, or up to the run's last step; checkpoints every
-    ``save_every`` steps before the last (which :func:`run_vo` saves)."""
-    train_mode(r.model, r.model.encoder if r.cfg.freeze else None)
-    for batch in r.loader:
-        flow = batch["flow"][:, 0]  # (B, 2, 1, H, W)
-        target_t = _targets(batch, r.motions, r.precision.device)
-        loss = optimiser_step(r.optimizer, r.precision, lambda: vo_loss(r.model(flow).float(), target_t))
-        r.step += 1
-        due = (r.cfg.save_every and r.step % r.cfg.save_every == 0) or r.step >= r.cfg.steps
-        r.rows.append({"step": r.step, "loss": loss.item(), "val_loss": ""})
-        if due and r.val is not None:  # every checkpoint is scored on the validation pairs
-            r.rows[-1]["val_loss"] = _val_loss(r.model, r.val, r.val_motions, r.precision)
-            train_mode(r.model, r.model.encoder if r.cfg.freeze else None)
-        r.folder.log_metrics(r.rows[-1])
-        if r.bar is not None:
-            r.bar.set_postfix(loss=f"{r.rows[-1]['loss']:.3f}")
-            r.bar.update(1)
-        if due and r.step < r.cfg.steps:
-            r.save()
-        if r.stop is not None and r.stop.signal and r.step < r.cfg.steps:
-            if not due:
-                r.save()
-            raise Stopped(f"{r.stop.signal}: stopped after step {r.step} of {r.cfg.steps}, checkpoint "
-                          f"{r.folder.weights(r.step)}; run the same command again to continue (--resume auto)")
-        if r.step >= r.cfg.steps:
-            return
 
 
 def _targets(batch: dict[str, Any], motions: dict[int, np.ndarray], device: torch.device) -> torch.Tensor:

@@ -1,7 +1,7 @@
 """Heads: the prediction head P (docs/reference.md, section 2) and the projection heads F_s,
-F_m (which neither the paper nor the released code specifies).
-
-All are 1x1 convolutions that keep the spatial grid, so contrasts can stay per cell.
+F_m (which neither the paper nor the released code specifies), 1x1 convolutions that keep the
+spatial grid so that contrasts can stay per cell; and the fine-tuning tasks' regression model
+(an encoder and an MLP head on its pooled features).
 """
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-__all__ = ["PredictionHead", "ProjectionHead"]
+__all__ = ["PredictionHead", "ProjectionHead", "RegressionModel"]
 
 
 def _fold(x: torch.Tensor) -> tuple[torch.Tensor, tuple[int, ...]]:
@@ -61,3 +61,23 @@ class ProjectionHead(nn.Module):
         flat, lead = _fold(x)
         out: torch.Tensor = self.net(flat)
         return out.reshape(*lead, *out.shape[1:])
+
+
+class RegressionModel(nn.Module):
+    """Encoder -> mean over (T, H, W) -> Linear(D, 128) -> ReLU -> Linear(128, outputs)
+    (the reference's MLP head; orthogonal init, gain 0.1)."""
+
+    def __init__(self, encoder: nn.Module, outputs: int) -> None:
+        super().__init__()
+        self.encoder = encoder
+        dim = int(getattr(encoder, "feature_dim"))
+        self.head = nn.Sequential(nn.Linear(dim, 128), nn.ReLU(inplace=True), nn.Linear(128, outputs))
+        for m in self.head:
+            if isinstance(m, nn.Linear):
+                nn.init.orthogonal_(m.weight, gain=0.1)
+                nn.init.zeros_(m.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        features = self.encoder(x).mean(dim=(2, 3, 4))  # (B, D)
+        out: torch.Tensor = self.head(features)
+        return out
