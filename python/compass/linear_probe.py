@@ -25,8 +25,11 @@ import numpy as np
 import torch
 from torch import nn
 
-__all__ = ["WIDE_RIDGES", "RidgeProbe", "encode", "fit_ridge_grouped", "recalibrate_batch_norm"]
+__all__ = ["RIDGES", "WIDE_RIDGES", "RidgeProbe", "encode", "fit_ridge_grouped", "fit_ridge_loo", "recalibrate_batch_norm"]
 
+# The online probes' penalties (on standardised features): a fixed penalty overfits a few dozen
+# samples and underfits thousands.
+RIDGES = tuple(10.0 ** k for k in range(-2, 6))
 # Half-decades from 1e-3 to 1e8: wide enough that a choice at either edge is rare.
 WIDE_RIDGES = tuple(10.0 ** (k / 2) for k in range(-6, 17))
 
@@ -86,14 +89,44 @@ class RidgeProbe:
         return np.asarray(np.clip(((features - self.mean) / self.scale) @ self.weights + self.bias, self.low, self.high))
 
 
-def _ridge_path(train_f: np.ndarray, train_y: np.ndarray,
-                ridges: Sequence[float]) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[np.ndarray]]:
-    """Standardisation, bias and the weights at every penalty of `ridges` (one SVD)."""
+def _decomposed(train_f: np.ndarray, train_y: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Standardisation (mean, scale), bias, the SVD of the standardised features (u, s, vt) and
+    u'(y - bias): every ridge head of these clips, at any penalty, follows from them."""
     mean, scale = train_f.mean(axis=0), train_f.std(axis=0) + 1e-6
     bias = train_y.mean(axis=0)
     u, sv, vt = np.linalg.svd((train_f - mean) / scale, full_matrices=False)
-    uty = u.T @ (train_y - bias)
-    return mean, scale, bias, [vt.T @ ((sv / (sv**2 + lam))[:, None] * uty) for lam in ridges]
+    return mean, scale, bias, u, sv, vt, u.T @ (train_y - bias)
+
+
+def _weights(sv: np.ndarray, vt: np.ndarray, uty: np.ndarray, lam: float) -> np.ndarray:
+    return np.asarray(vt.T @ ((sv / (sv**2 + lam))[:, None] * uty))
+
+
+def _ridge_path(train_f: np.ndarray, train_y: np.ndarray,
+                ridges: Sequence[float]) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[np.ndarray]]:
+    """Standardisation, bias and the weights at every penalty of `ridges` (one SVD)."""
+    mean, scale, bias, _, sv, vt, uty = _decomposed(train_f, train_y)
+    return mean, scale, bias, [_weights(sv, vt, uty, lam) for lam in ridges]
+
+
+def fit_ridge_loo(train_f: np.ndarray, train_y: np.ndarray, ridges: Sequence[float] = RIDGES) -> RidgeProbe:
+    """The ridge head from `train_f` to `train_y`, its penalty the one of `ridges` with the least
+    leave-one-clip-out squared error (closed form, from the hat matrix's diagonal); unclipped.
+    The online probes' fit, where clips of one trajectory are the fit part's and nothing else."""
+    mean, scale, bias, u, sv, vt, uty = _decomposed(train_f, train_y)
+    yc = train_y - bias
+    best: tuple[float, int] | None = None
+    for i, lam in enumerate(ridges):
+        shrink = sv**2 / (sv**2 + lam)
+        fitted = u @ (shrink[:, None] * uty)
+        leverage = np.clip((u**2) @ shrink, 0.0, 1.0 - 1e-9)  # diagonal of the hat matrix
+        loo = float((((yc - fitted) / (1.0 - leverage)[:, None]) ** 2).mean())
+        if best is None or loo < best[0]:
+            best = (loo, i)
+    assert best is not None
+    loo, i = best
+    return RidgeProbe(mean, scale, _weights(sv, vt, uty, ridges[i]), bias, float(ridges[i]), loo,
+                      at_edge=i in (0, len(ridges) - 1))
 
 
 def fit_ridge_grouped(train_f: np.ndarray, train_y: np.ndarray, groups: np.ndarray,

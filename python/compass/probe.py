@@ -36,14 +36,10 @@ from typing import Any
 import numpy as np
 import torch
 
+from compass.linear_probe import RIDGES, encode, fit_ridge_loo
+
 __all__ = ["Probe", "ProbeSet", "build_probe", "default_racing", "depth_layout_set", "egomotion_set", "ridge_error",
            "steering_set"]
-
-# The ridge penalties tried, on standardised features; the one with the least leave-one-out
-# error on the fit part is used (a fixed penalty overfits a few dozen samples and underfits
-# thousands).
-RIDGES = tuple(10.0 ** k for k in range(-2, 6))
-
 
 @dataclass(frozen=True)
 class ProbeSet:
@@ -73,35 +69,15 @@ class ProbeSet:
 
 def ridge_error(fit_f: np.ndarray, fit_y: np.ndarray, test_f: np.ndarray, test_y: np.ndarray, standardise: bool,
                 ridges: Sequence[float] = RIDGES) -> float:
-    """Mean absolute test error of a ridge regression from features to targets, its penalty
-    chosen among `ridges` by leave-one-out error on the fit part (closed form, from one SVD)."""
-    mu, sd = fit_f.mean(axis=0), fit_f.std(axis=0) + 1e-6
-    a, b = (fit_f - mu) / sd, (test_f - mu) / sd
-    y_mu = fit_y.mean(axis=0)
-    yc = fit_y - y_mu
-    u, sv, vt = np.linalg.svd(a, full_matrices=False)
-    uty = u.T @ yc
-    best: tuple[float, np.ndarray] | None = None
-    for lam in ridges:
-        shrink = sv**2 / (sv**2 + lam)
-        fitted = u @ (shrink[:, None] * uty)
-        leverage = np.clip((u**2) @ shrink, 0.0, 1.0 - 1e-9)  # diagonal of the hat matrix
-        loo = float((((yc - fitted) / (1.0 - leverage)[:, None]) ** 2).mean())
-        if best is None or loo < best[0]:
-            w = vt.T @ ((sv / (sv**2 + lam))[:, None] * uty)
-            best = (loo, w)
-    assert best is not None
-    pred = b @ best[1] + y_mu
+    """Mean absolute test error of the ridge head :func:`compass.linear_probe.fit_ridge_loo`
+    fits on the fit part (on targets standardised by the fit part where `standardise`)."""
+    pred = fit_ridge_loo(fit_f, fit_y, ridges).predict(test_f)
     scale = fit_y.std(axis=0) + 1e-8 if standardise else 1.0
     return float((np.abs(pred - test_y) / scale).mean())
 
 
 def _features(encoder: torch.nn.Module, x: torch.Tensor, device: torch.device, batch: int = 64) -> np.ndarray:
-    out = []
-    for i in range(0, len(x), batch):
-        f = encoder(x[i:i + batch].to(device)).float().mean(dim=(2, 3, 4))
-        out.append(f.cpu().numpy())
-    return np.concatenate(out).astype(np.float64)
+    return encode(encoder, (x[i:i + batch] for i in range(0, len(x), batch)), device)
 
 
 class Probe:
