@@ -34,10 +34,11 @@ test: setup ## Run all tests: Rust unit tests, then pytest
 	$(PY) -m pytest -q
 
 .PHONY: lint
-lint: setup ## rustfmt, clippy (with and without the python feature), mypy, stubs, the PyO3 boundary
+lint: setup ## rustfmt, clippy (with and without the python feature), ruff, mypy, stubs, the PyO3 boundary, the layers
 	cargo fmt --check
 	cargo clippy --quiet --all-targets -- -D warnings
 	cargo clippy --quiet --all-targets --features python -- -D warnings
+	$(PY) -m ruff check python tests benches
 	$(PY) -m mypy python/compass
 	$(PY) -m mypy.stubtest compass._loader
 	@if grep -rl 'pyo3' rust/src | grep -v '^rust/src/python/'; then echo "pyo3 used outside rust/src/python"; exit 1; fi

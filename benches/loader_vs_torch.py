@@ -350,9 +350,13 @@ def paired(num: list[float], den: list[float], scale: float = 1.0) -> list[float
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--rounds", type=int, default=5, help="interleaved rounds (the median is reported); at least 5 for RESULTS.md")
-    parser.add_argument("--frames", type=int, default=120, help="frames in the generated set (3.7 MB of .npy each); more frames, longer epochs")
-    parser.add_argument("--batches", type=int, default=5, help="batches timed per configuration and round (for a DataLoader with workers, rounded up to whole groups of its workers' batches)")
-    parser.add_argument("--data", type=Path, default=Path("bench-data/loader_vs_torch"), help="where the set is written (reused if complete)")
+    parser.add_argument("--frames", type=int, default=120,
+                        help="frames in the generated set (3.7 MB of .npy each); more frames, longer epochs")
+    parser.add_argument("--batches", type=int, default=5,
+                        help="batches timed per configuration and round (for a DataLoader with workers, rounded up to whole "
+                        "groups of its workers' batches)")
+    parser.add_argument("--data", type=Path, default=Path("bench-data/loader_vs_torch"),
+                        help="where the set is written (reused if complete)")
     parser.add_argument("--json", type=Path, default=None, help="also write all figures to this JSON file")
     parser.add_argument("--photos", type=Path, default=None,
                         help="a folder of 640x480 camera PNGs (e.g. real TartanAir frames) to use as the RGB frames, cycled, "

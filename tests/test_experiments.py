@@ -1,4 +1,4 @@
-"""``python -m compass.experiments NAME --quick``: every experiment runs and fills its table;
+"""``python -m compass.experiments NAME --scale quick``: every experiment runs and fills its table;
 a second call reuses what the first made."""
 
 from __future__ import annotations

@@ -67,6 +67,58 @@ def test_no_module_imports_a_higher_layer() -> None:
     assert not upward, "\n".join(upward)
 
 
+# The only imports of package modules inside functions, each for a reason an import at the top
+# cannot meet: (module, imported).
+DEFERRED = {
+    ("compass", "compass.weights"),  # the facade: `import compass` loads no torch; the loaders on first use
+    ("compass", "compass"),
+    ("compass.data.settings", "compass"),  # importing the settings leaves the native extension unloaded
+    ("compass.utils.provenance", "compass"),  # the build's commit from the extension, only where git has none
+}
+
+
+def test_package_modules_are_imported_at_the_top_of_a_module() -> None:
+    inside: set[tuple[str, str]] = set()
+    for path in sorted(PACKAGE.rglob("*.py")):
+        module = ".".join(("compass", *path.relative_to(PACKAGE).with_suffix("").parts)).removesuffix(".__init__")
+        for fn in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                inside |= {(module, n.module) for n in ast.walk(fn) if isinstance(n, ast.ImportFrom) and n.module
+                           and n.module.split(".")[0] == "compass"}
+    assert inside <= DEFERRED, f"imports inside functions: {sorted(inside - DEFERRED)}"
+
+
+def test_no_import_cycles() -> None:
+    # `from compass.synth import scenes` imports the module compass.synth.scenes, not the package.
+    modules = set(imports())
+    graph: dict[str, set[str]] = {}
+    for path in sorted(PACKAGE.rglob("*.py")):
+        module = ".".join(("compass", *path.relative_to(PACKAGE).with_suffix("").parts)).removesuffix(".__init__")
+        deps: set[str] = set()
+        for n in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(n, ast.ImportFrom) and n.module and n.module.split(".")[0] == "compass":
+                subs = {f"{n.module}.{a.name}" for a in n.names} & modules
+                deps |= subs if len(subs) == len(n.names) else {n.module} | subs
+        graph[module] = deps - {module}
+    graph.pop("compass", None)  # the facade (its deferred re-exports are DEFERRED above)
+    seen: dict[str, int] = {}  # 1: on the current path, 2: done
+    cycles: list[str] = []
+
+    def visit(m: str, path: list[str]) -> None:
+        seen[m] = 1
+        for d in sorted(graph.get(m, ())):
+            if seen.get(d) == 1:
+                cycles.append(" -> ".join([*path[path.index(d):], d]))
+            elif d not in seen:
+                visit(d, [*path, d])
+        seen[m] = 2
+
+    for m in sorted(graph):
+        if m not in seen:
+            visit(m, [m])
+    assert not cycles, "\n".join(cycles)
+
+
 def test_pretraining_and_fine_tuning_stay_apart() -> None:
     crossing = [f"{m} imports {d}" for m, deps in imports().items() for d in sorted(deps)
                 for a, b in APART if m.startswith(a) and d.startswith(b)]

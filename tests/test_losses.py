@@ -27,7 +27,7 @@ def slow_dense(pred: torch.Tensor, target: torch.Tensor, same: torch.Tensor | No
             logits.append(float(q @ target[j, t, :, v, u]))
         assert pos is not None
         m = max(logits)
-        lse = m + math.log(sum(math.exp(l - m) for l in logits))
+        lse = m + math.log(sum(math.exp(z - m) for z in logits))
         total += lse - logits[pos]
     return total / len(rows)
 

@@ -178,7 +178,8 @@ def test_help_explains_every_flag(capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit):
         main(["--help"])
     text = capsys.readouterr().out
-    for flag in ("--preset", "--scale", "--config", "--init", "--keep-last", "--data", "--out", "--max-steps", "--epochs", "--device", "--compile", "--resume",
+    for flag in ("--preset", "--scale", "--config", "--init", "--keep-last", "--data", "--out", "--max-steps", "--epochs", "--device",
+                 "--compile", "--resume",
                  "--graph-variant", "--aggregate", "--st-anchors", "--spatial-loss", "--reduction"):
         assert flag in text
 
@@ -248,13 +249,13 @@ def test_config_json_lists_the_objectives_trained(tartanair: Path, tmp_path: Pat
     assert "loss_sm" not in rows[0] and "loss_m" in rows[0]
 
 
-def test_the_old_cpu_bf16_switch_is_precision_bf16() -> None:
+def test_the_old_cpu_bf16_switch_names_precision_bf16(capsys: pytest.CaptureFixture[str]) -> None:
     from compass.config import PretrainConfig
-    from compass.pretrain import _base_config, _with_flags, build_parser
+    from compass.pretrain import build_parser
 
-    with pytest.warns(FutureWarning, match="--precision"):
-        args = build_parser().parse_args(["--amp-cpu"])
-    assert _with_flags(_base_config(args), args).precision == "bf16"
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["--amp-cpu"])
+    assert "--amp-cpu was renamed: use --precision bf16" in capsys.readouterr().err
     # A config.json written before --precision existed reads as it ran.
     assert PretrainConfig.from_dict({"amp_cpu": True}).precision == "bf16"
     assert PretrainConfig.from_dict({"amp_cpu": True, "amp": False}).precision == "auto"

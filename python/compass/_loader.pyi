@@ -10,7 +10,8 @@ import numpy.typing as npt
 __version__: str
 # The git commit the extension was built from ("unknown" outside a checkout).
 __build_commit__: str
-__all__ = ["ClipLoader", "Dataset", "__build_commit__", "__version__", "check_settings", "decode_file", "load_frame", "loader_defaults", "probe_file",
+__all__ = ["ClipLoader", "Dataset", "__build_commit__", "__version__", "check_settings", "decode_file", "load_frame", "loader_defaults",
+           "probe_file",
            "synth_render", "synth_write_frames", "tartanair_streams"]
 
 _Path = str | PathLike[str]

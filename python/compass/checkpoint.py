@@ -32,7 +32,8 @@ from safetensors.torch import load_file, save_file
 
 from compass.utils.files import atomic_write, write_csv_atomic
 
-__all__ = ["CheckpointError", "non_finite", "resolve_checkpoint", "verify_files", "checkpoint_steps", "cut_csv", "import_reference", "latest_step", "load_state",
+__all__ = ["CheckpointError", "non_finite", "resolve_checkpoint", "verify_files", "checkpoint_steps", "cut_csv", "import_reference",
+           "latest_step", "load_state",
            "load_weights", "prune_checkpoints", "read_sidecar", "restore", "resume_latest", "save_checkpoint", "weights_path"]
 
 

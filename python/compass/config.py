@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from compass.data.settings import PRETRAIN_LOADER, PRETRAIN_SIZES, LoaderConfig
+from compass.utils.files import write_json_atomic
 from compass.utils.settings import RunSettings, runtime
 
 __all__ = ["DataConfig", "OptimConfig", "PRESET_CONFIGS", "PRETRAIN_LOADER", "PretrainConfig"]
@@ -106,7 +107,6 @@ class PretrainConfig(RunSettings):
 
     def save(self, path: Path, graph: dict[str, Any] | None = None) -> None:
         """Writes the run's settings (and, if given, the resolved graph as ``graph``) atomically."""
-        from compass.utils.files import write_json_atomic
 
         write_json_atomic(path, {**asdict(self), **({"graph": graph} if graph is not None else {})})
 

@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import argparse
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -10,10 +12,15 @@ import numpy as np
 import torch
 from torch import nn
 
-from compass.utils.files import atomic_write
+from compass.checkpoint import read_sidecar
+from compass.errors import LoaderError
+from compass.models.encoders import MODALITY_CHANNELS
+from compass.utils.cli import Parser, checkpoint_flag, fail, image_size, positive_int, take_checkpoint
+from compass.utils.files import atomic_write, output_file
 from compass.utils.images import IMAGENET_MEAN, IMAGENET_STD
+from compass.weights import load_encoder, load_finetuned, resolve_checkpoint
 
-__all__ = ["export_onnx", "input_metadata", "main"]
+__all__ = ["add_arguments", "export_onnx", "input_metadata", "main", "run"]
 
 
 def input_metadata(modality: str, loader: dict[str, Any] | None = None) -> dict[str, str]:
@@ -79,21 +86,59 @@ def export_onnx(model: nn.Module, example: torch.Tensor, path: str | Path, atol:
     return diff
 
 
+SUMMARY = "export a trained encoder to ONNX (checked with onnxruntime when installed)"
+DESCRIPTION = "Export the encoder of a checkpoint to ONNX and check it against torch."
+
+
+def add_arguments(e: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """The export command's flags (``python -m compass.export`` and ``python -m compass.finetune export``)."""
+    checkpoint_flag(e, "a checkpoint (.safetensors with its sidecar, a fine-tuned run folder, or a reference .pth.tar)")
+    e.add_argument("--modality", default="rgb", help="which encoder (rgb, depth, flow, seg; default rgb)")
+    e.add_argument("--whole", action="store_true",
+                   help="a fine-tuned racing or drone model: export encoder and head (clip in, prediction out), at its "
+                   "own input size and clip length unless --size / --frames say otherwise")
+    e.add_argument("--size", type=image_size, default=None, help="input WIDTHxHEIGHT of the exported graph (default 64x64)")
+    e.add_argument("--frames", type=positive_int, default=None, help="frames (T) of the input clip (default 1)")
+    e.add_argument("--out", type=Path, required=True,
+                   help="a file (NAME.onnx) or a folder: OUT/encoder_MODALITY.onnx, or OUT/model.onnx with --whole")
+    e.add_argument("--quiet", action="store_true", help="the written file's line only")
+    return e
+
+
+def run(args: argparse.Namespace) -> int:
+    """Exports what `args` name (their checkpoint already taken, see ``take_checkpoint``); prints the file written."""
+    torch.manual_seed(0)  # the example input the export traces and checks with
+    if args.whole:
+        model, task, config, _ = load_finetuned(args.checkpoint)
+        h, w = args.size or tuple(config.get("size", (64, 64)))
+        example = torch.randn(1, 3, args.frames or task.clip_len, h, w)
+        target = output_file(args.out, "model.onnx", (".onnx",))
+        meta = input_metadata("rgb") | {"compass.task": task.name, "compass.outputs": ", ".join(task.columns)}
+        diff = export_onnx(model, example, target, metadata=meta)
+    else:
+        encoder, _ = load_encoder(args.checkpoint, args.modality, 1.0)
+        h, w = args.size or (64, 64)
+        example = torch.randn(1, MODALITY_CHANNELS[args.modality], args.frames or 1, h, w)
+        target = output_file(args.out, f"encoder_{args.modality}.onnx", (".onnx",))
+        sidecar = read_sidecar(resolve_checkpoint(args.checkpoint)) or {}
+        data = (sidecar.get("config") or {}).get("data")
+        loader = data.get("loader") if isinstance(data, dict) else None  # a pretraining run's loader settings
+        diff = export_onnx(encoder, example, target, metadata=input_metadata(args.modality, loader))
+    check = "onnxruntime not installed: not checked" if diff is None else f"onnxruntime matches torch within {diff:.1e}"
+    print(f"wrote {target} ({check})")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """``python -m compass.export``: the same as ``python -m compass.finetune export``."""
-    import sys
-
-    from compass.finetune.__main__ import main as finetune_main
-
-    args = sys.argv[1:] if argv is None else argv
-    if args and args[0] in ("-h", "--help"):
-        args = ["export", "--help"]
-    elif not args or args[0] != "export":
-        args = ["export", *args]
-    return finetune_main(args)
+    parser = add_arguments(Parser(prog="python -m compass.export", description=DESCRIPTION))
+    args = parser.parse_args(argv)
+    take_checkpoint(args, parser.error)
+    try:
+        return run(args)
+    except (ValueError, OSError, RuntimeError, LoaderError) as e:
+        return fail("compass.export", e)
 
 
 if __name__ == "__main__":
-    import sys
-
     sys.exit(main())

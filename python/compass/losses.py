@@ -13,6 +13,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from compass.utils.dist import gather_with_grad, rank
+
 __all__ = ["dense_info_nce", "info_nce", "same_moment_mask", "step_info_nce"]
 
 
@@ -98,7 +100,6 @@ def dense_info_nce(
     n = q.shape[0]
     offset = 0
     if gather:
-        from compass.utils.dist import gather_with_grad, rank
 
         k = gather_with_grad(k)
         offset = rank() * n
@@ -161,7 +162,6 @@ def step_info_nce(
     k = target.mean(dim=(-2, -1)).reshape(b * n, d)
     offset = 0
     if gather:
-        from compass.utils.dist import gather_with_grad, rank
 
         k = gather_with_grad(k)
         offset = rank() * b * n

@@ -43,11 +43,9 @@ every method here. The ``rgb`` preset builds F_s too (unused: L_s needs two spat
 from __future__ import annotations
 
 from dataclasses import replace
-from pathlib import Path
 from typing import Any
 
-from compass.checkpoint import load_weights, read_sidecar
-from compass.models.graph import GRAPH_VARIANTS, GraphConfig, MultimodalGraph
+from compass.models.graph import GRAPH_VARIANTS, GraphConfig
 
 __all__ = ["METHODS", "config_from_sidecar", "legacy_config", "method_config", "variant_config"]
 

@@ -28,6 +28,7 @@ from compass.config import EPOCH_UNITS, PRESET_CONFIGS, PretrainConfig
 from compass.data.flow import available_streams
 from compass.data.loader import TorchClipLoader, open_dataset
 from compass.data.prepare import summary as prepared_summary
+from compass.errors import LoaderError
 from compass.loop import Loop
 from compass.methods import METHODS, config_from_sidecar, method_config, variant_config
 from compass.models.encoders import MODALITY_CHANNELS
@@ -35,14 +36,14 @@ from compass.models.graph import GRAPH_OPTIONS, GRAPH_VARIANTS, GraphConfig, Mul
 from compass.plots import plot_curves
 from compass.probe import build_probe
 from compass.runs import RunFolder, parse_resume
+from compass.synth import default_dataset
 from compass.training import (LAYOUTS, PRECISIONS, Precision, Schedule, Stopped, checkpoint_state, fast_layout, make_optimizer,
                               optimiser_step, set_lr)
 from compass.utils import dist
+from compass.utils.cli import Parser, Renamed, fail, image_size, nonneg_int, positive_float, positive_int
 from compass.utils.provenance import git_commit
 from compass.utils.settings import runtime_settings
 from compass.weights import load_into
-from compass.errors import LoaderError
-from compass.utils.cli import Parser, Renamed, fail, image_size, nonneg_int, positive_float, positive_int
 
 __all__ = ["main", "train"]
 
@@ -84,7 +85,7 @@ def graph_config(cfg: PretrainConfig) -> GraphConfig:
     graph = variant_config(cfg.preset, cfg.graph_variant, **overrides)
     # An objective of weight 0 is not trained (config.json then lists what is); a run of a
     # method that trains must keep one, or its loss could not depend on the weights.
-    trained = tuple(l for l in graph.losses if graph.weights.get(l, 1.0) != 0)
+    trained = tuple(name for name in graph.losses if graph.weights.get(name, 1.0) != 0)
     if method_config(cfg.preset).losses and not trained:
         given = f" (weights {dict(graph.weights)})" if graph.losses else ""
         raise ValueError(f"preset {cfg.preset!r} with objectives {list(graph.losses)}{given} trains nothing: its loss "
@@ -367,7 +368,6 @@ def _data_root(cfg: PretrainConfig, progress: bool, distributed: bool) -> str:
     the other ranks wait for it)."""
     if cfg.data.root is not None:
         return cfg.data.root
-    from compass.synth import default_dataset
 
     main_rank = dist.rank() == 0
     root = str(default_dataset(progress=progress)) if main_rank else ""
@@ -489,7 +489,8 @@ def _add_objective_flags(p: argparse.ArgumentParser) -> None:
 def _add_data_flags(p: argparse.ArgumentParser) -> None:
     """How the loader reads: threads, caches, where flow comes from, what a damaged file does."""
     p.add_argument("--threads", type=nonneg_int, default=None, help="loader threads (default: every core)")
-    p.add_argument("--cache-mb", type=nonneg_int, default=None, help="decoded-frame cache in MB (0: off); epochs after the first skip decoding")
+    p.add_argument("--cache-mb", type=nonneg_int, default=None,
+                   help="decoded-frame cache in MB (0: off); epochs after the first skip decoding")
     p.add_argument("--prepared-dir", default=None,
                    help="keep decoded frames at the training resolution in this folder between runs (off by default): "
                    "later runs on the same data, and later epochs, read them instead of decoding. The run fills it with "
@@ -556,7 +557,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="start from these weights (a checkpoint file or a run folder: its newest checkpoint) instead of a "
                    "random initialisation; a fresh run, not a resume")
     p.add_argument("--data", default=None, help="dataset root (TartanAir, KITTI or a manifest); default: the built-in world")
-    p.add_argument("--out", type=Path, default=Path("runs/pretrain"), help="where config.json, metrics.csv, checkpoints/ and loss_curves.png go")
+    p.add_argument("--out", type=Path, default=Path("runs/pretrain"),
+                   help="where config.json, metrics.csv, checkpoints/ and loss_curves.png go")
     p.add_argument("--epochs", type=positive_int, default=None, help="epochs (overrides the preset config)")
     p.add_argument("--max-steps", type=positive_int, default=None,
                    help="train this many optimiser steps in all (a rerun with a larger value continues to it); with "
@@ -568,7 +570,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="epochs after which the learning rate is multiplied by 0.1, comma-separated (the paper scale: "
                    "300,400, MemDPC's step decay; empty: none)")
     p.add_argument("--batch-size", type=positive_int, default=None, help="clips per batch per process")
-    p.add_argument("--size", type=image_size, default=None, help="input WIDTHxHEIGHT, e.g. 128x128 (more pixels: slower, better features; default 64x64)")
+    p.add_argument("--size", type=image_size, default=None,
+                   help="input WIDTHxHEIGHT, e.g. 128x128 (more pixels: slower, better features; default 64x64)")
     p.add_argument("--blocks", type=positive_int, default=None, help="time steps per clip (N; one is predicted)")
     p.add_argument("--width", type=positive_float, default=None, help="encoder width multiplier (1.0 is the paper's network)")
     _add_objective_flags(p)

@@ -36,7 +36,17 @@ from typing import Any
 import numpy as np
 import torch
 
+from compass.data.clips import ClipBatches, annotated_clips
+from compass.data.flow import available_streams
+from compass.data.loader import LoaderConfig, TorchClipLoader, open_dataset
+from compass.errors import LoaderError
+from compass.geometry import matrix_to_rotvec, quat_to_matrix
 from compass.linear_probe import RIDGES, encode, fit_ridge_loo
+from compass.synth.common import MARKER
+from compass.synth.racing import RacingSpec, write_racing
+from compass.synth.tartanair import default_root
+from compass.tasks import get_task
+from compass.utils.images import rgb_to_float
 
 __all__ = ["Probe", "ProbeSet", "build_probe", "default_racing", "depth_layout_set", "egomotion_set", "ridge_error",
            "steering_set"]
@@ -124,8 +134,6 @@ def steering_set(root: Path, size: tuple[int, int], clips: int = 256, split: str
     default: at a
     probe's size, unseen tracks are beyond what even supervised training reaches, so the probe
     would not move."""
-    from compass.data.clips import ClipBatches, annotated_clips
-    from compass.tasks import get_task
 
     task = get_task("racing")
     parts = []
@@ -156,15 +164,13 @@ def egomotion_set(root: str | Path, size: tuple[int, int], flow_scale: float, cl
     Raises:
         ValueError: No trajectory has poses and flow (the message says which of them is missing).
     """
-    from compass.data.flow import available_streams
-    from compass.data.loader import LoaderConfig, TorchClipLoader, open_dataset
-    from compass.geometry import matrix_to_rotvec, quat_to_matrix
 
     every = open_dataset(root, on_error="skip").trajectories()  # every stream: depth too, to derive flow from
     posed = [t for t in every if t["num_poses"]]
     ids = [t["id"] for t in posed if "flow" in available_streams(t, flow_source)]
     if not ids:
-        lacking = "poses" if not posed else (f"flow (files{'' if flow_source == 'files' else ', or depth, poses and intrinsics to derive it from'})")
+        derive = "" if flow_source == "files" else ", or depth, poses and intrinsics to derive it from"
+        lacking = "poses" if not posed else f"flow (files{derive})"
         raise ValueError(f"{root}: the ego-motion probe needs posed flow; no trajectory has {lacking}")
     dataset = open_dataset(root, trajectories=ids, on_error="skip")
     config = LoaderConfig(modalities=("flow",), batch_size=64, num_blocks=1, block_len=1, size=size, seed=seed,
@@ -220,8 +226,6 @@ NEAREST_DEPTH = 0.1
 def depth_layout_set(root: str | Path, size: tuple[int, int], clips: int = 768, seed: int = 1234) -> ProbeSet:
     """The depth-layout probe: 2-frame RGB clips of a dataset with depth, and the mean inverse
     depth (1/m) of each quadrant of the image over the clip's two frames."""
-    from compass.data.loader import LoaderConfig, TorchClipLoader, open_dataset
-    from compass.utils.images import rgb_to_float
 
     dataset = open_dataset(root, modalities=["rgb", "depth"])
     config = LoaderConfig(modalities=("rgb", "depth"), batch_size=64, num_blocks=1, block_len=2, size=size, seed=seed,
@@ -245,10 +249,6 @@ def default_racing(progress: bool = False) -> Path:
     write), generated on first use beside the built-in world and reused."""
     import json
 
-    from compass.synth.common import MARKER
-    from compass.synth.racing import RacingSpec, write_racing
-    from compass.synth.tartanair import default_root
-
     spec = RacingSpec(runs=1, frames=60, size=(64, 64))
     root = default_root().parent / f"builtin-racing-probe-v{spec.version}"
     marker = root / MARKER
@@ -263,7 +263,6 @@ def build_probe(modalities: Sequence[str], data_root: str | Path, size: tuple[in
     for an RGB encoder; ego-motion when it has a flow encoder and its data has poses. None when
     none applies. `clips` bounds the steering and ego-motion sets; the depth set keeps its own
     768, the size at which its ordering was measured."""
-    from compass.errors import LoaderError
 
     sets = []
     if "rgb" in modalities:

@@ -208,9 +208,10 @@ def test_a_fine_tuned_model_is_an_artefact(tmp_path: Path, tiny_racing: Path, ca
     assert json.loads((tmp_path / "p.json").read_text())["predictions"]
     assert main(["evaluate", "--checkpoint", str(first), "--data", str(tiny_racing), "--out", str(tmp_path / "e.json")]) == 0
     assert json.loads((tmp_path / "e.json").read_text())["metrics"]["l1"] == pytest.approx(result["metrics"]["l1"])
-    # The first release's positional spelling still works, with a warning.
-    with pytest.warns(FutureWarning, match="--checkpoint"):
-        assert main(["evaluate", str(first), str(tiny_racing)]) == 0
+    # The first release's positional spelling is a one-line error that names the flag.
+    with pytest.raises(SystemExit) as stop:
+        main(["evaluate", str(first), "--data", str(tiny_racing)])
+    assert stop.value.code == 2 and f"--checkpoint {first}" in capsys.readouterr().err
 
 
 def test_a_folder_of_another_run_is_not_resumed(tmp_path: Path, tiny_racing: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -226,10 +227,10 @@ def test_a_folder_of_another_run_is_not_resumed(tmp_path: Path, tiny_racing: Pat
                  "--resume", "none"]) == 0
     assert json.loads((out / "config.json").read_text())["width"] == 0.25
     assert "removed the 1 checkpoint(s)" in capsys.readouterr().out
-    # The old spelling: the same, with a warning.
-    with pytest.warns(FutureWarning, match="--resume none"):
-        assert main(["racing", "--data", str(tiny_racing), "--out", str(out), "--epochs", "1", *FAST, "--width", "0.25",
-                     "--no-resume"]) == 0
+    # The old spelling: an error that names the new one.
+    with pytest.raises(SystemExit) as stop:
+        main(["racing", "--data", str(tiny_racing), "--out", str(out), "--epochs", "1", *FAST, "--width", "0.25", "--no-resume"])
+    assert stop.value.code == 2 and "--no-resume was renamed: use --resume none" in capsys.readouterr().err
 
 
 def test_paper_settings_and_their_overrides(tmp_path: Path) -> None:

@@ -95,7 +95,8 @@ def test_nan_depth(tartanair_copy: Path) -> None:
     assert "NaN" in str(err)
     # With the check off, NaN passes through.
     ds = _loader.Dataset(tartanair_copy, trajectories=[P0])
-    batches = list(_loader.ClipLoader(ds, modalities=["depth"], batch_size=1, num_blocks=2, shuffle=False, size=(24, 32), check_finite=False))
+    batches = list(_loader.ClipLoader(ds, modalities=["depth"], batch_size=1, num_blocks=2, shuffle=False, size=(24, 32),
+                                      check_finite=False))
     assert np.isnan(batches[0]["depth"]).any()
 
 

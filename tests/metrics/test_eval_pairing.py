@@ -81,8 +81,10 @@ def test_bad_inputs_are_clear_errors(tmp_path: Path, capsys: pytest.CaptureFixtu
         ([g, str(tmp_path / "short.txt")], "pass --first N"),
         ([g, str(tmp_path / "short.txt"), "--first", "5000"], "--first 5000 is beyond"),
         ([g, str(tmp_path / "far.txt"), "--est-format", "tum", "--gt-times", str(tmp_path / "times.txt")], "no estimated pose is within"),
-        ([g, str(tmp_path / "far.txt"), "--est-format", "tum", "--gt-times", str(tmp_path / "times_bad.txt")], "2 ground-truth timestamps for 300"),
-        ([g, str(tmp_path / "far.txt"), "--est-format", "tum", "--gt-times", str(tmp_path / "times.txt"), "--first", "3"], "--first is for"),
+        ([g, str(tmp_path / "far.txt"), "--est-format", "tum", "--gt-times", str(tmp_path / "times_bad.txt")],
+         "2 ground-truth timestamps for 300"),
+        ([g, str(tmp_path / "far.txt"), "--est-format", "tum", "--gt-times", str(tmp_path / "times.txt"), "--first", "3"],
+         "--first is for"),
         ([g, str(tmp_path / "missing.txt")], "missing.txt"),
     ]
     for argv, message in cases:

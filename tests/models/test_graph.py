@@ -271,7 +271,8 @@ def test_legacy_checkpoints_rebuild_the_graph_they_were_trained_with() -> None:
     old = {"config": {"preset": "joint", "width": 0.25, "spatial": None, "temporal": None, "loss_weights": None}}
     cfg = config_from_sidecar(old)
     assert cfg == legacy_config("joint", width=0.25)
-    assert (cfg.aggregate, cfg.spatial_loss, cfg.normalize, cfg.proj_dim, cfg.symmetric) == ("after_projection", "dense", False, None, False)
+    assert (cfg.aggregate, cfg.spatial_loss, cfg.normalize, cfg.proj_dim, cfg.symmetric) == ("after_projection", "dense", False, None,
+                                                                                             False)
     new = method_config("compass", width=0.5, spatial=("rgb", "depth", "seg"))
     assert config_from_sidecar(json.loads(json.dumps({"graph": asdict(new)}))) == new
     with pytest.raises(ValueError, match="neither"):

@@ -34,6 +34,7 @@ import numpy as np
 from compass import _loader
 from compass.data.flow import available_streams
 from compass.errors import LoaderError
+from compass.methods import METHODS
 from compass.utils.cli import Parser
 
 __all__ = ["TrajectoryReport", "downstream_tasks", "main", "trainable_presets", "verify"]
@@ -81,7 +82,6 @@ class TrajectoryReport:
 def trainable_presets(available: set[str]) -> list[str]:
     """The presets of ``python -m compass.pretrain`` whose streams are all in `available`
     (scratch, which reads no data, left out)."""
-    from compass.methods import METHODS
 
     return [name for name, g in METHODS.items() if g.losses and set(g.modalities) <= available]
 

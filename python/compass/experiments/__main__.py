@@ -17,10 +17,14 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from compass.experiments.settings import SCALES
-from compass.experiments.tables import EXPERIMENTS
-from compass.experiments.workspace import Workspace
+import torch
+
+from compass import __version__
 from compass.errors import LoaderError
+from compass.experiments.evidence import write_rows
+from compass.experiments.registry import EXPERIMENTS
+from compass.experiments.settings import SCALES
+from compass.experiments.workspace import Workspace
 from compass.training import Stopped
 from compass.utils.cli import Parser, Renamed, fail, positive_int
 from compass.utils.files import write_text_atomic
@@ -112,8 +116,6 @@ def main(argv: list[str] | None = None) -> int:
         for png, draw in report.figures.items():
             draw(args.out / png)
         if report.rows:
-            from compass.experiments.evidence import write_rows
-
             write_rows(args.out / f"{experiment}.csv", report.rows)
         write_text_atomic(args.out / f"{experiment}.md", _markdown(experiment, report, name, wall, argv, ws, commit))
         print(f"{experiment}: wrote {args.out / (experiment + '.md')} ({wall / 60:.1f} min)")
@@ -142,10 +144,6 @@ def provenance() -> list[str]:
 
 def _markdown(experiment: str, report: object, scale: str, wall: float, argv: list[str] | None, ws: Any = None,
               commit: str = "") -> str:
-    import torch
-
-    from compass import __version__
-
     command = "python -m compass.experiments " + shlex.join(argv if argv is not None else sys.argv[1:])
     lines = [f"# {getattr(report, 'title')}", "",
              f"- command: `{command}` (scale `{scale}`)",

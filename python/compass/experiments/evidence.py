@@ -58,8 +58,15 @@ from typing import Any
 import numpy as np
 import torch
 
+from compass.checkpoint import read_sidecar, resolve_checkpoint, weights_path
+from compass.data.clips import ClipBatches, annotated_clips
+from compass.experiments.report import Report
 from compass.experiments.world import EVIDENCE_WORLDS, SPLITS, EvidenceWorld, data_digest
+from compass.linear_probe import encode, fit_ridge_grouped, recalibrate_batch_norm
+from compass.tasks import get_task
+from compass.utils.files import write_csv_atomic, write_json_atomic
 from compass.utils.stats import UNIT_RULE, UnitTest, holm, unit_test
+from compass.weights import load_encoder, load_finetuned
 
 __all__ = ["EVIDENCE_EXPERIMENTS", "FINETUNE_SECONDARIES", "PRIMARY", "PROBE_SECONDARIES", "Endpoint", "Protocol",
            "gate_verdicts", "write_rows"]
@@ -164,7 +171,6 @@ class _Unit:
     """One world seed's data, checkpoints and clip tensors."""
 
     def __init__(self, ws: Any, protocol: Protocol, world_seed: int) -> None:
-        from compass.tasks import get_task
 
         self.ws, self.protocol, self.world_seed = ws, protocol, world_seed
         self.pretrain_spec, self.racing_spec = protocol.world.for_seed(world_seed)
@@ -180,7 +186,6 @@ class _Unit:
     def tensors(self, part: str) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
         """Every clip of `part` as one input tensor (no augmentation), its targets and its track."""
         if part not in self._tensors:
-            from compass.data.clips import ClipBatches, annotated_clips
 
             clips = annotated_clips(self.racing, f"racing_{part}_ann.json", self.task.target, self.task.clip_len)
             batches = ClipBatches(self.racing, clips, self.ws.scale.ft_size, 64, outputs=self.task.outputs,
@@ -209,7 +214,6 @@ class _Unit:
 def _features(unit: _Unit, encoder: torch.nn.Module) -> dict[str, np.ndarray]:
     """Pooled features of every part, batch-norm statistics first re-estimated on the training
     images."""
-    from compass.linear_probe import encode, recalibrate_batch_norm
 
     device = torch.device("cpu")
 
@@ -227,7 +231,6 @@ def _provenance(unit: _Unit, trained_by: str) -> dict[str, Any]:
 
 def _probe_rows(unit: _Unit, rows: Rows, method: str, encoder: torch.nn.Module, git: str,
                 seeds: Sequence[int], regimes: Sequence[float]) -> None:
-    from compass.linear_probe import fit_ridge_grouped
 
     feats = _features(unit, encoder)
     _, y_train, tracks = unit.tensors("train")
@@ -255,7 +258,6 @@ def _constant_rows(unit: _Unit, rows: Rows, evaluation: str, seeds: Sequence[int
 
 
 def _git_of(checkpoint: Path) -> str:
-    from compass.checkpoint import read_sidecar
 
     return str((read_sidecar(checkpoint) or {}).get("git", "unknown (not recorded)"))
 
@@ -275,7 +277,6 @@ def _finetune(unit: _Unit, method: str, seed: int, regime: float, lr: float) -> 
 def _supervised(unit: _Unit) -> tuple[dict[str, Any], torch.nn.Module]:
     """The positive control: Scratch fine-tuned on every training clip (downstream seed 0), and
     its encoder."""
-    from compass.weights import load_encoder
 
     run = _finetune(unit, "scratch", 0, 1.0, unit.ws.scale.ft_lr)
     encoder, _ = load_encoder(str(run["out"]), "rgb", unit.ws.scale.pre_width)
@@ -284,8 +285,6 @@ def _supervised(unit: _Unit) -> tuple[dict[str, Any], torch.nn.Module]:
 
 def evidence_probe(ws: Any) -> Any:
     """Linear probes on frozen features: every method and control, unit, regime and seed."""
-    from compass.checkpoint import resolve_checkpoint
-    from compass.weights import load_encoder
 
     protocol = protocol_of(ws)
     protocol.world.check()
@@ -364,8 +363,6 @@ def evidence_finetune(ws: Any) -> Any:
 def _scores_of(unit: _Unit, run: Path) -> dict[str, float]:
     """A fine-tuned model (its validation-chosen checkpoint) scored on every part, clipped to the
     labels' range as the probe's predictions are."""
-    from compass.weights import load_finetuned
-    from compass.utils.files import write_json_atomic
 
     kept = run / "split_scores.json"  # a later call (another part of the units) reads them, not the model again
     if kept.is_file():
@@ -395,8 +392,6 @@ def _pilot_rates(ws: Any, protocol: Protocol) -> tuple[dict[str, float], list[li
 def evidence_pilot(ws: Any) -> Any:
     """The pretraining length, from the pilot world's validation (a) alone: COMPASS pretrained to
     the longest candidate, a checkpoint kept at each, probed at 20 % of the labels."""
-    from compass.checkpoint import weights_path
-    from compass.weights import load_encoder
 
     protocol = protocol_of(ws)
     protocol.world.check()
@@ -415,7 +410,6 @@ def evidence_pilot(ws: Any) -> Any:
         table.append([str(steps) if steps else "0 (random encoder)", f"{val[steps]:.4f}"])
     best = min(val[s] for s in protocol.pilot_steps)
     chosen = min(s for s in protocol.pilot_steps if val[s] <= best + PLATEAU)
-    from compass.experiments.tables import Report
 
     report = Report("Evidence pilot: the pretraining length, from validation alone")
     report.sections.append(
@@ -519,7 +513,6 @@ def _write_exploratory(report: Any, rows: Rows, units: Sequence[int], regimes: S
 
 
 def _report(title: str, protocol: Protocol, units: Sequence[int]) -> Any:
-    from compass.experiments.tables import Report
 
     report = Report(title)
     if tuple(units) != protocol.units:  # a part of the run: its decisions are an interim look
@@ -546,6 +539,5 @@ EVIDENCE_EXPERIMENTS = {"evidence-pilot": evidence_pilot, "evidence-probe": evid
 
 def write_rows(path: Path, rows: list[dict[str, Any]]) -> None:
     """The rows as CSV (atomic)."""
-    from compass.utils.files import write_csv_atomic
 
     write_csv_atomic(path, rows, list(dict.fromkeys(k for r in rows for k in r)))

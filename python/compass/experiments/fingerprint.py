@@ -10,7 +10,7 @@ arithmetic between builds is enough to change a checkpoint and every number down
 
 ``python -m compass.experiments fingerprint`` runs it; each child is this module run with
 ``--child`` in a process of its own (the environment variables that cap the instruction set act
-only before torch is imported).
+only when set before torch is imported: they are the child's environment from its start).
 """
 
 from __future__ import annotations
@@ -23,6 +23,16 @@ import subprocess
 import sys
 from pathlib import Path
 from typing import Any
+
+import numpy as np
+import torch
+
+from compass.data.clips import ClipBatches, annotated_clips
+from compass.experiments.report import Report
+from compass.models.encoders import create_encoder
+from compass.models.heads import RegressionModel
+from compass.tasks import get_task
+from compass.training import Precision, make_optimizer, optimiser_step
 
 __all__ = ["VARIANTS", "fingerprint"]
 
@@ -46,15 +56,6 @@ def _digest(arrays: Any) -> str:
 
 
 def _child(data: Path, threads: int, ulp: bool) -> dict[str, Any]:
-    import numpy as np
-    import torch
-
-    from compass.data.clips import ClipBatches, annotated_clips
-    from compass.models.heads import RegressionModel
-    from compass.models.encoders import create_encoder
-    from compass.tasks import get_task
-    from compass.training import Precision, make_optimizer, optimiser_step
-
     torch.set_num_threads(threads)
     task = get_task("racing")
     clips = annotated_clips(data, task.annotations["unseen"][0], task.target, task.clip_len)
@@ -84,9 +85,8 @@ def _child(data: Path, threads: int, ulp: bool) -> dict[str, Any]:
             "capability": torch.backends.cpu.get_cpu_capability()}
 
 
-def fingerprint(ws: Any) -> Any:
+def fingerprint(ws: Any) -> Report:
     """Runs every variant in its own process on the scale's racing set; the report compares them."""
-    from compass.experiments.tables import Report
 
     data = ws.racing()
     results: dict[str, dict[str, Any]] = {}

@@ -14,11 +14,16 @@ from typing import Any
 
 import numpy as np
 
+from compass.experiments.report import Report
 from compass.experiments.workspace import Workspace, settings_key
-from compass.utils.stats import mean_std
+from compass.finetune.vo import VOConfig, run_vo
+from compass.metrics.kitti import evaluate
+from compass.metrics.trajectory import read_trajectory
 from compass.plots import plot_axes
+from compass.tasks.drone import AXES
+from compass.utils.stats import mean_std
 
-__all__ = ["EXPERIMENTS", "Report"]
+__all__ = ["PAPER_EXPERIMENTS"]
 
 # Table I of the paper: steering L1, mean +- std over 5 runs (seen, unseen).
 PAPER_STEERING = {"scratch": ("0.085 ± 0.019", "0.120 ± 0.009"), "cpc": ("0.037 ± 0.012", "0.101 ± 0.017"),
@@ -26,21 +31,6 @@ PAPER_STEERING = {"scratch": ("0.085 ± 0.019", "0.120 ± 0.009"), "cpc": ("0.03
                   "disjoint": ("0.039 ± 0.017", "0.131 ± 0.016"), "compass": ("0.041 ± 0.021", "0.071 ± 0.023")}
 # Table II of the paper: COMPASS on KITTI 09 and 10 (t_rel %, r_rel deg/100 m).
 PAPER_VO = {"09": (2.79, 0.98), "10": (2.41, 1.00)}
-
-
-@dataclass
-class Report:
-    """What an experiment found: markdown sections and figures (written by the caller)."""
-
-    title: str
-    sections: list[str] = field(default_factory=list)
-    figures: dict[str, Callable[[Path], None]] = field(default_factory=dict)
-    rows: list[dict[str, Any]] = field(default_factory=list)  # per-seed results, written as NAME.csv
-
-    def table(self, header: list[str], rows: list[list[str]], caption: str = "") -> None:
-        lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-        lines += ["| " + " | ".join(r) + " |" for r in rows]
-        self.sections.append((caption + "\n\n" if caption else "") + "\n".join(lines))
 
 
 def _pm(values: list[float]) -> str:
@@ -130,7 +120,6 @@ def rgb_ablation(ws: Workspace) -> Report:
 def drone_efficiency(ws: Workspace) -> Report:
     """COMPASS and Scratch fine-tuned on shares of the drone training data; per-axis and mean
     velocity error."""
-    from compass.tasks.drone import AXES
 
     report = Report("Data efficiency on the drone task")
     results: dict[tuple[str, float], list[dict[str, Any]]] = {}
@@ -165,9 +154,6 @@ def visual_odometry(ws: Workspace) -> Report:
     """The COMPASS-pretrained flow encoder against Scratch on the built-in ``kitti`` sequences 09
     and 10 after training on 00-07, the checkpoint chosen on 08; both KITTI protocols, per-frame
     and sim(3) scale; zero motion as the row that needs no learning."""
-    from compass.finetune.vo import VOConfig, run_vo
-    from compass.metrics.kitti import evaluate
-    from compass.metrics.trajectory import read_trajectory
 
     report = Report("Visual odometry on the built-in KITTI-layout sequences 09 and 10 (the paper's Table II)")
     data = ws.kitti()
@@ -275,31 +261,11 @@ def pretraining_study(ws: Workspace) -> Report:
     return report
 
 
-def _evidence(name: str) -> Callable[[Workspace], Report]:
-    def run(ws: Workspace) -> Report:
-        from compass.experiments.evidence import EVIDENCE_EXPERIMENTS
-
-        report: Report = EVIDENCE_EXPERIMENTS[name](ws)
-        return report
-
-    run.__doc__ = f"The {name} experiment (compass.experiments.evidence)."
-    return run
-
-
-EXPERIMENTS: dict[str, Callable[[Workspace], Report]] = {
+# The paper's five comparisons (one-seed demonstrations; the registry adds the evidence experiments).
+PAPER_EXPERIMENTS: dict[str, Callable[[Workspace], Report]] = {
     "steering-table": steering_table,
     "rgb-ablation": rgb_ablation,
     "drone-efficiency": drone_efficiency,
     "vo": visual_odometry,
     "pretraining-study": pretraining_study,
-    **{name: _evidence(name) for name in ("evidence-pilot", "evidence-probe", "evidence-finetune")},
-    "fingerprint": lambda ws: _fingerprint(ws),
 }
-
-
-def _fingerprint(ws: Workspace) -> Report:
-    """Where build-to-build differences come from (compass.experiments.fingerprint)."""
-    from compass.experiments.fingerprint import fingerprint
-
-    report: Report = fingerprint(ws)
-    return report

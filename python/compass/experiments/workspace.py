@@ -18,10 +18,15 @@ from typing import Any
 from compass.checkpoint import weights_path
 from compass.config import PRESET_CONFIGS, PretrainConfig
 from compass.experiments.settings import Scale
+from compass.finetune.task import RegressionConfig, run
+from compass.pretrain import graph_config, train
 from compass.synth.common import MARKER
-from compass.synth.families import FamilyWorldSpec
-from compass.synth.racing import RacingSpec
-from compass.synth.tartanair import TartanAirSpec
+from compass.synth.drone import write_drone
+from compass.synth.families import FamilyWorldSpec, write_family_world
+from compass.synth.kitti import write_kitti
+from compass.synth.racing import RacingSpec, write_racing
+from compass.synth.tartanair import TartanAirSpec, write_tartanair
+from compass.tasks import get_task
 from compass.utils.files import read_csv_numbers, write_json_atomic
 
 __all__ = ["Workspace", "settings_key"]
@@ -64,26 +69,21 @@ class Workspace:
     def world(self, spec: TartanAirSpec | FamilyWorldSpec | None = None) -> Path:
         """The built-in world of `spec` (default: the scale's), or a world of appearance families."""
         if isinstance(spec, FamilyWorldSpec):
-            from compass.synth.families import write_family_world
 
             return self._data("family-world", spec, write_family_world)
-        from compass.synth.tartanair import write_tartanair
 
         return self._data("tartanair", spec or self.scale.world, write_tartanair)
 
     def racing(self, spec: RacingSpec | None = None) -> Path:
         """The racing set of `spec` (default: the scale's)."""
-        from compass.synth.racing import write_racing
 
         return self._data("racing", spec or self.scale.racing, write_racing)
 
     def drone(self) -> Path:
-        from compass.synth.drone import write_drone
 
         return self._data("drone", self.scale.drone, write_drone)
 
     def kitti(self) -> Path:
-        from compass.synth.kitti import write_kitti
 
         return self._data("kitti", self.scale.kitti, write_kitti)
 
@@ -98,7 +98,6 @@ class Workspace:
         pretraining seed (initialisation, sampling, augmentation). ``scratch`` writes its random
         initialisation of that seed. `save_every` > 0 keeps a checkpoint every that many steps
         (a pilot reads them); 0 keeps the run's default."""
-        from compass.pretrain import graph_config, train
 
         s = self.scale
         steps = s.pre_steps if steps is None else steps
@@ -136,15 +135,14 @@ class Workspace:
         encoder's (default: the scale's pretraining width; a checkpoint brings its own); `lr`,
         `epochs` and the `racing` set default to the scale's; `lr_milestones` are the epochs after
         which the rate drops tenfold."""
-        from compass.finetune.task import RegressionConfig, run
-        from compass.tasks import get_task
 
         s = self.scale
         t = get_task(task)
         data = self.racing(racing) if task == "racing" else self.drone()
         cfg = RegressionConfig(task=task, data=str(data), split=split if split != "default" else t.default_split,
                                checkpoint=str(checkpoint) if checkpoint is not None else None, freeze=freeze,
-                               width=s.pre_width if width is None else width, size=s.ft_size, batch_size=s.ft_batch, epochs=s.ft_epochs if epochs is None else epochs, lr=s.ft_lr if lr is None else lr,
+                               width=s.pre_width if width is None else width, size=s.ft_size, batch_size=s.ft_batch,
+                               epochs=s.ft_epochs if epochs is None else epochs, lr=s.ft_lr if lr is None else lr,
                                loss=t.defaults.loss, data_fraction=data_fraction, seed=seed, device=self.device,
                                keep_last=1, val_every=val_every, lr_milestones=lr_milestones)
         # Named by the settings alone: experiments that need the same run share it.

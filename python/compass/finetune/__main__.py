@@ -9,19 +9,21 @@ import csv
 import io
 import signal
 import sys
-import warnings
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from compass import export as export_command
 from compass.checkpoint import CheckpointError
-from compass.errors import LoaderError
 from compass.data.clips import image_size as first_image_size
+from compass.errors import LoaderError
 from compass.finetune.task import RegressionConfig, annotated_clips, evaluate, predict, run
+from compass.finetune.vo import VOConfig, run_vo
 from compass.tasks import RegressionTask, TrainingSettings, get_task
 from compass.training import Stopped
-from compass.utils.cli import Parser, Renamed, fail, fraction, given_flags, image_size, nonneg_int, positive_float, positive_int
-from compass.utils.files import write_json_atomic, write_text_atomic
+from compass.utils.cli import (Parser, Renamed, checkpoint_flag, fail, fraction, given_flags, image_size, nonneg_int,
+                               positive_float, positive_int, take_checkpoint)
+from compass.utils.files import output_file, write_json_atomic, write_text_atomic
 from compass.utils.stats import mean_std
 
 ERRORS = (LoaderError, CheckpointError, ValueError, OSError)
@@ -73,30 +75,11 @@ def _resume(p: argparse.ArgumentParser, unit: str) -> None:
                    help=f"auto (default: continue the run in OUT when it was trained with the same settings; otherwise stop "
                    f"and name what differs), none (start afresh there; removes the old run's checkpoints), or {unit} "
                    "number")
-    p.add_argument("--no-resume", action="store_true", help=argparse.SUPPRESS)  # the old spelling of --resume none
+    p.add_argument("--no-resume", dest="resume", action=Renamed, new="--resume", const="none")
 
 
 def _resume_mode(args: argparse.Namespace) -> str:
-    if args.no_resume:
-        warnings.warn("--no-resume is now --resume none (--no-resume will go)", FutureWarning, stacklevel=1)
-        return "none"
     return str(args.resume)
-
-
-def _checkpoint_in(p: argparse.ArgumentParser, what: str) -> None:
-    """``--checkpoint`` (as in training), and the old positional spelling, accepted with a warning."""
-    p.add_argument("--checkpoint", default=None, help=what)
-    p.add_argument("old_checkpoint", nargs="?", default=None, help=argparse.SUPPRESS)
-
-
-def _take_checkpoint(args: argparse.Namespace, parser_error: Any) -> None:
-    if args.old_checkpoint is not None:
-        if args.checkpoint is not None:
-            parser_error("give the checkpoint once, as --checkpoint")
-        warnings.warn("the checkpoint is now --checkpoint CKPT (the positional form will go)", FutureWarning, stacklevel=1)
-        args.checkpoint = args.old_checkpoint
-    if args.checkpoint is None:
-        parser_error("--checkpoint is required")
 
 
 def _regression(sub: Any, task: RegressionTask, summary: str, description: str) -> argparse.ArgumentParser:
@@ -120,25 +103,25 @@ def _regression(sub: Any, task: RegressionTask, summary: str, description: str) 
                    + (f", random-resized crops of {paper.crop_scale[0]:g}-1 of the area" if paper.crop_scale[0] < 1 else "")
                    + "; the flags below override single settings")
     p.add_argument("--size", type=image_size, default=None,
-                   help=f"input WIDTHxHEIGHT (default {_wxh(d.size, d.short_side)}; --paper: {_wxh(paper.size, paper.short_side)})")
+                   help=f"input WIDTHxHEIGHT (default {_wxh(d.size, d.short_side)}; --scale paper: {_wxh(paper.size, paper.short_side)})")
     p.add_argument("--width", type=positive_float, default=None,
-                   help=f"encoder width from scratch, a checkpoint brings its own (default {d.width}; --paper: {paper.width})")
-    p.add_argument("--epochs", type=positive_int, default=None, help=f"epochs (default {d.epochs}; --paper: {paper.epochs})")
+                   help=f"encoder width from scratch, a checkpoint brings its own (default {d.width}; --scale paper: {paper.width})")
+    p.add_argument("--epochs", type=positive_int, default=None, help=f"epochs (default {d.epochs}; --scale paper: {paper.epochs})")
     p.add_argument("--batch-size", type=positive_int, default=None,
-                   help=f"clips per batch (default {d.batch_size}; --paper: {paper.batch_size})")
-    p.add_argument("--lr", type=positive_float, default=None, help=f"Adam learning rate (default {d.lr:g}; --paper: {paper.lr:g})")
+                   help=f"clips per batch (default {d.batch_size}; --scale paper: {paper.batch_size})")
+    p.add_argument("--lr", type=positive_float, default=None, help=f"Adam learning rate (default {d.lr:g}; --scale paper: {paper.lr:g})")
     p.add_argument("--lr-milestones", type=_milestones, default=None,
                    help="epochs after which the learning rate drops by 10, comma-separated, or none (default none; "
                    f"--paper: {','.join(map(str, paper.lr_milestones))})")
     p.add_argument("--loss", default=None, choices=["l1", "mse"],
-                   help=f"training loss (default {d.loss}; --paper: {paper.loss})")
+                   help=f"training loss (default {d.loss}; --scale paper: {paper.loss})")
     p.add_argument("--crop-scale", type=_scale, default=None,
                    help="random-resized crops for training covering this share of the area up to all of it, one crop "
-                   f"per clip (default {d.crop_scale[0]:g}: none; --paper: {paper.crop_scale[0]:g})")
+                   f"per clip (default {d.crop_scale[0]:g}: none; --scale paper: {paper.crop_scale[0]:g})")
     p.add_argument("--repeats", type=positive_int, default=1,
                    help="independent runs with seeds SEED, SEED+1, ... in OUT/run0, run1, ...; summary.json has their "
                    "mean, std and each run (the paper's tables: 5)")
-    p.add_argument("--runs", type=positive_int, default=None, help=argparse.SUPPRESS)  # the old name of --repeats
+    p.add_argument("--runs", dest="repeats", action=Renamed, new="--repeats")
     p.add_argument("--data-fraction", type=fraction, default=1.0,
                    help="share of the training clips used, a seeded random subset (data-efficiency sweeps; default 1)")
     p.add_argument("--seed", type=nonneg_int, default=0, help="seed of initialisation, shuffling and crops (default 0)")
@@ -166,7 +149,7 @@ def build_parser() -> argparse.ArgumentParser:
         e = sub.add_parser(name, help=f"{verb} a fine-tuned racing or drone model on a set",
                            description=f"{verb.capitalize()} a fine-tuned model (a checkpoint, or a run folder: its best "
                            "epoch) on the clips of an annotation file.")
-        _checkpoint_in(e, "a fine-tuned checkpoint (.safetensors with its sidecar) or its run folder (its best epoch)")
+        checkpoint_flag(e, "a fine-tuned checkpoint (.safetensors with its sidecar) or its run folder (its best epoch)")
         e.add_argument("--data", type=Path, default=None,
                        help="the set's folder (the annotations' image paths are relative to it)")
         e.add_argument("old_data", nargs="?", type=Path, default=None, help=argparse.SUPPRESS)
@@ -211,18 +194,7 @@ def build_parser() -> argparse.ArgumentParser:
     _resume(v, "a step")
     v.add_argument("--quiet", action="store_true", help="no progress bar")
     _runtime(v)
-    e = sub.add_parser("export", help="export a trained encoder to ONNX (checked with onnxruntime when installed)",
-                       description="Export the encoder of a checkpoint to ONNX and check it against torch.")
-    _checkpoint_in(e, "a checkpoint (.safetensors with its sidecar, a fine-tuned run folder, or a reference .pth.tar)")
-    e.add_argument("--modality", default="rgb", help="which encoder (rgb, depth, flow, seg; default rgb)")
-    e.add_argument("--whole", action="store_true",
-                   help="a fine-tuned racing or drone model: export encoder and head (clip in, prediction out), at its "
-                   "own input size and clip length unless --size / --frames say otherwise")
-    e.add_argument("--size", type=image_size, default=None, help="input WIDTHxHEIGHT of the exported graph (default 64x64)")
-    e.add_argument("--frames", type=positive_int, default=None, help="frames (T) of the input clip (default 1)")
-    e.add_argument("--out", type=Path, required=True,
-                   help="a file (NAME.onnx) or a folder: OUT/encoder_MODALITY.onnx, or OUT/model.onnx with --whole")
-    e.add_argument("--quiet", action="store_true", help="the written file's line only")
+    export_command.add_arguments(sub.add_parser("export", help=export_command.SUMMARY, description=export_command.DESCRIPTION))
     return parser
 
 
@@ -233,13 +205,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.task in ("racing", "drone", "vo") and args.data is None and args.config is None:
         parser.error("--data is required (or --config, a run's config.json)")
     if args.task in ("evaluate", "predict", "export"):
-        _take_checkpoint(args, parser.error)
+        take_checkpoint(args, parser.error)
     if args.task in ("evaluate", "predict"):
         if args.old_data is not None:
-            args.data = args.data or args.old_data
+            parser.error(f"the set is given as --data {args.old_data}, not as a positional argument")
         if args.data is None:
             parser.error("--data is required")
-    handlers = {"export": _export, "vo": _vo, "evaluate": _evaluate, "predict": _predict}
+    handlers = {"export": export_command.run, "vo": _vo, "evaluate": _evaluate, "predict": _predict}
     try:
         return handlers.get(args.task, _fine_tune)(args)
     except Stopped as e:
@@ -277,7 +249,7 @@ def regression_config(args: argparse.Namespace) -> RegressionConfig:
 
 
 # Flags whose destination is not the config's field of the same name.
-_NOT_SETTINGS = {"task", "config", "out", "resume", "no_resume", "quiet", "repeats", "runs", "scale", "given"}
+_NOT_SETTINGS = {"task", "config", "out", "resume", "quiet", "repeats", "scale", "given"}
 
 
 def _from_config(args: argparse.Namespace, kind: Any, renamed: dict[str, tuple[str, Any]]) -> Any:
@@ -313,9 +285,6 @@ def _quiet_log(message: str) -> None:
 
 
 def _fine_tune(args: argparse.Namespace) -> int:
-    if args.runs is not None:
-        warnings.warn("--runs is now --repeats (--runs will go)", FutureWarning, stacklevel=1)
-        args.repeats = args.runs
     cfg = regression_config(args)
     task = get_task(cfg.task)
     results = []
@@ -344,7 +313,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     result = evaluate(args.checkpoint, args.data, args.ann, args.split, args.device, args.threads, args.batch_size)
     written = ""
     if args.out is not None:
-        target = _target(args.out, "evaluation.json", (".json",))
+        target = output_file(args.out, "evaluation.json", (".json",))
         write_json_atomic(target, result)
         written = f"; written to {target}"
     print(f"{result['task']} on {result['clips']} clips of {args.data} ({result['checkpoint']}): "
@@ -352,34 +321,9 @@ def _evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _target(out: Path, name: str, suffixes: tuple[str, ...]) -> Path:
-    """The file a result goes to: `out` itself when it names a file of one of `suffixes`
-    (``--out steering.onnx``), else ``out/name`` (a folder, made).
-
-    Raises:
-        ValueError: `out` is an existing file of another kind.
-    """
-    if out.suffix.lower() in suffixes and not out.is_dir():
-        out.parent.mkdir(parents=True, exist_ok=True)
-        return out
-    return _folder(out) / name
-
-
-def _folder(out: Path) -> Path:
-    """`out` as a folder made for the result (an existing file there is an error, not a target).
-
-    Raises:
-        ValueError: `out` is a file.
-    """
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out}: is a file; --out names a folder (its result files go inside)")
-    out.mkdir(parents=True, exist_ok=True)
-    return out
-
-
 def _predict(args: argparse.Namespace) -> int:
     rows, weights = predict(args.checkpoint, args.data, args.ann, args.split, args.device, args.threads, args.batch_size)
-    target = None if args.out is None else _target(args.out, f"predictions.{args.format}", (".csv", ".json"))
+    target = None if args.out is None else output_file(args.out, f"predictions.{args.format}", (".csv", ".json"))
     if target is not None:
         args.format = target.suffix.lower().lstrip(".")  # --out preds.json writes JSON
     if target is not None and args.format == "json":
@@ -400,7 +344,6 @@ def _predict(args: argparse.Namespace) -> int:
 
 
 def _vo(args: argparse.Namespace) -> int:
-    from compass.finetune.vo import VOConfig, run_vo
 
     def seqs(text: str) -> tuple[str, ...]:
         return tuple(s for s in text.split(",") if s)
@@ -427,38 +370,6 @@ def _vo(args: argparse.Namespace) -> int:
             if "t_rel" in r:
                 print(f"{seq}: t_rel {r['t_rel']:.2f} % r_rel {r['r_rel']:.2f} deg/100m [protocol={protocol} scale=per-frame]")
     print(f"estimates in {args.out} (estimate_SEQ_motion.txt, _kitti.txt, _tum.txt); scores in {args.out / 'results.json'}")
-    return 0
-
-
-def _export(args: argparse.Namespace) -> int:
-    import torch
-
-    from compass.export import export_onnx
-    from compass.weights import load_encoder, load_finetuned
-    from compass.models.encoders import MODALITY_CHANNELS
-
-    from compass.checkpoint import read_sidecar, resolve_checkpoint
-    from compass.export import input_metadata
-
-    torch.manual_seed(0)  # the example input the export traces and checks with
-    if args.whole:
-        model, task, config, _ = load_finetuned(args.checkpoint)
-        h, w = args.size or tuple(config.get("size", (64, 64)))
-        example = torch.randn(1, 3, args.frames or task.clip_len, h, w)
-        target = _target(args.out, "model.onnx", (".onnx",))
-        meta = input_metadata("rgb") | {"compass.task": task.name, "compass.outputs": ", ".join(task.columns)}
-        diff = export_onnx(model, example, target, metadata=meta)
-    else:
-        encoder, _ = load_encoder(args.checkpoint, args.modality, 1.0)
-        h, w = args.size or (64, 64)
-        example = torch.randn(1, MODALITY_CHANNELS[args.modality], args.frames or 1, h, w)
-        target = _target(args.out, f"encoder_{args.modality}.onnx", (".onnx",))
-        sidecar = read_sidecar(resolve_checkpoint(args.checkpoint)) or {}
-        data = (sidecar.get("config") or {}).get("data")
-        loader = data.get("loader") if isinstance(data, dict) else None  # a pretraining run's loader settings
-        diff = export_onnx(encoder, example, target, metadata=input_metadata(args.modality, loader))
-    check = "onnxruntime not installed: not checked" if diff is None else f"onnxruntime matches torch within {diff:.1e}"
-    print(f"wrote {target} ({check})")
     return 0
 
 

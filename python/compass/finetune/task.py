@@ -23,16 +23,14 @@ from torch import nn
 
 from compass import checkpoint as ckpt
 from compass.data.annotations import Frame
-from compass.data.clips import ClipBatches
+from compass.data.clips import ClipBatches, split_clips
 from compass.data.clips import annotated_clips as read_clips
-from compass.data.clips import split_clips
 from compass.loop import Loop
 from compass.models.heads import RegressionModel
 from compass.plots import plot_curves
 from compass.runs import RunFolder, parse_resume
 from compass.tasks import RegressionTask, get_task
-from compass.training import (Precision, checkpoint_state, fast_layout, freeze, make_optimizer, optimiser_step, progress,
-                              train_mode)
+from compass.training import Precision, checkpoint_state, fast_layout, freeze, make_optimizer, optimiser_step, progress, train_mode
 from compass.utils.dist import pick_device
 from compass.utils.files import write_json_atomic
 from compass.utils.provenance import git_commit

@@ -206,7 +206,7 @@ class GraphConfig:
             raise ValueError(f"unknown losses {sorted(unknown)} (known: {', '.join(LOSSES)})")
         if self.projection not in PROJECTIONS:
             raise ValueError(f"unknown projection {self.projection!r} (known: {', '.join(PROJECTIONS)})")
-        if self.anchor not in self.spatial and any(l in self.losses for l in ("s", "sm", "sm_intra")):
+        if self.anchor not in self.spatial and any(name in self.losses for name in ("s", "sm", "sm_intra")):
             raise ValueError(f"anchor {self.anchor!r} must be a spatial modality")
         if self.pred_steps < 1:
             raise ValueError(f"pred_steps must be at least 1, got {self.pred_steps}")
@@ -301,7 +301,7 @@ class MultimodalGraph(nn.Module):
                 {f"{a}__{b}__{side}": ProjectionHead(dim, out)
                  for a, b in itertools.combinations(config.modalities, 2) for side in (a, b)}
             )
-        if any(l in config.losses for l in ("m", "sm", "sm_intra")):
+        if any(name in config.losses for name in ("m", "sm", "sm_intra")):
             before = config.aggregate == "before_projection"
             if before and config.pred_steps > 1 and "m" in self.project and self.dim != dim:
                 raise ValueError(f"aggregate='before_projection' feeds predictions back into G: with pred_steps > 1, "

@@ -18,7 +18,8 @@ from compass.utils.cli import Parser, image_size, nonneg_int, positive_float, po
 
 def _common(p: argparse.ArgumentParser, size: str) -> None:
     p.add_argument("--out", type=Path, required=True, help="root folder to write (created; an interrupted run resumes where it can)")
-    p.add_argument("--seed", type=nonneg_int, default=0, help="seed of scenes and paths (default 0); the same seed writes byte-identical files")
+    p.add_argument("--seed", type=nonneg_int, default=0,
+                   help="seed of scenes and paths (default 0); the same seed writes byte-identical files")
     p.add_argument("--size", type=image_size, default=image_size(size), help=f"image size WIDTHxHEIGHT (default {size})")
     p.add_argument("--threads", type=nonneg_int, default=0, help="render threads (default 0: every core)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -51,7 +52,8 @@ def build_parser() -> Parser:
         "perturbations; the reference car-racing annotation JSON (img_rel_path, steering) with seen and unseen splits.",
     )
     _common(r, "160x120")
-    r.add_argument("--tracks", type=positive_int, default=TRACKS, help=f"track environments (default {TRACKS}, at least 3); unseen split: the last two are test "
+    r.add_argument("--tracks", type=positive_int, default=TRACKS,
+                   help=f"track environments (default {TRACKS}, at least 3); unseen split: the last two are test "
                    "tracks, the one before them the validation track")
     r.add_argument("--runs", type=positive_int, default=2, help="runs per track (default 2)")
     r.add_argument("--frames", type=positive_int, default=200, help="frames per run (default 200, 10 Hz)")
@@ -75,7 +77,8 @@ def build_parser() -> Parser:
     )
     _common(k, "416x128")
     k.add_argument("--sequences", type=positive_int, default=11, help="sequences 00.. (default 11: 00-10)")
-    k.add_argument("--frames", type=positive_int, default=300, help="frames per sequence (default 300); 09 and 10 get at least --long-m metres")
+    k.add_argument("--frames", type=positive_int, default=300,
+                   help="frames per sequence (default 300); 09 and 10 get at least --long-m metres")
     k.add_argument("--long-m", type=positive_float, default=1000.0, help="least length of sequences 09 and 10 in metres (default 1000)")
     return parser
 

@@ -96,7 +96,8 @@ def course(seed: int, run: int) -> tuple[dict[str, Any], np.ndarray]:
     for _ in range(12):
         a = rng.uniform(0, 2 * math.pi)
         x, y = (rx + rng.uniform(15, 30)) * math.cos(a), (ry + rng.uniform(15, 30)) * math.sin(a)
-        objects.append(scenes.cylinder(x, y, 0.3, 6.0, scenes.material("stripes", (0.35, 0.25, 0.15), (0.25, 0.17, 0.1), 0.15), scenes.TRUNK))
+        objects.append(scenes.cylinder(x, y, 0.3, 6.0, scenes.material("stripes", (0.35, 0.25, 0.15), (0.25, 0.17, 0.1), 0.15),
+                                       scenes.TRUNK))
         objects.append(scenes.sphere((x, y, -6.5), 2.0, scenes.material("noise", (0.15, 0.4, 0.12), (0.25, 0.5, 0.15), 0.4), scenes.CANOPY))
     return {"objects": objects, "lighting": scenes.lighting("day", rng)}, centres
 

@@ -70,7 +70,8 @@ def city(seed: int, sequence: int, loop_m: float) -> tuple[dict[str, Any], np.nd
                                       scenes.BUILDING, yaw=heading))
             if rng.uniform() < 0.3:  # a lamp post or a tree at the kerb
                 x, y = road[i] + side * rng.uniform(5.0, 6.0) * normal[i]
-                objects.append(scenes.cylinder(float(x), float(y), 0.15, 5.0, scenes.material("stripes", (0.3, 0.3, 0.3), (0.6, 0.6, 0.55), 0.5), scenes.POST))
+                post = scenes.material("stripes", (0.3, 0.3, 0.3), (0.6, 0.6, 0.55), 0.5)
+                objects.append(scenes.cylinder(float(x), float(y), 0.15, 5.0, post, scenes.POST))
         s += rng.uniform(9, 14)
     light = scenes.lighting("day", rng)
     # Far buildings are hidden by fog and not drawn: large loops stay fast to render.

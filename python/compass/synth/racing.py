@@ -36,7 +36,7 @@ import numpy as np
 from compass import _loader
 from compass.geometry import quaternion_from_euler
 from compass.synth import scenes
-from compass.synth.families import FAMILIES, Family
+from compass.synth.appearance import FAMILIES, Family
 from compass.synth.common import MARKER, Progress, manifest_entry, dense_loop, seed_of, tangents, wrap, write_json_atomic
 
 __all__ = ["MAX_STEER", "RacingSpec", "write_racing"]

@@ -212,7 +212,8 @@ def _forest(rng: np.random.Generator, winter: bool) -> Environment:
     scatter(rng, env, 70, 26, lambda: rng.uniform(0.2, 0.45), tree, 1.0)
     env.scene = {"objects": env.objects, "lighting": lighting("night" if winter else "day", rng)}
     if winter:
-        env.scene["lighting"].update(sky_top=[0.55, 0.6, 0.7], sky_horizon=[0.75, 0.78, 0.82], fog_color=[0.7, 0.72, 0.78], ambient=[0.3, 0.32, 0.38], fog_density=0.04)
+        env.scene["lighting"].update(sky_top=[0.55, 0.6, 0.7], sky_horizon=[0.75, 0.78, 0.82], fog_color=[0.7, 0.72, 0.78],
+                                     ambient=[0.3, 0.32, 0.38], fog_density=0.04)
     return env
 
 
@@ -284,13 +285,15 @@ def warehouse(rng: np.random.Generator) -> Environment:
 
     def shelf(x: float, y: float, r: float) -> Json:
         h = rng.uniform(2, 5)
-        return box((x, y, -h / 2), (r, 0.5, h / 2), material("stripes", (0.2, 0.35, 0.6), (0.8, 0.5, 0.1), 0.4), SHELF, yaw=float(rng.choice([0.0, math.pi / 2])))
+        return box((x, y, -h / 2), (r, 0.5, h / 2), material("stripes", (0.2, 0.35, 0.6), (0.8, 0.5, 0.1), 0.4), SHELF,
+                   yaw=float(rng.choice([0.0, math.pi / 2])))
 
     scatter(rng, env, 16, max(rx, ry) * 1.15 + 3, lambda: rng.uniform(1.0, 2.0), shelf, 0.5)
     scatter(rng, env, 20, max(rx, ry) * 1.15 + 3, lambda: 0.35,
             lambda x, y, r: cylinder(x, y, r, 8.0, material("solid", (0.6, 0.6, 0.62)), PILLAR))
     scatter(rng, env, 25, max(rx, ry) * 1.15 + 3, lambda: rng.uniform(0.4, 0.8),
-            lambda x, y, r: box((x, y, -r * 0.7), (r * 0.7, r * 0.7, r * 0.7), material("bricks", (0.65, 0.5, 0.3), (0.4, 0.3, 0.2), 0.3), CRATE))
+            lambda x, y, r: box((x, y, -r * 0.7), (r * 0.7, r * 0.7, r * 0.7),
+                                material("bricks", (0.65, 0.5, 0.3), (0.4, 0.3, 0.2), 0.3), CRATE))
     env.scene = {"objects": env.objects, "lighting": lighting("indoor", rng)}
     return env
 
@@ -300,9 +303,11 @@ def garden(rng: np.random.Generator) -> Environment:
     env = Environment("garden", {}, route, True, 1.5, 1.8, 0.6)
     env.objects.append(ground(material("checker", (0.3, 0.55, 0.2), (0.25, 0.48, 0.17), 2.0)))
     scatter(rng, env, 40, 18, lambda: rng.uniform(0.4, 1.0),
-            lambda x, y, r: sphere((x, y, -r * 0.8), r, material("noise", jitter_color(rng, (0.2, 0.45, 0.15)), (0.6, 0.2, 0.4), 0.25), BUSH), 0.3)
+            lambda x, y, r: sphere((x, y, -r * 0.8), r, material("noise", jitter_color(rng, (0.2, 0.45, 0.15)), (0.6, 0.2, 0.4), 0.25),
+                                   BUSH), 0.3)
     scatter(rng, env, 12, 18, lambda: rng.uniform(1.0, 2.0),
-            lambda x, y, r: box((x, y, -0.5), (r, 0.2, 0.5), material("bricks", (0.75, 0.72, 0.65), (0.5, 0.48, 0.45), 0.4), WALL, yaw=float(rng.uniform(0, 3))))
+            lambda x, y, r: box((x, y, -0.5), (r, 0.2, 0.5), material("bricks", (0.75, 0.72, 0.65), (0.5, 0.48, 0.45), 0.4), WALL,
+                                yaw=float(rng.uniform(0, 3))))
     scatter(rng, env, 8, 18, lambda: 0.3,
             lambda x, y, r: cylinder(x, y, r, 3.0, material("stripes", (0.9, 0.9, 0.88), (0.7, 0.7, 0.68), 0.3), PILLAR))
     env.scene = {"objects": env.objects, "lighting": lighting("day", rng)}

@@ -48,7 +48,7 @@ class RegressionTask:
             last is the one choices are made by.
         normalize, denormalize: Raw target <-> what the model regresses (identity for None).
         defaults: Settings of the CPU-sized default run.
-        paper: The reference code's settings (``--paper``).
+        paper: The reference code's settings (``--scale paper``).
     """
 
     name: str

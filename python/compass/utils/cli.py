@@ -7,7 +7,8 @@ import argparse
 import math
 from typing import Any, NoReturn
 
-__all__ = ["Parser", "Renamed", "fail", "given_flags", "fraction", "image_size", "nonneg_int", "positive_float", "positive_int"]
+__all__ = ["Parser", "Renamed", "checkpoint_flag", "fail", "given_flags", "fraction", "image_size", "nonneg_int", "positive_float",
+           "positive_int", "take_checkpoint"]
 
 
 def _number(text: str, kind: type[int] | type[float]) -> float:
@@ -60,9 +61,23 @@ def image_size(text: str) -> tuple[int, int]:
     return h, w
 
 
+def checkpoint_flag(p: argparse.ArgumentParser, what: str) -> None:
+    """``--checkpoint`` (as in training); the old positional spelling is refused with the new one."""
+    p.add_argument("--checkpoint", default=None, help=what)
+    p.add_argument("old_checkpoint", nargs="?", default=None, help=argparse.SUPPRESS)
+
+
+def take_checkpoint(args: argparse.Namespace, parser_error: Any) -> None:
+    """``--checkpoint`` from either spelling; the parser's error without one."""
+    if args.old_checkpoint is not None:
+        parser_error(f"the checkpoint is given as --checkpoint {args.old_checkpoint}, not as a positional argument")
+    if args.checkpoint is None:
+        parser_error("--checkpoint is required")
+
+
 class Renamed(argparse.Action):
-    """An old spelling of a flag: sets the new flag's destination (to `const` for a switch, else
-    to the value given) and warns that it will go. Hidden from ``--help``."""
+    """An old spelling of a flag, gone: using it is a one-line error that names the new spelling
+    (for a switch, with its value `const`). Hidden from ``--help``."""
 
     def __init__(self, option_strings: list[str], dest: str, new: str = "", const: object = None,
                  nargs: int | str | None = None, **kwargs: object) -> None:
@@ -73,12 +88,7 @@ class Renamed(argparse.Action):
 
     def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: object,
                  option_string: str | None = None) -> None:
-        import warnings
-
-        value = self.const if self.const is not None else values
-        warnings.warn(f"{option_string} is now {self.new}" + ("" if self.const is None else f" {value}")
-                      + f" ({option_string} will go)", FutureWarning, stacklevel=2)
-        setattr(namespace, self.dest, value)
+        parser.error(f"{option_string} was renamed: use {self.new}" + ("" if self.const is None else f" {self.const}"))
 
 
 def fail(prog: str, error: BaseException) -> int:

@@ -11,7 +11,7 @@ from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["atomic_write", "write_csv_atomic", "write_json_atomic", "write_text_atomic"]
+__all__ = ["atomic_write", "output_file", "output_folder", "write_csv_atomic", "write_json_atomic", "write_text_atomic"]
 
 
 def atomic_write(path: Path, write: Callable[[Path], Any]) -> None:
@@ -84,3 +84,28 @@ def write_csv_atomic(path: Path, rows: Iterable[dict[str, Any]], fields: Sequenc
             w.writerows(rows)
 
     atomic_write(path, write)
+
+
+def output_file(out: Path, name: str, suffixes: tuple[str, ...]) -> Path:
+    """The file a result goes to: `out` itself when it names a file of one of `suffixes`
+    (``--out steering.onnx``), else ``out/name`` (a folder, made).
+
+    Raises:
+        ValueError: `out` is an existing file of another kind.
+    """
+    if out.suffix.lower() in suffixes and not out.is_dir():
+        out.parent.mkdir(parents=True, exist_ok=True)
+        return out
+    return output_folder(out) / name
+
+
+def output_folder(out: Path) -> Path:
+    """`out` as a folder made for the result (an existing file there is an error, not a target).
+
+    Raises:
+        ValueError: `out` is a file.
+    """
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: is a file; --out names a folder (its result files go inside)")
+    out.mkdir(parents=True, exist_ok=True)
+    return out
