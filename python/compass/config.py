@@ -9,7 +9,8 @@ from typing import Any
 
 from compass.data.settings import PRETRAIN_LOADER, PRETRAIN_SIZES, LoaderConfig
 from compass.utils.files import write_json_atomic
-from compass.utils.settings import RunSettings, runtime
+from compass.utils.cli import int_list, name_list, nonneg_int, positive_float, positive_int, weights
+from compass.utils.settings import RunSettings, setting
 
 __all__ = ["DataConfig", "OptimConfig", "PRESET_CONFIGS", "PRETRAIN_LOADER", "PretrainConfig"]
 
@@ -23,7 +24,8 @@ _OLD_NAMES = {"threads": "num_threads"}
 class DataConfig:
     """What the loader feeds: the dataset and the loader's settings."""
 
-    root: str | None = None  # None: the built-in default set (compass.synth.default_dataset)
+    root: str | None = setting(None, flag="--data", convert=str,
+                               help="dataset root (TartanAir, KITTI or a manifest); default: the built-in world")
     loader: LoaderConfig = PRETRAIN_LOADER
 
     @staticmethod
@@ -35,7 +37,11 @@ class DataConfig:
         return DataConfig(root=d.get("root"), loader=LoaderConfig.from_dict(values, PRETRAIN_LOADER))
 
 
+
 EPOCH_UNITS = ("clips", "trajectories")
+# Where a run computes in bfloat16 (compass.training.Precision), and the 3-D convolutions' memory format.
+PRECISIONS = ("auto", "fp32", "bf16")
+LAYOUTS = ("auto", "channels-last", "contiguous")
 
 
 @dataclass(frozen=True)
@@ -55,12 +61,19 @@ class OptimConfig:
         lr_gamma: The factor of each decay.
     """
 
-    lr: float = 1e-3
+    lr: float = setting(1e-3, flag="--lr", type=positive_float, help="Adam learning rate (default 1e-3)")
     weight_decay: float = 1e-5
-    epochs: int = runtime(4)
-    max_steps: int | None = runtime(None)
-    epoch_unit: str = "clips"
-    lr_milestones: tuple[int, ...] = ()
+    epochs: int = setting(4, flag="--epochs", type=positive_int, is_runtime=True, help="epochs (overrides the preset config)")
+    max_steps: int | None = setting(None, flag="--max-steps", type=positive_int, is_runtime=True,
+                                    help="train this many optimiser steps in all (a rerun with a larger value continues to it); "
+                                    "with --epochs too, whichever ends first")
+    epoch_unit: str = setting("clips", flag="--epoch-unit", choices=EPOCH_UNITS,
+                              help="what an epoch is: clips (every clip of every trajectory; the cpu scale) or trajectories "
+                              "(one clip per trajectory, as MemDPC counts epochs; the paper scale); the step count is printed "
+                              "at the start")
+    lr_milestones: tuple[int, ...] = setting((), flag="--lr-milestones", type=int_list,
+                                             help="epochs after which the learning rate is multiplied by 0.1, comma-separated "
+                                             "(the paper scale: 300,400, MemDPC's step decay; empty: none)")
     lr_gamma: float = 0.1
 
     def __post_init__(self) -> None:
@@ -86,21 +99,43 @@ class PretrainConfig(RunSettings):
     preset: str = "compass"
     graph_variant: str = "paper"
     graph_options: dict[str, str] | None = None
-    width: float = 0.25
-    spatial: tuple[str, ...] | None = None
-    temporal: tuple[str, ...] | None = None
-    objectives: tuple[str, ...] | None = None
-    loss_weights: dict[str, float] | None = None
+    width: float = setting(0.25, flag="--width", type=positive_float, help="encoder width multiplier (1.0 is the paper's network)")
+    spatial: tuple[str, ...] | None = setting(
+        None, flag="--spatial", type=name_list,
+        help="spatial modalities, comma-separated (the preset's by default; compass: rgb,depth; add seg for segmentation)")
+    temporal: tuple[str, ...] | None = setting(None, flag="--temporal", type=name_list,
+                                               help="temporal modalities, comma-separated (compass: flow)")
+    objectives: tuple[str, ...] | None = setting(
+        None, flag="--objectives", type=name_list,
+        help="the objectives trained, comma-separated: m (L_m, temporal: each spatial modality predicts the next flow step), "
+        "s (L_s, spatial: the spatial modalities of one moment agree), sm (L_sm, spatio-temporal: the future across "
+        "modalities), sm_intra, instance (the baselines'); default the preset's (compass: m,s,sm). Refused at the start "
+        "when one cannot be formed from the modalities (m needs --temporal, s two spatial modalities) or none would train")
+    loss_weights: dict[str, float] | None = setting(None, flag="--loss-weights", type=weights,
+                                                    help="objective weights, e.g. m=1,s=0.5,sm=1 (default all 1: L = L_m + L_s + L_sm)")
     data: DataConfig = field(default_factory=DataConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     # seed, device, amp (False: float32 on CUDA too, as precision "fp32") and keep_last: RunSettings'.
-    precision: str = runtime("auto")  # auto (bf16 on CUDA and on CPUs with AMX or AVX-512 BF16), fp32 or bf16
-    compile: bool = runtime(False)
-    compile_backend: str = runtime("inductor")  # torch.compile's backend ("aot_eager": traced, not code-generated)
-    layout: str = runtime("auto")  # the 3-D convolutions' memory format: auto (channels-last on the CPU), channels-last, contiguous
-    save_every: int = runtime(0)  # steps between checkpoints; 0: at the end of every epoch
-    init: str | None = None  # weights to start from (a checkpoint or a run folder): not a resume
-    probe_every: int = runtime(100)  # steps between downstream probes (compass.probe); 0: none
+    precision: str = setting("auto", flag="--precision", choices=PRECISIONS, is_runtime=True,
+                             help="auto (default): bfloat16 autocast on CUDA and on CPUs with AMX or AVX-512 BF16 (where it is "
+                             "faster), float32 on other CPUs; fp32: never; bf16: always")
+    compile: bool = setting(False, flag="--compile", switch=True, is_runtime=True,
+                            help="torch.compile the model (slow first step, faster after)")
+    compile_backend: str = setting("inductor", flag="--compile-backend", choices=("inductor", "aot_eager", "eager"), is_runtime=True,
+                                   help="torch.compile's backend: inductor (generated kernels; a CPU's first step takes "
+                                   "minutes) or aot_eager (traced only: checks the graph compiles, quickly)")
+    layout: str = setting("auto", flag="--layout", choices=LAYOUTS, is_runtime=True,
+                          help="memory format of the 3-D convolutions: auto (default: channels-last on the CPU, where oneDNN "
+                          "is faster with it; the default on CUDA), channels-last (on any device), contiguous")
+    save_every: int = setting(0, flag="--save-every", type=nonneg_int, is_runtime=True,
+                              help="steps between checkpoints (default: every epoch)")
+    init: str | None = setting(None, flag="--init",
+                               help="start from these weights (a checkpoint file or a run folder: its newest checkpoint) "
+                               "instead of a random initialisation; a fresh run, not a resume")
+    probe_every: int = setting(100, flag="--probe-every", type=nonneg_int, is_runtime=True,
+                               help="steps between downstream probes: a ridge head on frozen features, steering and depth "
+                               "layout (RGB) and ego-motion (flow), logged as probe_* in metrics.csv, TensorBoard and "
+                               "loss_curves.png (default 100; 0: off)")
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), indent=1)

@@ -9,10 +9,8 @@ final checkpoint.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import hashlib
-import json
 import os
 import signal
 import sys
@@ -24,23 +22,22 @@ from typing import Any
 
 import torch
 
-from compass.config import EPOCH_UNITS, PRESET_CONFIGS, PretrainConfig
+from compass.config import PretrainConfig
 from compass.data.flow import available_streams
 from compass.data.loader import TorchClipLoader, open_dataset
 from compass.data.prepare import summary as prepared_summary
 from compass.errors import LoaderError
 from compass.loop import Loop
-from compass.methods import METHODS, config_from_sidecar, method_config, variant_config
-from compass.models.encoders import MODALITY_CHANNELS
-from compass.models.graph import GRAPH_OPTIONS, GRAPH_VARIANTS, GraphConfig, MultimodalGraph
+from compass.methods import config_from_sidecar, method_config, variant_config
+from compass.models.graph import GraphConfig, MultimodalGraph
 from compass.plots import plot_curves
+from compass.pretrain_cli import base_config, build_parser, with_flags
 from compass.probe import build_probe
 from compass.runs import RunFolder, parse_resume
 from compass.synth import default_dataset
-from compass.training import (LAYOUTS, PRECISIONS, Precision, Schedule, Stopped, checkpoint_state, fast_layout, make_optimizer,
-                              optimiser_step, set_lr)
+from compass.training import Precision, Schedule, Stopped, checkpoint_state, fast_layout, make_optimizer, optimiser_step, set_lr
 from compass.utils import dist
-from compass.utils.cli import Parser, Renamed, fail, image_size, nonneg_int, positive_float, positive_int
+from compass.utils.cli import fail
 from compass.utils.provenance import git_commit
 from compass.utils.settings import runtime_settings
 from compass.weights import load_into
@@ -442,154 +439,15 @@ def _finish(r: PretrainRun) -> Path:
     return final
 
 
-# The help of each graph option's flag (`--aggregate` for ``aggregate``, ...): one per GRAPH_OPTIONS entry.
-GRAPH_OPTION_HELP = {
-    "aggregate": ("where G sits: before_projection (P(F_m(G(E))), the paper) or after_projection (P(G(F_m(E))))"),
-    "st_anchors": ("L_sm anchors: all_spatial (every spatial modality, the paper) or anchor (RGB alone)"),
-    "spatial_loss": ("L_s: instance (one instance per clip step, the paper) or dense (one per spatial cell)"),
-    "reduction": ("terms of one objective (modalities, anchors, directions): sum (the paper) or mean"),
-    "predictive_negatives": ("L_m's and L_sm's negatives: steps (Eq. 1: the other time steps of the clip and of other clips) "
-                             "or cells (DPC: the other cells of the frame and of other clips)"),
-    "motion_query": ("L_m's query: aggregated (P(F_m(G(E))), as the authors' VO code feeds flow through its GRU) or "
-                     "literal (P(F_m(E)) of the last step, Eq. 1's text)"),
-    "sm_targets": ("L_sm's positives: own_and_temporal (the anchor's own future too, Eq. 1's 'its own') or "
-                   "temporal (the temporal modalities only)"),
-    "instance_negatives": ("CMC, JOINT, DISJOINT: other_moments (negatives from other clips, as CMC) or all (other steps of "
-                           "the same clip too)"),
-}
-
-
-def _add_graph_option_flags(p: argparse.ArgumentParser) -> None:
-    """A flag per graph option (``--aggregate`` for ``aggregate``, ...), its choices the option's."""
-    for name, values in GRAPH_OPTIONS.items():
-        p.add_argument(f"--{name.replace('_', '-')}", default=None, choices=values, help=GRAPH_OPTION_HELP[name])
-
-
-def _add_objective_flags(p: argparse.ArgumentParser) -> None:
-    """What the graph trains: its modalities, objectives, their weights and its reading of the paper."""
-    p.add_argument("--spatial", default=None,
-                   help="spatial modalities, comma-separated (the preset's by default; compass: rgb,depth; add seg for segmentation)")
-    p.add_argument("--temporal", default=None, help="temporal modalities, comma-separated (compass: flow)")
-    p.add_argument("--objectives", default=None,
-                   help="the objectives trained, comma-separated: m (L_m, temporal: each spatial modality predicts the "
-                   "next flow step), s (L_s, spatial: the spatial modalities of one moment agree), sm (L_sm, "
-                   "spatio-temporal: the future across modalities), sm_intra, instance (the baselines'); default the "
-                   "preset's (compass: m,s,sm). Refused at the start when one cannot be formed from the modalities "
-                   "(m needs --temporal, s two spatial modalities) or none would train")
-    p.add_argument("--loss-weights", default=None,
-                   help="objective weights, e.g. m=1,s=0.5,sm=1 (default all 1: L = L_m + L_s + L_sm)")
-    p.add_argument("--graph-variant", default=None, choices=sorted(GRAPH_VARIANTS),
-                   help="the graph's reading of the paper: paper (default: G on encoder features before F_m, every spatial "
-                   "modality an L_sm anchor, instance-level L_s, terms summed, Eq. 1's other-step negatives, L_sm with "
-                   "the anchor's own future, instance baselines' negatives from other clips) or legacy (compass 0.1.0 "
-                   "entirely, the baselines' scoring included); the flags below change one setting each")
-    _add_graph_option_flags(p)
-
-
-def _add_data_flags(p: argparse.ArgumentParser) -> None:
-    """How the loader reads: threads, caches, where flow comes from, what a damaged file does."""
-    p.add_argument("--threads", type=nonneg_int, default=None, help="loader threads (default: every core)")
-    p.add_argument("--cache-mb", type=nonneg_int, default=None,
-                   help="decoded-frame cache in MB (0: off); epochs after the first skip decoding")
-    p.add_argument("--prepared-dir", default=None,
-                   help="keep decoded frames at the training resolution in this folder between runs (off by default): "
-                   "later runs on the same data, and later epochs, read them instead of decoding. The run fills it with "
-                   "its own settings and prints at its end how many frames it found there; python -m "
-                   "compass.data.prepare ROOT --out DIR fills it ahead of a run with a default run's settings")
-    p.add_argument("--flow-source", default=None, choices=["auto", "files", "depth_pose"],
-                   help="where flow comes from: auto (default: the flow files where a trajectory has them, else derived "
-                   "from its depth and poses as TartanAir derives its own), files, or depth_pose (always derived); "
-                   "python -m compass.data.flow writes flow files once instead")
-    p.add_argument("--start-step", type=nonneg_int, default=None,
-                   help="frames between clip starts: 0 (default) tiles each trajectory with clips that do not overlap; "
-                   "1 starts a clip at every frame, for small data (a 189-frame trajectory gives 40 clips an epoch tiled, "
-                   "nearly one a frame so); batches still keep clips of the same moment apart")
-    p.add_argument("--on-error", default=None, choices=["raise", "skip"],
-                   help="a damaged trajectory or a broken frame: raise (stop with the file named; default) or skip "
-                   "(leave it out, count it in the log; python -m compass.data.verify finds them before a long run)")
-
-
-def _add_runtime_flags(p: argparse.ArgumentParser) -> None:
-    """Where and how the run computes, what it keeps and logs, and whether it resumes."""
-    p.add_argument("--seed", type=nonneg_int, default=None, help="seed of initialisation, sampling and augmentation")
-    p.add_argument("--device", default=None, choices=["auto", "cpu", "cuda"], help="auto picks CUDA when available")
-    p.add_argument("--no-amp", action="store_true", help="no bfloat16 autocast (as --precision fp32)")
-    p.add_argument("--amp-cpu", dest="precision", action=Renamed, new="--precision", const="bf16")
-    p.add_argument("--precision", default=None, choices=PRECISIONS,
-                   help="auto (default): bfloat16 autocast on CUDA and on CPUs with AMX or AVX-512 BF16 (where it is "
-                   "faster), float32 on other CPUs; fp32: never; bf16: always")
-    p.add_argument("--compile", action="store_true", help="torch.compile the model (slow first step, faster after)")
-    p.add_argument("--compile-backend", default=None, choices=["inductor", "aot_eager", "eager"],
-                   help="torch.compile's backend: inductor (generated kernels; a CPU's first step takes minutes) or "
-                   "aot_eager (traced only: checks the graph compiles, quickly)")
-    p.add_argument("--layout", default=None, choices=LAYOUTS,
-                   help="memory format of the 3-D convolutions: auto (default: channels-last on the CPU, where "
-                   "oneDNN is faster with it; the default on CUDA), channels-last (on any device), contiguous")
-    p.add_argument("--save-every", type=nonneg_int, default=None, help="steps between checkpoints (default: every epoch)")
-    p.add_argument("--probe-every", type=nonneg_int, default=None,
-                   help="steps between downstream probes: a ridge head on frozen features, steering and depth layout "
-                   "(RGB) and ego-motion (flow), logged as probe_* in metrics.csv, TensorBoard and loss_curves.png "
-                   "(default 100; 0: off)")
-    p.add_argument("--keep-last", type=nonneg_int, default=None, help="checkpoints kept, the newest (default 3; 0: all)")
-    p.add_argument("--resume", default="auto",
-                   help="auto (default: the latest checkpoint in --out, if any, when it was trained with the same settings; "
-                   "otherwise the run stops naming what differs), none (start afresh; removes the old run's checkpoints), "
-                   "or a step number")
-    p.add_argument("--quiet", action="store_true", help="a line at the start and the result only: no progress bar")
-
-
-def build_parser() -> argparse.ArgumentParser:
-    p = Parser(
-        prog="python -m compass.pretrain",
-        description="COMPASS pretraining (or a baseline) on the built-in world or any dataset the loader reads. "
-        "With no arguments: the compass preset, CPU-sized, on the built-in data (generated once, about 20 s).",
-    )
-    p.add_argument("--preset", default="compass", choices=sorted(METHODS),
-                   help="method: compass (the paper), or a baseline: cpc, cmc, joint, disjoint, rgb, scratch (default compass)")
-    p.add_argument("--scale", default="cpu", choices=sorted(PRESET_CONFIGS),
-                   help="base settings: cpu (small images, width 0.25, a few epochs: minutes on a laptop) or "
-                   "paper (the authors' run: 128x128, full width, batch 16, 600 epochs; for GPUs)")
-    p.add_argument("--preset-config", dest="scale", action=Renamed, new="--scale", choices=sorted(PRESET_CONFIGS))
-    p.add_argument("--config", type=Path, default=None,
-                   help="a run's config.json to repeat it: its settings are the base, and the flags given override them "
-                   "(instead of --scale)")
-    p.add_argument("--init", default=None,
-                   help="start from these weights (a checkpoint file or a run folder: its newest checkpoint) instead of a "
-                   "random initialisation; a fresh run, not a resume")
-    p.add_argument("--data", default=None, help="dataset root (TartanAir, KITTI or a manifest); default: the built-in world")
-    p.add_argument("--out", type=Path, default=Path("runs/pretrain"),
-                   help="where config.json, metrics.csv, checkpoints/ and loss_curves.png go")
-    p.add_argument("--epochs", type=positive_int, default=None, help="epochs (overrides the preset config)")
-    p.add_argument("--max-steps", type=positive_int, default=None,
-                   help="train this many optimiser steps in all (a rerun with a larger value continues to it); with "
-                   "--epochs too, whichever ends first")
-    p.add_argument("--epoch-unit", default=None, choices=EPOCH_UNITS,
-                   help="what an epoch is: clips (every clip of every trajectory; the cpu scale) or trajectories (one clip "
-                   "per trajectory, as MemDPC counts epochs; the paper scale); the step count is printed at the start")
-    p.add_argument("--lr-milestones", default=None,
-                   help="epochs after which the learning rate is multiplied by 0.1, comma-separated (the paper scale: "
-                   "300,400, MemDPC's step decay; empty: none)")
-    p.add_argument("--batch-size", type=positive_int, default=None, help="clips per batch per process")
-    p.add_argument("--size", type=image_size, default=None,
-                   help="input WIDTHxHEIGHT, e.g. 128x128 (more pixels: slower, better features; default 64x64)")
-    p.add_argument("--blocks", type=positive_int, default=None, help="time steps per clip (N; one is predicted)")
-    p.add_argument("--width", type=positive_float, default=None, help="encoder width multiplier (1.0 is the paper's network)")
-    _add_objective_flags(p)
-    p.add_argument("--lr", type=positive_float, default=None, help="Adam learning rate (default 1e-3)")
-    _add_data_flags(p)
-    _add_runtime_flags(p)
-    return p
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        cfg = _base_config(args)
+        cfg = base_config(args)
     except (OSError, ValueError, TypeError) as e:
         return fail("compass.pretrain", ValueError(f"--config {args.config}: {e}"))
     try:
-        cfg = _with_flags(cfg, args)
+        cfg = with_flags(cfg, args)
     except ValueError as e:
         return fail("compass.pretrain", e)
     if cfg.data.root is not None and not Path(cfg.data.root).exists():
@@ -602,88 +460,6 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, LoaderError, OSError) as e:
         return fail("compass.pretrain", e)
     return 0
-
-
-def _base_config(args: argparse.Namespace) -> PretrainConfig:
-    """The settings the flags override: a run's config.json (``--config``) or the scale's."""
-    if args.config is None:
-        return PRESET_CONFIGS[args.scale]
-    return PretrainConfig.from_dict(json.loads(Path(args.config).read_text()))
-
-
-
-def _loader_flags(args: argparse.Namespace) -> dict[str, Any]:
-    """The loader settings the command line gives."""
-    loader: dict[str, Any] = {}
-    for flag, name in (("batch_size", "batch_size"), ("size", "size"), ("blocks", "num_blocks"), ("threads", "num_threads"),
-                       ("on_error", "on_error"), ("flow_source", "flow_source"), ("start_step", "start_step")):
-        if getattr(args, flag) is not None:
-            loader[name] = getattr(args, flag)
-    if args.cache_mb is not None:
-        loader["cache_bytes"] = args.cache_mb << 20
-    if args.prepared_dir is not None:
-        loader["prepared_dir"] = str(Path(args.prepared_dir).resolve())
-    return loader
-
-
-def _with_flags(cfg: PretrainConfig, args: argparse.Namespace) -> PretrainConfig:
-    """`cfg` with every flag given on the command line applied (a flag left out keeps the
-    scale's or the ``--config`` file's value).
-
-    Raises:
-        ValueError: A value the settings refuse (the message names it).
-    """
-    data: dict[str, Any] = {"loader": replace(cfg.data.loader, **_loader_flags(args))}
-    if args.data is not None:
-        data["root"] = str(args.data)
-    optim: dict[str, Any] = {}
-    if args.epochs is not None:
-        optim["epochs"] = args.epochs
-    if args.max_steps is not None:
-        optim["max_steps"] = args.max_steps
-        if args.epochs is None:  # a total, as in Lightning and timm: the preset's epoch count does not cut it short
-            optim["epochs"] = max(args.max_steps, cfg.optim.epochs)  # an epoch is at least one step
-    if args.lr is not None:
-        optim["lr"] = args.lr
-    if args.epoch_unit is not None:
-        optim["epoch_unit"] = args.epoch_unit
-    if args.lr_milestones is not None:
-        try:
-            optim["lr_milestones"] = tuple(int(m) for m in args.lr_milestones.split(",") if m.strip())
-        except ValueError:
-            build_parser().error(f"--lr-milestones must be epochs such as 300,400, got {args.lr_milestones!r}")
-    top: dict[str, Any] = {"preset": args.preset}
-    for flag in ("spatial", "temporal"):
-        text = getattr(args, flag)
-        if text is not None:
-            names = tuple(m for m in text.split(",") if m)
-            unknown = [m for m in names if m not in MODALITY_CHANNELS]
-            if unknown:  # a typo is not a stream the data lacks
-                build_parser().error(f"--{flag}: unknown stream(s) {', '.join(unknown)} (known: "
-                                     f"{', '.join(MODALITY_CHANNELS)})")
-            top[flag] = names
-    if args.objectives is not None:
-        top["objectives"] = tuple(m for m in args.objectives.split(",") if m)
-    if args.loss_weights is not None:
-        try:
-            top["loss_weights"] = {k: float(v) for k, v in (item.split("=") for item in args.loss_weights.split(","))}
-        except ValueError:
-            build_parser().error(f"--loss-weights must look like m=1,s=0.5,sm=1, got {args.loss_weights!r}")
-    if args.graph_variant is not None:
-        top["graph_variant"] = args.graph_variant
-    options = {name: getattr(args, name) for name in GRAPH_OPTIONS if getattr(args, name) is not None}
-    if options:
-        top["graph_options"] = options
-    for name in ("width", "seed", "device", "save_every", "keep_last", "probe_every", "init", "precision", "layout"):
-        if getattr(args, name) is not None:
-            top[name] = getattr(args, name)
-    if args.no_amp:
-        top["amp"] = False
-    if args.compile:
-        top["compile"] = True
-    if args.compile_backend is not None:
-        top["compile_backend"] = args.compile_backend
-    return replace(cfg, data=replace(cfg.data, **data), optim=replace(cfg.optim, **optim), **top)
 
 
 if __name__ == "__main__":

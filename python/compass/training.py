@@ -30,6 +30,7 @@ from typing import Any, TypeVar
 import torch
 from torch import nn
 
+from compass.config import LAYOUTS, PRECISIONS
 from compass.utils.dist import pick_device
 
 __all__ = ["GracefulStop", "NonFiniteLoss", "Precision", "Schedule", "Stopped", "checkpoint_state", "freeze", "make_optimizer", "set_lr",
@@ -76,13 +77,11 @@ class GracefulStop:
         self._old.clear()
 
 
-PRECISIONS = ("auto", "fp32", "bf16")
 
 
 ModuleT = TypeVar("ModuleT", bound=nn.Module)
 
 
-LAYOUTS = ("auto", "channels-last", "contiguous")
 
 
 def fast_layout(model: ModuleT, device: torch.device, layout: str = "auto") -> ModuleT:

@@ -10,9 +10,11 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
-from compass.utils.settings import runtime
+from compass.utils.cli import image_size, nonneg_int, positive_int
+from compass.utils.settings import runtime, setting
 
 __all__ = ["PRETRAIN_LOADER", "PRETRAIN_SIZES", "LoaderConfig"]
 
@@ -69,12 +71,17 @@ class LoaderConfig:
     """
 
     modalities: tuple[str, ...] = runtime(("rgb", "depth", "flow"))
-    batch_size: int = 8
-    num_blocks: int = 4
+    batch_size: int = setting(8, flag="--batch-size", type=positive_int, help="clips per batch per process")
+    num_blocks: int = setting(4, flag="--blocks", type=positive_int, help="time steps per clip (N; one is predicted)")
     block_len: int = 1
     frame_stride: int = 1
-    start_step: int = 0
-    size: tuple[int, int] = (128, 128)
+    start_step: int = setting(
+        0, flag="--start-step", type=nonneg_int,
+        help="frames between clip starts: 0 (default) tiles each trajectory with clips that do not overlap; 1 starts a clip at "
+        "every frame, for small data (a 189-frame trajectory gives 40 clips an epoch tiled, nearly one a frame so); batches "
+        "still keep clips of the same moment apart")
+    size: tuple[int, int] = setting((128, 128), flag="--size", type=image_size,
+                                    help="input WIDTHxHEIGHT, e.g. 128x128 (more pixels: slower, better features; default 64x64)")
     shuffle: bool = True
     seed: int = 0
     rank: int = runtime(0)
@@ -95,13 +102,25 @@ class LoaderConfig:
     depth_max: float | None = None
     flow_scale: float = 1.0
     check_finite: bool = True
-    num_threads: int = runtime(0)
+    num_threads: int = setting(0, flag="--threads", type=nonneg_int, help="loader threads (default: every core)", is_runtime=True)
     prefetch: int = runtime(2)
-    on_error: str = runtime("raise")
-    cache_bytes: int = runtime(0)
+    on_error: str = setting("raise", flag="--on-error", choices=("raise", "skip"), is_runtime=True,
+                            help="a damaged trajectory or a broken frame: raise (stop with the file named; default) or skip "
+                            "(leave it out, count it in the log; python -m compass.data.verify finds them before a long run)")
+    cache_bytes: int = setting(0, flag="--cache-mb", type=nonneg_int, convert=lambda mb: mb << 20, is_runtime=True,
+                               help="decoded-frame cache in MB (0: off); epochs after the first skip decoding")
     cache_dir: str | None = runtime(None)
-    flow_source: str = "auto"
-    prepared_dir: str | None = runtime(None)
+    flow_source: str = setting(
+        "auto", flag="--flow-source", choices=("auto", "files", "depth_pose"),
+        help="where flow comes from: auto (default: the flow files where a trajectory has them, else derived from its depth "
+        "and poses as TartanAir derives its own), files, or depth_pose (always derived); python -m compass.data.flow writes "
+        "flow files once instead")
+    prepared_dir: str | None = setting(
+        None, flag="--prepared-dir", convert=lambda path: str(Path(path).resolve()), is_runtime=True,
+        help="keep decoded frames at the training resolution in this folder between runs (off by default): later runs on the "
+        "same data, and later epochs, read them instead of decoding. The run fills it with its own settings and prints at "
+        "its end how many frames it found there; python -m compass.data.prepare ROOT --out DIR fills it ahead of a run with "
+        "a default run's settings")
     prepared_bytes: int = runtime(16 << 30)
 
     @classmethod

@@ -106,7 +106,7 @@ from compass.models.aggregator import BidirectionalConvGRU, ConvGRU
 from compass.models.encoders import create_encoder
 from compass.models.heads import PredictionHead, ProjectionHead
 
-__all__ = ["GRAPH_OPTIONS", "GRAPH_VARIANTS", "Contrast", "GraphConfig", "MultimodalGraph"]
+__all__ = ["GRAPH_OPTIONS", "GRAPH_OPTION_HELP", "GRAPH_VARIANTS", "Contrast", "GraphConfig", "MultimodalGraph"]
 
 LOSSES = ("m", "s", "sm", "sm_intra", "instance")
 PROJECTIONS = ("compass", "none", "shared", "per_modality", "per_pair")
@@ -122,6 +122,22 @@ GRAPH_OPTIONS: dict[str, tuple[str, ...]] = {
     "motion_query": ("aggregated", "literal"),
     "sm_targets": ("own_and_temporal", "temporal"),
     "instance_negatives": ("other_moments", "all"),
+}
+# What each option chooses, in a line (the command line's help of `--aggregate`, ...; the module's
+# docstring says why each reading of the paper is the default).
+GRAPH_OPTION_HELP = {
+    "aggregate": ("where G sits: before_projection (P(F_m(G(E))), the paper) or after_projection (P(G(F_m(E))))"),
+    "st_anchors": ("L_sm anchors: all_spatial (every spatial modality, the paper) or anchor (RGB alone)"),
+    "spatial_loss": ("L_s: instance (one instance per clip step, the paper) or dense (one per spatial cell)"),
+    "reduction": ("terms of one objective (modalities, anchors, directions): sum (the paper) or mean"),
+    "predictive_negatives": ("L_m's and L_sm's negatives: steps (Eq. 1: the other time steps of the clip and of other clips) "
+                             "or cells (DPC: the other cells of the frame and of other clips)"),
+    "motion_query": ("L_m's query: aggregated (P(F_m(G(E))), as the authors' VO code feeds flow through its GRU) or "
+                     "literal (P(F_m(E)) of the last step, Eq. 1's text)"),
+    "sm_targets": ("L_sm's positives: own_and_temporal (the anchor's own future too, Eq. 1's 'its own') or "
+                   "temporal (the temporal modalities only)"),
+    "instance_negatives": ("CMC, JOINT, DISJOINT: other_moments (negatives from other clips, as CMC) or all (other steps of "
+                           "the same clip too)"),
 }
 # Named sets of the options: the paper's graph, and the first release's (compass 0.1.0).
 GRAPH_VARIANTS: dict[str, dict[str, str]] = {

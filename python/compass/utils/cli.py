@@ -7,8 +7,8 @@ import argparse
 import math
 from typing import Any, NoReturn
 
-__all__ = ["Parser", "Renamed", "checkpoint_flag", "fail", "given_flags", "fraction", "image_size", "nonneg_int", "positive_float",
-           "positive_int", "take_checkpoint"]
+__all__ = ["Parser", "Renamed", "checkpoint_flag", "fail", "given_flags", "fraction", "image_size", "int_list", "name_list", "nonneg_int",
+           "positive_float", "positive_int", "take_checkpoint", "weights"]
 
 
 def _number(text: str, kind: type[int] | type[float]) -> float:
@@ -47,6 +47,27 @@ def fraction(text: str) -> float:
     if not 0 < value <= 1:
         raise argparse.ArgumentTypeError(f"must be in (0, 1], got {value}")
     return value
+
+
+def name_list(text: str) -> tuple[str, ...]:
+    """Comma-separated names (``rgb,depth``); empty items left out."""
+    return tuple(m for m in text.split(",") if m)
+
+
+def int_list(text: str) -> tuple[int, ...]:
+    """Comma-separated whole numbers (``300,400``; empty: none)."""
+    try:
+        return tuple(int(m) for m in text.split(",") if m.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be whole numbers such as 300,400, got {text!r}") from None
+
+
+def weights(text: str) -> dict[str, float]:
+    """Named numbers, ``m=1,s=0.5,sm=1``."""
+    try:
+        return {k: float(v) for k, v in (item.split("=") for item in text.split(","))}
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must look like m=1,s=0.5,sm=1, got {text!r}") from None
 
 
 def image_size(text: str) -> tuple[int, int]:

@@ -1,24 +1,129 @@
-"""What every run's settings share, and which settings a resumed run may change.
+"""What every run's settings share, which a resumed run may change, and their command-line flags.
 
 A setting marked with :func:`runtime` says where and how fast a run computes, how long it goes
 on or what it keeps (device, threads, epochs, checkpoints kept); every other setting shapes the
 model, the data or the schedule, and a checkpoint resumes only under the same value.
 :func:`runtime_settings` reads the marks, so that the list is written once, beside each field.
+
+A setting declared with :func:`setting` carries its command-line flag and the flag's help;
+:func:`add_setting_flags` builds the flags of a config (nested configs included) from them and
+:func:`given_settings` reads back the ones given, as dotted names that :func:`with_settings`
+applies. A flag left out keeps the value of the config it overrides.
 """
 
 from __future__ import annotations
 
-from dataclasses import MISSING, dataclass, field, fields, is_dataclass
+import argparse
+from collections.abc import Callable
+from dataclasses import MISSING, dataclass, field, fields, is_dataclass, replace
 from typing import Any
 
-__all__ = ["FinetuneSettings", "RunSettings", "runtime", "runtime_settings"]
+from compass.utils.cli import nonneg_int
+
+__all__ = ["FinetuneSettings", "RunSettings", "add_setting_flags", "given_settings", "runtime", "runtime_settings", "setting",
+           "with_settings"]
 
 _RUNTIME = "runtime"
+_FLAG = "flag"
 
 
 def runtime(default: Any) -> Any:
     """A dataclass field with `default` that a resumed run may change."""
     return field(default=default, metadata={_RUNTIME: True})
+
+
+@dataclass(frozen=True)
+class Flag:
+    """A setting's command-line flag.
+
+    Attributes:
+        name: The flag (``--batch-size``).
+        help: What ``--help`` says of it.
+        type: Parses the flag's text (argparse's ``type``: a bad value is an error naming the flag).
+        choices: The values allowed.
+        convert: Turns the parsed value into the setting's (megabytes into bytes, a path into an
+            absolute one).
+        switch: The value a flag without an argument sets (``--compile``, ``--no-amp``).
+    """
+
+    name: str
+    help: str
+    type: Callable[[str], Any] | None = None
+    choices: tuple[Any, ...] | None = None
+    convert: Callable[[Any], Any] | None = None
+    switch: Any = None
+
+
+def setting(default: Any = MISSING, *, flag: str, help: str, type: Callable[[str], Any] | None = None,
+            choices: tuple[Any, ...] | None = None, convert: Callable[[Any], Any] | None = None, switch: Any = None,
+            is_runtime: bool = False, default_factory: Any = MISSING) -> Any:
+    """A dataclass field with its command-line flag (and, with `is_runtime`, a resumed run may
+    change it)."""
+    metadata = {_FLAG: Flag(flag, help, type, choices, convert, switch), _RUNTIME: is_runtime}
+    if default_factory is not MISSING:
+        return field(default_factory=default_factory, metadata=metadata)
+    return field(default=default, metadata=metadata)
+
+
+def _flags(config: Any, prefix: str = "") -> list[tuple[str, Flag]]:
+    out: list[tuple[str, Flag]] = []
+    for f in fields(config):
+        flag = f.metadata.get(_FLAG)
+        if flag is not None:
+            out.append((prefix + f.name, flag))
+            continue
+        value = getattr(config, f.name, None) if not isinstance(config, type) else _default(f)
+        if is_dataclass(value):
+            out += _flags(value, f"{prefix}{f.name}.")
+    return out
+
+
+def add_setting_flags(parser: argparse.ArgumentParser, config: Any, only: tuple[str, ...] | None = None) -> list[str]:
+    """Adds the flag of every setting of `config` (a dataclass or its class, nested ones
+    included) that declares one, or of those named in `only` (dotted, in that order); returns
+    the settings' dotted names (each flag's destination in the parsed arguments)."""
+    declared = dict(_flags(config))
+    names = list(declared) if only is None else list(only)
+    for name in names:
+        flag = declared[name]
+        if flag.switch is not None:
+            parser.add_argument(flag.name, dest=name, action="store_const", const=flag.switch, default=None, help=flag.help)
+            continue
+        kwargs: dict[str, Any] = {"type": flag.type} if flag.type is not None else {}
+        metavar = None if flag.choices else flag.name.lstrip("-").upper().replace("-", "_")
+        parser.add_argument(flag.name, dest=name, default=None, choices=flag.choices, metavar=metavar, help=flag.help, **kwargs)
+    return names
+
+
+def given_settings(args: argparse.Namespace, config: Any, names: list[str]) -> dict[str, Any]:
+    """The settings among `names` whose flags were given, by dotted name, their values converted."""
+    declared = dict(_flags(config))
+    given = {}
+    for name in names:
+        value = getattr(args, name, None)
+        if value is not None:
+            convert = declared[name].convert
+            given[name] = convert(value) if convert is not None else value
+    return given
+
+
+def with_settings(config: Any, values: dict[str, Any]) -> Any:
+    """`config` with the settings `values` names (dotted: ``data.loader.batch_size``) replaced.
+
+    Raises:
+        ValueError: A value the settings refuse (the dataclass's own checks).
+    """
+    top: dict[str, Any] = {}
+    nested: dict[str, dict[str, Any]] = {}
+    for name, value in values.items():
+        head, _, rest = name.partition(".")
+        if rest:
+            nested.setdefault(head, {})[rest] = value
+        else:
+            top[head] = value
+    for head, inner in nested.items():
+        top[head] = with_settings(getattr(config, head), inner)
+    return replace(config, **top)
 
 
 def runtime_settings(config: Any, prefix: str = "") -> tuple[str, ...]:
@@ -51,10 +156,12 @@ class RunSettings:
             chosen one too.
     """
 
-    seed: int = 0
-    device: str = runtime("auto")
-    amp: bool = runtime(True)
-    keep_last: int = runtime(3)
+    seed: int = setting(0, flag="--seed", type=nonneg_int, help="seed of initialisation, sampling and augmentation")
+    device: str = setting("auto", flag="--device", choices=("auto", "cpu", "cuda"), is_runtime=True,
+                          help="auto picks CUDA when available")
+    amp: bool = setting(True, flag="--no-amp", switch=False, is_runtime=True, help="no bfloat16 autocast (as --precision fp32)")
+    keep_last: int = setting(3, flag="--keep-last", type=nonneg_int, is_runtime=True,
+                             help="checkpoints kept, the newest (default 3; 0: all)")
 
 
 @dataclass(frozen=True, kw_only=True)
