@@ -70,15 +70,11 @@ def graph_config(cfg: PretrainConfig) -> GraphConfig:
     Raises:
         ValueError: An unknown variant or option value.
     """
-    overrides: dict[str, Any] = {"width": cfg.width, **(cfg.graph_options or {})}
-    if cfg.spatial is not None:
-        overrides["spatial"] = cfg.spatial
-    if cfg.temporal is not None:
-        overrides["temporal"] = cfg.temporal
-    if cfg.objectives is not None:
-        overrides["losses"] = cfg.objectives
-    if cfg.loss_weights is not None:
-        overrides["weights"] = {**method_config(cfg.preset).weights, **cfg.loss_weights}
+    # The run's settings that override the preset's graph, by the graph's names for them.
+    weights = None if cfg.loss_weights is None else {**method_config(cfg.preset).weights, **cfg.loss_weights}
+    named: dict[str, Any] = {"spatial": cfg.spatial, "temporal": cfg.temporal, "losses": cfg.objectives, "weights": weights}
+    overrides: dict[str, Any] = {"width": cfg.width, **(cfg.graph_options or {}),
+                                 **{k: v for k, v in named.items() if v is not None}}
     graph = variant_config(cfg.preset, cfg.graph_variant, **overrides)
     # An objective of weight 0 is not trained (config.json then lists what is); a run of a
     # method that trains must keep one, or its loss could not depend on the weights.

@@ -30,7 +30,7 @@ from typing import Any
 from compass import _loader
 from compass.data.settings import PRETRAIN_LOADER, PRETRAIN_SIZES, LoaderConfig
 from compass.errors import LoaderError
-from compass.utils.cli import Parser, fail, fraction, image_size, nonneg_int, positive_float
+from compass.utils.cli import Parser, fail, fraction, image_size, name_list, nonneg_int, positive_float
 
 __all__ = ["folder_bytes", "main", "prepare", "summary"]
 
@@ -86,6 +86,10 @@ def summary(folder: str, counters: dict[str, int]) -> str:
             + f"; {folder_bytes(folder) / 2**30:.2f} GB on disk")
 
 
+# The flags that override a loader setting of the same name (left out: the scale's or the config's).
+LOADER_FLAGS = ("modalities", "size", "crop_scale", "depth_max", "depth_scale", "flow_scale", "flow_source")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = Parser(prog="python -m compass.data.prepare",
                description="Decode a dataset's frames once, at the training resolution, into a folder that the loader "
@@ -100,8 +104,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "to 0.6, depth and flow x0.1; paper: the same at 128x128); ignored with --config")
     p.add_argument("--size", type=image_size, default=None, help="the run's input WIDTHxHEIGHT, e.g. 64x64 (default: "
                    "the scale's, or the config's)")
-    p.add_argument("--modalities", default=None, help="streams to prepare, comma-separated (default rgb,depth,flow)")
-    p.add_argument("--crop-scale", type=fraction, default=None,
+    p.add_argument("--modalities", type=name_list, default=None, help="streams to prepare, comma-separated (default rgb,depth,flow)")
+    p.add_argument("--crop-scale", type=lambda text: (fraction(text), 1.0), default=None,
                    help="the run's smallest random crop (a fraction of the frame; default: the scale's, 0.6); a crop "
                    "draws from a larger base frame, so it changes what is prepared")
     p.add_argument("--depth-max", type=positive_float, default=None, help="the run's depth clamp (default: the scale's, 100)")
@@ -120,15 +124,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     settings: dict[str, Any] = {"prepared_dir": args.out, "prepared_bytes": int(args.max_gb * 2**30),
                                 "num_threads": args.threads}
-    if args.modalities is not None:
-        settings["modalities"] = tuple(m for m in args.modalities.split(",") if m)
-    if args.size is not None:
-        settings["size"] = args.size
-    if args.crop_scale is not None:
-        settings["crop_scale"] = (args.crop_scale, 1.0)
-    for name in ("depth_max", "depth_scale", "flow_scale", "flow_source"):
-        if getattr(args, name) is not None:
-            settings[name] = getattr(args, name)
+    settings |= {name: getattr(args, name) for name in LOADER_FLAGS if getattr(args, name) is not None}
     try:
         base = replace(PRETRAIN_LOADER, size=PRETRAIN_SIZES[args.scale])  # a default run's
         if args.config is not None:

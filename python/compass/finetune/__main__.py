@@ -6,7 +6,9 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import io
+import json
 import signal
 import sys
 from dataclasses import replace
@@ -59,10 +61,6 @@ def _runtime(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"],
                    help="auto (default) picks CUDA when available")
     p.add_argument("--threads", type=nonneg_int, default=0, help="loader threads decoding frames (default 0: every core)")
-
-
-# --no-amp sets a config's `amp` off (a run repeated with --config).
-_NO_AMP: dict[str, tuple[str, Any]] = {"no_amp": ("amp", lambda v: not v)}
 
 
 def _no_amp(p: argparse.ArgumentParser) -> None:
@@ -225,55 +223,54 @@ def regression_config(args: argparse.Namespace) -> RegressionConfig:
     """The run's configuration: the task's defaults (or, with --scale paper, the reference's),
     or a run's config.json (--config); then each flag given."""
     if args.config is not None:
-        cfg: RegressionConfig = _from_config(args, RegressionConfig, _NO_AMP)
+        cfg: RegressionConfig = _from_config(args, RegressionConfig)
         return cfg
     task = get_task(args.task)
     s: TrainingSettings = task.paper if args.scale == "paper" else task.defaults
-
-    def pick(value: Any, default: Any) -> Any:
-        return default if value is None else value
-
-    size = pick(args.size, s.size)
+    size = args.size or s.size
     if size is None:  # the short side set to s.short_side, the aspect of the set's images kept
         first = annotated_clips(args.data, task.annotations[getattr(args, "split", task.default_split)][0], task)
         if not first:
             raise ValueError(f"{args.data}: no training clips to take the image size from")
         h, w = first_image_size(args.data, first[0])
         size = (s.short_side, round(s.short_side * w / h)) if h <= w else (round(s.short_side * h / w), s.short_side)
-    return RegressionConfig(
-        task=task.name, data=str(args.data), split=getattr(args, "split", task.default_split), checkpoint=args.checkpoint,
-        freeze=args.freeze, width=pick(args.width, s.width), size=size, batch_size=pick(args.batch_size, s.batch_size),
-        epochs=pick(args.epochs, s.epochs), lr=pick(args.lr, s.lr), lr_milestones=pick(args.lr_milestones, s.lr_milestones),
-        loss=pick(args.loss, s.loss), crop_scale=pick(args.crop_scale, s.crop_scale), data_fraction=args.data_fraction,
-        seed=args.seed, device=args.device, amp=not args.no_amp, threads=args.threads, keep_last=args.keep_last)
+    base = RegressionConfig(task=task.name, data=str(args.data), split=getattr(args, "split", task.default_split),
+                            width=s.width, size=size, batch_size=s.batch_size, epochs=s.epochs, lr=s.lr,
+                            lr_milestones=s.lr_milestones, loss=s.loss, crop_scale=s.crop_scale)
+    given: RegressionConfig = _with_given(base, args)
+    return given
 
 
 # Flags whose destination is not the config's field of the same name.
 _NOT_SETTINGS = {"task", "config", "out", "resume", "quiet", "repeats", "scale", "given"}
 
 
-def _from_config(args: argparse.Namespace, kind: Any, renamed: dict[str, tuple[str, Any]]) -> Any:
+def _with_given(base: Any, args: argparse.Namespace) -> Any:
+    """`base` (a config dataclass) with the field of every flag the command line gives set to
+    its value (``--no-amp`` sets ``amp``)."""
+    fields = {f.name for f in dataclasses.fields(base)}
+    values: dict[str, Any] = {}
+    for dest in args.given - _NOT_SETTINGS:
+        name, value = ("amp", not args.no_amp) if dest == "no_amp" else (dest, getattr(args, dest))
+        if name in fields:
+            values[name] = str(value) if isinstance(value, Path) else value
+    return dataclasses.replace(base, **values)
+
+
+def _from_config(args: argparse.Namespace, kind: Any) -> Any:
     """`kind` (a config dataclass) from a run's config.json, each flag the command line gives
     overriding its field.
 
     Raises:
         ValueError: The file cannot be read or holds another kind of run.
     """
-    import dataclasses
-    import json
-
     try:
         values = json.loads(Path(args.config).read_text())
         fields = {f.name for f in dataclasses.fields(kind)}
-        base = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items() if k in fields}
-        for dest in args.given - _NOT_SETTINGS:
-            name, convert = renamed.get(dest, (dest, lambda v: v))
-            if name in fields:
-                value = convert(getattr(args, dest))
-                base[name] = str(value) if isinstance(value, Path) else value
-        if "task" in fields and base.get("task") not in (None, args.task):
-            raise ValueError(f"it is a {base.get('task')} run, not {args.task}")
-        return kind(**base)
+        cfg = _with_given(kind(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items() if k in fields}), args)
+        if "task" in fields and cfg.task != args.task:
+            raise ValueError(f"it is a {cfg.task} run, not {args.task}")
+        return cfg
     except (OSError, TypeError, ValueError) as e:
         raise ValueError(f"--config {args.config}: {e}") from None
 
@@ -351,7 +348,7 @@ def _vo(args: argparse.Namespace) -> int:
     if args.config is not None:
         for name in ("train", "val", "test"):
             setattr(args, name, seqs(getattr(args, name)))
-        cfg = _from_config(args, VOConfig, _NO_AMP)
+        cfg = _from_config(args, VOConfig)
     else:
         cfg = VOConfig(data=str(args.data), train=seqs(args.train), test=seqs(args.test), val=seqs(args.val),
                        checkpoint=args.checkpoint, freeze=args.freeze, width=args.width, size=args.size,
