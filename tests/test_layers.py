@@ -40,13 +40,18 @@ def layer(module: str) -> int:
     return found
 
 
+def sources() -> dict[str, ast.Module]:
+    """Each module of the package by name, parsed."""
+    return {".".join(("compass", *path.relative_to(PACKAGE).with_suffix("").parts)).removesuffix(".__init__"):
+            ast.parse(path.read_text(), str(path)) for path in sorted(PACKAGE.rglob("*.py"))}
+
+
 def imports() -> dict[str, set[str]]:
     """Each module of the package and the package modules it imports."""
     graph: dict[str, set[str]] = {}
-    for path in sorted(PACKAGE.rglob("*.py")):
-        module = ".".join(("compass", *path.relative_to(PACKAGE).with_suffix("").parts)).removesuffix(".__init__")
+    for module, tree in sources().items():
         deps: set[str] = set()
-        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        for node in ast.walk(tree):
             if isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] == "compass":
                 deps.add(node.module)
                 if node.module == "compass":  # from compass import _loader
@@ -79,9 +84,8 @@ DEFERRED = {
 
 def test_package_modules_are_imported_at_the_top_of_a_module() -> None:
     inside: set[tuple[str, str]] = set()
-    for path in sorted(PACKAGE.rglob("*.py")):
-        module = ".".join(("compass", *path.relative_to(PACKAGE).with_suffix("").parts)).removesuffix(".__init__")
-        for fn in ast.walk(ast.parse(path.read_text(), str(path))):
+    for module, tree in sources().items():
+        for fn in ast.walk(tree):
             if isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
                 inside |= {(module, n.module) for n in ast.walk(fn) if isinstance(n, ast.ImportFrom) and n.module
                            and n.module.split(".")[0] == "compass"}
@@ -90,14 +94,13 @@ def test_package_modules_are_imported_at_the_top_of_a_module() -> None:
 
 def test_no_import_cycles() -> None:
     # `from compass.synth import scenes` imports the module compass.synth.scenes, not the package.
-    modules = set(imports())
+    trees = sources()
     graph: dict[str, set[str]] = {}
-    for path in sorted(PACKAGE.rglob("*.py")):
-        module = ".".join(("compass", *path.relative_to(PACKAGE).with_suffix("").parts)).removesuffix(".__init__")
+    for module, tree in trees.items():
         deps: set[str] = set()
-        for n in ast.walk(ast.parse(path.read_text(), str(path))):
+        for n in ast.walk(tree):
             if isinstance(n, ast.ImportFrom) and n.module and n.module.split(".")[0] == "compass":
-                subs = {f"{n.module}.{a.name}" for a in n.names} & modules
+                subs = {f"{n.module}.{a.name}" for a in n.names} & set(trees)
                 deps |= subs if len(subs) == len(n.names) else {n.module} | subs
         graph[module] = deps - {module}
     graph.pop("compass", None)  # the facade (its deferred re-exports are DEFERRED above)
