@@ -93,8 +93,8 @@ def _regression(sub: Any, task: RegressionTask, summary: str, description: str) 
                    "model or its run folder, or the reference .pth.tar (default: from scratch)")
     p.add_argument("--freeze", action="store_true", help="freeze the encoder and train the head only (default: fine-tune all)")
     p.add_argument("--paper", dest="scale", action=Renamed, new="--scale", const="paper")
-    p.add_argument("--scale", default="default", choices=["default", "paper"],
-                   help=f"default (CPU-sized: {_wxh(d.size, d.short_side)}, width {d.width}, {d.epochs} epochs) or paper, the "
+    p.add_argument("--scale", default="cpu", choices=["cpu", "paper"],
+                   help=f"cpu (the default, CPU-sized: {_wxh(d.size, d.short_side)}, width {d.width}, {d.epochs} epochs) or paper, the "
                    f"reference code's settings: {_wxh(paper.size, paper.short_side)}, width {paper.width}, batch "
                    f"{paper.batch_size}, {paper.epochs} epochs, lr {paper.lr:g} / 10 after epoch "
                    f"{','.join(map(str, paper.lr_milestones))}, loss {paper.loss}"

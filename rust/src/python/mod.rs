@@ -120,22 +120,30 @@ fn load_frame<'py>(
     arrays::pixels_to_numpy(py, &shape, pixels)
 }
 
-/// The extension module `compass._loader`.
-#[pymodule]
+/// The extension module `compass._loader`: its classes and functions are declared here once;
+/// every entry point releases the GIL while it works (`run_detached`), so the module declares
+/// that it does not need the GIL on a free-threaded Python.
+#[pymodule(gil_used = false)]
 #[pyo3(name = "_loader")]
-fn loader_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
-    m.add_class::<dataset::PyDataset>()?;
-    m.add_class::<loader::PyClipLoader>()?;
-    m.add_function(wrap_pyfunction!(decode_file, m)?)?;
-    m.add_function(wrap_pyfunction!(settings::loader_defaults, m)?)?;
-    m.add_function(wrap_pyfunction!(settings::check_settings, m)?)?;
-    m.add_function(wrap_pyfunction!(load_frame, m)?)?;
-    m.add_function(wrap_pyfunction!(probe_file, m)?)?;
-    m.add_function(wrap_pyfunction!(tartanair_streams, m)?)?;
-    m.add_function(wrap_pyfunction!(synth::synth_render, m)?)?;
-    m.add_function(wrap_pyfunction!(synth::synth_write_frames, m)?)?;
-    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
-    // Set by rust/build.rs: the provenance of a run whose Python has no checkout beside it.
-    m.add("__build_commit__", env!("COMPASS_BUILD_COMMIT"))?;
-    Ok(())
+mod loader_module {
+    #[pymodule_export]
+    use super::dataset::PyDataset;
+    #[pymodule_export]
+    use super::loader::PyClipLoader;
+    #[pymodule_export]
+    use super::settings::{check_settings, loader_defaults};
+    #[pymodule_export]
+    use super::synth::{synth_render, synth_write_frames};
+    #[pymodule_export]
+    use super::{decode_file, load_frame, probe_file, tartanair_streams};
+
+    use pyo3::prelude::*;
+
+    #[pymodule_init]
+    fn init(m: &Bound<'_, PyModule>) -> PyResult<()> {
+        m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+        // Set by rust/build.rs: the provenance of a run whose Python has no checkout beside it.
+        m.add("__build_commit__", env!("COMPASS_BUILD_COMMIT"))?;
+        Ok(())
+    }
 }
