@@ -83,3 +83,33 @@ def test_out_naming_a_file_is_one_line_not_file_exists(tartanair: Path, tmp_path
     err = capsys.readouterr().err
     assert "is a file; --out names a run folder" in err and "File exists" not in err, err
     assert target.read_text() == "mine"
+
+
+@pytest.mark.parametrize("command", ["verify", "prepare"])
+def test_ctrl_c_on_verify_or_prepare_is_one_line_and_exit_130(command: str, tartanair: Path, tmp_path: Path,
+                                                              monkeypatch: pytest.MonkeyPatch,
+                                                              capsys: pytest.CaptureFixture[str]) -> None:
+    from compass.data import prepare, verify
+
+    def interrupted(*args: object, **kwargs: object) -> None:
+        raise KeyboardInterrupt
+
+    module = verify if command == "verify" else prepare
+    monkeypatch.setattr(module, command, interrupted)
+    argv = [str(tartanair)] + (["--out", str(tmp_path / "prepared")] if command == "prepare" else [])
+    assert module.main(argv) == 130
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "interrupted" in err[0] and "Traceback" not in err[0]
+
+
+def test_verify_on_an_unreadable_folder_is_one_line_naming_it(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                             capsys: pytest.CaptureFixture[str]) -> None:
+    from compass.data import verify
+
+    def refused(*args: object, **kwargs: object) -> None:
+        raise PermissionError(13, "Permission denied", str(tmp_path / "lost+found"))
+
+    monkeypatch.setattr(verify, "verify", refused)
+    assert verify.main([str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "lost+found" in err[0] and "Permission denied" in err[0]

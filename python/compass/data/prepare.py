@@ -136,6 +136,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (LoaderError, ValueError, OSError, KeyError, TypeError) as e:
         return fail("compass.data.prepare", ValueError(f"--config {args.config}: no loader settings ({e})")
                     if isinstance(e, KeyError) else e)
+    except KeyboardInterrupt:  # every entry is written whole (temp + rename): what is there stays valid
+        print(f"compass.data.prepare: interrupted; the frames prepared so far stay in {args.out}, and the same command "
+              "continues", file=sys.stderr)
+        return 130
     print(f"{result['frames']} frames of {args.root}; " + summary(args.out, result))
     unwritten = result["frames"] - result.get("hits", 0) - result.get("written", 0)
     if unwritten > 0:  # the cache could not keep them (a read-only folder, a full disk, --max-gb reached)

@@ -35,7 +35,7 @@ from compass import _loader
 from compass.data.flow import available_streams
 from compass.errors import LoaderError
 from compass.methods import METHODS
-from compass.utils.cli import Parser
+from compass.utils.cli import Parser, fail
 
 __all__ = ["TrajectoryReport", "downstream_tasks", "main", "trainable_presets", "verify"]
 
@@ -319,9 +319,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         report = verify(args.root, values=not args.headers_only, progress=not args.quiet and not args.json,
                         threads=args.threads)
-    except LoaderError as e:
-        print(f"compass.data.verify: error: {e}", file=sys.stderr)
-        return 2
+    except (LoaderError, OSError) as e:  # an unreadable folder: one line naming it
+        return fail("compass.data.verify", e)
+    except KeyboardInterrupt:
+        print("compass.data.verify: interrupted (nothing was written)", file=sys.stderr)
+        return 130
     if args.json:
         print(json.dumps(report, indent=1))
     else:
