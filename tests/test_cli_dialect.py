@@ -156,14 +156,24 @@ def test_the_pretrained_encoder_in_two_lines(tartanair: Path, tmp_path: Path) ->
     """The README's two lines load a pretraining run's encoder."""
     import torch
 
-    from compass.pretrain import PRESET_CONFIGS, train
     from dataclasses import replace
+
+    from compass import encode, load_encoder
+    from compass.config import PRESET_CONFIGS
+    from compass.pretrain import train
 
     cfg = PRESET_CONFIGS["cpu"]
     cfg = replace(cfg, width=0.125, probe_every=0, data=replace(cfg.data, root=str(tartanair), loader=replace(
         cfg.data.loader, size=(32, 32), num_blocks=3, batch_size=2, cache_bytes=0)),
         optim=replace(cfg.optim, max_steps=1))
     train(cfg, tmp_path / "run", progress=False)
-    from compass.weights import load_encoder
     encoder, width = load_encoder(tmp_path / "run", "rgb")
     assert width == 0.125 and encoder(torch.zeros(1, 3, 1, 32, 32)).shape[1] == getattr(encoder, "feature_dim")
+    # The encoder carries what its input must be, from the run's settings; encode applies it.
+    contract = encoder.contract
+    assert contract.size == (32, 32) and contract.num_features == encoder.feature_dim
+    depth, _ = load_encoder(tmp_path / "run", "depth")
+    assert (depth.contract.depth_scale, depth.contract.depth_max) == (cfg.data.loader.depth_scale, cfg.data.loader.depth_max)
+    frames = torch.randint(0, 256, (2, 1, 32, 32, 3), dtype=torch.uint8)
+    features = encode(encoder, frames)
+    assert features.shape == (2, contract.num_features)

@@ -19,7 +19,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     # The presets (compass.methods) are a table of graphs: the data checks read which streams each needs.
     ("compass.data", "compass.checkpoint", "compass.metrics", "compass.synth", "compass.plots", "compass.tasks",
      "compass.losses", "compass.models", "compass.linear_probe", "compass.methods"),
-    ("compass.config", "compass.training", "compass.runs", "compass.probe", "compass.loop", "compass.weights"),
+    ("compass.config", "compass.training", "compass.runs", "compass.probe", "compass.loop", "compass.weights", "compass.inference"),
     ("compass.pretrain", "compass.pretrain_cli", "compass.finetune", "compass.eval", "compass.export"),
     ("compass.experiments",),
 )
@@ -67,7 +67,7 @@ def test_no_module_imports_a_higher_layer() -> None:
     # imported when first used, so that nothing below depends on them.
     upward = [f"{m} (layer {layer(m)}) imports {d} (layer {layer(d)})"
               for m, deps in imports().items() if m != "compass" for d in sorted(deps) if layer(d) > layer(m)]
-    facade = imports()["compass"] - {"compass", "compass.errors", "compass.weights"}
+    facade = imports()["compass"] - {"compass", "compass.errors", "compass.inference", "compass.weights"}  # the last two for types only
     assert not facade, f"compass/__init__.py imports {sorted(facade)}"
     assert not upward, "\n".join(upward)
 
@@ -75,8 +75,7 @@ def test_no_module_imports_a_higher_layer() -> None:
 # The only imports of package modules inside functions, each for a reason an import at the top
 # cannot meet: (module, imported).
 DEFERRED = {
-    ("compass", "compass.weights"),  # the facade: `import compass` loads no torch; the loaders on first use
-    ("compass", "compass"),
+    ("compass", "compass"),  # the facade: `import compass` loads no torch; the loaders and encode on first use
     ("compass.data.settings", "compass"),  # importing the settings leaves the native extension unloaded
     ("compass.utils.provenance", "compass"),  # the build's commit from the extension, only where git has none
 }

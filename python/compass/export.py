@@ -6,41 +6,29 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
 
-from compass.checkpoint import read_sidecar
 from compass.errors import LoaderError
+from compass.inference import LAYOUT, InputContract, contract_of
 from compass.models.encoders import MODALITY_CHANNELS
 from compass.utils.cli import Parser, checkpoint_flag, fail, image_size, positive_int, take_checkpoint
 from compass.utils.files import atomic_write, output_file
-from compass.utils.images import IMAGENET_MEAN, IMAGENET_STD
-from compass.weights import load_encoder, load_finetuned, resolve_checkpoint
+from compass.weights import load_encoder, load_finetuned
 
 __all__ = ["add_arguments", "export_onnx", "input_metadata", "main", "run"]
 
 
-def input_metadata(modality: str, loader: dict[str, Any] | None = None) -> dict[str, str]:
+def input_metadata(contract: InputContract) -> dict[str, str]:
     """What an exported model's input must be, as ONNX metadata: its layout and how a frame is
-    normalised before it goes in (the loader's settings the encoder was trained with, where
-    known)."""
-    loader = loader or {}
-    layout = "float32 [batch, channels, time, height, width]"
-    if modality == "rgb":
-        norm = (f"RGB in [0, 1] (uint8 / 255), then (x - mean) / std per channel with mean {list(IMAGENET_MEAN)}, "
-                f"std {list(IMAGENET_STD)}")
-    elif modality == "depth":
-        norm = (f"depth in metres, clamped at {loader.get('depth_max')} m, times {loader.get('depth_scale', 1.0)}"
-                if loader else "depth in metres, scaled as the training loader's depth_scale and depth_max")
-    elif modality == "flow":
-        norm = (f"optical flow in output pixels (u right, v down) times {loader.get('flow_scale', 1.0)}"
-                if loader else "optical flow in output pixels (u right, v down), times the training loader's flow_scale")
-    else:
-        norm = f"{modality} as the training loader gives it"
-    return {"compass.input_layout": layout, "compass.modality": modality, "compass.input_normalisation": norm}
+    normalised before it goes in (the encoder's contract: the settings it was trained with)."""
+    meta = {"compass.input_layout": LAYOUT, "compass.modality": contract.modality,
+            "compass.input_normalisation": contract.normalisation(), "compass.num_features": str(contract.num_features)}
+    if contract.size is not None:
+        meta["compass.trained_size"] = f"{contract.size[1]}x{contract.size[0]}"
+    return meta
 
 
 def export_onnx(model: nn.Module, example: torch.Tensor, path: str | Path, atol: float = 1e-4,
@@ -113,17 +101,14 @@ def run(args: argparse.Namespace) -> int:
         h, w = args.size or tuple(config.get("size", (64, 64)))
         example = torch.randn(1, 3, args.frames or task.clip_len, h, w)
         target = output_file(args.out, "model.onnx", (".onnx",))
-        meta = input_metadata("rgb") | {"compass.task": task.name, "compass.outputs": ", ".join(task.columns)}
+        meta = input_metadata(contract_of(model.encoder)) | {"compass.task": task.name, "compass.outputs": ", ".join(task.columns)}
         diff = export_onnx(model, example, target, metadata=meta)
     else:
         encoder, _ = load_encoder(args.checkpoint, args.modality, 1.0)
         h, w = args.size or (64, 64)
         example = torch.randn(1, MODALITY_CHANNELS[args.modality], args.frames or 1, h, w)
         target = output_file(args.out, f"encoder_{args.modality}.onnx", (".onnx",))
-        sidecar = read_sidecar(resolve_checkpoint(args.checkpoint)) or {}
-        data = (sidecar.get("config") or {}).get("data")
-        loader = data.get("loader") if isinstance(data, dict) else None  # a pretraining run's loader settings
-        diff = export_onnx(encoder, example, target, metadata=input_metadata(args.modality, loader))
+        diff = export_onnx(encoder, example, target, metadata=input_metadata(contract_of(encoder)))
     check = "onnxruntime not installed: not checked" if diff is None else f"onnxruntime matches torch within {diff:.1e}"
     print(f"wrote {target} ({check})")
     return 0

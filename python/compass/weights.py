@@ -4,9 +4,9 @@ pretraining graph as it was trained (:func:`load_graph`), weights into a model b
 (:func:`load_into`), and which file a run folder means (:func:`resolve_checkpoint`: the
 checkpoint chosen on validation, by ``best.json``, else the newest). ``compass`` re-exports them.
 
-An encoder takes (B, C, T, H, W) float input prepared as training prepared it: RGB through
-:func:`compass.data.rgb_to_float` (ImageNet normalisation), depth and flow scaled as the run's
-``config.json`` says (``data.loader.depth_scale``, ``flow_scale``).
+An encoder takes (B, C, T, H, W) float input prepared as training prepared it; a loaded encoder
+carries that contract (``encoder.contract``) and :func:`compass.encode` applies it
+(:mod:`compass.inference`).
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ from torch import nn
 
 from compass import checkpoint as ckpt
 from compass.checkpoint import resolve_checkpoint
+from compass.inference import VO_FLOW_SCALE, InputContract
 from compass.methods import config_from_sidecar
 from compass.models.encoders import create_encoder
 from compass.models.graph import MultimodalGraph
@@ -34,10 +35,14 @@ def _meta(path: Path) -> dict[str, Any]:
 def load_encoder(path: str | Path | None, modality: str = "rgb", width: float = 0.25) -> tuple[nn.Module, float]:
     """An encoder with the weights of `path` (a pretraining checkpoint, a fine-tuned one, both
     with a sidecar that gives the width, a run folder: its best or newest checkpoint, or a
-    reference ``.pth.tar``), in evaluation mode, or a random one; returns it and its width."""
+    reference ``.pth.tar``), in evaluation mode, or a random one; returns it and its width. The
+    encoder carries its input's contract as ``encoder.contract`` (:class:`compass.inference.InputContract`:
+    the normalisation and scales its training used, its size, ``num_features``), which
+    :func:`compass.encode` applies to one's own frames."""
     if path is None:
-        return create_encoder("resnet18_2d3d", modality, width=width), width
+        return _with_contract(create_encoder("resnet18_2d3d", modality, width=width), modality, None), width
     p = resolve_checkpoint(path)
+    meta: dict[str, Any] = {}
     prefix = f"encoders.{modality}."
     if p.suffix == ".safetensors":
         meta = _meta(p)
@@ -56,7 +61,29 @@ def load_encoder(path: str | Path | None, modality: str = "rgb", width: float = 
         raise ValueError(f"{p}: no {modality} encoder in the checkpoint")
     encoder = create_encoder("resnet18_2d3d", modality, width=width)
     encoder.load_state_dict(sub)
-    return encoder.eval(), width  # ready for inference; a training loop sets its own mode
+    # Ready for inference (a training loop sets its own mode), with what its input must be.
+    return _with_contract(encoder.eval(), modality, _loader_settings(meta)), width
+
+
+def _loader_settings(meta: dict[str, Any]) -> dict[str, Any] | None:
+    """The loader settings a checkpoint's encoder was trained with, from its sidecar: a pretraining
+    run's ``data.loader``; a fine-tuned model's input size (and VO's flow scale)."""
+    config = meta.get("config")
+    if not isinstance(config, dict):
+        return None
+    if "task" in meta:
+        settings: dict[str, Any] = {"size": config.get("size")}
+        if meta["task"] == "vo":
+            settings["flow_scale"] = VO_FLOW_SCALE
+        return settings
+    data = config.get("data")
+    loader = data.get("loader") if isinstance(data, dict) else None
+    return loader if isinstance(loader, dict) else None
+
+
+def _with_contract(encoder: nn.Module, modality: str, loader: dict[str, Any] | None) -> nn.Module:
+    setattr(encoder, "contract", InputContract.from_loader(modality, int(getattr(encoder, "feature_dim")), loader))
+    return encoder
 
 
 def load_finetuned(path: str | Path) -> tuple[RegressionModel, RegressionTask, dict[str, Any], Path]:
@@ -71,7 +98,8 @@ def load_finetuned(path: str | Path) -> tuple[RegressionModel, RegressionTask, d
     if meta.get("task") not in ("racing", "drone"):
         raise ValueError(f"{p}: not a fine-tuned racing or drone model (its sidecar names no such task)")
     task = get_task(str(meta["task"]))
-    encoder = create_encoder("resnet18_2d3d", "rgb", width=float(meta.get("width", 1.0)))
+    encoder = _with_contract(create_encoder("resnet18_2d3d", "rgb", width=float(meta.get("width", 1.0))), "rgb",
+                             _loader_settings(meta))
     model = RegressionModel(encoder, task.outputs)
     model.load_state_dict(ckpt.load_weights(p))
     return model.eval(), task, dict(meta.get("config", {})), p

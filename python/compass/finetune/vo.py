@@ -27,6 +27,7 @@ from compass import checkpoint as ckpt
 from compass.data.flow import write_flow
 from compass.data.loader import LoaderConfig, TorchClipLoader, open_dataset
 from compass.geometry import matrix_to_rotvec, quat_to_matrix, rotvec_to_matrix
+from compass.inference import VO_FLOW_SCALE
 from compass.loop import Loop
 from compass.metrics.kitti import evaluate
 from compass.metrics.trajectory import T, chain, to_kitti_lines, to_tum_lines
@@ -260,7 +261,7 @@ def _val_loss(model: nn.Module, val: TorchClipLoader, motions: dict[int, np.ndar
 
 def _pairs(cfg: VOConfig, **kwargs: Any) -> LoaderConfig:
     """The loader settings of VO: single flow frames (frame pairs) at the input size, PWC-Net's scale."""
-    return LoaderConfig(modalities=("flow",), num_blocks=1, start_step=1, size=cfg.size, flow_scale=0.05,
+    return LoaderConfig(modalities=("flow",), num_blocks=1, start_step=1, size=cfg.size, flow_scale=VO_FLOW_SCALE,
                         allow_overlap=True, num_threads=cfg.threads, **kwargs)
 
 
