@@ -20,7 +20,7 @@ COMMANDS = [
     ("compass.finetune", ["vo"]), ("compass.finetune", ["evaluate"]), ("compass.finetune", ["predict"]),
     ("compass.finetune", ["export"]), ("compass.export", []), ("compass.eval", ["kitti"]),
     ("compass.experiments", []), ("compass.synth", ["tartanair"]), ("compass.synth", ["racing"]),
-    ("compass.data.verify", []), ("compass.data.flow", []), ("compass.data.prepare", []),
+    ("compass.data.verify", []), ("compass.data.flow", []), ("compass.data.prepare", []), ("compass.features", []),
 ]
 # A call of each with a path that does not exist (the flags each needs besides).
 BAD_PATH = {
@@ -36,6 +36,7 @@ BAD_PATH = {
     "compass.data.verify": ["/nonexistent/x"],
     "compass.data.flow": ["/nonexistent/x"],
     "compass.data.prepare": ["/nonexistent/x", "--out", "{tmp}/o", "--size", "8x8"],
+    "compass.features": ["/nonexistent/x", "/nonexistent/y", "--out", "{tmp}/o"],
 }
 # A call of each with a bad value.
 BAD_VALUE = {
@@ -47,6 +48,7 @@ BAD_VALUE = {
     "compass.synth tartanair": ["--out", "o", "--frames", "-2"],
     "compass.data.flow": ["d", "--threads", "-1"],
     "compass.data.prepare": ["d", "--max-gb", "-1", "--out", "o", "--size", "8x8"],
+    "compass.features": ["c", "d", "--out", "o", "--batch-size", "0"],
 }
 
 
@@ -54,7 +56,7 @@ MAINS = {"compass.pretrain": "compass.pretrain", "compass.finetune": "compass.fi
          "compass.export": "compass.export", "compass.eval": "compass.eval",
          "compass.experiments": "compass.experiments.__main__", "compass.synth": "compass.synth.__main__",
          "compass.data.verify": "compass.data.verify", "compass.data.flow": "compass.data.flow",
-         "compass.data.prepare": "compass.data.prepare"}
+         "compass.data.prepare": "compass.data.prepare", "compass.features": "compass.features"}
 
 
 @dataclass

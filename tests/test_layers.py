@@ -20,7 +20,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("compass.data", "compass.checkpoint", "compass.metrics", "compass.synth", "compass.plots", "compass.tasks",
      "compass.losses", "compass.models", "compass.linear_probe", "compass.methods"),
     ("compass.config", "compass.training", "compass.runs", "compass.probe", "compass.loop", "compass.weights", "compass.inference"),
-    ("compass.pretrain", "compass.pretrain_cli", "compass.finetune", "compass.eval", "compass.export"),
+    ("compass.pretrain", "compass.pretrain_cli", "compass.finetune", "compass.eval", "compass.export", "compass.features"),
     ("compass.experiments",),
 )
 # Pairs of the same layer that must stay apart: (importer prefix, imported prefix).
