@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from compass import _loader
+from compass.data.flow_colour import preview
 from compass.errors import LoaderError
 from compass.utils.cli import Parser, fail, nonneg_int
 from compass.utils.files import atomic_write
@@ -234,6 +235,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trajectories", default=None,
                    help="comma-separated trajectory ids (full, e.g. office/Easy/P000, or the last part); all by default")
     p.add_argument("--threads", type=nonneg_int, default=0, help="worker threads (0, the default: every core)")
+    p.add_argument("--preview", type=Path, default=None,
+                   help="write nothing but this PNG: the first frames of the first trajectory (or of --trajectories' "
+                   "first) beside their flow as the loader gives it (files, or derived), in the Middlebury colour wheel")
     p.add_argument("--quiet", action="store_true", help="no progress bar, only the summary line")
     return p
 
@@ -253,6 +257,13 @@ def _raise_stop(signum: int, _frame: Any) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     trajectories = [t for t in args.trajectories.split(",") if t] if args.trajectories else None
+    if args.preview is not None:
+        try:
+            written = preview(args.root, args.preview, trajectories[0] if trajectories else None)
+        except (ValueError, LoaderError, OSError) as e:
+            return fail("compass.data.flow", e)
+        print(f"wrote {written}: RGB frames (left) and their flow to the next frame (right)")
+        return 0
     previous = {s: signal.signal(s, _raise_stop) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         ds, jobs = plan(args.root, args.method, trajectories)
