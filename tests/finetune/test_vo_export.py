@@ -183,3 +183,31 @@ def test_verify_says_which_sequences_can_serve_visual_odometry(kitti: Path, tmp_
     after = {lines[i].split()[1]: lines[i + 1] for i in range(len(lines) - 1) if lines[i].startswith("ok")}
     assert "serves: vo" in after["00"] and "vo" not in after["01"].split("serves:")[1].split("(")[0]
     assert "no poses: visual odometry" in after["01"]
+
+
+def test_vo_on_tartanair_layout_by_full_ids_with_flow_derived_from_depth(tmp_path: Path) -> None:
+    """VO on TartanAir-layout trajectories: named by their full ids (the last part, P000, is not
+    unique there), NED poses turned into the camera convention, and, without flow files, flow
+    derived from depth and poses rather than DIS written next to the data."""
+    import shutil
+
+    from compass.finetune.vo import _poses
+    from compass.data.loader import open_dataset
+    from tests.conftest import write_tartanair
+
+    root = write_tartanair(tmp_path / "tartanair", frames=13)
+    for flow in root.glob("*/*/*/flow"):
+        shutil.rmtree(flow)
+    out = tmp_path / "vo"
+    assert main(["vo", "--data", str(root), "--out", str(out), "--train", "office/Easy/P000,ocean/Easy/P000",
+                 "--val", "office/Hard/P001", "--test", "ocean/Hard/P001", "--size", "32x24", "--steps", "4",
+                 "--width", "0.125", "--batch-size", "4", "--save-every", "2", "--threads", "1", "--quiet"]) == 0
+    assert not list(root.glob("*/*/*/flow"))  # derived in the loader, no DIS files written
+    results = json.loads((out / "results.json").read_text())
+    assert results["ocean/Hard/P001"]["estimate"] == "estimate_ocean_Hard_P001_kitti.txt"
+    assert (out / "estimate_ocean_Hard_P001_kitti.txt").is_file()
+    # The fixture moves along NED x (forward): in the camera convention that is z.
+    ds = open_dataset(root, trajectories=["office/Easy/P000"])
+    poses = _poses(ds, 0)
+    step = poses[1, :3, 3] - poses[0, :3, 3]
+    assert abs(step[2]) > abs(step[0]) and abs(step[2]) > abs(step[1])

@@ -170,11 +170,13 @@ def build_parser() -> argparse.ArgumentParser:
                        "writes them; image-only sequences get DIS flow), chains the predicted motions of the test sequences "
                        "and scores them with the KITTI metric (per-frame scale, devkit and reference protocols).")
     v.add_argument("--data", type=Path, default=None,
-                   help="a KITTI-layout root (sequences/XX, poses/XX.txt); required unless --config gives it")
+                   help="a KITTI-layout root (sequences/XX, poses/XX.txt) or TartanAir-layout data with poses (flow from its "
+                   "flow files or derived from depth and poses); required unless --config gives it")
     v.add_argument("--config", type=Path, default=None,
                    help="a run's config.json to repeat it: its settings are the base, the flags given override them")
     v.add_argument("--out", type=Path, required=True, help="where config.json, metrics.csv, checkpoints/ and results.json go")
-    v.add_argument("--train", default="00,01,02,03,04,05,06,07", help="training sequences (default 00-07)")
+    v.add_argument("--train", default="00,01,02,03,04,05,06,07", help="training sequences (default 00-07, KITTI's); TartanAir trajectories by their full ids, "
+                   "e.g. office/Easy/P000,office/Easy/P001")
     v.add_argument("--val", default="08", help="validation sequences: each checkpoint is scored on them and the best one "
                    "is tested (default 08; '' tests the last step's weights)")
     v.add_argument("--test", default="09,10", help="test sequences, scored once (default 09,10)")
@@ -354,9 +356,8 @@ def _vo(args: argparse.Namespace) -> int:
                        checkpoint=args.checkpoint, freeze=args.freeze, width=args.width, size=args.size,
                        steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed, save_every=args.save_every,
                        keep_last=args.keep_last, device=args.device, amp=not args.no_amp, threads=args.threads)
-    if not (Path(cfg.data) / "sequences").is_dir():
-        raise ValueError(f"--data {cfg.data}: not a KITTI odometry layout (no sequences/ folder); vo reads sequences/XX "
-                         "and poses/XX.txt (python -m compass.synth kitti writes one)")
+    if not Path(cfg.data).exists():
+        raise FileNotFoundError(f"--data {cfg.data}: no such folder")
     if args.quiet:
         print(f"compass.finetune vo: {args.out} (every setting in {args.out / 'config.json'})")
     results = run_vo(cfg, args.out, resume=_resume_mode(args), progress=not args.quiet,
@@ -364,8 +365,12 @@ def _vo(args: argparse.Namespace) -> int:
     for seq in cfg.test:
         for protocol in ("devkit", "reference"):
             r = results[seq][protocol]
-            if "t_rel" in r:
+            if r.get("t_rel") is not None:
                 print(f"{seq}: t_rel {r['t_rel']:.2f} % r_rel {r['r_rel']:.2f} deg/100m [protocol={protocol} scale=per-frame]")
+            elif "t_rel" in r:  # a sequence too short for KITTI's segments: its note and ATE instead
+                ate = r.get("ate")
+                print(f"{seq}: {r.get('note', 't_rel not defined')}" + (f"; ATE {ate:.3f} m" if isinstance(ate, float) else "")
+                      + f" [protocol={protocol} scale=per-frame]")
     print(f"estimates in {args.out} (estimate_SEQ_motion.txt, _kitti.txt, _tum.txt); scores in {args.out / 'results.json'}")
     return 0
 

@@ -15,6 +15,7 @@ scored once, with it. Without them the last step's weights are scored.
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -24,7 +25,7 @@ import torch
 from torch import nn
 
 from compass import checkpoint as ckpt
-from compass.data.flow import write_flow
+from compass.data.flow import available_streams, write_flow
 from compass.data.loader import LoaderConfig, TorchClipLoader, open_dataset
 from compass.geometry import matrix_to_rotvec, quat_to_matrix, rotvec_to_matrix
 from compass.inference import VO_FLOW_SCALE
@@ -45,8 +46,12 @@ POSE_NORM = (0.13, 0.013)  # translation, rotation
 
 
 def ensure_flow(root: Path, sequence: str) -> int:
-    """Writes DIS flow (:func:`compass.data.flow.dis_flow`) for the pairs of KITTI-layout
-    `sequence` under `root` that have images but no flow; returns the number of pairs written."""
+    """Writes DIS flow (:func:`compass.data.flow.dis_flow`) for the pairs of `sequence` under
+    `root` that have images but no flow, unless the loader derives its flow from depth and poses
+    (a TartanAir trajectory with depth); returns the number of pairs written."""
+    (trajectory,) = open_dataset(root, trajectories=[sequence]).trajectories()
+    if "flow" in available_streams(trajectory):
+        return 0
     return write_flow(root, "dis", [sequence], progress=False, log=lambda _: None)
 
 
@@ -115,12 +120,15 @@ def check_sequences(root: Path, cfg: VOConfig) -> None:
     Raises:
         ValueError: Naming the sequences that are missing or have no poses, and those present.
     """
-    found = {str(t["id"]).split("/")[-1]: t for t in open_dataset(root, on_error="skip").trajectories()}
+    every = open_dataset(root, on_error="skip").trajectories()
+    # A sequence by its full id (office/Easy/P000) or, where that is unique, its last part (00, P000).
+    lasts = [str(t["id"]).split("/")[-1] for t in every]
+    found = {str(t["id"]): t for t in every} | {last: t for last, t in zip(lasts, every) if lasts.count(last) == 1}
     named = {"--train": cfg.train, "--val": cfg.val, "--test": cfg.test}
     missing = [f"{flag} {seq}" for flag, seqs in named.items() for seq in seqs if seq not in found]
     unposed = sorted({seq for seqs in named.values() for seq in seqs if seq in found and not found[seq]["num_poses"]})
     if missing or unposed:
-        posed = sorted(k for k, t in found.items() if t["num_poses"])
+        posed = sorted(str(t["id"]) for t in every if t["num_poses"])
         what = "; ".join(filter(None, [
             f"not in the data: {', '.join(missing)}" if missing else "",
             f"no ground-truth poses (poses/SEQ.txt, or pose_left.txt): {', '.join(unposed)}" if unposed else ""]))
@@ -129,9 +137,14 @@ def check_sequences(root: Path, cfg: VOConfig) -> None:
 
 
 def _poses(ds: Any, index: int) -> np.ndarray:
+    """Trajectory `index`'s poses as 4x4 matrices in the camera-frame convention (KITTI's: x right,
+    y down, z forward); a TartanAir trajectory's NED poses are turned into it, so that motions,
+    estimates and scores are the same computation for either layout."""
     rows = np.array(ds.poses(index))
     out = np.tile(np.eye(4), (len(rows), 1, 1))
     out[:, :3, :3], out[:, :3, 3] = quat_to_matrix(rows[:, 3:]), rows[:, :3]
+    if ds.trajectories()[index]["pose_frame"] == "ned":
+        out = np.linalg.inv(T) @ out @ T
     return out
 
 
@@ -187,9 +200,9 @@ def run_vo(cfg: VOConfig, out: Path, log: Any = print, resume: str | int | bool 
     for seq in (*cfg.train, *cfg.val, *cfg.test):
         if ensure_flow(root, seq):
             log(f"sequence {seq}: no flow files, wrote DIS optical flow")
-    train_ds = open_dataset(root, trajectories=list(cfg.train), modalities=["flow"])
+    train_ds = open_dataset(root, trajectories=list(cfg.train))
     motions = {i: ned_motions(_poses(train_ds, i)) for i in range(len(train_ds))}
-    val_ds = open_dataset(root, trajectories=list(cfg.val), modalities=["flow"]) if cfg.val else None
+    val_ds = open_dataset(root, trajectories=list(cfg.val)) if cfg.val else None
     precision = Precision.choose(cfg.device, cfg.amp)
     device = precision.device
     loader = TorchClipLoader(train_ds, _pairs(cfg, batch_size=cfg.batch_size, seed=cfg.seed), device=device,
@@ -272,8 +285,9 @@ def _score_sequence(model: nn.Module, root: Path, seq: str, cfg: VOConfig, out: 
     KITTI camera frame: ``estimate_SEQ_kitti.txt`` and ``estimate_SEQ_tum.txt``), plots it, and
     scores it in both protocols. ``python -m compass.eval kitti GT estimate_SEQ_motion.txt
     --est-format motion --align per-frame --protocol P`` gives the same numbers."""
-    ds = open_dataset(root, trajectories=[seq], modalities=["flow"])
+    ds = open_dataset(root, trajectories=[seq])  # every stream indexed: flow may be derived from depth
     gt = _poses(ds, 0)
+    name = re.sub(r"[^A-Za-z0-9._-]+", "_", seq)  # office/Easy/P000 -> office_Easy_P000
     test = TorchClipLoader(ds, _pairs(cfg, batch_size=1, shuffle=False), device=device)
     preds = []
     with torch.no_grad():
@@ -281,26 +295,28 @@ def _score_sequence(model: nn.Module, root: Path, seq: str, cfg: VOConfig, out: 
             preds.append(model(batch["flow"][:, 0])[0].float().cpu().numpy())
     pred = np.array(preds)
     motion = np.concatenate([pred[:, :3] * POSE_NORM[0], pred[:, 3:] * POSE_NORM[1]], axis=1)
-    write_text_atomic(out / f"estimate_{seq}_motion.txt", "".join(" ".join(f"{v:.9e}" for v in row) + "\n" for row in motion))
+    write_text_atomic(out / f"estimate_{name}_motion.txt", "".join(" ".join(f"{v:.9e}" for v in row) + "\n" for row in motion))
     m = np.tile(np.eye(4), (len(motion), 1, 1))
     m[:, :3, 3] = motion[:, :3]
     m[:, :3, :3] = rotvec_to_matrix(motion[:, 3:])
     est_cam = np.linalg.inv(T) @ chain(m) @ T  # NED motions -> camera-frame poses
     n = len(est_cam)
-    starts = np.asarray(ds.stream_times(0, "flow"))[: n - 1]  # frame i's time, for the flow i -> i+1
+    # Frame i's time, for the flow i -> i+1 (derived flow has its depth frames' times).
+    clock = "flow" if "flow" in ds.trajectories()[0]["streams"] else "depth"
+    starts = np.asarray(ds.stream_times(0, clock))[: n - 1]
     period = float(np.median(np.diff(starts))) if len(starts) > 1 else 0.1
     times = np.append(starts, starts[-1] + period)
-    seq_result: dict[str, Any] = {"frames": n, "motions": f"estimate_{seq}_motion.txt",
-                                  "estimate": f"estimate_{seq}_kitti.txt", "estimate_tum": f"estimate_{seq}_tum.txt"}
+    seq_result: dict[str, Any] = {"frames": n, "motions": f"estimate_{name}_motion.txt",
+                                  "estimate": f"estimate_{name}_kitti.txt", "estimate_tum": f"estimate_{name}_tum.txt"}
     for protocol in ("devkit", "reference"):
         # (A sequence under 100 m gets t_rel None with a note, and its ATE and RPE.)
         r = evaluate(gt[:n], est_cam, protocol, "per-frame")
         scored = r.pop("estimate")
         r.pop("gt")
         seq_result[protocol] = r
-    write_text_atomic(out / f"estimate_{seq}_kitti.txt", to_kitti_lines(scored))
-    write_text_atomic(out / f"estimate_{seq}_tum.txt", to_tum_lines(scored, times))
-    plot_trajectory(np.linalg.inv(gt[0]) @ gt[:n], scored, out / f"trajectory_{seq}.png", f"sequence {seq}",
+    write_text_atomic(out / f"estimate_{name}_kitti.txt", to_kitti_lines(scored))
+    write_text_atomic(out / f"estimate_{name}_tum.txt", to_tum_lines(scored, times))
+    plot_trajectory(np.linalg.inv(gt[0]) @ gt[:n], scored, out / f"trajectory_{name}.png", f"sequence {seq}",
                     "estimate (per-frame scale)")
     log(f"sequence {seq}: " + json.dumps({k: v for k, v in seq_result.items() if k in ("devkit", "reference")}))
     return seq_result
