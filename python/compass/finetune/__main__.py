@@ -175,7 +175,8 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--config", type=Path, default=None,
                    help="a run's config.json to repeat it: its settings are the base, the flags given override them")
     v.add_argument("--out", type=Path, required=True, help="where config.json, metrics.csv, checkpoints/ and results.json go")
-    v.add_argument("--train", default="00,01,02,03,04,05,06,07", help="training sequences (default 00-07, KITTI's); TartanAir trajectories by their full ids, "
+    v.add_argument("--train", default="00,01,02,03,04,05,06,07",
+                   help="training sequences (default 00-07, KITTI's); TartanAir trajectories by their full ids, "
                    "e.g. office/Easy/P000,office/Easy/P001")
     v.add_argument("--val", default="08", help="validation sequences: each checkpoint is scored on them and the best one "
                    "is tested (default 08; '' tests the last step's weights)")
