@@ -253,7 +253,12 @@ def _with_given(base: Any, args: argparse.Namespace) -> Any:
     its value (``--no-amp`` sets ``amp``)."""
     fields = {f.name for f in dataclasses.fields(base)}
     values: dict[str, Any] = {}
-    for dest in args.given - _NOT_SETTINGS:
+    # Parsed by main, `given` names the flags on the command line; arguments parsed elsewhere
+    # give every flag that has a value (the parser's defaults are the configs').
+    given = getattr(args, "given", None)
+    if given is None:
+        given = {k for k, v in vars(args).items() if v is not None and not (k == "no_amp" and v is False)}
+    for dest in given - _NOT_SETTINGS:
         name, value = ("amp", not args.no_amp) if dest == "no_amp" else (dest, getattr(args, dest))
         if name in fields:
             values[name] = str(value) if isinstance(value, Path) else value
