@@ -12,9 +12,8 @@ that lacks the encoder's stream is left out and named.
 from __future__ import annotations
 
 import argparse
-import re
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -22,13 +21,15 @@ from typing import Any
 import numpy as np
 import torch
 
+from compass.data.flow import available_streams
 from compass.data.loader import LoaderConfig, TorchClipLoader, open_dataset
 from compass.errors import LoaderError
 from compass.inference import InputContract, contract_of
+from compass.linear_probe import encode
 from compass.training import progress
 from compass.utils.cli import Parser, fail, image_size, nonneg_int, positive_int
 from compass.utils.dist import pick_device
-from compass.utils.files import atomic_write, output_folder, write_json_atomic
+from compass.utils.files import atomic_write, output_folder, safe_name, write_json_atomic
 from compass.utils.images import rgb_to_float
 from compass.weights import load_encoder
 
@@ -51,18 +52,17 @@ def trajectory_features(encoder: torch.nn.Module, root: str | Path, trajectory: 
     loader = TorchClipLoader(dataset, _frames(contract, size, batch_size, threads))
     dev = device or next(encoder.parameters()).device
     times = np.asarray(dataset.stream_times(0, contract.modality), np.float64)
-    rows: list[np.ndarray] = []
     frames: list[int] = []
-    encoder.eval()
-    with torch.no_grad():
+
+    def inputs() -> Iterator[torch.Tensor]:
         for batch in loader:
-            x = batch[contract.modality][:, 0]  # (B, C, 1, H, W)
-            if contract.modality == "rgb":
-                x = rgb_to_float(x)
-            rows.append(encoder(x.float().to(dev)).float().mean(dim=(2, 3, 4)).cpu().numpy())
-            frames += [int(f) for f in batch["frames"][:, 0, 0].tolist()]
+            frames.extend(int(f) for f in batch["frames"][:, 0, 0].tolist())
+            x = batch[contract.modality][:, 0]  # (B, C, 1, H, W), scaled by the loader
+            yield rgb_to_float(x) if contract.modality == "rgb" else x.float()
+
+    pooled = encode(encoder, inputs(), dev) if len(loader) else np.zeros((0, contract.num_features))
     order = np.argsort(frames, kind="stable")
-    features = np.concatenate(rows)[order] if rows else np.zeros((0, contract.num_features), np.float32)
+    features = pooled[order]
     return features.astype(np.float32), times[np.asarray(frames, int)[order]] if frames else times[:0]
 
 
@@ -73,11 +73,6 @@ def _save(path: Path, array: np.ndarray) -> None:
             np.save(f, array)
 
     atomic_write(path, write)
-
-
-def _name(trajectory: str) -> str:
-    """A file name for a trajectory id (``env/Easy/P000`` -> ``env_Easy_P000``)."""
-    return re.sub(r"[^A-Za-z0-9._-]+", "_", trajectory).strip("_") or "trajectory"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -118,15 +113,15 @@ def _run(args: argparse.Namespace) -> int:
     size = args.size or contract.size or (64, 64)
     out = output_folder(args.out)
     trajectories = open_dataset(args.data, on_error="skip").trajectories()
-    usable = [t for t in trajectories if args.modality in t["streams"] or args.modality in t.get("derivable", ())]
-    left_out = [str(t["id"]) for t in trajectories if t not in usable]
+    usable = [t for t in trajectories if args.modality in available_streams(t)]
+    left_out = [str(t["id"]) for t in trajectories if args.modality not in available_streams(t)]
     if not usable:
         raise ValueError(f"{args.data}: no trajectory has {args.modality} (of {len(trajectories)})")
     written: list[dict[str, Any]] = []
     bar = progress(len(usable), desc="features", unit="trajectory", enabled=not args.quiet)
     for t in usable:
         features, times = trajectory_features(encoder, args.data, str(t["id"]), size, args.batch_size, args.threads, device)
-        name = _name(str(t["id"]))
+        name = safe_name(str(t["id"]))
         _save(out / f"{name}.npy", features)
         _save(out / f"{name}_times.npy", times)
         written.append({"trajectory": t["id"], "features": f"{name}.npy", "times": f"{name}_times.npy", "frames": len(features)})

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from compass.linear_probe import encode as encode_pooled
 from compass.models.encoders import MODALITY_CHANNELS
 from compass.utils.images import IMAGENET_MEAN, IMAGENET_STD, rgb_to_float
 
@@ -136,10 +137,9 @@ def encode(encoder: nn.Module, frames: np.ndarray | torch.Tensor, pooled: bool =
     """
     x = contract_of(encoder).prepare(frames)
     dev = torch.device(device) if device is not None else next(encoder.parameters()).device
+    batches = (x[i:i + batch_size] for i in range(0, len(x), batch_size))
+    if pooled:  # the probes' feature extractor: eval mode, no gradients, mean over time and space
+        return encode_pooled(encoder, batches, dev).astype(np.float32)
     encoder.eval()
-    out = []
     with torch.no_grad():
-        for i in range(0, len(x), batch_size):
-            f = encoder(x[i:i + batch_size].to(dev)).float()
-            out.append((f.mean(dim=(2, 3, 4)) if pooled else f).cpu().numpy())
-    return np.concatenate(out)
+        return np.concatenate([encoder(b.to(dev)).float().cpu().numpy() for b in batches])

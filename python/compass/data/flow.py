@@ -242,6 +242,19 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _previewed(root: str, trajectories: Sequence[str] | None) -> str:
+    """The trajectory a preview shows: the first (of `trajectories`, where given) with RGB and flow.
+
+    Raises:
+        ValueError: None has both (flow files, or depth and poses to derive flow from).
+    """
+    ds = _loader.Dataset(str(root), trajectories=list(trajectories) if trajectories else None, on_error="skip")
+    usable = [str(t["id"]) for t in ds.trajectories() if {"rgb", "flow"} <= available_streams(t)]
+    if not usable:
+        raise ValueError(f"{root}: no trajectory with RGB and flow (flow files, or depth and poses to derive it from)")
+    return usable[0]
+
+
 class _Stop(Exception):
     """SIGINT or SIGTERM arrived (raised in the main thread by the handler)."""
 
@@ -259,7 +272,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     trajectories = [t for t in args.trajectories.split(",") if t] if args.trajectories else None
     if args.preview is not None:
         try:
-            written = preview(args.root, args.preview, trajectories[0] if trajectories else None)
+            written = preview(args.root, args.preview, _previewed(args.root, trajectories))
         except (ValueError, LoaderError, OSError) as e:
             return fail("compass.data.flow", e)
         print(f"wrote {written}: RGB frames (left) and their flow to the next frame (right)")

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from compass import _loader
@@ -56,25 +57,11 @@ def flow_to_colour(flow: np.ndarray, max_norm: float | None = None) -> np.ndarra
     return np.asarray(np.round(colour * 255), np.uint8)
 
 
-def preview(root: str | Path, out: Path, trajectory: str | None = None, pairs: int = 4,
-            size: tuple[int, int] = (120, 160)) -> Path:
-    """A PNG at `out` of the first `pairs` frames of `trajectory` (default: the first with flow or
-    the depth and poses to derive it): each row an RGB frame and its flow to the next frame in the
-    wheel's colours, all rows on one scale; returns `out`.
-
-    Raises:
-        ValueError: No trajectory has RGB and flow (files or derivable).
-    """
-    import cv2
-
-    ds = _loader.Dataset(str(root), on_error="skip")
-    usable = [t for t in ds.trajectories()
-              if "rgb" in t["streams"] and ("flow" in t["streams"] or "flow" in t["derivable"])]
-    chosen = [t for t in usable if trajectory is None or str(t["id"]) == trajectory or str(t["id"]).endswith(f"/{trajectory}")]
-    if not chosen:
-        raise ValueError(f"{root}: no trajectory {'named ' + trajectory + ' ' if trajectory else ''}with RGB and flow "
-                         "(flow files, or depth and poses to derive it from)")
-    one = _loader.Dataset(str(root), trajectories=[str(chosen[0]["id"])], modalities=["rgb", "flow"])
+def preview(root: str | Path, out: Path, trajectory: str, pairs: int = 4, size: tuple[int, int] = (120, 160)) -> Path:
+    """A PNG at `out` of the first `pairs` frames of `trajectory` (an id of a trajectory with RGB
+    and flow, files or derived): each row an RGB frame and its flow to the next frame in the
+    wheel's colours, all rows on one scale; returns `out`."""
+    one = _loader.Dataset(str(root), trajectories=[trajectory])
     config = LoaderConfig(modalities=("rgb", "flow"), batch_size=pairs, num_blocks=1, block_len=1, start_step=1, size=size,
                           shuffle=False, drop_last=False, allow_overlap=True, num_threads=1)
     batch = next(iter(_loader.ClipLoader(one, config.settings())))

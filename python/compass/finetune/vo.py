@@ -15,7 +15,6 @@ scored once, with it. Without them the last step's weights are scored.
 from __future__ import annotations
 
 import json
-import re
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -35,7 +34,7 @@ from compass.metrics.trajectory import T, chain, to_kitti_lines, to_tum_lines
 from compass.plots import plot_trajectory
 from compass.runs import RunFolder, parse_resume
 from compass.training import Precision, checkpoint_state, fast_layout, freeze, make_optimizer, optimiser_step, train_mode
-from compass.utils.files import write_text_atomic
+from compass.utils.files import safe_name, write_text_atomic
 from compass.utils.provenance import git_commit
 from compass.utils.settings import FinetuneSettings, runtime, runtime_settings
 from compass.weights import load_encoder
@@ -287,7 +286,7 @@ def _score_sequence(model: nn.Module, root: Path, seq: str, cfg: VOConfig, out: 
     --est-format motion --align per-frame --protocol P`` gives the same numbers."""
     ds = open_dataset(root, trajectories=[seq])  # every stream indexed: flow may be derived from depth
     gt = _poses(ds, 0)
-    name = re.sub(r"[^A-Za-z0-9._-]+", "_", seq)  # office/Easy/P000 -> office_Easy_P000
+    name = safe_name(seq)  # office/Easy/P000 -> office_Easy_P000
     test = TorchClipLoader(ds, _pairs(cfg, batch_size=1, shuffle=False), device=device)
     preds = []
     with torch.no_grad():

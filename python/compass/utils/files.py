@@ -6,12 +6,13 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import secrets
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["atomic_write", "output_file", "output_folder", "write_csv_atomic", "write_json_atomic", "write_text_atomic"]
+__all__ = ["atomic_write", "output_file", "output_folder", "safe_name", "write_csv_atomic", "write_json_atomic", "write_text_atomic"]
 
 
 def atomic_write(path: Path, write: Callable[[Path], Any]) -> None:
@@ -109,3 +110,8 @@ def output_folder(out: Path) -> Path:
         raise ValueError(f"--out {out}: is a file; --out names a folder (its result files go inside)")
     out.mkdir(parents=True, exist_ok=True)
     return out
+
+
+def safe_name(name: str) -> str:
+    """A file name for an id with separators in it (``office/Easy/P000`` -> ``office_Easy_P000``)."""
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("_") or "unnamed"

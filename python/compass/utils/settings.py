@@ -65,17 +65,8 @@ def setting(default: Any = MISSING, *, flag: str, help: str, type: Callable[[str
     return field(default=default, metadata=metadata)
 
 
-def _flags(config: Any, prefix: str = "") -> list[tuple[str, Flag]]:
-    out: list[tuple[str, Flag]] = []
-    for f in fields(config):
-        flag = f.metadata.get(_FLAG)
-        if flag is not None:
-            out.append((prefix + f.name, flag))
-            continue
-        value = getattr(config, f.name, None) if not isinstance(config, type) else _default(f)
-        if is_dataclass(value):
-            out += _flags(value, f"{prefix}{f.name}.")
-    return out
+def _flags(config: Any) -> list[tuple[str, Flag]]:
+    return [(name, f.metadata[_FLAG]) for name, f in _settings(config) if f.metadata.get(_FLAG) is not None]
 
 
 def add_setting_flags(parser: argparse.ArgumentParser, config: Any, only: tuple[str, ...] | None = None) -> list[str]:
@@ -126,18 +117,23 @@ def with_settings(config: Any, values: dict[str, Any]) -> Any:
     return replace(config, **top)
 
 
-def runtime_settings(config: Any, prefix: str = "") -> tuple[str, ...]:
+def _settings(config: Any, prefix: str = "") -> list[tuple[str, Any]]:
+    """Every leaf setting of `config` (a dataclass or its class) as (dotted name, field), the
+    fields of nested dataclasses (``data.loader.num_threads``) in place of the dataclass."""
+    out: list[tuple[str, Any]] = []
+    for f in fields(config):
+        value = getattr(config, f.name, None) if not isinstance(config, type) else _default(f)
+        if is_dataclass(value) and not f.metadata:
+            out += _settings(value, f"{prefix}{f.name}.")
+        else:
+            out.append((prefix + f.name, f))
+    return out
+
+
+def runtime_settings(config: Any) -> tuple[str, ...]:
     """The dotted names of the settings of `config` (a dataclass or its class) marked
     :func:`runtime`, nested dataclasses' included (``data.loader.num_threads``)."""
-    names: list[str] = []
-    for f in fields(config):
-        if f.metadata.get(_RUNTIME):
-            names.append(prefix + f.name)
-            continue
-        value = getattr(config, f.name, None) if not isinstance(config, type) else _default(f)
-        if is_dataclass(value):
-            names += runtime_settings(value, f"{prefix}{f.name}.")
-    return tuple(names)
+    return tuple(name for name, f in _settings(config) if f.metadata.get(_RUNTIME))
 
 
 def _default(f: Any) -> Any:
